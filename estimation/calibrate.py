@@ -1,0 +1,348 @@
+"""Batch calibration on a GTSAM factor graph: maximum likelihood (or MAP with a prior) of the
+free geometry parameters, with marginal covariance, robust losses and rank checks.
+
+    cal = Calibrator(model, fix=["l_post"], sigma_a=5e-5, sigma_s=2e-5)
+    result = cal.fit(q)          # q: (K, n_q) readings, q_a then q_s
+    print(result.summary())
+
+One variable g (its free part) and one factor per pose (or per block of poses): the
+estimation problem of eq. 17-19 in a dozen lines of graph.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from scipy import stats
+
+from estimation import factors
+from estimation.identifiability import analyse
+from estimation.mechanism import Mechanism
+from estimation.redundancy import redundancy
+from estimation.results import CalibrationResult
+from estimation.transforms import FORMS, left, reading_covariance, whitener
+
+G = gtsam.symbol("g", 0)
+OPTIMIZERS = ("lm", "gn")
+ROBUST = ("huber", "cauchy", "tukey")
+
+
+class CalibrationError(RuntimeError):
+    """The calibration could not be carried out; the message says why and what to do."""
+
+
+class RankDeficientError(CalibrationError):
+    """The free parameters are not identifiable from the poses."""
+
+
+@dataclass
+class Prior:
+    """Gaussian prior on some parameters: names, mean and covariance (parameter units)."""
+
+    names: Sequence[str]
+    mean: np.ndarray
+    cov: np.ndarray
+    label: str = "user"
+
+    @classmethod
+    def tolerances(cls, model: Mechanism, names: Sequence[str] | None = None) -> Prior:
+        """Independent priors N(nominal, tolerance^2) from the mechanism's tolerances."""
+        idx = model.index(model.parameter_names if names is None else list(names))
+        return cls([model.parameter_names[i] for i in idx], model.nominal[idx],
+                   np.diag(model.tolerances[idx] ** 2), "tolerances")  # fmt: skip
+
+
+def robust_threshold(loss: str, redundancy_per_pose: int) -> float:
+    """Default M-estimator threshold on the whitened residual norm of one pose: the 95%
+    (Huber, Cauchy) or 99.9% (Tukey) point of the chi distribution with r dof."""
+    p = 0.999 if loss == "tukey" else 0.95
+    return float(np.sqrt(stats.chi2.ppf(p, redundancy_per_pose)))
+
+
+def robust_weight(loss: str, k: float, r: np.ndarray) -> np.ndarray:
+    """IRLS weight w(r) of GTSAM's M-estimators, vectorised over poses (r: whitened norms)."""
+    r = np.abs(np.asarray(r, float))
+    if loss == "huber":
+        return np.where(r <= k, 1.0, k / np.maximum(r, 1e-300))
+    if loss == "cauchy":
+        return k**2 / (k**2 + r**2)
+    if loss == "tukey":
+        return np.where(r <= k, (1.0 - (r / k) ** 2) ** 2, 0.0)
+    raise ValueError(f"unknown robust loss {loss!r}; choose one of {', '.join(ROBUST)}")
+
+
+def m_estimator(loss: str, k: float) -> gtsam.noiseModel.mEstimator.Base:
+    me = gtsam.noiseModel.mEstimator
+    try:
+        return {"huber": me.Huber, "cauchy": me.Cauchy, "tukey": me.Tukey}[loss].Create(k)
+    except KeyError:
+        raise ValueError(f"unknown robust loss {loss!r}; choose one of {', '.join(ROBUST)}") from None
+
+
+class Calibrator:
+    """Maximum-likelihood (or MAP) calibration of a mechanism's geometry from readings.
+
+    Parameters
+    ----------
+    model: the mechanism.
+    fix: parameters held at their values in ``g0`` (default: nominal).
+    extra: optional extra parameters to estimate too (e.g. sensor offsets).
+    free: the free parameters explicitly (overrides ``fix``/``extra``).
+    sigma_a, sigma_s / Sigma_as: reading noise (mm, or rad for revolute joints); a full
+        (n_q, n_q) Sigma_as may be given instead.
+    form: forward transform, ``ml`` (default) or ``paper``.
+    prior: None, ``"tolerances"`` or a Prior.
+    robust: None or ``huber``, ``cauchy``, ``tukey`` (threshold ``robust_k``).
+    optimizer: ``lm`` (Levenberg-Marquardt) or ``gn`` (Gauss-Newton).
+    factors: ``block`` (vectorised, ``block_size`` poses each) or ``pose`` (one per pose).
+    """
+
+    def __init__(
+        self,
+        model: Mechanism,
+        fix: Sequence[str] = (),
+        extra: Sequence[str] = (),
+        free: Sequence[str] | None = None,
+        sigma_a: float = 5e-5,
+        sigma_s: float = 2e-5,
+        Sigma_as: np.ndarray | None = None,
+        form: str = "ml",
+        prior: str | Prior | None = None,
+        robust: str | None = None,
+        robust_k: float | None = None,
+        optimizer: str = "lm",
+        factors: str = "block",
+        block_size: int = 256,
+        M_c: np.ndarray | None = None,
+        g0: np.ndarray | None = None,
+        max_iter: int = 100,
+        check_rank: bool = True,
+    ):
+        if form not in FORMS:
+            raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
+        if optimizer not in OPTIMIZERS:
+            raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
+        if factors not in ("block", "pose"):
+            raise ValueError(f"unknown factor layout {factors!r}; choose block or pose")
+        if robust is not None and robust not in ROBUST:
+            raise ValueError(f"unknown robust loss {robust!r}; choose one of {', '.join(ROBUST)}")
+        self.model = model
+        model.index(list(fix) + list(extra))  # unknown names raise here, by name
+        if free is None:
+            free = [n for n in model.default_names if n not in set(fix)] + [
+                n for n in extra if n not in model.default_names
+            ]
+        self.free = model.index(list(free))
+        if len(self.free) == 0:
+            raise ValueError("no free parameters left to calibrate")
+        self.Sigma_as = (
+            reading_covariance(model, sigma_a, sigma_s) if Sigma_as is None else np.asarray(Sigma_as, float)
+        )
+        whitener(self.Sigma_as, "Sigma_as")  # singular or ill-formed: clear error now
+        if self.Sigma_as.shape != (model.n_q, model.n_q):
+            raise ValueError(f"Sigma_as must be {model.n_q} x {model.n_q}, got {self.Sigma_as.shape}")
+        self.form, self.optimizer, self.factors, self.block_size = form, optimizer, factors, block_size
+        self.M_c, self.max_iter, self.check_rank = M_c, max_iter, check_rank
+        self.g0 = model.nominal.copy() if g0 is None else np.asarray(g0, float).copy()
+        self.prior = Prior.tolerances(model) if prior == "tolerances" else prior
+        self.robust = robust
+        self.robust_k = robust_threshold(robust, model.redundancy) if robust and robust_k is None else robust_k
+
+    # ------------------------------------------------------------------------------
+    @property
+    def names(self) -> list[str]:
+        return [self.model.parameter_names[i] for i in self.free]
+
+    def _prior_parts(self):
+        """(positions in the free vector, mean, covariance) of the prior on free parameters."""
+        if self.prior is None:
+            return None
+        names = list(self.prior.names)
+        self.model.index(names)
+        keep = [i for i, n in enumerate(names) if n in self.names]
+        if not keep:
+            return None
+        pos = [self.names.index(names[i]) for i in keep]
+        mean = np.asarray(self.prior.mean, float)[keep]
+        cov = np.asarray(self.prior.cov, float)[np.ix_(keep, keep)]
+        whitener(cov, "prior covariance")
+        return np.array(pos), mean, cov
+
+    def prior_information(self) -> np.ndarray | None:
+        parts = self._prior_parts()
+        if parts is None:
+            return None
+        pos, _, cov = parts
+        info = np.zeros((len(self.free), len(self.free)))
+        info[np.ix_(pos, pos)] = np.linalg.inv(cov)
+        return info
+
+    def check_identifiable(self, H: np.ndarray) -> None:
+        """Raise RankDeficientError naming the unidentifiable combinations, unless a prior
+        covers them."""
+        ident = analyse(self.model, H, self.Sigma_as, self.names)
+        if ident.full_rank:
+            return
+        info = self.prior_information()
+        if info is not None:
+            N = ident.null_space
+            if np.linalg.matrix_rank(N.T @ info @ N) == N.shape[1]:
+                return
+        combos = "; ".join(ident.null_combinations())
+        fix = " ".join(f"--fix {n}" for n in ident.dependent)
+        raise RankDeficientError(
+            f"the free parameters are not identifiable from these {H.shape[0]} poses: "
+            f"rank {ident.rank} of {len(self.names)}; no information on {combos}. "
+            f"Fix {' and '.join(ident.dependent)} ({fix}) or give a prior (--prior tolerances)."
+        )
+
+    # ------------------------------------------------------------------------------
+    def _graph(self, ev: factors.PoseEvaluator, rows: np.ndarray, sqrt_w: np.ndarray | None):
+        graph = gtsam.NonlinearFactorGraph()
+        if self.factors == "pose":
+            robust = m_estimator(self.robust, self.robust_k) if self.robust else None
+            for k in rows:
+                graph.add(factors.pose_factor(ev, int(k), G, robust))
+        else:
+            for block in factors.blocks(len(rows), self.block_size):
+                graph.add(factors.block_factor(ev, rows[block], G, sqrt_w))
+        parts = self._prior_parts()
+        if parts is not None:
+            graph.add(factors.prior_factor(G, *parts))
+        return graph
+
+    def _optimize(self, graph: gtsam.NonlinearFactorGraph, x0: np.ndarray) -> tuple[np.ndarray, int, bool]:
+        values = gtsam.Values()
+        values.insert(G, x0)
+        if self.optimizer == "lm":
+            params = gtsam.LevenbergMarquardtParams()
+            params.setlambdaInitial(1e-6)
+            make = gtsam.LevenbergMarquardtOptimizer
+        else:
+            params = gtsam.GaussNewtonParams()
+            make = gtsam.GaussNewtonOptimizer
+        params.setMaxIterations(self.max_iter)
+        params.setRelativeErrorTol(1e-14)
+        params.setAbsoluteErrorTol(1e-14)
+        opt = make(graph, values, params)
+        try:
+            result = opt.optimize()
+        except RuntimeError as exc:  # IndeterminantLinearSystemException and kin
+            raise CalibrationError(
+                f"GTSAM could not solve the linear system ({str(exc).splitlines()[0]}); "
+                "the free parameters are not identifiable from these poses: fix some or give a prior"
+            ) from None
+        it = opt.iterations()
+        return result.atVector(G), it, it < self.max_iter
+
+    def _weights(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray, loss: str):
+        """Per-pose IRLS weights of a robust loss at the estimate x."""
+        r = np.linalg.norm(ev(x, jacobians=False).delta_q[rows] @ ev.W.T, axis=1)
+        return robust_weight(loss, self.robust_k, r)
+
+    def _irls(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray):
+        """Robust fit with block factors: least squares, then Huber, then the chosen loss
+        (redescending losses need a good start), reweighting until the weights settle."""
+        n = len(ev.q)
+        sqrt_w = np.zeros(n)
+        sqrt_w[rows] = 1.0
+        x, total, ok = self._optimize(self._graph(ev, rows, sqrt_w), x)
+        for loss in dict.fromkeys(["huber", self.robust]):
+            for _ in range(50):
+                w = self._weights(ev, x, rows, loss)
+                sqrt_w[rows] = np.sqrt(w)
+                x, it, ok = self._optimize(self._graph(ev, rows, sqrt_w), x)
+                total += it
+                if np.max(np.abs(self._weights(ev, x, rows, loss) - w)) < 1e-6:
+                    break
+        return x, total, ok
+
+    def fit(self, q: np.ndarray, pose_ids: Sequence | None = None) -> CalibrationResult:
+        """Calibrate from readings q (K, n_q); returns a CalibrationResult."""
+        q = np.asarray(q, float)
+        if q.ndim != 2 or q.shape[1] != self.model.n_q or len(q) == 0:
+            raise ValueError(f"readings must have shape (K, {self.model.n_q}), got {q.shape}")
+        if not np.all(np.isfinite(q)):
+            raise ValueError("readings contain NaN or inf")
+        ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
+        ev = factors.PoseEvaluator(self.model, q, self.Sigma_as, self.free, self.g0, self.form, self.M_c)
+        x0 = self.g0[self.free]
+        red0 = ev(x0)
+        rows = np.flatnonzero(red0.converged)
+        excluded = [ids[i] for i in np.flatnonzero(~red0.converged)]
+        if excluded:
+            warnings.warn(
+                f"{len(excluded)} pose(s) excluded, their transforms did not converge: "
+                f"{', '.join(excluded[:20])}",
+                stacklevel=2,
+            )
+        if len(rows) == 0:
+            raise CalibrationError("no pose's transforms converged at the starting geometry")
+        if self.check_rank:
+            self.check_identifiable(red0.H[rows])
+
+        if self.robust and self.factors == "block":
+            x, iterations, ok = self._irls(ev, x0, rows)
+        else:
+            x, iterations, ok = self._optimize(self._graph(ev, rows, None), x0)
+        return self._result(ev, x, rows, ids, excluded, iterations, ok)
+
+    def _result(self, ev, x, rows, ids, excluded, iterations, ok) -> CalibrationResult:
+        failed_late = sorted(ev.failed - set(np.flatnonzero(np.isin(ids, excluded))))
+        if failed_late:
+            raise CalibrationError(
+                f"transforms stopped converging during the calibration at poses "
+                f"{', '.join(ids[i] for i in failed_late[:20])}; the geometry moved too far"
+            )
+        red = ev(x)
+        e = red.delta_q[rows] @ ev.W.T
+        Hw = left(ev.W, red.H[rows][:, :, self.free])
+        weights = None
+        if self.robust:
+            weights = self._weights(ev, x, rows, self.robust)
+            Hw = Hw * np.sqrt(weights)[:, None, None]
+        J = Hw.reshape(-1, len(self.free))
+        R = np.linalg.qr(J, mode="r")
+        info = R.T @ R
+        prior_chi2, n_prior = 0.0, 0
+        parts = self._prior_parts()
+        if parts is not None:
+            pos, mean, cov = parts
+            info[np.ix_(pos, pos)] += np.linalg.inv(cov)
+            d = x[pos] - mean
+            prior_chi2, n_prior = float(d @ np.linalg.solve(cov, d)), len(pos)
+        dof = len(rows) * self.model.redundancy + n_prior - len(self.free)
+        return CalibrationResult(
+            model=self.model,
+            g=ev.g(x),
+            free=self.free,
+            information=info,
+            residuals=e,
+            dof=dof,
+            iterations=iterations,
+            converged=ok,
+            form=self.form,
+            method=f"batch ({'Levenberg-Marquardt' if self.optimizer == 'lm' else 'Gauss-Newton'})",
+            weights=weights,
+            excluded=excluded,
+            pose_ids=ids[rows],
+            prior=None if self.prior is None else self.prior.label,
+            prior_chi2=prior_chi2,
+            options=dict(
+                robust=self.robust, robust_k=self.robust_k, factors=self.factors,
+                block_size=self.block_size, optimizer=self.optimizer,
+                Sigma_as=self.Sigma_as.tolist(),
+            ),  # fmt: skip
+        )
+
+
+def calibrate(model: Mechanism, q: np.ndarray, **options) -> CalibrationResult:
+    """Shortcut: ``Calibrator(model, **options).fit(q)``."""
+    return Calibrator(model, **options).fit(q)
+
+
+__all__ = ["Calibrator", "CalibrationError", "RankDeficientError", "Prior", "calibrate", "redundancy"]

@@ -1,0 +1,158 @@
+"""GTSAM factors on the shared geometry variable g (the free part of it).
+
+Every pose k is one factor: error Delta_q_k(g) (eq. 16), Jacobian H_k (eq. 20), noise
+model Sigma_as so that M_as = Sigma_as^-1 (eq. 17). The pose unknowns are eliminated
+inside the factor by the forward-inverse composition. A block factor carries many poses in
+one callback, pre-whitened, and is the sum of its per-pose factors to the last digit.
+
+All factors of one problem share a PoseEvaluator: the first factor GTSAM asks at a new g
+triggers one vectorised evaluation of every pose; the others slice it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from functools import partial
+
+import gtsam
+import numpy as np
+
+from estimation.mechanism import Mechanism
+from estimation.redundancy import Redundancy, redundancy
+from estimation.transforms import left, whitener
+
+
+class PoseEvaluator:
+    """Delta_q_k and H_k of a fixed set of readings at any g, cached for the last g.
+
+    ``free`` indexes the parameters the GTSAM variable holds; the others stay at their
+    values in ``g_base``. Poses whose transforms fail at some g are recorded in ``failed``
+    and contribute nothing (never silently kept).
+    """
+
+    def __init__(
+        self,
+        model: Mechanism,
+        q: np.ndarray,
+        Sigma_as: np.ndarray,
+        free: np.ndarray,
+        g_base: np.ndarray,
+        form: str = "ml",
+        M_c: np.ndarray | None = None,
+    ):
+        self.model, self.q, self.Sigma_as, self.form, self.M_c = model, q, Sigma_as, form, M_c
+        self.free = np.asarray(free, int)
+        self.g_base = np.asarray(g_base, float).copy()
+        self.W = whitener(Sigma_as, "Sigma_as")
+        self.failed: set[int] = set()
+        self.evaluations = 0
+        self._x: np.ndarray | None = None
+        self._red: Redundancy | None = None
+        self._warm: Redundancy | None = None
+
+    def g(self, x: np.ndarray) -> np.ndarray:
+        g = self.g_base.copy()
+        g[self.free] = x
+        return g
+
+    def __call__(self, x: np.ndarray, jacobians: bool = True) -> Redundancy:
+        """The poses at g(x); H only when asked (GTSAM's error-only calls skip it)."""
+        x = np.asarray(x, float)
+        stale = self._x is None or not np.array_equal(x, self._x)
+        if stale or (jacobians and self._red.H is None):
+            red = redundancy(self.model, self.q, self.g(x), self.Sigma_as, self.form, self.M_c,
+                             warm=self._warm, jacobians=jacobians)  # fmt: skip
+            bad = ~red.converged
+            if bad.any():
+                self.failed.update(np.flatnonzero(bad).tolist())
+                red.delta_q[bad] = 0.0
+                if red.H is not None:
+                    red.H[bad] = 0.0
+            else:
+                self._warm = red
+            self._x, self._red = x.copy(), red
+            self.evaluations += 1
+        return self._red
+
+    def whitened(self, x: np.ndarray, rows: np.ndarray, sqrt_w=None, jacobians: bool = True):
+        """W Delta_q and W H[:, :, free] of ``rows`` (J None unless asked), times
+        sqrt(weight) per pose."""
+        red = self(x, jacobians)
+        e = red.delta_q[rows] @ self.W.T
+        if sqrt_w is not None:
+            e = e * sqrt_w[rows, None]
+        if not jacobians:
+            return e.reshape(-1), None
+        J = left(self.W, red.H[rows][:, :, self.free])
+        if sqrt_w is not None:
+            J = J * sqrt_w[rows, None, None]
+        return e.reshape(-1), J.reshape(-1, len(self.free))
+
+
+def _pose_error(ev: PoseEvaluator, k: int, this: gtsam.CustomFactor, values: gtsam.Values, H):
+    red = ev(values.atVector(this.keys()[0]), H is not None)
+    if H is not None:
+        H[0] = red.H[k][:, ev.free]
+    return red.delta_q[k]
+
+
+def pose_factor(
+    ev: PoseEvaluator, k: int, key: int, robust: gtsam.noiseModel.mEstimator.Base | None = None
+) -> gtsam.CustomFactor:
+    """Pose k's factor: error Delta_q_k, Jacobian H_k, noise Sigma_as (optionally robust)."""
+    noise = gtsam.noiseModel.Gaussian.Covariance(ev.Sigma_as)
+    if robust is not None:
+        noise = gtsam.noiseModel.Robust.Create(robust, noise)
+    return gtsam.CustomFactor(noise, [key], partial(_pose_error, ev, k))
+
+
+def _block_error(ev, rows, sqrt_w, this: gtsam.CustomFactor, values: gtsam.Values, H):
+    e, J = ev.whitened(values.atVector(this.keys()[0]), rows, sqrt_w, H is not None)
+    if H is not None:
+        H[0] = J
+    return e
+
+
+def block_factor(
+    ev: PoseEvaluator, rows: np.ndarray, key: int, sqrt_w: np.ndarray | None = None
+) -> gtsam.CustomFactor:
+    """Poses ``rows`` in one factor: pre-whitened errors W Delta_q_k (times per-pose
+    sqrt(weight) for robust IRLS), unit noise. Equal to the sum of the per-pose factors."""
+    rows = np.asarray(rows, int)
+    noise = gtsam.noiseModel.Unit.Create(len(rows) * ev.model.n_q)
+    return gtsam.CustomFactor(noise, [key], partial(_block_error, ev, rows, sqrt_w))
+
+
+def _prior_error(idx, mean, this, values, H):
+    x = values.atVector(this.keys()[0])
+    if H is not None:
+        S = np.zeros((len(idx), len(x)))
+        S[np.arange(len(idx)), idx] = 1.0
+        H[0] = S
+    return x[idx] - mean
+
+
+def prior_factor(key: int, idx: Sequence[int], mean: np.ndarray, cov: np.ndarray) -> gtsam.CustomFactor:
+    """Gaussian prior on the entries ``idx`` of the variable: N(mean, cov)."""
+    noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
+    return gtsam.CustomFactor(noise, [key], partial(_prior_error, np.asarray(idx, int), np.asarray(mean, float)))
+
+
+def _between_error(this, values, H):
+    a, b = (values.atVector(k) for k in this.keys())
+    if H is not None:
+        n = len(a)
+        H[0] = -np.eye(n)
+        H[1] = np.eye(n)
+    return b - a
+
+
+def random_walk_factor(key_a: int, key_b: int, cov: np.ndarray) -> gtsam.CustomFactor:
+    """Drift of g between two time segments: g_b - g_a ~ N(0, cov)."""
+    noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
+    return gtsam.CustomFactor(noise, [key_a, key_b], _between_error)
+
+
+def blocks(n: int, size: int) -> list[np.ndarray]:
+    """Pose index blocks of at most ``size``."""
+    return [np.arange(i, min(i + size, n)) for i in range(0, n, size)]

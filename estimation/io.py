@@ -1,0 +1,253 @@
+"""Measurement files (CSV or Parquet), geometry files and result files (JSON).
+
+Measurement schema, per mechanism: one row per pose, the reading columns in mm or rad
+(``model.reading_names``, e.g. ``qx, qy, sx, sy, sz`` for tetra2dof), an optional ``pose``
+identifier (unique) and an optional ``t`` timestamp in seconds (non-decreasing).
+Everything is validated on load; errors name the file, row and column. No pickle, and no
+evaluation of code from any data file.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from estimation.mechanism import Mechanism
+
+OPTIONAL = ("pose", "t")
+PARQUET = (".parquet", ".pq")
+
+
+class InputError(ValueError):
+    """Bad user input: the message names the file, row and column (or the name)."""
+
+
+@dataclass
+class Measurements:
+    q: np.ndarray  # (K, n_q) readings, q_a then q_s
+    pose: np.ndarray  # (K,) pose identifiers (strings)
+    t: np.ndarray | None  # (K,) timestamps [s]
+    path: str
+
+
+def file_hash(path: str | Path) -> str:
+    return "sha256:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _read_table(path: Path) -> pd.DataFrame:
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    if path.is_dir():
+        raise InputError(f"{path}: is a directory, not a measurement file")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: the file is empty")
+    try:
+        if path.suffix.lower() in PARQUET:
+            return pd.read_parquet(path)
+        return pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+    except ImportError as exc:
+        raise InputError(f"{path}: reading Parquet needs pyarrow ({exc})") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError,
+            OSError) as exc:  # fmt: skip
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise InputError(f"{path}: not a readable table ({reason})") from None
+
+
+def _columns(path: Path, frame: pd.DataFrame, required: tuple[str, ...]) -> None:
+    cols = [str(c).strip() for c in frame.columns]
+    frame.columns = cols
+    dup = sorted({c for c in cols if cols.count(c) > 1})
+    if dup:
+        raise InputError(f"{path}: column(s) {', '.join(dup)} appear more than once")
+    missing = [c for c in required if c not in cols]
+    extra = [c for c in cols if c not in required and c not in OPTIONAL]
+    if missing or extra:
+        parts = []
+        for c in missing:
+            close = difflib.get_close_matches(c, extra, n=1)
+            parts.append(f"missing column '{c}'" + (f" (found '{close[0]}': misspelt?)" if close else ""))
+        for c in extra:
+            if not any(c in difflib.get_close_matches(m, [c], n=1) for m in missing):
+                parts.append(f"unexpected column '{c}'")
+        raise InputError(
+            f"{path}: {'; '.join(parts)}; expected columns {', '.join(required)}"
+            f" (optional: {', '.join(OPTIONAL)})"
+        )
+
+
+def _numeric(path: Path, frame: pd.DataFrame, column: str) -> np.ndarray:
+    raw = frame[column]
+    values = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=float)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        text = str(raw.iloc[i]).strip()
+        what = "is empty" if text in ("", "nan", "None") else (
+            f"'{text}' is not a finite number"
+        )  # fmt: skip
+        more = int(bad.sum()) - 1
+        raise InputError(
+            f"{path}: row {i + 1} (line {i + 2}), column '{column}': value {what}"
+            + (f" ({more} more such values in this column)" if more else "")
+        )
+    return values
+
+
+def read_measurements(path: str | Path, model: Mechanism) -> Measurements:
+    """Load and validate a measurement table for ``model`` (CSV, or Parquet by suffix)."""
+    path = Path(path)
+    frame = _read_table(path)
+    if frame.shape[0] == 0:
+        raise InputError(f"{path}: the file has a header but no data rows")
+    _columns(path, frame, model.reading_names)
+    q = np.column_stack([_numeric(path, frame, c) for c in model.reading_names])
+    if "pose" in frame.columns:
+        pose = frame["pose"].astype(str).str.strip().to_numpy()
+        empty = np.flatnonzero(pose == "")
+        if len(empty):
+            raise InputError(f"{path}: row {empty[0] + 1} (line {empty[0] + 2}), column 'pose': empty")
+        seen: dict[str, int] = {}
+        for i, p in enumerate(pose):
+            if p in seen:
+                raise InputError(
+                    f"{path}: row {i + 1} (line {i + 2}), column 'pose': duplicate pose id "
+                    f"'{p}' (first at row {seen[p] + 1})"
+                )
+            seen[p] = i
+    else:
+        pose = np.array([str(i) for i in range(len(frame))])
+    t = None
+    if "t" in frame.columns:
+        t = _numeric(path, frame, "t")
+        back = np.flatnonzero(np.diff(t) < 0)
+        if len(back):
+            i = int(back[0]) + 1
+            raise InputError(
+                f"{path}: row {i + 1} (line {i + 2}), column 't': timestamp {t[i]:g} is earlier "
+                f"than the previous row's {t[i - 1]:g} (timestamps must not decrease)"
+            )
+    return Measurements(q, pose, t, str(path))
+
+
+def measurement_frame(
+    model: Mechanism, q: np.ndarray, pose=None, t: np.ndarray | None = None
+) -> pd.DataFrame:
+    q = np.asarray(q, float).reshape(-1, model.n_q)
+    frame = pd.DataFrame(q, columns=list(model.reading_names))
+    frame.insert(0, "pose", np.arange(len(q)) if pose is None else pose)
+    if t is not None:
+        frame["t"] = t
+    return frame
+
+
+def write_table(frame: pd.DataFrame, path: str | Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() in PARQUET:
+        frame.to_parquet(path, index=False)
+    else:
+        frame.to_csv(path, index=False, float_format="%.12g")
+
+
+def read_settings(path: str | Path, model: Mechanism) -> np.ndarray:
+    """Actuator settings (K, n_a) from a table with the actuator columns (e.g. qx, qy);
+    other columns (pose, sensor readings, design weights) are ignored."""
+    path = Path(path)
+    frame = _read_table(path)
+    if frame.shape[0] == 0:
+        raise InputError(f"{path}: the file has a header but no data rows")
+    frame.columns = [str(c).strip() for c in frame.columns]
+    missing = [c for c in model.actuator_names if c not in frame.columns]
+    if missing:
+        raise InputError(
+            f"{path}: missing column(s) {', '.join(missing)}; a pose file needs the actuator "
+            f"columns {', '.join(model.actuator_names)}"
+        )
+    return np.column_stack([_numeric(path, frame, c) for c in model.actuator_names])
+
+
+def _load_json(path: Path) -> dict:
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise InputError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: expected a JSON object")
+    return data
+
+
+def read_geometry(path: str | Path, model: Mechanism) -> np.ndarray:
+    """Full g from a geometry file {"model": ..., "parameters": {name: value}} (missing
+    names stay nominal); also accepts a result file of ``calibrate --json``."""
+    path = Path(path)
+    data = _load_json(path)
+    if data.get("model", model.name) != model.name:
+        raise InputError(f"{path}: geometry of model '{data['model']}', not '{model.name}'")
+    params = data.get("parameters")
+    if isinstance(params, list):  # a calibration result
+        params = {p.get("name"): p.get("estimate") for p in params if isinstance(p, dict)}
+    if not isinstance(params, dict):
+        raise InputError(f"{path}: expected 'parameters' as an object of name: value")
+    for name, value in params.items():
+        if name not in model.parameter_names:
+            raise InputError(f"{path}: unknown parameter '{name}' for model {model.name}")
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise InputError(f"{path}: parameter '{name}': {value!r} is not a finite number")
+    return model.geometry({k: float(v) for k, v in params.items()})
+
+
+def geometry_dict(model: Mechanism, g: np.ndarray, **extra) -> dict:
+    return dict(
+        model=model.name,
+        units={p.name: p.unit for p in model.parameters},
+        parameters={n: float(v) for n, v in zip(model.parameter_names, g, strict=True)},
+        **extra,
+    )
+
+
+def read_prior(path: str | Path, model: Mechanism, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """A Gaussian prior {"names": [...], "mean": [...], "covariance": [[...]]} restricted to
+    ``names``; names missing from the file get no prior (zero information)."""
+    path = Path(path)
+    data = _load_json(path)
+    try:
+        pnames = list(data["names"])
+        mean = np.asarray(data["mean"], float)
+        cov = np.asarray(data["covariance"], float)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"{path}: a prior needs 'names', 'mean' and 'covariance' ({exc})") from None
+    n = len(pnames)
+    if mean.shape != (n,) or cov.shape != (n, n):
+        raise InputError(
+            f"{path}: prior of the wrong size: {n} names, mean of shape {mean.shape}, "
+            f"covariance of shape {cov.shape} (expected ({n},) and ({n}, {n}))"
+        )
+    unknown = [p for p in pnames if p not in model.parameter_names]
+    if unknown:
+        raise InputError(f"{path}: unknown parameter(s) {', '.join(unknown)} for model {model.name}")
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
+        raise InputError(f"{path}: prior mean and covariance must be finite")
+    return np.asarray(pnames), mean, cov
+
+
+def write_json(data: dict, path: str | Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2, allow_nan=False, default=_jsonable) + "\n")
+
+
+def _jsonable(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.integer | np.floating | np.bool_):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

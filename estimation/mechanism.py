@@ -1,0 +1,258 @@
+"""Mechanism models in the paper's form (eq. 1) and their compiled Jacobians (eq. 2).
+
+A mechanism is declared once as sympy expressions:
+
+    f_c(p, q_a, q_c, g) = 0      loop closure
+    f_s(p, g) = q_s              metrology
+
+The six Jacobians of eq. 2 (A_c, B_a, B_c, L_c, A_s, L_s) are derived symbolically and
+compiled into vectorised numpy functions. Arrays over poses have the pose axis first:
+values of shape (K, n), Jacobians of shape (K, rows, cols). The geometry g may be one
+vector for all poses, shape (n_g,), or one per pose, shape (K, n_g).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import sympy as sp
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """One geometry parameter: its name, nominal value, unit and manufacturing tolerance.
+
+    The tolerance is one standard deviation of the parameter's spread between machines;
+    it sets the prior (``--prior tolerances``) and the column scaling of identifiability.
+    """
+
+    name: str
+    nominal: float
+    unit: str = "mm"
+    tolerance: float = 0.1
+    description: str = ""
+    extra: bool = False  # optional parameter, not in the default set
+
+
+@dataclass
+class Compiled:
+    """Vectorised evaluators of the model and its Jacobians."""
+
+    core: Callable  # (p, q_a, q_c, g) -> f_c, f_s, A_c, B_a, B_c, A_s
+    param: Callable  # (p, q_a, q_c, g) -> L_c, L_s
+
+
+def _compile(
+    args: Sequence[sp.Symbol], blocks: Sequence[sp.Matrix]
+) -> Callable[..., list[np.ndarray]]:
+    """Lambdify a list of matrices with common subexpressions shared, broadcast over poses."""
+    flat = [sp.sympify(e) for b in blocks for e in b]
+    varying = [j for j, e in enumerate(flat) if not e.is_number]
+    template = np.array([float(e) if e.is_number else 0.0 for e in flat])
+    fn = sp.lambdify(list(args), [flat[j] for j in varying], modules="numpy", cse=True)
+    shapes = [b.shape for b in blocks]
+
+    def evaluate(columns: list[np.ndarray], K: int) -> list[np.ndarray]:
+        stacked = np.repeat(template[None, :], K, axis=0)  # constant entries, once
+        for j, e in zip(varying, fn(*columns), strict=True):
+            stacked[:, j] = e
+        out, start = [], 0
+        for rows, cols in shapes:
+            out.append(stacked[:, start : start + rows * cols].reshape(K, rows, cols))
+            start += rows * cols
+        return out
+
+    return evaluate
+
+
+@dataclass
+class Mechanism:
+    """A mechanism in the paper's form (eq. 1), with everything the estimators need.
+
+    Parameters
+    ----------
+    name: registry name, e.g. ``"tetra2dof"``.
+    p, q_a, q_c: sympy symbols of the pose, actuated and non-actuated joints.
+    parameters: geometry parameters g, in order (default set and optional extras).
+    g: sympy symbols of all parameters, in the order of ``parameters``.
+    f_c: loop closure, a column Matrix in (p, q_a, q_c, g).
+    f_s: metrology, a column Matrix in (p, g).
+    actuator_names, sensor_names: reading (CSV column) names, q_a then q_s.
+    actuator_ranges: (n_a, 2) reference range of each actuator (grids, designs).
+    actuator_limits: (n_a, 2) travel limits: readings outside are not reachable.
+    p0, q_c0: nominal start of the Newton iterations.
+    """
+
+    name: str
+    p: tuple[sp.Symbol, ...]
+    q_a: tuple[sp.Symbol, ...]
+    q_c: tuple[sp.Symbol, ...]
+    parameters: tuple[Parameter, ...]
+    g: tuple[sp.Symbol, ...]
+    f_c: sp.Matrix
+    f_s: sp.Matrix
+    actuator_names: tuple[str, ...]
+    sensor_names: tuple[str, ...]
+    actuator_ranges: np.ndarray
+    actuator_limits: np.ndarray
+    p0: np.ndarray
+    q_c0: np.ndarray
+    description: str = ""
+    tool: sp.Matrix | None = None  # a point of interest in W, in (p, g): the task of design
+    _compiled: Compiled | None = field(default=None, repr=False)
+    _tool: Callable | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        self.actuator_ranges = np.asarray(self.actuator_ranges, float).reshape(-1, 2)
+        self.actuator_limits = np.asarray(self.actuator_limits, float).reshape(-1, 2)
+        self.p0 = np.asarray(self.p0, float)
+        self.q_c0 = np.asarray(self.q_c0, float)
+        sizes = {
+            "p": (len(self.p), self.p0.size),
+            "q_c": (len(self.q_c), self.q_c0.size),
+            "q_a": (len(self.q_a), len(self.actuator_names)),
+            "g": (len(self.g), len(self.parameters)),
+            "f_s": (self.f_s.shape[0], len(self.sensor_names)),
+            "actuator_ranges": (len(self.q_a), self.actuator_ranges.shape[0]),
+        }
+        for what, (a, b) in sizes.items():
+            if a != b:
+                raise ValueError(f"mechanism {self.name}: {what} sizes disagree ({a} vs {b})")
+        free = self.f_s.free_symbols - set(self.p) - set(self.g)
+        if free:
+            raise ValueError(f"mechanism {self.name}: f_s depends on {sorted(map(str, free))}")
+        if self.dof < 1:
+            raise ValueError(f"mechanism {self.name}: loop closure leaves {self.dof} DoF")
+
+    # sizes -------------------------------------------------------------------------
+    @property
+    def n_p(self) -> int:
+        return len(self.p)
+
+    @property
+    def n_a(self) -> int:
+        return len(self.q_a)
+
+    @property
+    def n_c(self) -> int:
+        return len(self.q_c)
+
+    @property
+    def n_s(self) -> int:
+        return self.f_s.shape[0]
+
+    @property
+    def n_fc(self) -> int:
+        return self.f_c.shape[0]
+
+    @property
+    def n_q(self) -> int:
+        """Readings per pose, n_a + n_s."""
+        return self.n_a + self.n_s
+
+    @property
+    def dof(self) -> int:
+        """Degrees of freedom of the motion: unknowns (p, q_a, q_c) less loop closures."""
+        return self.n_p + self.n_a + self.n_c - self.n_fc
+
+    @property
+    def redundancy(self) -> int:
+        """Redundant equations per pose: readings less DoF."""
+        return self.n_q - self.dof
+
+    @property
+    def reading_names(self) -> tuple[str, ...]:
+        return self.actuator_names + self.sensor_names
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return tuple(par.name for par in self.parameters)
+
+    @property
+    def default_names(self) -> tuple[str, ...]:
+        """The default parameter set: all but the optional extras."""
+        return tuple(par.name for par in self.parameters if not par.extra)
+
+    @property
+    def nominal(self) -> np.ndarray:
+        return np.array([par.nominal for par in self.parameters])
+
+    @property
+    def tolerances(self) -> np.ndarray:
+        return np.array([par.tolerance for par in self.parameters])
+
+    def index(self, names: Sequence[str]) -> np.ndarray:
+        """Positions of parameter names in g; unknown names raise KeyError naming them."""
+        lookup = {n: i for i, n in enumerate(self.parameter_names)}
+        unknown = [n for n in names if n not in lookup]
+        if unknown:
+            raise KeyError(
+                f"unknown parameter(s) {', '.join(unknown)} for model {self.name}; "
+                f"known: {', '.join(self.parameter_names)}"
+            )
+        return np.array([lookup[n] for n in names], dtype=int)
+
+    # compiled model (eq. 1-2) ------------------------------------------------------
+    @property
+    def compiled(self) -> Compiled:
+        if self._compiled is None:
+            def jac(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
+                return f.jacobian(sp.Matrix(v)) if v else sp.zeros(f.shape[0], 0)
+
+            args = (*self.p, *self.q_a, *self.q_c, *self.g)
+            core = [
+                self.f_c,
+                self.f_s,
+                jac(self.f_c, self.p),
+                jac(self.f_c, self.q_a),
+                jac(self.f_c, self.q_c),
+                jac(self.f_s, self.p),
+            ]
+            param = [jac(self.f_c, self.g), jac(self.f_s, self.g)]
+            self._compiled = Compiled(_compile(args, core), _compile(args, param))
+        return self._compiled
+
+    def _columns(self, p, q_a, q_c, g) -> tuple[list[np.ndarray], int]:
+        p, q_a, q_c = (np.atleast_2d(np.asarray(v, float)) for v in (p, q_a, q_c))
+        K = p.shape[0]
+        g = np.asarray(g, float)
+        if g.shape[-1] != len(self.g):
+            raise ValueError(f"g has {g.shape[-1]} entries, model {self.name} has {len(self.g)}")
+        gcols = list(g.T) if g.ndim == 2 else list(g)
+        cols = [*p.T, *q_a.reshape(K, -1).T, *q_c.reshape(K, -1).T, *gcols]
+        return cols, K
+
+    def evaluate(self, p, q_a, q_c, g) -> dict[str, np.ndarray]:
+        """f_c (K, n_fc), f_s (K, n_s), A_c, B_a, B_c, A_s (K, rows, cols) of eq. 1-2."""
+        cols, K = self._columns(p, q_a, q_c, g)
+        f_c, f_s, A_c, B_a, B_c, A_s = self.compiled.core(cols, K)
+        return dict(f_c=f_c[..., 0], f_s=f_s[..., 0], A_c=A_c, B_a=B_a, B_c=B_c, A_s=A_s)
+
+    def evaluate_param(self, p, q_a, q_c, g) -> dict[str, np.ndarray]:
+        """L_c (K, n_fc, n_g) and L_s (K, n_s, n_g) of eq. 2."""
+        cols, K = self._columns(p, q_a, q_c, g)
+        L_c, L_s = self.compiled.param(cols, K)
+        return dict(L_c=L_c, L_s=L_s)
+
+    def evaluate_tool(self, p, g) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The tool point t(p, g) (K, n_t) and its Jacobians dt/dp, dt/dg (K, n_t, .)."""
+        if self.tool is None:
+            raise ValueError(f"model {self.name} declares no tool point")
+        if self._tool is None:
+            t = self.tool
+            blocks = [t, t.jacobian(sp.Matrix(self.p)), t.jacobian(sp.Matrix(self.g))]
+            self._tool = _compile((*self.p, *self.q_a, *self.q_c, *self.g), blocks)
+        p = np.atleast_2d(np.asarray(p, float))
+        K = p.shape[0]
+        cols, K = self._columns(p, np.zeros((K, self.n_a)), np.zeros((K, self.n_c)), g)
+        t, T_p, T_g = self._tool(cols, K)
+        return t[..., 0], T_p, T_g
+
+    def geometry(self, values: dict[str, float] | None = None) -> np.ndarray:
+        """Full g vector: nominal values overridden by ``values`` (names checked)."""
+        g = self.nominal.copy()
+        if values:
+            g[self.index(list(values))] = list(values.values())
+        return g

@@ -1,0 +1,16 @@
+"""Built-in mechanisms, each one short file with a ``build()`` returning a Mechanism."""
+
+from functools import cache
+from importlib import import_module
+
+from estimation.mechanism import Mechanism
+
+BUILTIN = ("tetra2dof", "planar2r")
+
+
+@cache
+def get(name: str) -> Mechanism:
+    """The mechanism registered under ``name``, built (and later compiled) once per process."""
+    if name not in BUILTIN:
+        raise KeyError(f"unknown model {name!r}; known models: {', '.join(BUILTIN)}")
+    return import_module(f"estimation.mechanisms.{name}").build()

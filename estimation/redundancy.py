@@ -1,0 +1,105 @@
+"""The forward-inverse composition h (eq. 15), the discrepancy Delta_q (eq. 16) and the
+redundancy matrix H = A^- L^+ + L^- (eq. 20), for all poses at once.
+
+Arrays over poses have the pose axis first: Delta_q (K, n_q), H (K, n_q, n_g), with the
+reading order q = (q_a, q_s) and the full parameter vector g of the model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimation.mechanism import Mechanism
+from estimation.transforms import Forward, forward, inverse
+
+
+@dataclass
+class Redundancy:
+    """Delta_q_k(g) and H_k for every pose, with the fitted poses and their convergence."""
+
+    delta_q: np.ndarray  # (K, n_q), eq. 16
+    H: np.ndarray | None  # (K, n_q, n_g), eq. 20 (None when not asked for)
+    h: np.ndarray  # (K, n_q), eq. 15
+    p: np.ndarray  # (K, n_p), the forward transform's pose
+    q_c: np.ndarray
+    q_a_fit: np.ndarray  # q_a' of the ml form (= q_a in the paper form)
+    converged: np.ndarray  # (K,) both transforms converged
+    fwd: Forward
+
+    @property
+    def failed(self) -> np.ndarray:
+        """Indices of the poses whose transforms did not converge."""
+        return np.flatnonzero(~self.converged)
+
+
+def _slice(red: Redundancy, sl: slice) -> Redundancy:
+    """The poses ``sl`` of a result (enough of it to warm-start the Newton iterations)."""
+    fwd = Forward(red.fwd.p[sl], red.fwd.q_c[sl], red.fwd.q_a[sl], red.fwd.converged[sl],
+                  red.fwd.iterations[sl], red.fwd.x[sl])  # fmt: skip
+    return Redundancy(red.delta_q[sl], None, red.h[sl], red.p[sl], red.q_c[sl], red.q_a_fit[sl],
+                      red.converged[sl], fwd)  # fmt: skip
+
+
+def split_readings(model: Mechanism, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    q = np.asarray(q, float).reshape(-1, model.n_q)
+    return q[:, : model.n_a], q[:, model.n_a :]
+
+
+CHUNK = 4096  # poses per vectorised pass: keeps the working set in cache, cost linear in K
+
+
+def _concat(parts: list[Redundancy]) -> Redundancy:
+    cat = lambda name: None if getattr(parts[0], name) is None else np.concatenate(  # noqa: E731
+        [getattr(r, name) for r in parts]
+    )
+    fwd = Forward(*(np.concatenate([getattr(r.fwd, f) for r in parts]) for f in
+                    ("p", "q_c", "q_a", "converged", "iterations", "x")))  # fmt: skip
+    return Redundancy(
+        cat("delta_q"), cat("H"), cat("h"), cat("p"), cat("q_c"), cat("q_a_fit"), cat("converged"), fwd
+    )
+
+
+def redundancy(
+    model: Mechanism,
+    q: np.ndarray,
+    g: np.ndarray,
+    Sigma_as: np.ndarray,
+    form: str = "ml",
+    M_c: np.ndarray | None = None,
+    warm: Redundancy | None = None,
+    jacobians: bool = True,
+) -> Redundancy:
+    """Delta_q = h(q_a, q_s, g) - q (eq. 15-16) and H = A^- L^+ + L^- (eq. 20).
+
+    ``q`` (K, n_q) are the readings (q_a then q_s). ``warm`` is a previous result on the
+    same readings, whose poses start the Newton iterations (the calibration loop).
+    With ``jacobians=False`` only Delta_q is computed (H is None), at about half the cost.
+    """
+    q = np.asarray(q, float).reshape(-1, model.n_q)
+    if len(q) > CHUNK:
+        parts = []
+        for i in range(0, len(q), CHUNK):
+            sl = slice(i, i + CHUNK)
+            w = None if warm is None else _slice(warm, sl)
+            parts.append(redundancy(model, q[sl], g if np.ndim(g) == 1 else g[sl], Sigma_as,
+                                    form, M_c, w, jacobians))  # fmt: skip
+        return _concat(parts)
+    q_a, q_s = split_readings(model, q)
+    fwd = forward(
+        model, q_a, q_s, g, Sigma_as, form=form, M_c=M_c, jacobians=jacobians,
+        x0=None if warm is None else warm.fwd.x,
+    )  # fmt: skip
+    # eq. 15: map the fitted pose back through the inverse transform (eq. 3, 10)
+    inv = inverse(model, fwd.p, g, q_a0=fwd.q_a, q_c0=fwd.q_c, M_c=M_c, jacobians=jacobians)
+    b = inv.blocks
+    h = np.hstack([inv.q_a, b["f_s"]])
+    converged = fwd.converged & inv.converged
+    if not jacobians:
+        return Redundancy(h - q, None, h, fwd.p, fwd.q_c, fwd.q_a, converged, fwd)
+    A_minus = np.concatenate([inv.A_c_minus, b["A_s"]], axis=1)  # eq. 10
+    L_minus = np.concatenate([inv.L_c_minus, b["L_s"]], axis=1)
+    H = A_minus @ fwd.L_plus + L_minus  # eq. 20
+    converged &= np.all(np.isfinite(H), axis=(1, 2))
+    return Redundancy(h - q, H, h, fwd.p, fwd.q_c, fwd.q_a, converged, fwd)

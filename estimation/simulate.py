@@ -1,0 +1,77 @@
+"""Simulated readings: actuator settings, true geometry and seeded Gaussian noise."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from estimation.mechanism import Mechanism
+from estimation.transforms import kinematics
+
+
+class UnreachableError(ValueError):
+    """Actuator settings outside the travel limits, or where the kinematics fail."""
+
+    def __init__(self, message: str, rows: np.ndarray):
+        super().__init__(message)
+        self.rows = rows
+
+
+def grid(model: Mechanism, n: int) -> np.ndarray:
+    """An n x ... x n grid of actuator settings over the reference ranges, (n^n_a, n_a)."""
+    if n < 1:
+        raise ValueError(f"grid size must be at least 1, got {n}")
+    axes = [np.linspace(lo, hi, n) for lo, hi in model.actuator_ranges]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, model.n_a)
+
+
+def random_settings(model: Mechanism, K: int, seed: int | None = 0) -> np.ndarray:
+    """K actuator settings drawn uniformly over the reference ranges."""
+    rng = np.random.default_rng(seed)
+    lo, hi = model.actuator_ranges.T
+    return lo + (hi - lo) * rng.random((K, model.n_a))
+
+
+def check_reachable(model: Mechanism, q_a: np.ndarray) -> None:
+    """Raise UnreachableError naming the first offending row and actuator."""
+    q_a = np.asarray(q_a, float).reshape(-1, model.n_a)
+    lo, hi = model.actuator_limits.T
+    bad = (q_a < lo) | (q_a > hi) | ~np.isfinite(q_a)
+    if bad.any():
+        rows, cols = np.nonzero(bad)
+        name = model.actuator_names[cols[0]]
+        raise UnreachableError(
+            f"row {rows[0]}: {name} = {q_a[rows[0], cols[0]]:g} is outside the reachable "
+            f"range [{lo[cols[0]]:g}, {hi[cols[0]]:g}] of model {model.name}"
+            + (f" ({len(np.unique(rows))} rows in all)" if len(np.unique(rows)) > 1 else ""),
+            np.unique(rows),
+        )
+
+
+def true_readings(model: Mechanism, q_a: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Noise-free readings (q_a, f_s(p)) (K, n_q) at actuator settings q_a, geometry g."""
+    q_a = np.asarray(q_a, float).reshape(-1, model.n_a)
+    check_reachable(model, q_a)
+    fk = kinematics(model, q_a, g)
+    if not fk.converged.all():
+        rows = np.flatnonzero(~fk.converged)
+        raise UnreachableError(
+            f"the kinematics of model {model.name} do not converge at rows "
+            f"{', '.join(map(str, rows[:10]))}",
+            rows,
+        )
+    f_s = model.evaluate(fk.p, q_a, fk.q_c, g)["f_s"]
+    return np.hstack([q_a, f_s])
+
+
+def simulate(
+    model: Mechanism,
+    q_a: np.ndarray,
+    g: np.ndarray,
+    Sigma_as: np.ndarray,
+    seed: int | None = 0,
+) -> np.ndarray:
+    """Readings (K, n_q) at settings q_a with Gaussian noise of covariance Sigma_as (seeded)."""
+    q = true_readings(model, q_a, g)
+    L = np.linalg.cholesky(np.asarray(Sigma_as, float))
+    rng = np.random.default_rng(seed)
+    return q + rng.standard_normal(q.shape) @ L.T
