@@ -332,6 +332,7 @@ class Calibrator:
             pose_ids=ids[rows],
             prior=None if self.prior is None else self.prior.label,
             prior_chi2=prior_chi2,
+            q=ev.q[rows],
             options=dict(
                 robust=self.robust, robust_k=self.robust_k, factors=self.factors,
                 block_size=self.block_size, optimizer=self.optimizer,

@@ -64,15 +64,19 @@ def observability_indices(s: np.ndarray, m: int) -> dict[str, float]:
 
 
 def combination(names: Sequence[str], v: np.ndarray, cutoff: float = 0.01) -> str:
-    """A direction in parameter names, largest first: '0.63 h_apex - 0.62 l_post + ...'."""
+    """A direction in parameter names, largest first: '0.62 l_post - 0.62 h_apex - 0.47 a_base'.
+
+    The sign is fixed so that the leading term is positive; near-ties in size keep the
+    declaration order, so the text is reproducible."""
     v = np.asarray(v, float)
-    k = int(np.argmax(np.abs(v)))
-    v = v if v[k] > 0 else -v
-    order = [i for i in np.argsort(-np.abs(v)) if abs(v[i]) >= cutoff]
-    text = ""
-    for j, i in enumerate(order):
-        sign = "-" if v[i] < 0 else ("+" if j else "")
-        text += f"{' ' if j else ''}{sign}{' ' if j else ''}{abs(v[i]):.2f} {names[i]}"
+    size = np.round(np.abs(v) / max(np.abs(v).max(), 1e-300), 6)
+    order = [i for i in sorted(range(len(v)), key=lambda i: (-size[i], i)) if abs(v[i]) >= cutoff]
+    if not order:
+        return "0"
+    v = v if v[order[0]] > 0 else -v
+    text = f"{abs(v[order[0]]):.2f} {names[order[0]]}"
+    for i in order[1:]:
+        text += f" {'-' if v[i] < 0 else '+'} {abs(v[i]):.2f} {names[i]}"
     return text
 
 

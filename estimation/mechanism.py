@@ -101,6 +101,7 @@ class Mechanism:
     q_c0: np.ndarray
     description: str = ""
     tool: sp.Matrix | None = None  # a point of interest in W, in (p, g): the task of design
+    scenario: dict | None = None  # reference experiment: deviation, sigma_a, sigma_s, grid
     _compiled: Compiled | None = field(default=None, repr=False)
     _tool: Callable | None = field(default=None, repr=False)
 
@@ -249,6 +250,14 @@ class Mechanism:
         cols, K = self._columns(p, np.zeros((K, self.n_a)), np.zeros((K, self.n_c)), g)
         t, T_p, T_g = self._tool(cols, K)
         return t[..., 0], T_p, T_g
+
+    def true_geometry(self) -> np.ndarray:
+        """Nominal plus the reference scenario's deviations (the demo's true geometry)."""
+        dev = (self.scenario or {}).get("deviation", {})
+        g = self.nominal.copy()
+        if dev:
+            g[self.index(list(dev))] += list(dev.values())
+        return g
 
     def geometry(self, values: dict[str, float] | None = None) -> np.ndarray:
         """Full g vector: nominal values overridden by ``values`` (names checked)."""

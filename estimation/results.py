@@ -42,6 +42,7 @@ class CalibrationResult:
     prior_chi2: float = 0.0
     options: dict = field(default_factory=dict)
     history: list[dict] | None = None  # online: estimate and std after each update
+    q: np.ndarray | None = None  # (K, n_q) readings of the poses used (for reports)
 
     # statsmodels-like accessors --------------------------------------------------
     @property
@@ -206,6 +207,9 @@ class CalibrationResult:
                 weights=None if self.weights is None else self.weights.tolist(),
             ),
             downweighted=self.downweighted,
+            readings=None if self.q is None else dict(
+                columns=list(self.model.reading_names), values=self.q.tolist()
+            ),
             options=self.options,
             history=self.history,
         )

@@ -40,7 +40,7 @@ def check_reachable(model: Mechanism, q_a: np.ndarray) -> None:
         rows, cols = np.nonzero(bad)
         name = model.actuator_names[cols[0]]
         raise UnreachableError(
-            f"row {rows[0]}: {name} = {q_a[rows[0], cols[0]]:g} is outside the reachable "
+            f"row {rows[0] + 1}, column '{name}': {q_a[rows[0], cols[0]]:g} is outside the reachable "
             f"range [{lo[cols[0]]:g}, {hi[cols[0]]:g}] of model {model.name}"
             + (f" ({len(np.unique(rows))} rows in all)" if len(np.unique(rows)) > 1 else ""),
             np.unique(rows),
@@ -56,7 +56,7 @@ def true_readings(model: Mechanism, q_a: np.ndarray, g: np.ndarray) -> np.ndarra
         rows = np.flatnonzero(~fk.converged)
         raise UnreachableError(
             f"the kinematics of model {model.name} do not converge at rows "
-            f"{', '.join(map(str, rows[:10]))}",
+            f"{', '.join(str(r + 1) for r in rows[:10])}",
             rows,
         )
     f_s = model.evaluate(fk.p, q_a, fk.q_c, g)["f_s"]

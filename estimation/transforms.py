@@ -300,8 +300,9 @@ def _forward_parts(model, form, q_a, q_s, W, W_s, W_c):
 
     def sensitivity(b, bp):
         if W_c is None:
-            return bp["L_c"], left(W_s, bp["L_s"])
-        return None, np.concatenate([left(W_c, bp["L_c"]), left(W_s, bp["L_s"])], axis=1)
+            return bp["L_c"], left(W_s, bp["L_s"]) if use_s else None
+        r_c = left(W_c, bp["L_c"])
+        return None, np.concatenate([r_c, left(W_s, bp["L_s"])], axis=1) if use_s else r_c
 
     return split, linearise, sensitivity
 

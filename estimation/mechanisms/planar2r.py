@@ -46,5 +46,12 @@ def build() -> Mechanism:
         p0=[350.0, 200.0],
         q_c0=[],
         tool=p,
+        scenario=dict(
+            deviation=dict(l_1=0.05, l_2=-0.08, x_base=0.12, y_base=-0.06, off_q1=4e-4, off_q2=-3e-4),
+            sigma_a=2e-5,  # rad: a 19-bit encoder
+            sigma_s=5e-3,  # mm: a camera or laser tracker
+            grid=5,
+            seed=2007,
+        ),
         description="serial two-link planar arm with a tip position sensor (forward type)",
     )

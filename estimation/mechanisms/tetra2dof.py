@@ -29,6 +29,9 @@ PARAMETERS = (
     Parameter("off_sz", 0.0, "mm", 0.1, "zero offset of sensor reading sz", extra=True),
 )
 
+# The spec's true geometry for the demo dataset: nominal plus these deviations (mm).
+DEVIATION = (0.0, -0.10, 0.15, 0.05, -0.08, 0.30, -0.20, 0.10, 0.25, 0.12, -0.07)
+
 
 def _rx(a):
     return sp.Matrix([[1, 0, 0], [0, sp.cos(a), -sp.sin(a)], [0, sp.sin(a), sp.cos(a)]])
@@ -96,5 +99,12 @@ def build() -> Mechanism:
         p0=[0.0, 0.0, 100.0, 0.0, 0.0, 0.0],
         q_c0=[0.0, 0.0],
         tool=apex,
+        scenario=dict(
+            deviation=dict(zip([p.name for p in PARAMETERS if not p.extra], DEVIATION, strict=True)),
+            sigma_a=5e-5,
+            sigma_s=2e-5,
+            grid=5,
+            seed=2007,
+        ),
         description="tetrahedron on a universal-joint post, two pushers, three apex probes",
     )

@@ -1,0 +1,56 @@
+"""redcal calibrate: maximum-likelihood (or MAP) calibration of a measurement file."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from estimation.calibrate import OPTIMIZERS, ROBUST, Calibrator
+from estimation.io import read_geometry
+from estimation.transforms import FORMS
+from redcal.commands.common import (
+    add_model, add_noise, add_outputs, add_parameters, calibrator_options, command, emit_json,
+    guard_outputs, load_readings, model_of, provenance,
+)  # fmt: skip
+
+
+def register(sub) -> None:
+    p = command(sub, "calibrate", "calibrate the geometry from a measurement file",
+                "redcal calibrate data/tetra2dof_demo.csv --model tetra2dof --fix l_post --json result.json")  # fmt: skip
+    p.add_argument("file", type=Path, help="measurement file (.csv or .parquet)")
+    add_model(p)
+    p.add_argument("--form", choices=FORMS, default="ml", help="forward-transform form")
+    add_parameters(p)
+    add_noise(p)
+    p.add_argument("--robust", choices=ROBUST, default=None, help="robust loss per pose")
+    p.add_argument("--method", choices=("batch", "online"), default="batch",
+                   help="batch (GTSAM LM/GN) or online (iSAM2, pose by pose, final re-linearisation)")  # fmt: skip
+    p.add_argument("--optimizer", choices=OPTIMIZERS, default="lm", help="batch optimizer")
+    p.add_argument("--truth", type=Path, help="true geometry (JSON) to print errors against")
+    add_outputs(p)
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    model = model_of(args)
+    guard_outputs([args.file, args.geometry, args.truth, args.prior], [args.json])
+    meas = load_readings(args.file, model)
+    opts = calibrator_options(args, model)
+    truth = None if args.truth is None else read_geometry(args.truth, model)
+    if args.method == "online":
+        from estimation.online import OnlineCalibrator
+
+        opts.pop("optimizer", None)
+        if opts.pop("robust", None):
+            raise ValueError("--robust is available with --method batch only")
+        result = OnlineCalibrator(model, **opts).replay(meas.q, meas.pose, meas.t).finalize()
+    else:
+        result = Calibrator(model, **opts).fit(meas.q, meas.pose)
+    print(result.summary(truth))
+    data = dict(result.to_dict(), provenance=provenance(args, model, args.file))
+    emit_json(data, args.json)
+    if args.report is not None:
+        from reports.html import write_report
+
+        print(f"wrote {write_report(args.report, result=data)}", file=sys.stderr)
+    return 0 if result.converged else 1

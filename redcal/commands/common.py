@@ -1,0 +1,149 @@
+"""Flags and helpers shared by the commands, so that every command spells them alike."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from estimation.io import InputError, write_json
+from estimation.mechanism import Mechanism
+from estimation.mechanisms import BUILTIN, get
+
+
+class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    pass
+
+
+def command(sub, name: str, help: str, example: str) -> argparse.ArgumentParser:
+    """A sub-command whose --help ends with an example."""
+    return sub.add_parser(name, help=help, description=help, epilog=f"example:\n  {example}",
+                          formatter_class=Formatter)  # fmt: skip
+
+
+def add_model(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default="tetra2dof", help=f"mechanism ({', '.join(BUILTIN)})")
+
+
+def add_noise(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sigma-a", type=float, default=None,
+                   help="actuator reading std [mm or rad] (default: the model's reference scenario)")
+    p.add_argument("--sigma-s", type=float, default=None,
+                   help="sensor reading std [mm] (default: the model's reference scenario)")  # fmt: skip
+
+
+def add_parameters(p: argparse.ArgumentParser, prior: bool = True) -> None:
+    p.add_argument("--fix", nargs="+", action="extend", default=[], metavar="NAME",
+                   help="parameters held at their nominal (or --geometry) values")
+    p.add_argument("--extra-params", nargs="+", action="extend", default=[], metavar="NAME",
+                   help="optional parameters to estimate too (e.g. off_sx off_sy off_sz)")
+    p.add_argument("--geometry", type=Path, help="geometry file (JSON) to start from / hold fixed values")
+    if prior:
+        p.add_argument("--prior", help="'tolerances' or a prior file (JSON: names, mean, covariance)")  # fmt: skip
+
+
+def add_outputs(p: argparse.ArgumentParser, report: bool = True) -> None:
+    p.add_argument("--json", type=Path, metavar="OUT.json", help="write the result as JSON")
+    if report:
+        p.add_argument("--report", type=Path, metavar="DIR", help="write an HTML report to DIR")
+
+
+def model_of(args) -> Mechanism:
+    try:
+        return get(args.model)
+    except KeyError as exc:
+        raise InputError(exc.args[0]) from None
+
+
+def sigmas(args, model: Mechanism) -> tuple[float, float]:
+    sc = model.scenario or {}
+    out = []
+    for flag, key in (("sigma_a", "sigma_a"), ("sigma_s", "sigma_s")):
+        v = getattr(args, flag)
+        v = sc.get(key) if v is None else v
+        if v is None:
+            raise InputError(f"--{flag.replace('_', '-')} is required for model {model.name}")
+        if not np.isfinite(v) or v <= 0:
+            raise InputError(f"--{flag.replace('_', '-')} must be a positive number, got {v:g}")
+        out.append(float(v))
+    return out[0], out[1]
+
+
+def check_names(model: Mechanism, names, flag: str) -> None:
+    unknown = [n for n in names if n not in model.parameter_names]
+    if unknown:
+        raise InputError(
+            f"{flag}: unknown parameter(s) {', '.join(unknown)} for model {model.name}; "
+            f"known: {', '.join(model.parameter_names)}"
+        )
+
+
+def guard_outputs(inputs, outputs) -> None:
+    """Refuse to write over any file the user gave as input."""
+    ins = {Path(p).resolve() for p in inputs if p is not None}
+    for o in outputs:
+        if o is not None and Path(o).resolve() in ins:
+            raise InputError(f"{o}: refusing to overwrite an input file; choose another output path")
+
+
+def emit_json(data: dict, path: Path | None) -> None:
+    if path is not None:
+        write_json(data, path)
+        print(f"wrote {path}", file=sys.stderr)
+
+
+def load_readings(path: Path, model: Mechanism):
+    """Measurements of ``model`` from ``path``, with actuator readings checked reachable."""
+    from estimation.io import read_measurements
+    from estimation.simulate import UnreachableError, check_reachable
+
+    meas = read_measurements(path, model)
+    try:
+        check_reachable(model, meas.q[:, : model.n_a])
+    except UnreachableError as exc:
+        raise InputError(f"{path}: {exc}") from None
+    return meas
+
+
+def calibrator_options(args, model: Mechanism) -> dict:
+    """Calibrator keyword arguments from the shared flags (names, noise, prior, geometry)."""
+    from estimation.calibrate import Prior
+    from estimation.io import read_geometry, read_prior
+
+    check_names(model, args.fix, "--fix")
+    check_names(model, args.extra_params, "--extra-params")
+    sigma_a, sigma_s = sigmas(args, model)
+    g0 = None if args.geometry is None else read_geometry(args.geometry, model)
+    prior = None
+    if getattr(args, "prior", None):
+        if args.prior == "tolerances":
+            prior = "tolerances"
+        else:
+            names, mean, cov = read_prior(Path(args.prior), model, list(model.parameter_names))
+            prior = Prior(list(names), mean, cov, label=str(args.prior))
+    opts = dict(fix=args.fix, extra=args.extra_params, sigma_a=sigma_a, sigma_s=sigma_s, g0=g0, prior=prior)
+    for key in ("form", "robust", "optimizer"):
+        if getattr(args, key, None) is not None:
+            opts[key] = getattr(args, key)
+    return opts
+
+
+def provenance(args, model: Mechanism, data_path: Path | None) -> dict:
+    import datetime
+
+    from estimation.io import file_hash
+    from redcal import __version__
+
+    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
+               if k not in ("run", "command")}  # fmt: skip
+    return dict(
+        redcal_version=__version__,
+        command=args.command,
+        mechanism=model.name,
+        data_file=None if data_path is None else str(data_path),
+        data_hash=None if data_path is None else file_hash(data_path),
+        options=options,
+        timestamp=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    )

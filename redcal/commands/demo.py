@@ -1,0 +1,25 @@
+"""redcal demo: the paper's 25-pose experiment on tetra2dof, simulated and calibrated."""
+
+from __future__ import annotations
+
+import time
+
+from redcal.commands.common import command
+
+
+def register(sub) -> None:
+    p = command(sub, "demo", "simulate the paper's 25-pose experiment on tetra2dof, check which "
+                "parameters are identifiable, calibrate the rest and print the verdict", "redcal demo")  # fmt: skip
+    p.add_argument("--seed", type=int, default=None, help="noise seed (default: the shipped dataset's)")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from studies.paper import run_experiment, text
+
+    t0 = time.perf_counter()
+    exp = run_experiment(args.seed)
+    print(text(exp))
+    print(f"\n(model compilation, simulation, identifiability and calibration: "
+          f"{time.perf_counter() - t0:.1f} s)")  # fmt: skip
+    return 0

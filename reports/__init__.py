@@ -1,0 +1,1 @@
+"""Covariance and observability reports: HTML with embedded figures, PNG and CSV."""
