@@ -51,13 +51,24 @@ def _compile(
     flat = [sp.sympify(e) for b in blocks for e in b]
     varying = [j for j, e in enumerate(flat) if not e.is_number]
     template = np.array([float(e) if e.is_number else 0.0 for e in flat])
-    fn = sp.lambdify(list(args), [flat[j] for j in varying], modules="numpy", cse=True)
+    exprs = [flat[j] for j in varying]
+    fn = sp.lambdify(list(args), exprs, modules="numpy", cse=True)
+    scalar: list = []  # the same code on floats (math module): one pose costs ~10x less
     shapes = [b.shape for b in blocks]
 
     def evaluate(columns: list[np.ndarray], K: int) -> list[np.ndarray]:
-        stacked = np.repeat(template[None, :], K, axis=0)  # constant entries, once
-        for j, e in zip(varying, fn(*columns), strict=True):
-            stacked[:, j] = e
+        if K == 1:
+            if not scalar:
+                scalar.append(sp.lambdify(list(args), exprs, modules="math", cse=True))
+            stacked = template.copy()[None, :]
+            try:
+                stacked[0, varying] = scalar[0](*(float(np.ravel(c)[0]) for c in columns))
+            except (ValueError, OverflowError, ZeroDivisionError):  # math raises where numpy gives nan
+                stacked[0, varying] = np.nan
+        else:
+            stacked = np.repeat(template[None, :], K, axis=0)  # constant entries, once
+            for j, e in zip(varying, fn(*columns), strict=True):
+                stacked[:, j] = e
         out, start = [], 0
         for rows, cols in shapes:
             out.append(stacked[:, start : start + rows * cols].reshape(K, rows, cols))

@@ -34,6 +34,8 @@ def lstsq(A: np.ndarray, b: np.ndarray, rcond: float = 1e-13) -> tuple[np.ndarra
     """
     K, m, n = A.shape
     ok = np.all(np.isfinite(A), axis=(1, 2)) & np.all(np.isfinite(b), axis=(1, 2))
+    if K <= SMALL_BATCH and n:
+        return _lstsq_lapack(A, b, ok, rcond)
     R = np.where(ok[:, None, None], A, 0.0)
     y = np.where(ok[:, None, None], b, 0.0)
     R, y = R.copy(), y.copy()
@@ -56,6 +58,20 @@ def lstsq(A: np.ndarray, b: np.ndarray, rcond: float = 1e-13) -> tuple[np.ndarra
     for j in range(n - 1, -1, -1):
         acc = y[:, j] - np.einsum("ki,kij->kj", R[:, j, j + 1 : n], x[:, j + 1 : n])
         x[:, j] = acc / d[:, j, None]
+    x[~ok] = 0.0
+    return x, ok
+
+
+SMALL_BATCH = 8  # below this many poses LAPACK's per-matrix QR beats the vectorised loop
+
+
+def _lstsq_lapack(A, b, ok, rcond):
+    A = np.where(ok[:, None, None], A, 0.0)
+    Q, R = np.linalg.qr(A)
+    d = np.abs(np.diagonal(R, axis1=1, axis2=2))
+    ok = ok & np.all(d > rcond * np.maximum(d.max(axis=1, keepdims=True), 1e-300), axis=1)
+    R = np.where(ok[:, None, None], R, np.eye(A.shape[2]))
+    x = np.linalg.solve(R, Q.mT @ np.where(ok[:, None, None], b, 0.0))
     x[~ok] = 0.0
     return x, ok
 

@@ -1,0 +1,339 @@
+"""Online calibration with iSAM2: poses one at a time (or in small batches), the estimate
+and its marginal covariance after every update, at a cost that does not grow with K.
+
+Design (see architecture.md, "iSAM2 with a single shared variable"): with one shared
+variable g, plain iSAM2 re-linearises every pose factor on every update (O(K)). Instead,
+each time segment j has one variable g_j and one summary factor: the Gauss-Newton
+information of all its poses, a HessianFactor (Lambda, eta at a linearisation point
+g_lin) wrapped in a LinearContainerFactor and swapped through ``removeFactorIndices``.
+A new pose is linearised once, at the current estimate, and added to its segment's
+summary (O(1)). When the estimate has moved more than ``relinearize`` predicted standard
+deviations from g_lin, the summary is rebuilt from the stored readings (one vectorised
+pass; rare, since the std shrinks as the poses accumulate). ``finalize()`` re-linearises
+until convergence, which reproduces the batch estimate.
+
+Slow drift of g (thermal): with ``drift`` set, a new segment starts every
+``segment_poses`` poses (or ``segment_seconds`` of the ``t`` column), linked to the
+previous one by a random walk g_{j+1} - g_j ~ N(0, diag(drift^2)).
+Until the first poses (plus prior) determine every free direction at least as well as
+the tolerances do (identifiability's WEAK threshold), updates only collect
+poses: the estimate stays at g0 and its std is reported as unknown (None).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from estimation import factors
+from estimation.calibrate import CalibrationError, Calibrator
+from estimation.identifiability import WEAK
+from estimation.redundancy import redundancy
+from estimation.results import CalibrationResult
+
+
+@dataclass
+class _Segment:
+    """The poses of one time segment and its summary factor."""
+
+    key: int
+    rows: list[int] = field(default_factory=list)
+    g_lin: np.ndarray | None = None  # linearisation point of the summary (free part)
+    Lam: np.ndarray | None = None
+    eta: np.ndarray | None = None
+    f: float = 0.0
+    factor_index: int | None = None
+
+
+class OnlineCalibrator:
+    """Incremental (iSAM2) calibration; the configuration is that of ``Calibrator``.
+
+    Parameters beyond Calibrator's: ``relinearize`` (threshold in predicted std),
+    ``drift`` (random-walk std per segment, mm; scalar or per free parameter),
+    ``segment_poses`` / ``segment_seconds`` (segment length when drifting).
+    """
+
+    def __init__(
+        self,
+        model,
+        relinearize: float = 1.0,
+        drift: float | Sequence[float] | None = None,
+        segment_poses: int | None = None,
+        segment_seconds: float | None = None,
+        **options,
+    ):
+        options.pop("robust", None)
+        self.config = Calibrator(model, **options)
+        self.model = model
+        self.free = self.config.free
+        n = len(self.free)
+        if relinearize <= 0:
+            raise ValueError(f"relinearize must be positive, got {relinearize}")
+        self.relinearize = relinearize
+        self.drift = None
+        if drift is not None:
+            d = np.broadcast_to(np.asarray(drift, float), (n,)).copy()
+            if not np.all(np.isfinite(d)) or np.any(d <= 0):
+                raise ValueError("drift std must be positive")
+            if (segment_poses is None) == (segment_seconds is None):
+                raise ValueError("with drift, give exactly one of segment_poses or segment_seconds")
+            self.drift = d
+        self.segment_poses, self.segment_seconds = segment_poses, segment_seconds
+        self.W = factors.whitener(self.config.Sigma_as, "Sigma_as")
+        self.q = np.empty((0, model.n_q))
+        self.ids: list[str] = []
+        self.t: list[float] = []
+        self.state = np.empty((0, 0))  # per-pose forward states, to warm-start
+        self.segments: list[_Segment] = []
+        self.isam: gtsam.ISAM2 | None = None
+        self.history: list[dict] = []
+        self.relinearizations = 0
+        self._x0 = self.config.g0[self.free]
+        self._estimate: dict[int, np.ndarray] = {}
+
+    # ----------------------------------------------------------------------------
+    @property
+    def names(self) -> list[str]:
+        return self.config.names
+
+    def _key(self, j: int) -> int:
+        return gtsam.symbol("g", j)
+
+    def _linearise(self, rows: np.ndarray, x: np.ndarray):
+        """Whitened e and J (per pose) of stored poses at free parameters x (vectorised)."""
+        red = redundancy(self.model, self.q[rows], self._g(x), self.config.Sigma_as, self.config.form,
+                         self.config.M_c)  # fmt: skip
+        if not red.converged.all():
+            bad = [self.ids[rows[i]] for i in np.flatnonzero(~red.converged)]
+            raise CalibrationError(f"transforms did not converge at poses {', '.join(bad)}")
+        e = red.delta_q @ self.W.T
+        J = factors.left(self.W, red.H[:, :, self.free])
+        return e, J
+
+    def _g(self, x: np.ndarray) -> np.ndarray:
+        g = self.config.g0.copy()
+        g[self.free] = x
+        return g
+
+    def _segment_for(self, t: float | None) -> int:
+        if self.drift is None or not self.segments:
+            return 0
+        seg = self.segments[-1]
+        if self.segment_poses is not None:
+            full = len(seg.rows) >= self.segment_poses
+        else:
+            full = t is not None and t - self.t[seg.rows[0]] >= self.segment_seconds
+        return len(self.segments) if full else len(self.segments) - 1
+
+    def _summarise(self, seg: _Segment, x: np.ndarray) -> None:
+        """Rebuild a segment's summary from its stored readings, linearised at x."""
+        e, J = self._linearise(np.array(seg.rows), x)
+        J2 = J.reshape(-1, len(self.free))
+        e2 = e.reshape(-1)
+        seg.g_lin, seg.Lam, seg.eta, seg.f = x.copy(), J2.T @ J2, -J2.T @ e2, float(e2 @ e2)
+
+    def _add_to_summary(self, seg: _Segment, e: np.ndarray, J: np.ndarray, x: np.ndarray) -> None:
+        """Add poses linearised at x to a summary linearised at g_lin (first-order shift)."""
+        if seg.Lam is None:
+            seg.g_lin = x.copy()
+            n = len(self.free)
+            seg.Lam, seg.eta, seg.f = np.zeros((n, n)), np.zeros(n), 0.0
+        J2 = J.reshape(-1, len(self.free))
+        e2 = e.reshape(-1) + J2 @ (seg.g_lin - x)
+        seg.Lam += J2.T @ J2
+        seg.eta -= J2.T @ e2
+        seg.f += float(e2 @ e2)
+
+    def _summary_factor(self, seg: _Segment) -> gtsam.LinearContainerFactor:
+        hf = gtsam.HessianFactor(seg.key, seg.Lam, seg.eta, seg.f)
+        lin = gtsam.Values()
+        lin.insert(seg.key, seg.g_lin)
+        return gtsam.LinearContainerFactor(hf, lin)
+
+    def _identifiable(self) -> bool:
+        info = sum(s.Lam for s in self.segments if s.Lam is not None)
+        prior = self.config.prior_information()
+        if prior is not None:
+            info = info + prior
+        D = self.model.tolerances[self.free]
+        # start when every direction is known at least as well as the tolerances say (the
+        # WEAK threshold of identifiability): earlier, iSAM2's Cholesky would meet a
+        # nearly indeterminate system
+        return bool(np.linalg.eigvalsh(info * np.outer(D, D))[0] >= WEAK**2)
+
+    # ----------------------------------------------------------------------------
+    def _start(self) -> None:
+        """Initialise iSAM2 once the collected poses identify g: Gauss-Newton on them."""
+        self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        for seg in self.segments:  # summaries first: their factor indices are the first ones
+            graph.add(self._summary_factor(seg))
+        parts = self.config._prior_parts()
+        for j, seg in enumerate(self.segments):
+            values.insert(seg.key, self._x0)
+            if j == 0 and parts is not None:
+                graph.add(factors.prior_factor(seg.key, *parts))
+            if j > 0:
+                graph.add(factors.random_walk_factor(self.segments[j - 1].key, seg.key, np.diag(self.drift**2)))
+        new = self.isam.update(graph, values).getNewFactorsIndices()
+        for seg, index in zip(self.segments, new, strict=False):
+            seg.factor_index = index
+        self._settle(max_passes=50, tol=1e-3)
+
+    def _swap(self, seg: _Segment) -> None:
+        """Replace the segment's summary factor in iSAM2."""
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(self._summary_factor(seg))
+        remove = [] if seg.factor_index is None else [seg.factor_index]
+        res = self.isam.update(graph, gtsam.Values(), remove)
+        seg.factor_index = res.getNewFactorsIndices()[0]
+
+    def _current(self) -> dict[int, np.ndarray]:
+        est = self.isam.calculateEstimate()
+        return {s.key: est.atVector(s.key) for s in self.segments}
+
+    def _moved(self, seg: _Segment, x: np.ndarray) -> float:
+        """Distance of x from the summary's linearisation point, in predicted std."""
+        d = x - seg.g_lin
+        return float(np.sqrt(max(d @ seg.Lam @ d, 0.0)))
+
+    def _settle(self, max_passes: int = 1, tol: float | None = None) -> None:
+        """Re-linearise the segments that moved more than ``tol`` (default: the threshold)
+        predicted std from their summaries' linearisation points."""
+        tol = self.relinearize if tol is None else tol
+        for _ in range(max_passes):
+            est = self._current()
+            moved = [s for s in self.segments if self._moved(s, est[s.key]) > tol]
+            if not moved:
+                break
+            for seg in moved:
+                self._summarise(seg, est[seg.key])
+                self._swap(seg)
+                self.relinearizations += 1
+
+    def update(self, q: np.ndarray, pose_ids: Sequence | None = None, t: Sequence | None = None) -> dict:
+        """Add one pose (q of shape (n_q,)) or a few (k, n_q); returns the new state."""
+        q = np.atleast_2d(np.asarray(q, float))
+        if q.shape[1] != self.model.n_q or not np.all(np.isfinite(q)):
+            raise ValueError(f"readings must be finite, of shape (k, {self.model.n_q})")
+        start = len(self.q)
+        ids = [str(start + i) for i in range(len(q))] if pose_ids is None else [str(p) for p in pose_ids]
+        tt = [None] * len(q) if t is None else list(np.atleast_1d(t))
+        groups: dict[int, list[int]] = {}
+        for i in range(len(q)):
+            j = self._segment_for(tt[i] if tt[i] is None else float(tt[i]))
+            if j == len(self.segments):
+                self._new_segment()
+            self.segments[j].rows.append(start + i)
+            groups.setdefault(j, []).append(start + i)
+            self.t.append(np.nan if tt[i] is None else float(tt[i]))
+        self.q = np.vstack([self.q, q])
+        self.ids += ids
+        current = self._current() if self.isam is not None else {}
+        try:
+            lin = {}
+            for j, rows in groups.items():
+                x = current.get(self.segments[j].key, self._x0)
+                lin[j] = (x, *self._linearise(np.array(rows), x))
+        except CalibrationError as exc:  # the poses are not kept
+            self.q = self.q[:start]
+            del self.ids[start:], self.t[start:]
+            for seg in self.segments:
+                seg.rows = [r for r in seg.rows if r < start]
+            raise CalibrationError(f"pose(s) {', '.join(ids)} not added: {exc}") from None
+        for j, (x, e, J) in lin.items():
+            self._add_to_summary(self.segments[j], e, J, x)
+        if self.isam is None:
+            if self._identifiable():
+                self._start()
+        else:
+            for j in groups:
+                self._swap(self.segments[j])
+            self._settle()
+        return self._record(ids[-1], tt[-1])
+
+    def _new_segment(self) -> None:
+        j = len(self.segments)
+        self.segments.append(_Segment(self._key(j)))
+        if self.isam is not None:  # a new variable, linked to the previous one by the random walk
+            prev = self.segments[j - 1]
+            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            values.insert(self.segments[j].key, self._current()[prev.key])
+            graph.add(factors.random_walk_factor(prev.key, self.segments[j].key, np.diag(self.drift**2)))
+            self.isam.update(graph, values)
+
+    def _record(self, pose: str, t) -> dict:
+        est, std = self.estimate_free, None
+        if self.isam is not None:
+            std = np.sqrt(np.diag(self.covariance()))
+        row = dict(
+            n=len(self.q), pose=pose, t=None if t is None else float(t), segment=len(self.segments) - 1,
+            estimate=est.tolist(), std=None if std is None else std.tolist(),
+        )  # fmt: skip
+        self.history.append(row)
+        return row
+
+    def replay(self, q: np.ndarray, pose_ids: Sequence | None = None, t: Sequence | None = None) -> OnlineCalibrator:
+        """One update per pose, in order (a recorded stream)."""
+        q = np.asarray(q, float)
+        for i in range(len(q)):
+            self.update(q[i], None if pose_ids is None else [pose_ids[i]], None if t is None else [t[i]])
+        return self
+
+    # ----------------------------------------------------------------------------
+    @property
+    def estimate_free(self) -> np.ndarray:
+        """Current estimate of the free parameters (latest segment)."""
+        if self.isam is None:
+            return self._x0.copy()
+        return self._current()[self.segments[-1].key]
+
+    @property
+    def estimate(self) -> np.ndarray:
+        return self._g(self.estimate_free)
+
+    def covariance(self, segment: int = -1) -> np.ndarray:
+        """Marginal covariance of a segment's free parameters (iSAM2)."""
+        if self.isam is None:
+            raise CalibrationError("not identifiable yet: more poses (or a prior) are needed")
+        return self.isam.marginalCovariance(self.segments[segment].key)
+
+    def finalize(self, max_passes: int = 50) -> CalibrationResult:
+        """Re-linearise every segment until converged and return the result of the latest
+        segment (without drift: the batch estimate, on all poses)."""
+        if self.isam is None:
+            raise CalibrationError(
+                f"{len(self.q)} poses do not identify the free parameters; fix some or give a prior"
+            )
+        self._settle(max_passes=max_passes, tol=1e-9)
+        seg = self.segments[-1]
+        x = self._current()[seg.key]
+        rows = np.array(seg.rows)
+        e, J = self._linearise(rows, x)
+        J2 = J.reshape(-1, len(self.free))
+        dof = len(rows) * self.model.redundancy - len(self.free)
+        if self.drift is None:
+            parts = self.config._prior_parts()
+            dof += 0 if parts is None else len(parts[0])
+        return CalibrationResult(
+            model=self.model,
+            g=self._g(x),
+            free=self.free,
+            information=np.linalg.inv(self.covariance()),
+            residuals=e,
+            dof=dof,
+            iterations=self.relinearizations,
+            converged=True,
+            form=self.config.form,
+            method="online (iSAM2)" + (f", {len(self.segments)} drift segments" if self.drift is not None else ""),
+            pose_ids=np.array(self.ids)[rows],
+            prior=None if self.config.prior is None else self.config.prior.label,
+            options=dict(relinearize=self.relinearize, drift=None if self.drift is None else self.drift.tolist(),
+                         segment_poses=self.segment_poses, segment_seconds=self.segment_seconds,
+                         Sigma_as=self.config.Sigma_as.tolist(), data_chi2_rows=int(J2.shape[0])),  # fmt: skip
+            history=self.history,
+            q=self.q[rows],
+        )
