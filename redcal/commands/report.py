@@ -1,0 +1,64 @@
+"""redcal report: the HTML report (figures embedded, plus PNG and CSV) of a calibration
+result, an identifiability analysis and/or a pose design."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from estimation.io import _load_json
+from redcal.commands.common import command, guard_outputs
+
+
+def register(sub) -> None:
+    p = command(
+        sub,
+        "report",
+        "write an HTML report of a calibration result (and, optionally, an "
+        "identifiability analysis and a pose design)",
+        "redcal calibrate data/tetra2dof_demo.csv --fix l_post --json result.json\n"
+        "  redcal report result.json --identify identify.json --out report/",
+    )
+    p.add_argument(
+        "result",
+        type=Path,
+        nargs="?",
+        metavar="RESULT.json",
+        help="calibration result (calibrate --json); optional if --identify or --design is given",
+    )
+    p.add_argument(
+        "--identify",
+        type=Path,
+        metavar="IDENT.json",
+        help="identifiability analysis (identify --json)",
+    )
+    p.add_argument("--design", type=Path, metavar="DESIGN.json", help="pose design (design --json)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="DIR",
+        help="folder for report.html, the figures (PNG) and the tables (CSV)",
+    )
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from reports.html import check_design, check_identify, check_result, write_report
+
+    inputs = [args.result, args.identify, args.design]
+    if all(i is None for i in inputs):
+        raise ValueError("give a RESULT.json, --identify IDENT.json or --design DESIGN.json")
+    guard_outputs(inputs, [args.out])
+    docs = {}
+    for key, path, check in (
+        ("result", args.result, check_result),
+        ("identify", args.identify, check_identify),
+        ("design", args.design, check_design),
+    ):
+        if path is not None:
+            docs[key] = _load_json(path)
+            check(docs[key], str(path))
+    html = write_report(args.out, **docs)
+    print(f"wrote {html}", file=sys.stderr)
+    return 0
