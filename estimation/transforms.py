@@ -189,6 +189,8 @@ def _newton(linearise, x0: np.ndarray, max_iter: int, xtol: float) -> Solution:
 
 def _as2d(v: np.ndarray, n: int, K: int | None = None) -> np.ndarray:
     v = np.asarray(v, float)
+    if n == 0:
+        return np.zeros((K if K is not None else len(v), 0))
     if v.ndim == 1 and K is not None and v.size == n:
         v = np.broadcast_to(v, (K, n))
     return v.reshape(-1, n)
