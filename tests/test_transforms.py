@@ -1,0 +1,157 @@
+"""Transforms and the redundancy matrix: H against finite differences of Delta_q(g)
+(eq. 20), round trips of the forward and inverse transforms, hard loop closure, the
+batched linear algebra against independent solvers, and per-pose convergence flags."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from estimation.redundancy import redundancy
+from estimation.simulate import random_settings, true_readings
+from estimation.transforms import constrained_lstsq, forward, inverse, kinematics, lstsq
+
+from .conftest import rel, scenario
+
+
+def _fd_H(model, q, g, S, form, h=1e-5):
+    cols = []
+    for j in range(len(g)):
+        e = np.zeros(len(g))
+        e[j] = h * max(1.0, abs(g[j])) if model.parameters[j].unit != "rad" else 1e-7
+        cols.append((redundancy(model, q, g + e, S, form).delta_q - redundancy(model, q, g - e, S, form).delta_q)
+                    / (2 * e[j]))  # fmt: skip
+    return np.stack(cols, axis=-1)
+
+
+def test_H_against_finite_differences_at_noise_free_readings(model):
+    g, S, _, _ = scenario(model)
+    q = true_readings(model, random_settings(model, 12, seed=5), g)
+    for form in ("ml", "paper"):
+        red = redundancy(model, q, g, S, form)
+        assert red.converged.all()
+        assert np.abs(red.delta_q).max() < 1e-10
+        assert rel(red.H, _fd_H(model, q, g, S, form)) < 1e-6, form
+
+
+def test_H_at_noisy_readings_differs_only_at_second_order(tetra):
+    """Formulas (9)/(14) drop terms proportional to the residual: documented, and small."""
+    g, S, q_a, q0 = scenario(tetra)
+    rng = np.random.default_rng(0)
+    q = q0 + rng.standard_normal(q0.shape) * np.sqrt(np.diag(S))
+    red = redundancy(tetra, q, g, S)
+    assert rel(red.H, _fd_H(tetra, q, g, S, "ml")) < 1e-4
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.0, 1.0), st.floats(0.0, 1.0))
+def test_round_trips_tetra(u, v):
+    from estimation.mechanisms import get
+
+    m = get("tetra2dof")
+    g = m.true_geometry()
+    lo, hi = m.actuator_ranges.T
+    q_a = (lo + (hi - lo) * np.array([u, v]))[None, :]
+    fk = kinematics(m, q_a, g)
+    # inverse(forward(q)) = q
+    inv = inverse(m, fk.p, g)
+    assert inv.converged.all() and np.allclose(inv.q_a, q_a, atol=1e-10, rtol=0)
+    # forward(inverse(p)) = p, from the readings p implies, in both forms
+    q_s = m.evaluate(fk.p, q_a, fk.q_c, g)["f_s"]
+    S = np.diag([5e-5**2] * 2 + [2e-5**2] * 3)
+    for form in ("ml", "paper"):
+        fw = forward(m, inv.q_a, q_s, g, S, form=form)
+        assert fw.converged.all() and np.allclose(fw.p, fk.p, atol=1e-10, rtol=0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.0, 1.0), st.floats(0.0, 1.0))
+def test_round_trips_planar(u, v):
+    from estimation.mechanisms import get
+
+    m = get("planar2r")
+    g = m.true_geometry()
+    lo, hi = m.actuator_ranges.T
+    q_a = (lo + (hi - lo) * np.array([u, v]))[None, :]
+    fk = kinematics(m, q_a, g)
+    inv = inverse(m, fk.p, g, q_a0=q_a + 0.05)
+    assert inv.converged.all() and np.allclose(inv.q_a, q_a, atol=1e-10, rtol=0)
+    fw = forward(m, q_a, fk.p, g, np.eye(4) * 1e-6)
+    assert np.allclose(fw.p, fk.p, atol=1e-9, rtol=0)
+
+
+def test_loop_closure_held_exactly_and_paper_form_ignores_nothing_it_should_not(tetra):
+    g, S, q_a, q0 = scenario(tetra)
+    rng = np.random.default_rng(1)
+    q = q0 + rng.standard_normal(q0.shape) * np.sqrt(np.diag(S))
+    for form in ("ml", "paper"):
+        red = redundancy(tetra, q, g, S, form)
+        f_c = tetra.evaluate(red.p, red.q_a_fit, red.q_c, g)["f_c"]
+        assert np.abs(f_c).max() < 1e-11, form
+    paper = redundancy(tetra, q, g, S, "paper")
+    assert np.abs(paper.delta_q[:, :2]).max() < 1e-11  # eq. 12: q_a exact, so Delta q_a = 0
+    ml = redundancy(tetra, q, g, S, "ml")
+    assert np.abs(ml.delta_q[:, :2]).max() > 1e-7  # the ml form moves the actuator readings too
+
+
+def test_finite_M_c_tends_to_the_hard_constraint(tetra):
+    g, S, q_a, q0 = scenario(tetra)
+    q = q0 + np.random.default_rng(2).standard_normal(q0.shape) * np.sqrt(np.diag(S))
+    hard = redundancy(tetra, q, g, S, "paper").delta_q
+    gaps = [np.abs(redundancy(tetra, q, g, S, "paper", M_c=np.eye(8) * w).delta_q - hard).max()
+            for w in (1e12, 1e14, 1e16)]  # fmt: skip (M_s is 2.5e9 here)
+    assert gaps[0] > 10 * gaps[1] > 100 * gaps[2] and gaps[2] < 1e-7
+
+
+def test_forms_agree_when_actuator_noise_is_negligible(tetra):
+    g, _, q_a, q0 = scenario(tetra)
+    S = np.diag([(2e-5 * 1e-6) ** 2] * 2 + [2e-5**2] * 3)
+    q = q0 + np.random.default_rng(3).standard_normal(q0.shape) * np.sqrt(np.diag(S))
+    a, b = redundancy(tetra, q, g, S, "ml"), redundancy(tetra, q, g, S, "paper")
+    assert np.abs(a.delta_q - b.delta_q).max() < 1e-8 * 2e-5 * 10
+    assert rel(a.H, b.H) < 1e-8
+
+
+def test_vectorised_equals_pose_by_pose(tetra):
+    g, S, q_a, q0 = scenario(tetra)
+    q = q0 + np.random.default_rng(4).standard_normal(q0.shape) * np.sqrt(np.diag(S))
+    batch = redundancy(tetra, q[:6], g, S)
+    for k in range(6):
+        one = redundancy(tetra, q[k : k + 1], g, S)
+        assert np.abs(one.delta_q[0] - batch.delta_q[k]).max() < 1e-14
+        assert rel(one.H[0], batch.H[k]) < 1e-11
+
+
+def test_non_converging_pose_is_flagged_by_index(tetra):
+    g, S, q_a, q0 = scenario(tetra)
+    q = q0[:5].copy()
+    q[3, 2:] += [400.0, -300.0, 900.0]  # the probes read a point the apex cannot reach
+    red = redundancy(tetra, q, g, S)
+    assert red.failed.tolist() == [3]
+    assert red.converged[[0, 1, 2, 4]].all()
+
+
+def test_batched_lstsq_against_numpy():
+    rng = np.random.default_rng(5)
+    for K in (3, 50):  # LAPACK path and vectorised Householder path
+        A = rng.standard_normal((K, 9, 4)) * np.array([1, 1e3, 1e-3, 1])
+        b = rng.standard_normal((K, 9, 2))
+        x, ok = lstsq(A, b)
+        ref = np.stack([np.linalg.lstsq(A[k], b[k], rcond=None)[0] for k in range(K)])
+        assert ok.all() and rel(x, ref) < 1e-10
+
+
+def test_constrained_lstsq_against_the_kkt_system():
+    rng = np.random.default_rng(6)
+    K, n, m_c, m_r = 20, 7, 4, 6
+    C, J = rng.standard_normal((K, m_c, n)), rng.standard_normal((K, m_r, n))
+    c, r = rng.standard_normal((K, m_c, 1)), rng.standard_normal((K, m_r, 1))
+    dx, ok = constrained_lstsq(c, C, r, J)
+    for k in range(K):
+        kkt = np.block([[J[k].T @ J[k], C[k].T], [C[k], np.zeros((m_c, m_c))]])
+        sol = np.linalg.solve(kkt, np.concatenate([-J[k].T @ r[k], -c[k]]))
+        assert np.allclose(dx[k], sol[:n], atol=1e-10)
+    assert ok.all()
+    bad = C.copy()
+    bad[2, :, :m_c] = 0.0  # eliminated block singular at pose 2 only
+    _, ok = constrained_lstsq(c, bad, r, J)
+    assert not ok[2] and ok[[0, 1, 3]].all()
