@@ -201,10 +201,12 @@ class Calibrator:
         )
 
     # ------------------------------------------------------------------------------
-    def _graph(self, ev: factors.PoseEvaluator, rows: np.ndarray, sqrt_w: np.ndarray | None):
+    def _graph(self, ev: factors.PoseEvaluator, rows: np.ndarray, sqrt_w, loss: str | None):
+        """The factor graph: one factor per pose (robust ``loss`` in the noise model) or per
+        block of poses (per-pose weights sqrt_w), plus the prior."""
         graph = gtsam.NonlinearFactorGraph()
         if self.factors == "pose":
-            robust = m_estimator(self.robust, self.robust_k) if self.robust else None
+            robust = m_estimator(loss, self.robust_k) if loss else None
             for k in rows:
                 graph.add(factors.pose_factor(ev, int(k), G, robust))
         else:
@@ -244,18 +246,22 @@ class Calibrator:
         r = np.linalg.norm(ev(x, jacobians=False).delta_q[rows] @ ev.W.T, axis=1)
         return robust_weight(loss, self.robust_k, r)
 
-    def _irls(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray):
-        """Robust fit with block factors: least squares, then Huber, then the chosen loss
-        (redescending losses need a good start), reweighting until the weights settle."""
-        n = len(ev.q)
-        sqrt_w = np.zeros(n)
+    def _robust_fit(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray):
+        """Least squares, then Huber, then the chosen loss: redescending losses (Tukey) need a
+        good start. Per-pose factors use GTSAM's robust noise model; block factors reweight
+        their poses from inside (IRLS) until the weights settle."""
+        sqrt_w = np.zeros(len(ev.q))
         sqrt_w[rows] = 1.0
-        x, total, ok = self._optimize(self._graph(ev, rows, sqrt_w), x)
+        x, total, ok = self._optimize(self._graph(ev, rows, sqrt_w, None), x)
         for loss in dict.fromkeys(["huber", self.robust]):
+            if self.factors == "pose":
+                x, it, ok = self._optimize(self._graph(ev, rows, None, loss), x)
+                total += it
+                continue
             for _ in range(50):
                 w = self._weights(ev, x, rows, loss)
                 sqrt_w[rows] = np.sqrt(w)
-                x, it, ok = self._optimize(self._graph(ev, rows, sqrt_w), x)
+                x, it, ok = self._optimize(self._graph(ev, rows, sqrt_w, None), x)
                 total += it
                 if np.max(np.abs(self._weights(ev, x, rows, loss) - w)) < 1e-6:
                     break
@@ -285,10 +291,10 @@ class Calibrator:
         if self.check_rank:
             self.check_identifiable(red0.H[rows])
 
-        if self.robust and self.factors == "block":
-            x, iterations, ok = self._irls(ev, x0, rows)
+        if self.robust:
+            x, iterations, ok = self._robust_fit(ev, x0, rows)
         else:
-            x, iterations, ok = self._optimize(self._graph(ev, rows, None), x0)
+            x, iterations, ok = self._optimize(self._graph(ev, rows, None, None), x0)
         return self._result(ev, x, rows, ids, excluded, iterations, ok)
 
     def _result(self, ev, x, rows, ids, excluded, iterations, ok) -> CalibrationResult:

@@ -96,11 +96,18 @@ def _pose_error(ev: PoseEvaluator, k: int, this: gtsam.CustomFactor, values: gts
     return red.delta_q[k]
 
 
+def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
+    """A Gaussian noise model that keeps every covariance entry. GTSAM's "smart" default
+    judges diagonality with an absolute tolerance and, at nanometre scales (covariances
+    of ~1e-9 mm^2), silently drops correlations: measured here, so smart is off."""
+    return gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float), False)
+
+
 def pose_factor(
     ev: PoseEvaluator, k: int, key: int, robust: gtsam.noiseModel.mEstimator.Base | None = None
 ) -> gtsam.CustomFactor:
     """Pose k's factor: error Delta_q_k, Jacobian H_k, noise Sigma_as (optionally robust)."""
-    noise = gtsam.noiseModel.Gaussian.Covariance(ev.Sigma_as)
+    noise = gaussian(ev.Sigma_as)
     if robust is not None:
         noise = gtsam.noiseModel.Robust.Create(robust, noise)
     return gtsam.CustomFactor(noise, [key], partial(_pose_error, ev, k))
@@ -134,8 +141,7 @@ def _prior_error(idx, mean, this, values, H):
 
 def prior_factor(key: int, idx: Sequence[int], mean: np.ndarray, cov: np.ndarray) -> gtsam.CustomFactor:
     """Gaussian prior on the entries ``idx`` of the variable: N(mean, cov)."""
-    noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
-    return gtsam.CustomFactor(noise, [key], partial(_prior_error, np.asarray(idx, int), np.asarray(mean, float)))
+    return gtsam.CustomFactor(gaussian(cov), [key], partial(_prior_error, np.asarray(idx, int), np.asarray(mean, float)))
 
 
 def _between_error(this, values, H):
@@ -149,8 +155,7 @@ def _between_error(this, values, H):
 
 def random_walk_factor(key_a: int, key_b: int, cov: np.ndarray) -> gtsam.CustomFactor:
     """Drift of g between two time segments: g_b - g_a ~ N(0, cov)."""
-    noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov, float))
-    return gtsam.CustomFactor(noise, [key_a, key_b], _between_error)
+    return gtsam.CustomFactor(gaussian(cov), [key_a, key_b], _between_error)
 
 
 def blocks(n: int, size: int) -> list[np.ndarray]:
