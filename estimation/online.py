@@ -162,7 +162,8 @@ class OnlineCalibrator:
         # start when every direction is known at least as well as the tolerances say (the
         # WEAK threshold of identifiability): earlier, iSAM2's Cholesky would meet a
         # nearly indeterminate system
-        return bool(np.linalg.eigvalsh(info * np.outer(D, D))[0] >= WEAK**2)
+        ev = np.linalg.eigvalsh(info * np.outer(D, D))
+        return bool(ev[0] >= WEAK**2 - 1e-10 * ev[-1])  # eigvalsh is exact to ~eps * ev[-1]
 
     # ----------------------------------------------------------------------------
     def _start(self) -> None:
@@ -196,9 +197,11 @@ class OnlineCalibrator:
         return {s.key: est.atVector(s.key) for s in self.segments}
 
     def _moved(self, seg: _Segment, x: np.ndarray) -> float:
-        """Distance of x from the summary's linearisation point, in predicted std."""
+        """Distance of x from the summary's linearisation point, in predicted std per free
+        parameter (the Mahalanobis distance over sqrt(n)). Adding poses moves the estimate by
+        about sqrt(added / K) of this, so re-linearising at 1 happens each time K doubles."""
         d = x - seg.g_lin
-        return float(np.sqrt(max(d @ seg.Lam @ d, 0.0)))
+        return float(np.sqrt(max(d @ seg.Lam @ d, 0.0) / len(d)))
 
     def _settle(self, max_passes: int = 1, tol: float | None = None) -> None:
         """Re-linearise the segments that moved more than ``tol`` (default: the threshold)
@@ -257,11 +260,12 @@ class OnlineCalibrator:
 
     def _new_segment(self) -> None:
         j = len(self.segments)
+        start = self._current()[self.segments[-1].key] if self.isam is not None else None
         self.segments.append(_Segment(self._key(j)))
         if self.isam is not None:  # a new variable, linked to the previous one by the random walk
             prev = self.segments[j - 1]
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-            values.insert(self.segments[j].key, self._current()[prev.key])
+            values.insert(self.segments[j].key, start)
             graph.add(factors.random_walk_factor(prev.key, self.segments[j].key, np.diag(self.drift**2)))
             self.isam.update(graph, values)
 

@@ -1,0 +1,92 @@
+"""Online calibration (iSAM2): equal to batch after the final re-linearisation, honest
+about warm-up, constant-size state, and tracking a drifting geometry within its std."""
+
+import numpy as np
+import pytest
+
+from estimation.calibrate import Calibrator, CalibrationError
+from estimation.online import OnlineCalibrator
+from estimation.simulate import random_settings, simulate, true_readings
+
+from .conftest import scenario
+
+
+def test_online_equals_batch_after_finalize(tetra):
+    g, S, q_a, _ = scenario(tetra)
+    q = simulate(tetra, random_settings(tetra, 120, seed=1), g, S, seed=21)
+    batch = Calibrator(tetra, fix=["l_post"], Sigma_as=S).fit(q)
+    oc = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S).replay(q)
+    # before the final re-linearisation: already within a small fraction of a std
+    z = np.abs((oc.estimate - batch.g)[batch.free]) / batch.bse.to_numpy()
+    assert z.max() < 0.05
+    fin = oc.finalize()
+    assert np.max(np.abs(fin.g - batch.g) / np.maximum(np.abs(batch.g), 1.0)) < 1e-6
+    assert np.abs((fin.g - batch.g)[batch.free] / batch.bse.to_numpy()).max() < 1e-4
+    assert np.allclose(fin.bse, batch.bse, rtol=1e-6)
+    assert abs(fin.chi2 - batch.chi2) < 1e-6 * batch.chi2 and fin.dof == batch.dof
+
+
+def test_warm_up_reports_no_std_until_identified(tetra):
+    g, S, q_a, _ = scenario(tetra)
+    q = simulate(tetra, q_a, g, S, seed=22)
+    oc = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S)
+    first = oc.update(q[0])
+    assert first["std"] is None and np.allclose(first["estimate"], tetra.nominal[oc.free])
+    with pytest.raises(CalibrationError, match="do not identify"):
+        oc.finalize()
+    oc.replay(q[1:])
+    stds = [h["std"] for h in oc.history]
+    k = next(i for i, s in enumerate(stds) if s is not None)
+    assert all(s is not None for s in stds[k:]) and 5 <= k < 25
+    # with a prior, the first pose already gives an estimate and a std
+    oc = OnlineCalibrator(tetra, Sigma_as=S, prior="tolerances")
+    assert oc.update(q[0])["std"] is not None
+
+
+def test_state_does_not_grow_with_poses(tetra):
+    g, S, _, _ = scenario(tetra)
+    q = simulate(tetra, random_settings(tetra, 400, seed=2), g, S, seed=23)
+    oc = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S).replay(q[:100])
+    n_factors = oc.isam.getFactorsUnsafe().nrFactors()
+    relins = oc.relinearizations
+    oc.replay(q[100:])
+    assert oc.isam.getFactorsUnsafe().nrFactors() == n_factors  # one summary, swapped
+    assert oc.relinearizations - relins <= 4  # about once each time K doubles: O(1) per pose
+
+
+def test_drift_is_tracked_within_the_predicted_std(tetra):
+    g0, S, _, _ = scenario(tetra)
+    rng = np.random.default_rng(7)
+    seg, n_seg, step = 40, 10, 2e-3
+    drifting = tetra.index(["z_push_x", "z_push_y", "off_qx", "off_qy"])  # thermal expansion
+    truths, blocks = [], []
+    g = g0.copy()
+    for j in range(n_seg):
+        if j:
+            g = g.copy()
+            g[drifting] += step * rng.standard_normal(len(drifting))
+        truths.append(g)
+        q0 = true_readings(tetra, random_settings(tetra, seg, seed=100 + j), g)
+        blocks.append(q0 + rng.standard_normal(q0.shape) @ np.linalg.cholesky(S).T)
+    q = np.vstack(blocks)
+    oc = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S, drift=step, segment_poses=seg)
+    oc.replay(q)
+    free = oc.free
+    z = []
+    for j in range(1, n_seg):  # the filtered estimate at the end of each segment
+        h = oc.history[(j + 1) * seg - 1]
+        assert h["segment"] == j
+        z.append((np.array(h["estimate"]) - truths[j][free]) / np.array(h["std"]))
+    z = np.array(z)
+    assert np.mean(np.abs(z) < 3) >= 0.95 and np.mean(z**2) < 2.0, z
+    # a model without drift cannot follow: its final errors are many std
+    still = Calibrator(tetra, fix=["l_post"], Sigma_as=S).fit(q)
+    z_still = (still.g - truths[-1])[free] / still.bse.to_numpy()
+    assert np.abs(z_still).max() > 5
+
+
+def test_bad_online_options(tetra):
+    with pytest.raises(ValueError, match="segment"):
+        OnlineCalibrator(tetra, fix=["l_post"], drift=1e-3)
+    with pytest.raises(ValueError, match="drift std must be positive"):
+        OnlineCalibrator(tetra, fix=["l_post"], drift=-1.0, segment_poses=5)
