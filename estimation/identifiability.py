@@ -1,28 +1,43 @@
 """Identifiability and observability of g from a pose set, on the redundancy matrices H_k.
 
 The stacked identification matrix is J = [W H_k D]_k: rows whitened by W (W^T W = M_as =
-Sigma_as^-1, eq. 17), columns scaled by D = diag(parameter scales). With tolerance scales,
-a singular value sigma_i of J is the information along direction v_i in units of the
+Sigma_as^-1, eq. 17), columns scaled by D = diag(parameter scales). J^T J is the Fisher
+information sum_k H_k^T M_as H_k of eq. 19 in scaled units. With tolerance scales, a
+singular value sigma_i of J is the information along direction v_i in units of the
 tolerances: 1/sigma_i is the predicted standard deviation of that combination, in
-tolerances. Hence two thresholds, both in these noise- and tolerance-scaled units:
+tolerances. Hence two thresholds:
 
-    not identifiable   sigma_i <= H_PRECISION * sigma_1  (numerically zero: H is exact to
-                       about 3e-10 relative, measured against finite differences)
-    weak               sigma_i < 1  (the data determine the combination less well than the
-                       manufacturing tolerance does)
+    not identifiable   sigma_i <= H_PRECISION * sigma_1. Whether a direction carries any
+                       information at all is a property of H alone; the whitening and the
+                       scaling multiply every sigma_i alike (up to the conditioning of D),
+                       so the test is relative to sigma_1 and set by how exactly H is
+                       computed (about 3e-10 relative, measured against finite differences).
+    weak               sigma_i < WEAK = 1: the data determine the combination less well
+                       than the manufacturing tolerance does. This threshold is tied to the
+                       noise (through W) and to the tolerances (through D).
 
 Every index except D-optimality depends on the column scaling, which is reported.
+
+Beyond one pose set (``analyse``): structural (generic) against practical identifiability
+(``structural``, ``practical``, ``compare``), the sensor-set study (``sensor_subset``,
+``sensor_study``), and the Monte Carlo check of the linearised covariance
+(``monte_carlo``, ``nonlinearity_check``). Arrays over poses have the pose axis first.
 """
 
 from __future__ import annotations
 
+import itertools
+import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
+import scipy.linalg
 
 from estimation.mechanism import Mechanism
-from estimation.transforms import left, whitener
+from estimation.redundancy import redundancy
+from estimation.simulate import check_reachable, random_settings, true_readings
+from estimation.transforms import left, reading_covariance, whitener
 
 H_PRECISION = 1e-8  # relative; H matches finite differences to ~3e-10 (tests)
 WEAK = 1.0  # singular value in tolerance units below which a direction is weak
@@ -117,7 +132,14 @@ class Identifiability:
 
     @property
     def rank(self) -> int:
+        """Numerical rank: singular values above H_PRECISION * sigma_1."""
         return int(np.sum(self.singular_values > self.rank_threshold))
+
+    @property
+    def informative_rank(self) -> int:
+        """Directions the data determine better than the tolerances (sigma_i >= WEAK);
+        meaningful with tolerance scaling."""
+        return int(np.sum(self.singular_values >= WEAK))
 
     @property
     def full_rank(self) -> bool:
@@ -142,7 +164,9 @@ class Identifiability:
         return [combination(self.names, v) for v in self.null_space.T]
 
     def null_dicts(self) -> list[dict[str, float]]:
-        return [{n: float(c) for n, c in zip(self.names, v, strict=True)} for v in self.null_space.T]
+        return [
+            {n: float(c) for n, c in zip(self.names, v, strict=True)} for v in self.null_space.T
+        ]
 
     def weak_combinations(self) -> list[str]:
         return [combination(self.names, v) for v in self.weak_directions.T]
@@ -175,6 +199,18 @@ class Identifiability:
                 out[self.names[i]] = terms
         return out
 
+    def qr_order(self) -> list[tuple[str, float]]:
+        """Plain QR with column pivoting of J: parameters in pivot order with |R_ii|.
+
+        Computed from S V^T, which has the same Gram matrix as J (J = U S V^T), hence the
+        same pivots and R. The last pivots are the least identifiable parameters once the
+        earlier ones are known; this ordering can differ from ``dependent``, which pivots
+        on the null basis (and so names the parameter carrying most of the null space).
+        """
+        SV = self.singular_values[:, None] * self.V.T
+        _, R, piv = scipy.linalg.qr(SV, mode="economic", pivoting=True)
+        return [(self.names[j], float(abs(r))) for j, r in zip(piv, np.diag(R), strict=True)]
+
     @property
     def condition_number(self) -> float:
         s = self.singular_values
@@ -183,6 +219,12 @@ class Identifiability:
     @property
     def indices(self) -> dict[str, float]:
         return observability_indices(self.singular_values, self.n_poses)
+
+    @property
+    def log_det(self) -> float:
+        """log det of the information in scaled units (prior included): the D criterion."""
+        sign, value = np.linalg.slogdet(self.information)
+        return float(value) if sign > 0 else float("-inf")
 
     def covariance(self) -> np.ndarray:
         """Predicted covariance in parameter units (pseudo-inverse where rank deficient)."""
@@ -221,6 +263,39 @@ class Identifiability:
                 out[name] = "identifiable"
         return out
 
+    def summary(self) -> str:
+        """A plain-text report: singular values, null space, base set, indices, verdicts."""
+        kind = self.extras.get("kind", "pose set")
+        head = (
+            f"identifiability of {len(self.names)} parameters from {self.n_poses} poses "
+            f"({kind}, {self.scaling} scaling)"
+        )
+        lines = [head, "=" * len(head)]
+        s = self.singular_values
+        lines.append(f"singular values: {' '.join(f'{v:.4g}' for v in s)}")
+        lines.append(
+            f"rank {self.rank} of {len(self.names)} (threshold {self.rank_threshold:.3g}); "
+            f"{self.informative_rank} directions above the tolerances (sigma >= {WEAK:g}); "
+            f"condition number {self.condition_number:.4g}"
+        )
+        for c in self.null_combinations():
+            lines.append(f"  not identifiable: {c}")
+        for c in self.weak_combinations():
+            lines.append(f"  weak:             {c}")
+        if self.dependent:
+            lines.append(f"base parameters: {', '.join(self.base_parameters)}")
+            lines.append(f"fix (or give a prior on): {', '.join(self.dependent)}")
+            for b, terms in self.regrouping().items():
+                t = " ".join(f"{'+' if c >= 0 else '-'} {abs(c):.4g} {f}" for f, c in terms.items())
+                lines.append(f"  {b} identifies {b} {t}")
+        lines.append("indices: " + ", ".join(f"{k} {v:.4g}" for k, v in self.indices.items()))
+        lines.append(f"{'parameter':<14} {'tolerance':>10} {'std':>12}  verdict")
+        std, verdicts = self.std, self.verdicts
+        for n, t, sd in zip(self.names, self.tolerance, std, strict=True):
+            sd_text = f"{sd:12.4e}" if np.isfinite(sd) else f"{'inf':>12}"
+            lines.append(f"{n:<14} {t:10.4g} {sd_text}  {verdicts[n]}")
+        return "\n".join(lines)
+
     def to_dict(self) -> dict:
         return dict(
             parameters=list(self.names),
@@ -230,6 +305,7 @@ class Identifiability:
             rank_threshold=self.rank_threshold,
             weak_threshold=WEAK,
             rank=self.rank,
+            informative_rank=self.informative_rank,
             n_poses=self.n_poses,
             null_space=self.null_dicts(),
             null_combinations=self.null_combinations(),
@@ -237,13 +313,58 @@ class Identifiability:
             base_parameters=self.base_parameters,
             dependent_parameters=self.dependent,
             regrouping=self.regrouping(),
+            qr_order=[dict(name=n, r=r) for n, r in self.qr_order()],
             indices=self.indices,
-            condition_number=self.condition_number,
+            condition_number=_finite(self.condition_number),
+            log_det=_finite(self.log_det),
             std=[float(s) if np.isfinite(s) else None for s in self.std],
             correlation=np.nan_to_num(self.correlation()).tolist(),
             verdicts=self.verdicts,
             **self.extras,
         )
+
+
+def _finite(v: float) -> float | None:
+    """JSON has no infinities: None stands for an infinite or undefined value."""
+    return float(v) if np.isfinite(v) else None
+
+
+def analyse_matrix(
+    J: np.ndarray,
+    names: Sequence[str],
+    scale: np.ndarray,
+    tolerance: np.ndarray,
+    n_poses: int,
+    scaling: str = "tolerance",
+    prior_information: np.ndarray | None = None,
+) -> Identifiability:
+    """Identifiability from a stacked, whitened and column-scaled J (rows, n).
+
+    ``prior_information`` (n, n) is in parameter units; it is added to J^T J (scaled) but
+    not to the SVD, which is of the data alone, as the indices require.
+    """
+    J = np.asarray(J, float)
+    scale = np.asarray(scale, float)
+    if J.ndim != 2 or J.shape[1] != len(names) or len(scale) != len(names):
+        raise ValueError(f"J has shape {J.shape}, expected (rows, {len(names)})")
+    n = len(names)
+    _, s, Vt = np.linalg.svd(J, full_matrices=J.shape[0] < n)
+    s = np.concatenate([s, np.zeros(n - len(s))])  # fewer rows than parameters: zeros
+    info = J.T @ J
+    if prior_information is not None:
+        info = info + np.asarray(prior_information, float) * np.outer(scale, scale)
+    return Identifiability(
+        names=tuple(names),
+        scale=scale,
+        scaling=scaling,
+        singular_values=s,
+        V=Vt.T,
+        n_poses=int(n_poses),
+        rank_threshold=H_PRECISION * (s[0] if len(s) and s[0] > 0 else 1.0),
+        information=info,
+        tolerance=np.asarray(tolerance, float),
+        prior_information=prior_information,
+    )
 
 
 def analyse(
@@ -262,19 +383,456 @@ def analyse(
     idx = model.index(model.default_names if names is None else list(names))
     scale = column_scale(model, idx, scaling)
     J = stacked(H, Sigma_as, idx, scale)
-    _, s, Vt = np.linalg.svd(J, full_matrices=False)
-    info = J.T @ J
-    if prior_information is not None:
-        info = info + prior_information * np.outer(scale, scale)
-    return Identifiability(
-        names=tuple(model.parameter_names[i] for i in idx),
-        scale=scale,
-        scaling=scaling,
-        singular_values=s,
-        V=Vt.T,
-        n_poses=H.shape[0],
-        rank_threshold=H_PRECISION * (s[0] if len(s) else 0.0),
-        information=info,
-        tolerance=model.tolerances[idx],
-        prior_information=prior_information,
+    return analyse_matrix(
+        J,
+        [model.parameter_names[i] for i in idx],
+        scale,
+        model.tolerances[idx],
+        H.shape[0],
+        scaling,
+        prior_information,
     )
+
+
+# pose sets: practical and structural identifiability ------------------------------------
+def _noise(model: Mechanism, Sigma_as: np.ndarray | None) -> np.ndarray:
+    if Sigma_as is not None:
+        return np.asarray(Sigma_as, float)
+    sc = model.scenario or {}
+    if "sigma_a" not in sc or "sigma_s" not in sc:
+        raise ValueError(f"model {model.name} has no reference noise; give Sigma_as")
+    return reading_covariance(model, sc["sigma_a"], sc["sigma_s"])
+
+
+def redundancy_at_settings(
+    model: Mechanism, q_a: np.ndarray, g: np.ndarray, Sigma_as: np.ndarray, form: str = "ml"
+) -> tuple[np.ndarray, np.ndarray]:
+    """H (K, n_q, n_g) at the noise-free readings of actuator settings q_a (K, n_a), and a
+    mask of the poses whose kinematics and transforms converged."""
+    from estimation.transforms import kinematics
+
+    q_a = np.asarray(q_a, float).reshape(-1, model.n_a)
+    H = np.zeros((len(q_a), model.n_q, len(model.parameter_names)))
+    if len(q_a) == 0:
+        return H, np.zeros(0, bool)
+    fk = kinematics(model, q_a, g)
+    f_s = model.evaluate(fk.p, q_a, fk.q_c, g)["f_s"]
+    q = np.hstack([q_a, f_s])
+    ok = fk.converged & np.all(np.isfinite(q), axis=1)
+    if ok.any():
+        red = redundancy(model, q[ok], g, Sigma_as, form)
+        H[ok] = red.H
+        ok[np.flatnonzero(ok)[~red.converged]] = False
+    return H, ok
+
+
+def practical(
+    model: Mechanism,
+    q_a: np.ndarray,
+    g: np.ndarray | None = None,
+    Sigma_as: np.ndarray | None = None,
+    names: Sequence[str] | None = None,
+    scaling: str = "tolerance",
+    prior_information: np.ndarray | None = None,
+    form: str = "ml",
+) -> Identifiability:
+    """Practical identifiability: what the given pose set (actuator settings) achieves at
+    geometry g (default nominal), from its noise-free readings."""
+    g = model.nominal if g is None else np.asarray(g, float)
+    Sigma_as = _noise(model, Sigma_as)
+    check_reachable(model, q_a)  # settings outside the travel: clear error naming the row
+    H, ok = redundancy_at_settings(model, q_a, g, Sigma_as, form)
+    if not ok.all():
+        rows = ", ".join(str(r + 1) for r in np.flatnonzero(~ok)[:10])
+        raise ValueError(
+            f"the transforms of model {model.name} do not converge at pose rows {rows}"
+        )
+    out = analyse(model, H, Sigma_as, names, scaling, prior_information)
+    out.extras["kind"] = "practical"
+    return out
+
+
+def structural(
+    model: Mechanism,
+    names: Sequence[str] | None = None,
+    K: int = 200,
+    seed: int = 0,
+    g: np.ndarray | None = None,
+    Sigma_as: np.ndarray | None = None,
+    scaling: str = "tolerance",
+    form: str = "ml",
+) -> Identifiability:
+    """Structural (generic) identifiability: the rank from K random reachable poses drawn
+    uniformly over the actuator ranges (estimation.simulate.random_settings). The rank of a
+    generic pose set is the largest any pose set can reach; more poses add information,
+    not rank."""
+    g = model.nominal if g is None else np.asarray(g, float)
+    Sigma_as = _noise(model, Sigma_as)
+    H, ok = redundancy_at_settings(model, random_settings(model, K, seed), g, Sigma_as, form)
+    if not ok.any():
+        raise ValueError(f"no random pose of model {model.name} was reachable")
+    out = analyse(model, H[ok], Sigma_as, names, scaling)
+    out.extras.update(kind="structural", random_poses=int(ok.sum()), seed=seed)
+    return out
+
+
+def compare(structural_: Identifiability, practical_: Identifiability) -> dict:
+    """Structural against practical: what the pose set loses against a generic one.
+
+    ``lost_parameters``: identifiable structurally, not by the pose set. ``lost_directions``:
+    the pose set's null directions outside the structural null space, in names.
+    """
+    if structural_.names != practical_.names:
+        raise ValueError("compare needs the same parameters in both analyses")
+    Ns, Np = structural_.null_space, practical_.null_space
+    lost = Np - Ns @ (Ns.T @ Np) if Ns.shape[1] else Np
+    lost_dirs = []
+    if lost.shape[1]:
+        U, s, _ = np.linalg.svd(lost, full_matrices=False)
+        lost_dirs = [combination(practical_.names, u) for u in U[:, s > 1e-6].T]
+    sv, pv = structural_.verdicts, practical_.verdicts
+    return dict(
+        structural_rank=structural_.rank,
+        practical_rank=practical_.rank,
+        n_parameters=len(structural_.names),
+        structural_null=structural_.null_combinations(),
+        practical_null=practical_.null_combinations(),
+        lost_directions=lost_dirs,
+        lost_parameters=[
+            n
+            for n in structural_.names
+            if sv[n] != "not identifiable" and pv[n] == "not identifiable"
+        ],
+    )
+
+
+# sensor sets ----------------------------------------------------------------------------
+@dataclass
+class SensorSubset(Mechanism):
+    """A mechanism that reads only some of its parent's sensors (``rows`` of f_s).
+
+    It shares the parent's compiled model and slices f_s, A_s and L_s to the kept rows, so
+    it costs no recompilation; its readings are (q_a, kept sensors).
+    """
+
+    parent: Mechanism | None = None
+    rows: tuple[int, ...] = ()
+
+    def evaluate(self, p, q_a, q_c, g) -> dict[str, np.ndarray]:
+        b = self.parent.evaluate(p, q_a, q_c, g)
+        rows = list(self.rows)
+        return dict(b, f_s=b["f_s"][:, rows], A_s=b["A_s"][:, rows])
+
+    def evaluate_param(self, p, q_a, q_c, g) -> dict[str, np.ndarray]:
+        b = self.parent.evaluate_param(p, q_a, q_c, g)
+        return dict(b, L_s=b["L_s"][:, list(self.rows)])
+
+    def evaluate_tool(self, p, g):
+        return self.parent.evaluate_tool(p, g)
+
+
+def sensor_subset(model: Mechanism, keep: Sequence[str]) -> SensorSubset:
+    """The mechanism ``model`` with only the sensors ``keep`` (names, in any order).
+
+    Why a sub-mechanism and not rows of H: H = A^- L^+ + L^- (eq. 20) depends on which
+    sensors the forward transform (eq. 11-13) fits the pose to, through L^+. Deleting the
+    rows of an omitted sensor from the full H would keep that sensor's information inside
+    L^+, and inflating its variance instead is numerically poor. The sub-mechanism has the
+    metrology f_s restricted to the kept rows, so its forward transform, inverse transform
+    and H use the kept readings only, with Sigma_as restricted to them.
+    """
+    unknown = [s for s in keep if s not in model.sensor_names]
+    if unknown:
+        raise KeyError(
+            f"unknown sensor(s) {', '.join(unknown)} for model {model.name}; "
+            f"known: {', '.join(model.sensor_names)}"
+        )
+    if not keep:
+        raise ValueError("a sensor subset needs at least one sensor")
+    rows = tuple(i for i, s in enumerate(model.sensor_names) if s in set(keep))
+    base = model.parent if isinstance(model, SensorSubset) else model
+    rows = tuple(model.rows[i] for i in rows) if isinstance(model, SensorSubset) else rows
+    kw = {f.name: getattr(base, f.name) for f in fields(Mechanism) if not f.name.startswith("_")}
+    kw.update(
+        name=f"{base.name}[{','.join(base.sensor_names[i] for i in rows)}]",
+        f_s=base.f_s.extract(list(rows), [0]),
+        sensor_names=tuple(base.sensor_names[i] for i in rows),
+    )
+    return SensorSubset(**kw, parent=base, rows=rows)
+
+
+def subset_covariance(model: Mechanism, Sigma_as: np.ndarray, sub: SensorSubset) -> np.ndarray:
+    """Sigma_as of the kept readings (actuators and kept sensors)."""
+    keep = list(range(model.n_a)) + [model.n_a + r for r in sub.rows]
+    return np.asarray(Sigma_as, float)[np.ix_(keep, keep)]
+
+
+def observed_parameters(sub: Mechanism, names: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Split ``names`` into parameters that appear in the (sub-)mechanism's equations and
+    those that do not (e.g. the zero offset of an omitted sensor)."""
+    present = sub.f_c.free_symbols | sub.f_s.free_symbols
+    sym = dict(zip(sub.parameter_names, sub.g, strict=True))
+    return [n for n in names if sym[n] in present], [n for n in names if sym[n] not in present]
+
+
+def sensor_study(
+    model: Mechanism,
+    q_a: np.ndarray | None = None,
+    g: np.ndarray | None = None,
+    Sigma_as: np.ndarray | None = None,
+    names: Sequence[str] | None = None,
+    K: int = 200,
+    seed: int = 0,
+    scaling: str = "tolerance",
+) -> list[dict]:
+    """Which parameters each non-empty subset of sensors identifies.
+
+    ``q_a``: the pose set (practical); None draws K random reachable settings
+    (structural). ``names``: the parameters to analyse (default: the default set); add the
+    sensor offsets (e.g. off_sx) to study them too: an offset of an omitted sensor leaves
+    the equations and is listed under ``absent``. With no sensor there is no redundancy
+    (n_a readings for n_a DoF) and nothing is identifiable, so the empty set is left out.
+    """
+    g = model.nominal if g is None else np.asarray(g, float)
+    Sigma_as = _noise(model, Sigma_as)
+    names = list(model.default_names if names is None else names)
+    model.index(names)
+    settings = random_settings(model, K, seed) if q_a is None else np.asarray(q_a, float)
+    out = []
+    for size in range(1, model.n_s + 1):
+        for keep in itertools.combinations(model.sensor_names, size):
+            sub = sensor_subset(model, keep)
+            S = subset_covariance(model, Sigma_as, sub)
+            present, absent = observed_parameters(sub, names)
+            H, ok = redundancy_at_settings(sub, settings, g, S)
+            ident = analyse(sub, H[ok], S, present, scaling)
+            out.append(
+                dict(
+                    sensors=list(keep),
+                    redundancy=sub.redundancy,
+                    poses=int(ok.sum()),
+                    rank=ident.rank,
+                    n_parameters=len(present),
+                    absent=absent,
+                    null_combinations=ident.null_combinations(),
+                    weak_combinations=ident.weak_combinations(),
+                    dependent_parameters=ident.dependent,
+                    verdicts=ident.verdicts,
+                    singular_values=ident.singular_values.tolist(),
+                    log_det=_finite(ident.log_det),
+                )
+            )
+    return out
+
+
+# Monte Carlo check of the linearised covariance -------------------------------------------
+def datasets(
+    model: Mechanism,
+    q_a: np.ndarray,
+    g_true: np.ndarray,
+    Sigma_as: np.ndarray,
+    trials: int,
+    seed: int,
+) -> np.ndarray:
+    """``trials`` noisy reading sets (trials, K, n_q) at settings q_a, from one seeded stream."""
+    q = true_readings(model, q_a, g_true)
+    L = np.linalg.cholesky(np.asarray(Sigma_as, float))
+    rng = np.random.default_rng(seed)
+    return q[None] + rng.standard_normal((trials, *q.shape)) @ L.T
+
+
+def _batched_gauss_newton(model, data, Sigma_as, idx, g0, prior, max_iter=20, tol=1e-8):
+    """Gauss-Newton (eq. 19) on every trial at once: all trials' poses in one vectorised
+    redundancy evaluation with per-pose g. Returns estimates (T, n) and a converged mask."""
+    T, K, n_q = data.shape
+    W = whitener(Sigma_as, "Sigma_as")
+    X = np.repeat(np.asarray(g0, float)[None], T, axis=0)
+    R_p = mean = None
+    if prior is not None:
+        info, mean = prior
+        R_p = np.linalg.cholesky(info).T  # R_p^T R_p = prior information
+    red = None
+    done = np.zeros(T, bool)
+    ok = np.ones(T, bool)
+    for _ in range(max_iter):
+        red = redundancy(model, data.reshape(-1, n_q), np.repeat(X, K, axis=0), Sigma_as, warm=red)
+        ok &= red.converged.reshape(T, K).all(axis=1)
+        J = left(W, red.H[:, :, idx]).reshape(T, K * n_q, len(idx))
+        e = (red.delta_q @ W.T).reshape(T, K * n_q)
+        if R_p is not None:
+            J = np.concatenate([J, np.broadcast_to(R_p, (T, *R_p.shape))], axis=1)
+            e = np.concatenate([e, (X[:, idx] - mean) @ R_p.T], axis=1)
+        Q, R = np.linalg.qr(np.where(ok[:, None, None], J, np.eye(*J.shape[1:])))
+        Qe = np.einsum("tij,ti->tj", Q, np.where(ok[:, None], e, 0.0))
+        step = -np.linalg.solve(R, Qe[..., None])[..., 0]
+        step[done | ~ok] = 0.0
+        X[:, idx] += step
+        done |= np.max(np.abs(Qe), axis=1) < tol  # gradient in units of predicted std
+        if (done | ~ok).all():
+            break
+    return X[:, idx], ok & done
+
+
+def monte_carlo(
+    model: Mechanism,
+    q_a: np.ndarray,
+    g_true: np.ndarray,
+    Sigma_as: np.ndarray,
+    names: Sequence[str],
+    trials: int = 50,
+    seed: int = 0,
+    prior: str | None = None,
+    method: str = "batched",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Estimates (trials, n) of the parameters ``names`` from simulated noisy readings.
+
+    Fixed parameters are held at their true values and the free ones start at nominal, so
+    that only the noise and the nonlinearity of the model separate the estimate from the
+    truth. ``method``: ``calibrator`` fits each dataset with estimation.calibrate.Calibrator
+    (GTSAM LM, the production estimator); ``batched`` runs Gauss-Newton on all datasets at
+    once (same estimator, eq. 19, about 20x faster). ``prior``: None or ``"tolerances"``.
+    With the prior, each dataset also draws the prior mean around the truth (the prior is a
+    pseudo-measurement), so that in the linear regime the spread of the estimates is the
+    posterior covariance (J^T J + P)^-1. Returns the estimates and a mask of the fits that
+    converged.
+    """
+    idx = model.index(list(names))
+    g_true = np.asarray(g_true, float)
+    g0 = g_true.copy()
+    g0[idx] = model.nominal[idx]
+    data = datasets(model, q_a, g_true, Sigma_as, trials, seed)
+    means = None
+    if prior == "tolerances":
+        tol = model.tolerances[idx]
+        means = g_true[idx] + tol * np.random.default_rng([seed, 1]).standard_normal(
+            (trials, len(idx))
+        )
+    elif prior is not None:
+        raise ValueError(f"unknown prior {prior!r} for the Monte Carlo; use None or 'tolerances'")
+    if method == "batched":
+        p = None if means is None else (np.diag(model.tolerances[idx] ** -2.0), means)
+        return _batched_gauss_newton(model, data, Sigma_as, idx, g0, p)
+    if method != "calibrator":
+        raise ValueError(f"unknown Monte Carlo method {method!r}; choose batched or calibrator")
+    from estimation.calibrate import CalibrationError, Calibrator, Prior  # calibrate imports us
+
+    est = np.full((trials, len(idx)), np.nan)
+    ok = np.zeros(trials, bool)
+    for t in range(trials):
+        pr = (
+            None
+            if means is None
+            else Prior(list(names), means[t], np.diag(model.tolerances[idx] ** 2))
+        )
+        cal = Calibrator(
+            model, free=list(names), Sigma_as=Sigma_as, g0=g0, prior=pr, check_rank=False
+        )
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                r = cal.fit(data[t])
+        except CalibrationError:
+            continue
+        est[t], ok[t] = r.g[idx], r.converged and not r.excluded
+    return est, ok
+
+
+@dataclass
+class NonlinearityCheck:
+    """Linearised (Cramer-Rao) std against the Monte Carlo spread of the estimates."""
+
+    names: tuple[str, ...]
+    std_linear: np.ndarray
+    std_mc: np.ndarray
+    bias: np.ndarray  # mean estimate - truth
+    trials: int
+    converged: int
+    band: tuple[float, float]
+
+    @property
+    def ratio(self) -> np.ndarray:
+        return self.std_mc / self.std_linear
+
+    @property
+    def disagree(self) -> list[str]:
+        """Parameters whose std ratio leaves the band, or whose bias exceeds half a std."""
+        lo, hi = self.band
+        r, b = self.ratio, np.abs(self.bias) / self.std_linear
+        return [
+            n
+            for n, ri, bi in zip(self.names, r, b, strict=True)
+            if not (lo <= ri <= hi) or bi > 0.5 or not np.isfinite(ri)
+        ]
+
+    @property
+    def ok(self) -> bool:
+        return not self.disagree and self.converged == self.trials
+
+    @property
+    def message(self) -> str:
+        if self.ok:
+            return (
+                f"linearised covariance confirmed by {self.trials} Monte Carlo fits: std ratios "
+                f"{self.ratio.min():.2f}-{self.ratio.max():.2f} within {self.band}"
+            )
+        parts = [
+            f"{n} (std ratio {self.ratio[self.names.index(n)]:.2f}, bias "
+            f"{self.bias[self.names.index(n)] / self.std_linear[self.names.index(n)]:+.2f} std)"
+            for n in self.disagree
+        ]
+        fails = self.trials - self.converged
+        return (
+            "the linearised covariance is not to be trusted: Monte Carlo disagrees on "
+            + (", ".join(parts) if parts else "no parameter")
+            + (f"; {fails} of {self.trials} fits failed" if fails else "")
+        )
+
+    def to_dict(self) -> dict:
+        clean = lambda a: [float(v) if np.isfinite(v) else None for v in a]  # noqa: E731
+        return dict(
+            parameters=list(self.names),
+            std_linear=clean(self.std_linear),
+            std_mc=clean(self.std_mc),
+            ratio=clean(self.ratio),
+            bias=clean(self.bias),
+            trials=self.trials,
+            converged=self.converged,
+            band=list(self.band),
+            ok=self.ok,
+            message=self.message,
+        )
+
+
+def nonlinearity_check(
+    model: Mechanism,
+    q_a: np.ndarray,
+    names: Sequence[str],
+    g_true: np.ndarray | None = None,
+    Sigma_as: np.ndarray | None = None,
+    prior: str | None = None,
+    trials: int = 50,
+    seed: int = 0,
+    band: tuple[float, float] = (0.7, 1.4),
+    method: str = "calibrator",
+) -> NonlinearityCheck:
+    """Compare the linearised covariance (J^T J + prior)^-1 at the truth with a quick Monte
+    Carlo on the same design, and warn when they disagree.
+
+    The band (0.7, 1.4) on the std ratio suits about 50 trials: the sample std of 50
+    Gaussian draws leaves it with probability ~5e-4 per parameter. A bias beyond half a
+    predicted std also counts as disagreement. ``g_true`` defaults to the model's reference
+    true geometry.
+    """
+    g_true = model.true_geometry() if g_true is None else np.asarray(g_true, float)
+    Sigma_as = _noise(model, Sigma_as)
+    idx = model.index(list(names))
+    info = np.diag(model.tolerances[idx] ** -2.0) if prior == "tolerances" else None
+    lin = practical(model, q_a, g_true, Sigma_as, names, prior_information=info)
+    est, ok = monte_carlo(model, q_a, g_true, Sigma_as, names, trials, seed, prior, method)
+    good = est[ok]
+    std_mc = good.std(axis=0, ddof=1) if len(good) > 1 else np.full(len(idx), np.nan)
+    bias = good.mean(axis=0) - g_true[idx] if len(good) else np.full(len(idx), np.nan)
+    check = NonlinearityCheck(tuple(lin.names), lin.std, std_mc, bias, trials, int(ok.sum()), band)
+    if not check.ok:
+        warnings.warn(check.message, stacklevel=2)
+    return check

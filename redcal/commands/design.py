@@ -1,0 +1,123 @@
+"""redcal design: choose the poses to measure (D-, A-, E- or task-optimal), with the
+D-efficiency bound of the Kiefer-Wolfowitz certificate."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from estimation.io import read_settings, write_table
+from redcal.commands.common import (
+    add_model,
+    add_noise,
+    add_outputs,
+    add_parameters,
+    calibrator_options,
+    command,
+    emit_json,
+    guard_outputs,
+    model_of,
+    provenance,
+)
+
+
+def register(sub) -> None:
+    from estimation.design import ALGORITHMS, CRITERIA, DEFAULT_GRID
+
+    p = command(
+        sub,
+        "design",
+        "choose the poses to measure: an optimal design of N poses from "
+        "candidate actuator settings, written as a pose file for redcal simulate --poses",
+        "redcal design --model tetra2dof --n 25 --criterion D --fix l_post --out poses.csv",
+    )
+    add_model(p)
+    p.add_argument("--n", type=int, required=True, help="number of poses to choose")
+    p.add_argument(
+        "--criterion",
+        choices=CRITERIA,
+        default="D",
+        help="D: log det information, A: trace covariance, E: smallest eigenvalue, "
+        "task: mean predicted covariance of the tool point (apex) over the workspace",
+    )
+    src = p.add_mutually_exclusive_group()
+    src.add_argument(
+        "--candidates", type=Path, help="CSV with the actuator columns: candidate settings"
+    )
+    src.add_argument(
+        "--grid",
+        type=int,
+        default=None,
+        help=f"candidates on an N x N grid over the actuator ranges (default {DEFAULT_GRID})",
+    )
+    add_parameters(p)
+    add_noise(p)
+    p.add_argument(
+        "--algorithm",
+        choices=ALGORITHMS,
+        default="exchange",
+        help="exchange (modified Fedorov, from the greedy design and random restarts) or greedy",
+    )
+    p.add_argument("--restarts", type=int, default=3, help="random restarts of the exchange")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random restarts")
+    p.add_argument(
+        "--replicate", action="store_true", help="allow a candidate to be chosen more than once"
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, metavar="POSES.csv", help="pose file to write"
+    )
+    add_outputs(p)
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from estimation.calibrate import Calibrator
+    from estimation.design import design
+
+    model = model_of(args)
+    guard_outputs([args.candidates, args.geometry, args.prior], [args.out, args.json])
+    if args.restarts < 0:
+        raise ValueError(f"--restarts must not be negative, got {args.restarts}")
+    cal = Calibrator(model, **calibrator_options(args, model))
+    candidates = None if args.candidates is None else read_settings(args.candidates, model)
+    result = design(
+        model,
+        args.n,
+        args.criterion,
+        candidates,
+        args.grid,
+        cal.names,
+        cal.prior_information(),
+        cal.g0,
+        cal.Sigma_as,
+        args.algorithm,
+        args.restarts,
+        args.seed,
+        args.replicate,
+        source=None if args.candidates is None else str(args.candidates),
+    )
+    data = dict(result.to_dict(), provenance=provenance(args, model, args.candidates))
+    c = data["candidates"]
+    print(
+        f"{args.criterion}-optimal design of {result.n} poses for {len(cal.names)} parameters of "
+        f"{model.name} ({args.algorithm}; {c['usable']} usable candidates of {c['total']})"
+    )
+    for reason, rows in c["dropped"].items():
+        print(f"  dropped {len(rows)} candidates: {reason}")
+    print(
+        f"criterion {args.criterion}: {result.value:.6g}; log det information {result.log_det:.6g} "
+        f"(tolerance units); rank {data['rank']} of {len(cal.names)}"
+    )
+    print(
+        f"D-efficiency >= {result.d_efficiency_lower_bound:.4f} (Kiefer-Wolfowitz certificate "
+        f"of the multiplicative algorithm, {result.certificate.iterations} iterations)"
+    )
+    print("indices: " + ", ".join(f"{k} {v:.4g}" for k, v in data["indices"].items()))
+    write_table(result.frame(), args.out)
+    print(f"wrote {result.n} poses to {args.out}", file=sys.stderr)
+    emit_json(data, args.json)
+    if args.report is not None:
+        from reports.html import write_report
+
+        print(f"wrote {write_report(args.report, design=data)}", file=sys.stderr)
+    return 0
