@@ -375,7 +375,10 @@ def versus_level(
         for c, (label, data) in zip(colours, series.items(), strict=False):
             ax.plot(levels, data[metric], "o-", color=c, label=label)
         ax.set_xscale("log")
-        ax.set_yscale("log")
+        values = np.concatenate([np.ravel(d[metric]) for d in series.values()])
+        values = values[np.isfinite(values) & (values > 0)]
+        if len(values) and values.max() / values.min() > 30:
+            ax.set_yscale("log")
         ax.set_xlabel("noise level [× reference sigma_a, sigma_s]")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3, which="both")

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from pandas.api.types import is_numeric_dtype
 from scipy import stats
 
 from estimation.io import InputError
@@ -44,6 +45,8 @@ figcaption { font-size: 0.85em; color: #555; margin-top: 0.3em; }
 .bad { color: #b22222; font-weight: 600; } .note { background: #fff8e1; padding: 0.5em 0.8em;
        border-left: 4px solid #f0b400; } code { background: #f3f3f3; padding: 0 0.2em; }
 nav ul { columns: 2; font-size: 0.9em; } .files { font-size: 0.85em; color: #555; }
+.scroll { overflow-x: auto; } caption { caption-side: top; text-align: left; font-size: 0.9em;
+       color: #444; padding-bottom: 0.3em; }
 """
 
 
@@ -115,28 +118,32 @@ class Report:
         caption: str = "",
         formats: dict[str, str] | None = None,
         left: Sequence[str] = (),
+        show: Sequence[str] | None = None,
     ) -> None:
-        """An HTML table of ``frame`` (columns formatted by ``formats``), saved as CSV too."""
+        """An HTML table of ``frame`` (columns formatted by ``formats``; only the columns
+        ``show`` when given), saved whole as ``<name>.csv``."""
         path = self.out / f"{name}.csv"
         frame.to_csv(path, index=False)
         self.files.append(path)
+        shown = frame if show is None else frame[list(show)]
         formats = formats or {}
-        left = set(left) | {c for c in frame.columns if frame[c].dtype == object}
-        head = "".join(
-            f'<th class="{"l" if c in left else ""}">{_esc(c)}</th>' for c in frame.columns
-        )
+        left = set(left) | {c for c in shown.columns if not is_numeric_dtype(shown[c])}
+        cls = {c: ' class="l"' if c in left else "" for c in shown.columns}
+        head = "".join(f"<th{cls[c]}>{_esc(c)}</th>" for c in shown.columns)
         rows = []
-        for rec in frame.itertuples(index=False):
+        for rec in shown.itertuples(index=False):
             cells = "".join(
-                f'<td class="{"l" if c in left else ""}">{_esc(_fmt(v, formats.get(c)))}</td>'
-                for c, v in zip(frame.columns, rec, strict=True)
+                f"<td{cls[c]}>{_esc(_fmt(v, formats.get(c)))}</td>"
+                for c, v in zip(shown.columns, rec, strict=True)
             )
             rows.append(f"<tr>{cells}</tr>")
         cap = f"<caption>{_esc(caption)}</caption>" if caption else ""
+        more = "" if show is None else f" (all {frame.shape[1]} columns)"
         self.parts.append(
-            f"<table>{cap}<thead><tr>{head}</tr></thead><tbody>{''.join(rows)}</tbody></table>"
+            f'<div class="scroll"><table>{cap}<thead><tr>{head}</tr></thead>'
+            f"<tbody>{''.join(rows)}</tbody></table></div>"
+            f'<p class="files">table{more}: <code>{_esc(path.name)}</code></p>'
         )
-        self.parts.append(f'<p class="files">table: <code>{_esc(path.name)}</code></p>')
 
     def figure(self, name: str, fig, caption: str = "") -> None:
         """Embed a matplotlib Figure (and write it as ``<name>.png``)."""

@@ -10,6 +10,10 @@ what it needs from its task's plain arguments: a model by name through
 ``estimation.mechanisms.get`` (cached per process), never a compiled model passed in, as
 the compiled sympy lambdas do not pickle. Each trial draws its noise from its own seed, so
 results do not depend on the number of workers or on the order in which they finish.
+
+Local workers are started with ``spawn`` (fresh interpreters: no inherited threads or GTSAM
+state), so a script that calls ``Runner.map`` with several workers needs the usual
+``if __name__ == "__main__":`` guard around its entry point.
 """
 
 from __future__ import annotations
