@@ -153,7 +153,7 @@ class Runner:
         ):
             futures = client.map(_call, [fn] * len(tasks), tasks, range(len(tasks)), pure=False)
             index = {f.key: i for i, f in enumerate(futures)}
-            for fut in dask_completed(futures):
+            for fut in dask_completed(futures, loop=client.loop):
                 out[index[fut.key]] = fut.result()
                 bar.update()
         return out
