@@ -19,7 +19,7 @@ import gtsam
 import numpy as np
 from scipy import stats
 
-from estimation import factors
+from estimation import OPTIMIZERS, ROBUST, factors
 from estimation.identifiability import analyse
 from estimation.mechanism import Mechanism
 from estimation.redundancy import redundancy
@@ -27,8 +27,6 @@ from estimation.results import CalibrationResult
 from estimation.transforms import FORMS, left, reading_covariance, whitener
 
 G = gtsam.symbol("g", 0)
-OPTIMIZERS = ("lm", "gn")
-ROBUST = ("huber", "cauchy", "tukey")
 
 
 class CalibrationError(RuntimeError):

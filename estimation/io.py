@@ -69,13 +69,12 @@ def _columns(path: Path, frame: pd.DataFrame, required: tuple[str, ...]) -> None
     missing = [c for c in required if c not in cols]
     extra = [c for c in cols if c not in required and c not in OPTIONAL]
     if missing or extra:
-        parts = []
+        parts, named = [], set()
         for c in missing:
-            close = difflib.get_close_matches(c, extra, n=1)
+            close = difflib.get_close_matches(c, [e for e in extra if e not in named], n=1, cutoff=0.5)
+            named.update(close)
             parts.append(f"missing column '{c}'" + (f" (found '{close[0]}': misspelt?)" if close else ""))
-        for c in extra:
-            if not any(c in difflib.get_close_matches(m, [c], n=1) for m in missing):
-                parts.append(f"unexpected column '{c}'")
+        parts += [f"unexpected column '{c}'" for c in extra if c not in named]
         raise InputError(
             f"{path}: {'; '.join(parts)}; expected columns {', '.join(required)}"
             f" (optional: {', '.join(OPTIONAL)})"

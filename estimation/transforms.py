@@ -20,9 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from estimation import FORMS
 from estimation.mechanism import Mechanism
-
-FORMS = ("ml", "paper")
 
 
 # batched linear algebra ------------------------------------------------------------

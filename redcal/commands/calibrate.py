@@ -5,9 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from estimation.calibrate import OPTIMIZERS, ROBUST, Calibrator
-from estimation.io import read_geometry
-from estimation.transforms import FORMS
+from estimation import FORMS, OPTIMIZERS, ROBUST
 from redcal.commands.common import (
     add_model, add_noise, add_outputs, add_parameters, calibrator_options, command, emit_json,
     guard_outputs, load_readings, model_of, provenance,
@@ -32,6 +30,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from estimation.calibrate import Calibrator
+    from estimation.io import read_geometry
+
     model = model_of(args)
     guard_outputs([args.file, args.geometry, args.truth, args.prior], [args.json])
     meas = load_readings(args.file, model)

@@ -6,11 +6,18 @@ import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
+from typing import TYPE_CHECKING
 
-from estimation.io import InputError, write_json
-from estimation.mechanism import Mechanism
-from estimation.mechanisms import BUILTIN, get
+if TYPE_CHECKING:
+    from estimation.mechanism import Mechanism
+
+BUILTIN = ("tetra2dof", "planar2r")  # listed in --help; estimation.mechanisms.BUILTIN is the registry
+
+
+def _input_error(message: str) -> Exception:
+    from estimation.io import InputError
+
+    return InputError(message)
 
 
 class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -51,10 +58,12 @@ def add_outputs(p: argparse.ArgumentParser, report: bool = True) -> None:
 
 
 def model_of(args) -> Mechanism:
+    from estimation.mechanisms import get
+
     try:
         return get(args.model)
     except KeyError as exc:
-        raise InputError(exc.args[0]) from None
+        raise _input_error(exc.args[0]) from None
 
 
 def sigmas(args, model: Mechanism) -> tuple[float, float]:
@@ -64,9 +73,9 @@ def sigmas(args, model: Mechanism) -> tuple[float, float]:
         v = getattr(args, flag)
         v = sc.get(key) if v is None else v
         if v is None:
-            raise InputError(f"--{flag.replace('_', '-')} is required for model {model.name}")
-        if not np.isfinite(v) or v <= 0:
-            raise InputError(f"--{flag.replace('_', '-')} must be a positive number, got {v:g}")
+            raise _input_error(f"--{flag.replace('_', '-')} is required for model {model.name}")
+        if not v > 0 or v == float("inf"):
+            raise _input_error(f"--{flag.replace('_', '-')} must be a positive number, got {v:g}")
         out.append(float(v))
     return out[0], out[1]
 
@@ -74,7 +83,7 @@ def sigmas(args, model: Mechanism) -> tuple[float, float]:
 def check_names(model: Mechanism, names, flag: str) -> None:
     unknown = [n for n in names if n not in model.parameter_names]
     if unknown:
-        raise InputError(
+        raise _input_error(
             f"{flag}: unknown parameter(s) {', '.join(unknown)} for model {model.name}; "
             f"known: {', '.join(model.parameter_names)}"
         )
@@ -85,10 +94,12 @@ def guard_outputs(inputs, outputs) -> None:
     ins = {Path(p).resolve() for p in inputs if p is not None}
     for o in outputs:
         if o is not None and Path(o).resolve() in ins:
-            raise InputError(f"{o}: refusing to overwrite an input file; choose another output path")
+            raise _input_error(f"{o}: refusing to overwrite an input file; choose another output path")
 
 
 def emit_json(data: dict, path: Path | None) -> None:
+    from estimation.io import write_json
+
     if path is not None:
         write_json(data, path)
         print(f"wrote {path}", file=sys.stderr)
@@ -103,7 +114,7 @@ def load_readings(path: Path, model: Mechanism):
     try:
         check_reachable(model, meas.q[:, : model.n_a])
     except UnreachableError as exc:
-        raise InputError(f"{path}: {exc}") from None
+        raise _input_error(f"{path}: {exc}") from None
     return meas
 
 

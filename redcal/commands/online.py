@@ -5,11 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
-import pandas as pd
-
-from estimation.io import write_table
-from estimation.transforms import FORMS
+from estimation import FORMS
 from redcal.commands.common import (
     add_model, add_noise, add_outputs, add_parameters, calibrator_options, command, emit_json,
     guard_outputs, load_readings, model_of, provenance,
@@ -37,7 +33,10 @@ def register(sub) -> None:
     p.set_defaults(run=run)
 
 
-def updates_frame(history: list[dict], names: list[str]) -> pd.DataFrame:
+def updates_frame(history: list[dict], names: list[str]):
+    import numpy as np
+    import pandas as pd
+
     rows = []
     for h in history:
         row = dict(n=h["n"], pose=h["pose"], t=h["t"], segment=h["segment"])
@@ -49,6 +48,9 @@ def updates_frame(history: list[dict], names: list[str]) -> pd.DataFrame:
 
 
 def run(args) -> int:
+    import numpy as np
+
+    from estimation.io import write_table
     from estimation.online import OnlineCalibrator
 
     model = model_of(args)

@@ -5,11 +5,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from estimation.io import InputError, measurement_frame, read_geometry, read_settings, write_table
-from estimation.simulate import UnreachableError, grid, simulate
-from estimation.transforms import reading_covariance
 from redcal.commands.common import add_model, add_noise, command, guard_outputs, model_of, sigmas
 
 
@@ -29,6 +24,12 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    import numpy as np
+
+    from estimation.io import InputError, measurement_frame, read_geometry, read_settings, write_table
+    from estimation.simulate import UnreachableError, grid, simulate
+    from estimation.transforms import reading_covariance
+
     model = model_of(args)
     guard_outputs([args.poses, args.truth], [args.out])
     sigma_a, sigma_s = sigmas(args, model)
