@@ -152,7 +152,7 @@ def write_table(frame: pd.DataFrame, path: str | Path) -> None:
     if path.suffix.lower() in PARQUET:
         frame.to_parquet(path, index=False)
     else:
-        frame.to_csv(path, index=False, float_format="%.12g")
+        frame.to_csv(path, index=False, float_format="%.17g")
 
 
 def read_settings(path: str | Path, model: Mechanism) -> np.ndarray:
