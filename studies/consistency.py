@@ -115,7 +115,12 @@ def summarise(records: Sequence[dict], truth: np.ndarray, crb: np.ndarray) -> di
     """Consistency metrics of one form at one level from its trials' fit records."""
     ok = [r for r in records if r.get("ok")]
     n = len(truth)
-    out: dict = dict(trials=len(records), failed=len(records) - len(ok))
+    reasons = [
+        r.get("error", "the optimizer hit its iteration limit") for r in records if not r.get("ok")
+    ]
+    out: dict = dict(
+        trials=len(records), failed=len(records) - len(ok), failures=sorted(set(reasons))[:5]
+    )
     if len(ok) < 2:
         return out
     E = np.array([r["estimate"] for r in ok]) - truth
@@ -210,8 +215,20 @@ def run(
 
 # outputs ----------------------------------------------------------------------------
 METRICS = ("nees_mean", "nees_ok", "chi2_mean", "dof", "chi2_ok", "efficiency_det")
-SHOW = ("form", "level", "n", "failed", "nees_mean", "nees_ok", "chi2_per_dof", "chi2_ok",
-        "std_ratio_min", "std_ratio_max", "max_abs_bias_std", "efficiency_det")  # fmt: skip
+SHOW = (
+    "form",
+    "level",
+    "n",
+    "failed",
+    "nees_mean",
+    "nees_ok",
+    "chi2_per_dof",
+    "chi2_ok",
+    "std_ratio_min",
+    "std_ratio_max",
+    "max_abs_bias_std",
+    "efficiency_det",
+)
 
 
 def tables(summary: dict) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
