@@ -50,8 +50,12 @@ class Prior:
     def tolerances(cls, model: Mechanism, names: Sequence[str] | None = None) -> Prior:
         """Independent priors N(nominal, tolerance^2) from the mechanism's tolerances."""
         idx = model.index(model.parameter_names if names is None else list(names))
-        return cls([model.parameter_names[i] for i in idx], model.nominal[idx],
-                   np.diag(model.tolerances[idx] ** 2), "tolerances")  # fmt: skip
+        return cls(
+            [model.parameter_names[i] for i in idx],
+            model.nominal[idx],
+            np.diag(model.tolerances[idx] ** 2),
+            "tolerances",
+        )
 
 
 def robust_threshold(loss: str, redundancy_per_pose: int) -> float:
@@ -78,7 +82,9 @@ def m_estimator(loss: str, k: float) -> gtsam.noiseModel.mEstimator.Base:
     try:
         return {"huber": me.Huber, "cauchy": me.Cauchy, "tukey": me.Tukey}[loss].Create(k)
     except KeyError:
-        raise ValueError(f"unknown robust loss {loss!r}; choose one of {', '.join(ROBUST)}") from None
+        raise ValueError(
+            f"unknown robust loss {loss!r}; choose one of {', '.join(ROBUST)}"
+        ) from None
 
 
 class Calibrator:
@@ -123,7 +129,9 @@ class Calibrator:
         if form not in FORMS:
             raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
         if optimizer not in OPTIMIZERS:
-            raise ValueError(f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}")
+            raise ValueError(
+                f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}"
+            )
         if factors not in ("block", "pose"):
             raise ValueError(f"unknown factor layout {factors!r}; choose block or pose")
         if robust is not None and robust not in ROBUST:
@@ -138,17 +146,28 @@ class Calibrator:
         if len(self.free) == 0:
             raise ValueError("no free parameters left to calibrate")
         self.Sigma_as = (
-            reading_covariance(model, sigma_a, sigma_s) if Sigma_as is None else np.asarray(Sigma_as, float)
+            reading_covariance(model, sigma_a, sigma_s)
+            if Sigma_as is None
+            else np.asarray(Sigma_as, float)
         )
         whitener(self.Sigma_as, "Sigma_as")  # singular or ill-formed: clear error now
         if self.Sigma_as.shape != (model.n_q, model.n_q):
-            raise ValueError(f"Sigma_as must be {model.n_q} x {model.n_q}, got {self.Sigma_as.shape}")
-        self.form, self.optimizer, self.factors, self.block_size = form, optimizer, factors, block_size
+            raise ValueError(
+                f"Sigma_as must be {model.n_q} x {model.n_q}, got {self.Sigma_as.shape}"
+            )
+        self.form, self.optimizer, self.factors, self.block_size = (
+            form,
+            optimizer,
+            factors,
+            block_size,
+        )
         self.M_c, self.max_iter, self.check_rank = M_c, max_iter, check_rank
         self.g0 = model.nominal.copy() if g0 is None else np.asarray(g0, float).copy()
         self.prior = Prior.tolerances(model) if prior == "tolerances" else prior
         self.robust = robust
-        self.robust_k = robust_threshold(robust, model.redundancy) if robust and robust_k is None else robust_k
+        self.robust_k = (
+            robust_threshold(robust, model.redundancy) if robust and robust_k is None else robust_k
+        )
 
     # ------------------------------------------------------------------------------
     @property
@@ -215,7 +234,9 @@ class Calibrator:
             graph.add(factors.prior_factor(G, *parts))
         return graph
 
-    def _optimize(self, graph: gtsam.NonlinearFactorGraph, x0: np.ndarray) -> tuple[np.ndarray, int, bool]:
+    def _optimize(
+        self, graph: gtsam.NonlinearFactorGraph, x0: np.ndarray
+    ) -> tuple[np.ndarray, int, bool]:
         values = gtsam.Values()
         values.insert(G, x0)
         if self.optimizer == "lm":
@@ -234,7 +255,8 @@ class Calibrator:
         except RuntimeError as exc:  # IndeterminantLinearSystemException and kin
             raise CalibrationError(
                 f"GTSAM could not solve the linear system ({str(exc).splitlines()[0]}); "
-                "the free parameters are not identifiable from these poses: fix some or give a prior"
+                "the free parameters are not identifiable from these poses: "
+                "fix some or give a prior"
             ) from None
         it = opt.iterations()
         return result.atVector(G), it, it < self.max_iter
@@ -273,7 +295,9 @@ class Calibrator:
         if not np.all(np.isfinite(q)):
             raise ValueError("readings contain NaN or inf")
         ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
-        ev = factors.PoseEvaluator(self.model, q, self.Sigma_as, self.free, self.g0, self.form, self.M_c)
+        ev = factors.PoseEvaluator(
+            self.model, q, self.Sigma_as, self.free, self.g0, self.form, self.M_c
+        )
         x0 = self.g0[self.free]
         red0 = ev(x0)
         rows = np.flatnonzero(red0.converged)
@@ -338,10 +362,13 @@ class Calibrator:
             prior_chi2=prior_chi2,
             q=ev.q[rows],
             options=dict(
-                robust=self.robust, robust_k=self.robust_k, factors=self.factors,
-                block_size=self.block_size, optimizer=self.optimizer,
+                robust=self.robust,
+                robust_k=self.robust_k,
+                factors=self.factors,
+                block_size=self.block_size,
+                optimizer=self.optimizer,
                 Sigma_as=self.Sigma_as.tolist(),
-            ),  # fmt: skip
+            ),
         )
 
 
@@ -350,4 +377,11 @@ def calibrate(model: Mechanism, q: np.ndarray, **options) -> CalibrationResult:
     return Calibrator(model, **options).fit(q)
 
 
-__all__ = ["Calibrator", "CalibrationError", "RankDeficientError", "Prior", "calibrate", "redundancy"]
+__all__ = [
+    "Calibrator",
+    "CalibrationError",
+    "RankDeficientError",
+    "Prior",
+    "calibrate",
+    "redundancy",
+]

@@ -60,8 +60,16 @@ class PoseEvaluator:
         x = np.asarray(x, float)
         stale = self._x is None or not np.array_equal(x, self._x)
         if stale or (jacobians and self._red.H is None):
-            red = redundancy(self.model, self.q, self.g(x), self.Sigma_as, self.form, self.M_c,
-                             warm=self._warm, jacobians=jacobians)  # fmt: skip
+            red = redundancy(
+                self.model,
+                self.q,
+                self.g(x),
+                self.Sigma_as,
+                self.form,
+                self.M_c,
+                warm=self._warm,
+                jacobians=jacobians,
+            )
             bad = ~red.converged
             if bad.any():
                 self.failed.update(np.flatnonzero(bad).tolist())
@@ -139,9 +147,13 @@ def _prior_error(idx, mean, this, values, H):
     return x[idx] - mean
 
 
-def prior_factor(key: int, idx: Sequence[int], mean: np.ndarray, cov: np.ndarray) -> gtsam.CustomFactor:
+def prior_factor(
+    key: int, idx: Sequence[int], mean: np.ndarray, cov: np.ndarray
+) -> gtsam.CustomFactor:
     """Gaussian prior on the entries ``idx`` of the variable: N(mean, cov)."""
-    return gtsam.CustomFactor(gaussian(cov), [key], partial(_prior_error, np.asarray(idx, int), np.asarray(mean, float)))
+    return gtsam.CustomFactor(
+        gaussian(cov), [key], partial(_prior_error, np.asarray(idx, int), np.asarray(mean, float))
+    )
 
 
 def _between_error(this, values, H):

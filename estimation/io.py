@@ -54,8 +54,13 @@ def _read_table(path: Path) -> pd.DataFrame:
         return pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
     except ImportError as exc:
         raise InputError(f"{path}: reading Parquet needs pyarrow ({exc})") from None
-    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError,
-            OSError) as exc:  # fmt: skip
+    except (
+        pd.errors.ParserError,
+        pd.errors.EmptyDataError,
+        UnicodeDecodeError,
+        ValueError,
+        OSError,
+    ) as exc:
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise InputError(f"{path}: not a readable table ({reason})") from None
 
@@ -71,9 +76,13 @@ def _columns(path: Path, frame: pd.DataFrame, required: tuple[str, ...]) -> None
     if missing or extra:
         parts, named = [], set()
         for c in missing:
-            close = difflib.get_close_matches(c, [e for e in extra if e not in named], n=1, cutoff=0.5)
+            close = difflib.get_close_matches(
+                c, [e for e in extra if e not in named], n=1, cutoff=0.5
+            )
             named.update(close)
-            parts.append(f"missing column '{c}'" + (f" (found '{close[0]}': misspelt?)" if close else ""))
+            parts.append(
+                f"missing column '{c}'" + (f" (found '{close[0]}': misspelt?)" if close else "")
+            )
         parts += [f"unexpected column '{c}'" for c in extra if c not in named]
         raise InputError(
             f"{path}: {'; '.join(parts)}; expected columns {', '.join(required)}"
@@ -88,9 +97,7 @@ def _numeric(path: Path, frame: pd.DataFrame, column: str) -> np.ndarray:
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         text = str(raw.iloc[i]).strip()
-        what = "is empty" if text in ("", "nan", "None") else (
-            f"'{text}' is not a finite number"
-        )  # fmt: skip
+        what = "is empty" if text in ("", "nan", "None") else (f"'{text}' is not a finite number")
         more = int(bad.sum()) - 1
         raise InputError(
             f"{path}: row {i + 1} (line {i + 2}), column '{column}': value {what}"
@@ -111,7 +118,9 @@ def read_measurements(path: str | Path, model: Mechanism) -> Measurements:
         pose = frame["pose"].astype(str).str.strip().to_numpy()
         empty = np.flatnonzero(pose == "")
         if len(empty):
-            raise InputError(f"{path}: row {empty[0] + 1} (line {empty[0] + 2}), column 'pose': empty")
+            raise InputError(
+                f"{path}: row {empty[0] + 1} (line {empty[0] + 2}), column 'pose': empty"
+            )
         seen: dict[str, int] = {}
         for i, p in enumerate(pose):
             if p in seen:
@@ -199,7 +208,11 @@ def read_geometry(path: str | Path, model: Mechanism) -> np.ndarray:
     for name, value in params.items():
         if name not in model.parameter_names:
             raise InputError(f"{path}: unknown parameter '{name}' for model {model.name}")
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not math.isfinite(value)
+        ):
             raise InputError(f"{path}: parameter '{name}': {value!r} is not a finite number")
     return model.geometry({k: float(v) for k, v in params.items()})
 
@@ -213,7 +226,9 @@ def geometry_dict(model: Mechanism, g: np.ndarray, **extra) -> dict:
     )
 
 
-def read_prior(path: str | Path, model: Mechanism, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+def read_prior(
+    path: str | Path, model: Mechanism, names: list[str]
+) -> tuple[np.ndarray, np.ndarray]:
     """A Gaussian prior {"names": [...], "mean": [...], "covariance": [[...]]} restricted to
     ``names``; names missing from the file get no prior (zero information)."""
     path = Path(path)
@@ -223,7 +238,9 @@ def read_prior(path: str | Path, model: Mechanism, names: list[str]) -> tuple[np
         mean = np.asarray(data["mean"], float)
         cov = np.asarray(data["covariance"], float)
     except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"{path}: a prior needs 'names', 'mean' and 'covariance' ({exc})") from None
+        raise InputError(
+            f"{path}: a prior needs 'names', 'mean' and 'covariance' ({exc})"
+        ) from None
     n = len(pnames)
     if mean.shape != (n,) or cov.shape != (n, n):
         raise InputError(
@@ -232,7 +249,9 @@ def read_prior(path: str | Path, model: Mechanism, names: list[str]) -> tuple[np
         )
     unknown = [p for p in pnames if p not in model.parameter_names]
     if unknown:
-        raise InputError(f"{path}: unknown parameter(s) {', '.join(unknown)} for model {model.name}")
+        raise InputError(
+            f"{path}: unknown parameter(s) {', '.join(unknown)} for model {model.name}"
+        )
     if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
         raise InputError(f"{path}: prior mean and covariance must be finite")
     return np.asarray(pnames), mean, cov

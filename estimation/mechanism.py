@@ -63,7 +63,11 @@ def _compile(
             stacked = template.copy()[None, :]
             try:
                 stacked[0, varying] = scalar[0](*(float(np.ravel(c)[0]) for c in columns))
-            except (ValueError, OverflowError, ZeroDivisionError):  # math raises where numpy gives nan
+            except (
+                ValueError,
+                OverflowError,
+                ZeroDivisionError,
+            ):  # math raises where numpy gives nan
                 stacked[0, varying] = np.nan
         else:
             stacked = np.repeat(template[None, :], K, axis=0)  # constant entries, once
@@ -210,6 +214,7 @@ class Mechanism:
     @property
     def compiled(self) -> Compiled:
         if self._compiled is None:
+
             def jac(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
                 return f.jacobian(sp.Matrix(v)) if v else sp.zeros(f.shape[0], 0)
 

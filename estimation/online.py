@@ -104,8 +104,14 @@ class OnlineCalibrator:
 
     def _linearise(self, rows: np.ndarray, x: np.ndarray):
         """Whitened e and J (per pose) of stored poses at free parameters x (vectorised)."""
-        red = redundancy(self.model, self.q[rows], self._g(x), self.config.Sigma_as, self.config.form,
-                         self.config.M_c)  # fmt: skip
+        red = redundancy(
+            self.model,
+            self.q[rows],
+            self._g(x),
+            self.config.Sigma_as,
+            self.config.form,
+            self.config.M_c,
+        )
         if not red.converged.all():
             bad = [self.ids[rows[i]] for i in np.flatnonzero(~red.converged)]
             raise CalibrationError(f"transforms did not converge at poses {', '.join(bad)}")
@@ -178,7 +184,11 @@ class OnlineCalibrator:
             if j == 0 and parts is not None:
                 graph.add(factors.prior_factor(seg.key, *parts))
             if j > 0:
-                graph.add(factors.random_walk_factor(self.segments[j - 1].key, seg.key, np.diag(self.drift**2)))
+                graph.add(
+                    factors.random_walk_factor(
+                        self.segments[j - 1].key, seg.key, np.diag(self.drift**2)
+                    )
+                )
         new = self.isam.update(graph, values).getNewFactorsIndices()
         for seg, index in zip(self.segments, new, strict=False):
             seg.factor_index = index
@@ -217,13 +227,19 @@ class OnlineCalibrator:
                 self._swap(seg)
                 self.relinearizations += 1
 
-    def update(self, q: np.ndarray, pose_ids: Sequence | None = None, t: Sequence | None = None) -> dict:
+    def update(
+        self, q: np.ndarray, pose_ids: Sequence | None = None, t: Sequence | None = None
+    ) -> dict:
         """Add one pose (q of shape (n_q,)) or a few (k, n_q); returns the new state."""
         q = np.atleast_2d(np.asarray(q, float))
         if q.shape[1] != self.model.n_q or not np.all(np.isfinite(q)):
             raise ValueError(f"readings must be finite, of shape (k, {self.model.n_q})")
         start = len(self.q)
-        ids = [str(start + i) for i in range(len(q))] if pose_ids is None else [str(p) for p in pose_ids]
+        ids = (
+            [str(start + i) for i in range(len(q))]
+            if pose_ids is None
+            else [str(p) for p in pose_ids]
+        )
         tt = [None] * len(q) if t is None else list(np.atleast_1d(t))
         groups: dict[int, list[int]] = {}
         for i in range(len(q)):
@@ -266,7 +282,9 @@ class OnlineCalibrator:
             prev = self.segments[j - 1]
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
             values.insert(self.segments[j].key, start)
-            graph.add(factors.random_walk_factor(prev.key, self.segments[j].key, np.diag(self.drift**2)))
+            graph.add(
+                factors.random_walk_factor(prev.key, self.segments[j].key, np.diag(self.drift**2))
+            )
             self.isam.update(graph, values)
 
     def _record(self, pose: str, t) -> dict:
@@ -274,17 +292,25 @@ class OnlineCalibrator:
         if self.isam is not None:
             std = np.sqrt(np.diag(self.covariance()))
         row = dict(
-            n=len(self.q), pose=pose, t=None if t is None else float(t), segment=len(self.segments) - 1,
-            estimate=est.tolist(), std=None if std is None else std.tolist(),
-        )  # fmt: skip
+            n=len(self.q),
+            pose=pose,
+            t=None if t is None else float(t),
+            segment=len(self.segments) - 1,
+            estimate=est.tolist(),
+            std=None if std is None else std.tolist(),
+        )
         self.history.append(row)
         return row
 
-    def replay(self, q: np.ndarray, pose_ids: Sequence | None = None, t: Sequence | None = None) -> OnlineCalibrator:
+    def replay(
+        self, q: np.ndarray, pose_ids: Sequence | None = None, t: Sequence | None = None
+    ) -> OnlineCalibrator:
         """One update per pose, in order (a recorded stream)."""
         q = np.asarray(q, float)
         for i in range(len(q)):
-            self.update(q[i], None if pose_ids is None else [pose_ids[i]], None if t is None else [t[i]])
+            self.update(
+                q[i], None if pose_ids is None else [pose_ids[i]], None if t is None else [t[i]]
+            )
         return self
 
     # ----------------------------------------------------------------------------
@@ -332,12 +358,18 @@ class OnlineCalibrator:
             iterations=self.relinearizations,
             converged=True,
             form=self.config.form,
-            method="online (iSAM2)" + (f", {len(self.segments)} drift segments" if self.drift is not None else ""),
+            method="online (iSAM2)"
+            + (f", {len(self.segments)} drift segments" if self.drift is not None else ""),
             pose_ids=np.array(self.ids)[rows],
             prior=None if self.config.prior is None else self.config.prior.label,
-            options=dict(relinearize=self.relinearize, drift=None if self.drift is None else self.drift.tolist(),
-                         segment_poses=self.segment_poses, segment_seconds=self.segment_seconds,
-                         Sigma_as=self.config.Sigma_as.tolist(), data_chi2_rows=int(J2.shape[0])),  # fmt: skip
+            options=dict(
+                relinearize=self.relinearize,
+                drift=None if self.drift is None else self.drift.tolist(),
+                segment_poses=self.segment_poses,
+                segment_seconds=self.segment_seconds,
+                Sigma_as=self.config.Sigma_as.tolist(),
+                data_chi2_rows=int(J2.shape[0]),
+            ),
             history=self.history,
             q=self.q[rows],
         )

@@ -36,10 +36,24 @@ class Redundancy:
 
 def _slice(red: Redundancy, sl: slice) -> Redundancy:
     """The poses ``sl`` of a result (enough of it to warm-start the Newton iterations)."""
-    fwd = Forward(red.fwd.p[sl], red.fwd.q_c[sl], red.fwd.q_a[sl], red.fwd.converged[sl],
-                  red.fwd.iterations[sl], red.fwd.x[sl])  # fmt: skip
-    return Redundancy(red.delta_q[sl], None, red.h[sl], red.p[sl], red.q_c[sl], red.q_a_fit[sl],
-                      red.converged[sl], fwd)  # fmt: skip
+    fwd = Forward(
+        red.fwd.p[sl],
+        red.fwd.q_c[sl],
+        red.fwd.q_a[sl],
+        red.fwd.converged[sl],
+        red.fwd.iterations[sl],
+        red.fwd.x[sl],
+    )
+    return Redundancy(
+        red.delta_q[sl],
+        None,
+        red.h[sl],
+        red.p[sl],
+        red.q_c[sl],
+        red.q_a_fit[sl],
+        red.converged[sl],
+        fwd,
+    )
 
 
 def split_readings(model: Mechanism, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -51,14 +65,15 @@ CHUNK = 4096  # poses per vectorised pass: keeps the working set in cache, cost 
 
 
 def _concat(parts: list[Redundancy]) -> Redundancy:
-    cat = lambda name: None if getattr(parts[0], name) is None else np.concatenate(  # noqa: E731
-        [getattr(r, name) for r in parts]
-    )
-    fwd = Forward(*(np.concatenate([getattr(r.fwd, f) for r in parts]) for f in
-                    ("p", "q_c", "q_a", "converged", "iterations", "x")))  # fmt: skip
-    return Redundancy(
-        cat("delta_q"), cat("H"), cat("h"), cat("p"), cat("q_c"), cat("q_a_fit"), cat("converged"), fwd
-    )
+    def cat(obj_name: str, name: str):
+        objs = [r if obj_name == "" else getattr(r, obj_name) for r in parts]
+        first = getattr(objs[0], name)
+        return None if first is None else np.concatenate([getattr(o, name) for o in objs])
+
+    fields = ("p", "q_c", "q_a", "converged", "iterations", "x")
+    fwd = Forward(*(cat("fwd", f) for f in fields))
+    names = ("delta_q", "H", "h", "p", "q_c", "q_a_fit", "converged")
+    return Redundancy(*(cat("", n) for n in names), fwd)
 
 
 def redundancy(
@@ -83,14 +98,24 @@ def redundancy(
         for i in range(0, len(q), CHUNK):
             sl = slice(i, i + CHUNK)
             w = None if warm is None else _slice(warm, sl)
-            parts.append(redundancy(model, q[sl], g if np.ndim(g) == 1 else g[sl], Sigma_as,
-                                    form, M_c, w, jacobians))  # fmt: skip
+            parts.append(
+                redundancy(
+                    model, q[sl], g if np.ndim(g) == 1 else g[sl], Sigma_as, form, M_c, w, jacobians
+                )
+            )
         return _concat(parts)
     q_a, q_s = split_readings(model, q)
     fwd = forward(
-        model, q_a, q_s, g, Sigma_as, form=form, M_c=M_c, jacobians=jacobians,
+        model,
+        q_a,
+        q_s,
+        g,
+        Sigma_as,
+        form=form,
+        M_c=M_c,
+        jacobians=jacobians,
         x0=None if warm is None else warm.fwd.x,
-    )  # fmt: skip
+    )
     # eq. 15: map the fitted pose back through the inverse transform (eq. 3, 10)
     inv = inverse(model, fwd.p, g, q_a0=fwd.q_a, q_c0=fwd.q_c, M_c=M_c, jacobians=jacobians)
     b = inv.blocks

@@ -64,8 +64,9 @@ def gauss_newton(
     idx = free_indices(model, free)
     g = (model.nominal if g0 is None else np.asarray(g0, float)).copy()
     W = whitener(Sigma_as, "Sigma_as")
-    red, converged = None, False
-    for it in range(1, max_iter + 1):
+    red, converged, it = None, False, 0
+    while it < max_iter:
+        it += 1
         red = redundancy(model, q, g, Sigma_as, form, warm=red)
         if not red.converged.all():
             raise CalibrationError(f"transforms did not converge at poses {red.failed.tolist()}")

@@ -135,16 +135,22 @@ class CalibrationResult:
         )
         lines = [head, "=" * len(head)]
         cols = "parameter      unit   nominal        "
-        cols += "true           estimate       error [unit]   std [unit]  err/std" if truth is not None else "estimate       std [unit]   95% CI"
+        cols += (
+            "true           estimate       error [unit]   std [unit]  err/std"
+            if truth is not None
+            else "estimate       std [unit]   95% CI"
+        )
         lines.append(cols)
         for _, r in t.iterrows():
             fixed = "" if r["free"] else "  (fixed)"
             if truth is not None:
                 ratio = r["error"] / r["std"] if r["free"] and r["std"] > 0 else float("nan")
                 lines.append(
-                    f"{r['parameter']:<14} {r['unit']:<5} {r['nominal']:>10.4f}  {r['true']:>13.7f}  "
+                    f"{r['parameter']:<14} {r['unit']:<5} {r['nominal']:>10.4f}  "
+                    f"{r['true']:>13.7f}  "
                     f"{r['estimate']:>13.7f}  {r['error']:>+12.3e}  {r['std']:>10.3e}  "
-                    + (f"{ratio:>+6.2f}" if np.isfinite(ratio) else "      ") + fixed
+                    + (f"{ratio:>+6.2f}" if np.isfinite(ratio) else "      ")
+                    + fixed
                 )
             else:
                 ci = f"[{r['ci_lower']:.7f}, {r['ci_upper']:.7f}]" if r["free"] else ""
@@ -158,7 +164,9 @@ class CalibrationResult:
             f"iterations {self.iterations}, converged {self.converged}"
         )
         if self.excluded:
-            lines.append(f"excluded poses (transforms did not converge): {', '.join(self.excluded)}")
+            lines.append(
+                f"excluded poses (transforms did not converge): {', '.join(self.excluded)}"
+            )
         if self.weights is not None:
             down = self.downweighted
             lines.append(
@@ -207,9 +215,9 @@ class CalibrationResult:
                 weights=None if self.weights is None else self.weights.tolist(),
             ),
             downweighted=self.downweighted,
-            readings=None if self.q is None else dict(
-                columns=list(self.model.reading_names), values=self.q.tolist()
-            ),
+            readings=None
+            if self.q is None
+            else dict(columns=list(self.model.reading_names), values=self.q.tolist()),
             options=self.options,
             history=self.history,
         )

@@ -40,7 +40,8 @@ def check_reachable(model: Mechanism, q_a: np.ndarray) -> None:
         rows, cols = np.nonzero(bad)
         name = model.actuator_names[cols[0]]
         raise UnreachableError(
-            f"row {rows[0] + 1}, column '{name}': {q_a[rows[0], cols[0]]:g} is outside the reachable "
+            f"row {rows[0] + 1}, column '{name}': {q_a[rows[0], cols[0]]:g} "
+            "is outside the reachable "
             f"range [{lo[cols[0]]:g}, {hi[cols[0]]:g}] of model {model.name}"
             + (f" ({len(np.unique(rows))} rows in all)" if len(np.unique(rows)) > 1 else ""),
             np.unique(rows),

@@ -361,7 +361,10 @@ def forward(
         W_c = np.linalg.cholesky(np.asarray(M_c, float)).T
     split, linearise, sensitivity = _forward_parts(model, form, q_a, q_s, W, W_s, W_c)
     if x0 is None:
-        parts = [np.broadcast_to(model.p0, (K, model.n_p)), np.broadcast_to(model.q_c0, (K, model.n_c))]
+        parts = [
+            np.broadcast_to(model.p0, (K, model.n_p)),
+            np.broadcast_to(model.q_c0, (K, model.n_c)),
+        ]
         x0 = np.hstack(parts + ([q_a] if form == "ml" else []))
     sol = _newton(lambda x: linearise(x, g), x0, max_iter, xtol)
     p, qa, qc = split(sol.x)

@@ -41,7 +41,9 @@ class PaperExperiment:
         m = self.result.model
         n = len(self.nominal.names)
         K = len(self.q)
-        lines = [f"The paper's claim: all {n} geometry parameters can be calibrated from the {K} poses."]
+        lines = [
+            f"The paper's claim: all {n} geometry parameters can be calibrated from the {K} poses."
+        ]
         if self.claim_holds:
             lines.append(f"Verdict: CONFIRMED. The identification matrix has full rank {n}.")
             return "\n".join(lines)
@@ -54,14 +56,19 @@ class PaperExperiment:
         s = self.at_truth.singular_values
         if self.at_truth.weak_combinations():
             lines.append(
-                f"  at the true geometry the smallest singular value is {s[-1]:.3g} (tolerance units, "
-                f"largest {s[0]:.3g}): that combination's predicted std is {1 / s[-1]:.0f} tolerances, "
+                f"  at the true geometry the smallest singular value is {s[-1]:.3g} "
+                f"(tolerance units, largest {s[0]:.3g}): that combination's predicted std is "
+                f"{1 / s[-1]:.0f} tolerances, "
                 f"so it stays practically unidentifiable."
             )
-        fixed = [m.parameter_names[i] for i in range(len(m.nominal)) if i not in self.result.free
-                 and not m.parameters[i].extra]  # fmt: skip
+        fixed = [
+            m.parameter_names[i]
+            for i in range(len(m.nominal))
+            if i not in self.result.free and not m.parameters[i].extra
+        ]
         lines.append(
-            f"Fixed at nominal: {', '.join(fixed)}; the other {len(self.result.free)} parameters are "
+            f"Fixed at nominal: {', '.join(fixed)}; "
+            f"the other {len(self.result.free)} parameters are "
             "calibrated (table above)."
         )
         return "\n".join(lines)
@@ -72,7 +79,9 @@ def run_experiment(seed: int | None = None) -> PaperExperiment:
     sc = model.scenario
     g_true = model.true_geometry()
     Sigma = reading_covariance(model, sc["sigma_a"], sc["sigma_s"])
-    q = simulate(model, grid(model, sc["grid"]), g_true, Sigma, sc["seed"] if seed is None else seed)
+    q = simulate(
+        model, grid(model, sc["grid"]), g_true, Sigma, sc["seed"] if seed is None else seed
+    )
     nominal = analyse(model, redundancy(model, q, model.nominal, Sigma).H, Sigma)
     at_truth = analyse(model, redundancy(model, q, g_true, Sigma).H, Sigma)
     result = Calibrator(model, fix=nominal.dependent, Sigma_as=Sigma).fit(q)
@@ -85,8 +94,14 @@ def write_data(exp: PaperExperiment, folder: Path = DATA) -> None:
     sc = model.scenario
     write_table(measurement_frame(model, exp.q), folder / "tetra2dof_demo.csv")
     write_json(
-        geometry_dict(model, exp.g_true, sigma_a=sc["sigma_a"], sigma_s=sc["sigma_s"], seed=sc["seed"],
-                      poses=f"{sc['grid']}x{sc['grid']} grid over the actuator ranges"),  # fmt: skip
+        geometry_dict(
+            model,
+            exp.g_true,
+            sigma_a=sc["sigma_a"],
+            sigma_s=sc["sigma_s"],
+            seed=sc["seed"],
+            poses=f"{sc['grid']}x{sc['grid']} grid over the actuator ranges",
+        ),
         folder / "tetra2dof_demo_truth.json",
     )
 
@@ -96,8 +111,11 @@ def text(exp: PaperExperiment) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m studies.paper", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    ap = argparse.ArgumentParser(
+        prog="python -m studies.paper",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     ap.add_argument("--out", type=Path, help="folder for the report and summary")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--write-data", action="store_true", help="rewrite the shipped data/ files")
@@ -110,7 +128,9 @@ def main(argv: list[str] | None = None) -> int:
         write_data(exp)
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        write_json(dict(exp.result.to_dict(), model=exp.result.model.name), args.out / "result.json")
+        write_json(
+            dict(exp.result.to_dict(), model=exp.result.model.name), args.out / "result.json"
+        )
         write_json(exp.nominal.to_dict(), args.out / "identify.json")
     return 0
 

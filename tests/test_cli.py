@@ -14,8 +14,13 @@ DATA = Path(__file__).resolve().parents[1] / "data"
 
 
 def redcal(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "redcal.cli", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd, timeout=600)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "redcal.cli", *map(str, args)],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        timeout=600,
+    )
 
 
 def digest(path):
@@ -48,17 +53,39 @@ def test_demo():
 def test_simulate_then_calibrate_json(meas, tmp_path):
     out = tmp_path / "r.json"
     before = digest(meas)
-    r = redcal("calibrate", meas, "--fix", "l_post", "--json", out, "--truth", DATA / "tetra2dof_demo_truth.json")
+    r = redcal(
+        "calibrate",
+        meas,
+        "--fix",
+        "l_post",
+        "--json",
+        out,
+        "--truth",
+        DATA / "tetra2dof_demo_truth.json",
+    )
     assert r.returncode == 0, r.stderr
     assert digest(meas) == before
     res = json.loads(out.read_text())
-    for key in ("parameters", "free", "covariance", "chi2", "dof", "iterations", "converged", "form", "provenance"):
+    for key in (
+        "parameters",
+        "free",
+        "covariance",
+        "chi2",
+        "dof",
+        "iterations",
+        "converged",
+        "form",
+        "provenance",
+    ):
         assert key in res, key
     assert res["form"] == "ml" and res["converged"] and res["dof"] == 65
     assert len(res["covariance"]) == len(res["free"]) == 10 and "l_post" not in res["free"]
     p = {d["name"]: d for d in res["parameters"]}
     assert p["l_post"]["free"] is False and p["a_base"]["std"] > 0
-    assert res["provenance"]["data_hash"] == "sha256:" + before and res["provenance"]["mechanism"] == "tetra2dof"
+    assert (
+        res["provenance"]["data_hash"] == "sha256:" + before
+        and res["provenance"]["mechanism"] == "tetra2dof"
+    )
     # the result is accepted as a geometry file
     r = redcal("calibrate", meas, "--fix", "l_post", "--geometry", out, "--form", "paper")
     assert r.returncode == 0 and "form paper" in r.stdout
@@ -71,7 +98,9 @@ def test_calibrate_options(meas, tmp_path):
     assert r.returncode == 0 and "prior tolerances" in r.stdout
     r = redcal("calibrate", meas, "--fix", "l_post", "--robust", "huber")
     assert r.returncode == 0 and "down-weighted poses" in r.stdout
-    r = redcal("calibrate", meas, "--fix", "l_post", "--method", "online", "--json", tmp_path / "o.json")
+    r = redcal(
+        "calibrate", meas, "--fix", "l_post", "--method", "online", "--json", tmp_path / "o.json"
+    )
     assert r.returncode == 0 and "online (iSAM2)" in r.stdout
     assert json.loads((tmp_path / "o.json").read_text())["free"][0] == "a_base"
     r = redcal("calibrate", meas, "--fix", "l_post", "--extra-params", "off_sx", "off_sy", "off_sz")
@@ -104,19 +133,28 @@ HEADER = "qx,qy,sx,sy,sz\n"
 ROW = "9.5,9.5,0.0,0.0,140.0\n"
 
 
-@pytest.mark.parametrize("text,expect", [
-    ("", "empty"),
-    (HEADER, "no data rows"),
-    ("qx,qy,sx,sy\n9.5,9.5,0,0\n", "missing column 'sz'"),
-    ("qx,qy,sx,sy,zs\n9.5,9.5,0,0,140\n", "missing column 'sz' (found 'zs': misspelt?)"),
-    (HEADER + ROW + "9.5,abc,0,0,140\n", "row 2 (line 3), column 'qy': value 'abc' is not a finite number"),
-    (HEADER + "9.5,9.5,nan,0,140\n", "row 1 (line 2), column 'sx'"),
-    (HEADER + "9.5,9.5,0,inf,140\n", "row 1 (line 2), column 'sy'"),
-    (HEADER + "25.0,9.5,0,0,140\n", "row 1, column 'qx': 25 is outside the reachable range"),
-    ("pose," + HEADER.strip() + "\na," + ROW + "a," + ROW, "duplicate pose id 'a'"),
-    (HEADER.strip() + ",t\n" + ROW.strip() + ",2\n" + ROW.strip() + ",1\n", "column 't': timestamp 1 is earlier"),
-    (HEADER.strip() + ",extra\n" + ROW.strip() + ",1\n", "unexpected column 'extra'"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "text,expect",
+    [
+        ("", "empty"),
+        (HEADER, "no data rows"),
+        ("qx,qy,sx,sy\n9.5,9.5,0,0\n", "missing column 'sz'"),
+        ("qx,qy,sx,sy,zs\n9.5,9.5,0,0,140\n", "missing column 'sz' (found 'zs': misspelt?)"),
+        (
+            HEADER + ROW + "9.5,abc,0,0,140\n",
+            "row 2 (line 3), column 'qy': value 'abc' is not a finite number",
+        ),
+        (HEADER + "9.5,9.5,nan,0,140\n", "row 1 (line 2), column 'sx'"),
+        (HEADER + "9.5,9.5,0,inf,140\n", "row 1 (line 2), column 'sy'"),
+        (HEADER + "25.0,9.5,0,0,140\n", "row 1, column 'qx': 25 is outside the reachable range"),
+        ("pose," + HEADER.strip() + "\na," + ROW + "a," + ROW, "duplicate pose id 'a'"),
+        (
+            HEADER.strip() + ",t\n" + ROW.strip() + ",2\n" + ROW.strip() + ",1\n",
+            "column 't': timestamp 1 is earlier",
+        ),
+        (HEADER.strip() + ",extra\n" + ROW.strip() + ",1\n", "unexpected column 'extra'"),
+    ],
+)
 def test_bad_measurement_files(tmp_path, text, expect):
     path = _bad(tmp_path, text)
     before = digest(path)
@@ -126,14 +164,17 @@ def test_bad_measurement_files(tmp_path, text, expect):
     assert "Traceback" not in r.stderr and digest(path) == before
 
 
-@pytest.mark.parametrize("args,expect", [
-    (["--model", "tetra3dof"], "unknown model 'tetra3dof'"),
-    (["--fix", "l_pots"], "unknown parameter(s) l_pots"),
-    (["--sigma-a", "-1"], "--sigma-a must be a positive number"),
-    (["--sigma-s", "0"], "--sigma-s must be a positive number"),
-    (["--prior", "nofile.json"], "nofile.json: no such file"),
-    (["--form", "exact"], "invalid choice"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "args,expect",
+    [
+        (["--model", "tetra3dof"], "unknown model 'tetra3dof'"),
+        (["--fix", "l_pots"], "unknown parameter(s) l_pots"),
+        (["--sigma-a", "-1"], "--sigma-a must be a positive number"),
+        (["--sigma-s", "0"], "--sigma-s must be a positive number"),
+        (["--prior", "nofile.json"], "nofile.json: no such file"),
+        (["--form", "exact"], "invalid choice"),
+    ],
+)
 def test_bad_options(meas, args, expect):
     r = redcal("calibrate", meas, *args)
     assert r.returncode == 2 and expect in r.stderr and "Traceback" not in r.stderr
@@ -143,7 +184,11 @@ def test_simulate_bad_input_and_no_overwrite(tmp_path):
     poses = _bad(tmp_path, "qx,qy\n1.5,1.5\n9,30\n", "poses.csv")
     before = digest(poses)
     r = redcal("simulate", "--poses", poses, "--out", tmp_path / "m.csv")
-    assert r.returncode == 2 and "row 2, column 'qy': 30 is outside" in r.stderr and str(poses) in r.stderr
+    assert (
+        r.returncode == 2
+        and "row 2, column 'qy': 30 is outside" in r.stderr
+        and str(poses) in r.stderr
+    )
     r = redcal("simulate", "--poses", poses, "--out", poses)
     assert r.returncode == 2 and "refusing to overwrite" in r.stderr and digest(poses) == before
     good = _bad(tmp_path, "qx,qy\n1.5,1.5\n9,10\n", "good.csv")

@@ -9,9 +9,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from estimation.io import (
-    InputError, geometry_dict, measurement_frame, read_geometry, read_measurements, write_json,
+    InputError,
+    geometry_dict,
+    measurement_frame,
+    read_geometry,
+    read_measurements,
+    write_json,
     write_table,
-)  # fmt: skip
+)
 from estimation.mechanisms import get
 
 from .conftest import scenario
@@ -29,7 +34,11 @@ def _mutate(text: str, data) -> bytes:
         if op == "delete" and raw:
             del raw[i]
         elif op == "insert":
-            raw[i:i] = data.draw(st.sampled_from([b",", b"\n", b"\"", b"nan", b"inf", b"x", b"\x00", b"\xff", b";", b" "]))
+            raw[i:i] = data.draw(
+                st.sampled_from(
+                    [b",", b"\n", b'"', b"nan", b"inf", b"x", b"\x00", b"\xff", b";", b" "]
+                )
+            )
         elif op == "replace" and raw:
             raw[i] = data.draw(st.integers(0, 255))
         elif op == "truncate":
@@ -42,7 +51,9 @@ def _mutate(text: str, data) -> bytes:
     return bytes(raw)
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(data=st.data())
 def test_damaged_files_never_crash(tmp_path, data):
     model = get("tetra2dof")
@@ -53,7 +64,11 @@ def test_damaged_files_never_crash(tmp_path, data):
     except InputError as exc:
         assert str(path) in str(exc)
     else:
-        assert meas.q.shape[1] == 5 and np.all(np.isfinite(meas.q)) and len(set(meas.pose)) == len(meas.pose)
+        assert (
+            meas.q.shape[1] == 5
+            and np.all(np.isfinite(meas.q))
+            and len(set(meas.pose)) == len(meas.pose)
+        )
 
 
 def test_valid_file_and_parquet_round_trip(tmp_path):
@@ -90,4 +105,6 @@ def test_shipped_demo_data_is_what_the_code_simulates():
     shipped = read_measurements(DATA / "tetra2dof_demo.csv", m)
     exp = run_experiment()
     assert np.allclose(shipped.q, exp.q, rtol=0, atol=0)
-    assert np.allclose(read_geometry(DATA / "tetra2dof_demo_truth.json", m), m.true_geometry(), atol=0)
+    assert np.allclose(
+        read_geometry(DATA / "tetra2dof_demo_truth.json", m), m.true_geometry(), atol=0
+    )

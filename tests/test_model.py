@@ -31,10 +31,17 @@ def _fd(fun, x, h):
     return np.stack(cols, axis=-1)
 
 
-@pytest.mark.parametrize("block,value,arg", [
-    ("A_c", "f_c", 0), ("B_a", "f_c", 1), ("B_c", "f_c", 2), ("L_c", "f_c", 3),
-    ("A_s", "f_s", 0), ("L_s", "f_s", 3),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "block,value,arg",
+    [
+        ("A_c", "f_c", 0),
+        ("B_a", "f_c", 1),
+        ("B_c", "f_c", 2),
+        ("L_c", "f_c", 3),
+        ("A_s", "f_s", 0),
+        ("L_s", "f_s", 3),
+    ],
+)
 def test_jacobians_against_finite_differences(model, block, value, arg):
     args = list(_state(model))
     b = model.evaluate(*args)
@@ -61,9 +68,18 @@ def test_compiled_once_per_process():
 
 def test_tetra2dof_matches_the_spec(tetra):
     assert tetra.parameter_names[:11] == (
-        "l_post", "a_base", "h_apex", "x_apex", "y_apex", "y_push_x", "z_push_x", "x_push_y",
-        "z_push_y", "off_qx", "off_qy",
-    )  # fmt: skip
+        "l_post",
+        "a_base",
+        "h_apex",
+        "x_apex",
+        "y_apex",
+        "y_push_x",
+        "z_push_x",
+        "x_push_y",
+        "z_push_y",
+        "off_qx",
+        "off_qy",
+    )
     assert tetra.nominal[:11].tolist() == [100, 30, 40, 0, 0, -4, 113, -4, 113, 0, 0]
     assert (tetra.n_fc, tetra.n_s, tetra.dof, tetra.redundancy) == (8, 3, 2, 3)
     # the spec: upright at q = (9.41, 9.41), tilts of up to about 5.7 deg over the grid

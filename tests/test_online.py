@@ -4,7 +4,7 @@ about warm-up, constant-size state, and tracking a drifting geometry within its 
 import numpy as np
 import pytest
 
-from estimation.calibrate import Calibrator, CalibrationError
+from estimation.calibrate import CalibrationError, Calibrator
 from estimation.online import OnlineCalibrator
 from estimation.simulate import random_settings, simulate, true_readings
 

@@ -18,8 +18,13 @@ def _fd_H(model, q, g, S, form, h=1e-5):
     for j in range(len(g)):
         e = np.zeros(len(g))
         e[j] = h * max(1.0, abs(g[j])) if model.parameters[j].unit != "rad" else 1e-7
-        cols.append((redundancy(model, q, g + e, S, form).delta_q - redundancy(model, q, g - e, S, form).delta_q)
-                    / (2 * e[j]))  # fmt: skip
+        cols.append(
+            (
+                redundancy(model, q, g + e, S, form).delta_q
+                - redundancy(model, q, g - e, S, form).delta_q
+            )
+            / (2 * e[j])
+        )
     return np.stack(cols, axis=-1)
 
 
@@ -97,8 +102,10 @@ def test_finite_M_c_tends_to_the_hard_constraint(tetra):
     g, S, q_a, q0 = scenario(tetra)
     q = q0 + np.random.default_rng(2).standard_normal(q0.shape) * np.sqrt(np.diag(S))
     hard = redundancy(tetra, q, g, S, "paper").delta_q
-    gaps = [np.abs(redundancy(tetra, q, g, S, "paper", M_c=np.eye(8) * w).delta_q - hard).max()
-            for w in (1e12, 1e14, 1e16)]  # fmt: skip (M_s is 2.5e9 here)
+    gaps = [
+        np.abs(redundancy(tetra, q, g, S, "paper", M_c=np.eye(8) * w).delta_q - hard).max()
+        for w in (1e12, 1e14, 1e16)
+    ]  # M_s is 2.5e9 here
     assert gaps[0] > 10 * gaps[1] > 100 * gaps[2] and gaps[2] < 1e-7
 
 

@@ -27,8 +27,12 @@ def build() -> Mechanism:
     l_1, l_2, x_base, y_base, off_q1, off_q2 = g
     t1 = q_1 + off_q1
     t12 = t1 + q_2 + off_q2
-    tip = sp.Matrix([x_base + l_1 * sp.cos(t1) + l_2 * sp.cos(t12),
-                     y_base + l_1 * sp.sin(t1) + l_2 * sp.sin(t12)])  # fmt: skip
+    tip = sp.Matrix(
+        [
+            x_base + l_1 * sp.cos(t1) + l_2 * sp.cos(t12),
+            y_base + l_1 * sp.sin(t1) + l_2 * sp.sin(t12),
+        ]
+    )
     p = sp.Matrix([x, y])
     return Mechanism(
         name="planar2r",
@@ -47,7 +51,9 @@ def build() -> Mechanism:
         q_c0=[],
         tool=p,
         scenario=dict(
-            deviation=dict(l_1=0.05, l_2=-0.08, x_base=0.12, y_base=-0.06, off_q1=4e-4, off_q2=-3e-4),
+            deviation=dict(
+                l_1=0.05, l_2=-0.08, x_base=0.12, y_base=-0.06, off_q1=4e-4, off_q2=-3e-4
+            ),
             sigma_a=2e-5,  # rad: a 19-bit encoder
             sigma_s=5e-3,  # mm: a camera or laser tracker
             grid=5,

@@ -55,8 +55,22 @@ def build() -> Mechanism:
     q_x, q_y = sp.symbols("q_x q_y")
     alpha, beta = sp.symbols("alpha beta")
     g = sp.symbols([par.name for par in PARAMETERS])
-    (l_post, a_base, h_apex, x_apex, y_apex, y_push_x, z_push_x, x_push_y, z_push_y,
-     off_qx, off_qy, off_sx, off_sy, off_sz) = g  # fmt: skip
+    (
+        l_post,
+        a_base,
+        h_apex,
+        x_apex,
+        y_apex,
+        y_push_x,
+        z_push_x,
+        x_push_y,
+        z_push_y,
+        off_qx,
+        off_qy,
+        off_sx,
+        off_sy,
+        off_sz,
+    ) = g
 
     R = _rx(rx) * _ry(ry) * _rz(rz)
     R_c = _rx(alpha) * _ry(beta)
@@ -100,7 +114,9 @@ def build() -> Mechanism:
         q_c0=[0.0, 0.0],
         tool=apex,
         scenario=dict(
-            deviation=dict(zip([p.name for p in PARAMETERS if not p.extra], DEVIATION, strict=True)),
+            deviation=dict(
+                zip([p.name for p in PARAMETERS if not p.extra], DEVIATION, strict=True)
+            ),
             sigma_a=5e-5,
             sigma_s=2e-5,
             grid=5,

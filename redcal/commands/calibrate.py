@@ -7,22 +7,40 @@ from pathlib import Path
 
 from estimation import FORMS, OPTIMIZERS, ROBUST
 from redcal.commands.common import (
-    add_model, add_noise, add_outputs, add_parameters, calibrator_options, command, emit_json,
-    guard_outputs, load_readings, model_of, provenance,
-)  # fmt: skip
+    add_model,
+    add_noise,
+    add_outputs,
+    add_parameters,
+    calibrator_options,
+    command,
+    emit_json,
+    guard_outputs,
+    load_readings,
+    model_of,
+    provenance,
+)
 
 
 def register(sub) -> None:
-    p = command(sub, "calibrate", "calibrate the geometry from a measurement file",
-                "redcal calibrate data/tetra2dof_demo.csv --model tetra2dof --fix l_post --json result.json")  # fmt: skip
+    p = command(
+        sub,
+        "calibrate",
+        "calibrate the geometry from a measurement file",
+        "redcal calibrate data/tetra2dof_demo.csv --model tetra2dof --fix l_post "
+        "--json result.json",
+    )
     p.add_argument("file", type=Path, help="measurement file (.csv or .parquet)")
     add_model(p)
     p.add_argument("--form", choices=FORMS, default="ml", help="forward-transform form")
     add_parameters(p)
     add_noise(p)
     p.add_argument("--robust", choices=ROBUST, default=None, help="robust loss per pose")
-    p.add_argument("--method", choices=("batch", "online"), default="batch",
-                   help="batch (GTSAM LM/GN) or online (iSAM2, pose by pose, final re-linearisation)")  # fmt: skip
+    p.add_argument(
+        "--method",
+        choices=("batch", "online"),
+        default="batch",
+        help="batch (GTSAM LM/GN) or online (iSAM2, pose by pose, final re-linearisation)",
+    )
     p.add_argument("--optimizer", choices=OPTIMIZERS, default="lm", help="batch optimizer")
     p.add_argument("--truth", type=Path, help="true geometry (JSON) to print errors against")
     add_outputs(p)

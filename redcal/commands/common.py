@@ -5,13 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from estimation.mechanism import Mechanism
 
-BUILTIN = ("tetra2dof", "planar2r")  # listed in --help; estimation.mechanisms.BUILTIN is the registry
+BUILTIN = (
+    "tetra2dof",
+    "planar2r",
+)  # listed in --help; estimation.mechanisms.BUILTIN is the registry
 
 
 def _input_error(message: str) -> Exception:
@@ -26,8 +28,13 @@ class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsH
 
 def command(sub, name: str, help: str, example: str) -> argparse.ArgumentParser:
     """A sub-command whose --help ends with an example."""
-    return sub.add_parser(name, help=help, description=help, epilog=f"example:\n  {example}",
-                          formatter_class=Formatter)  # fmt: skip
+    return sub.add_parser(
+        name,
+        help=help,
+        description=help,
+        epilog=f"example:\n  {example}",
+        formatter_class=Formatter,
+    )
 
 
 def add_model(p: argparse.ArgumentParser) -> None:
@@ -35,20 +42,44 @@ def add_model(p: argparse.ArgumentParser) -> None:
 
 
 def add_noise(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--sigma-a", type=float, default=None,
-                   help="actuator reading std [mm or rad] (default: the model's reference scenario)")
-    p.add_argument("--sigma-s", type=float, default=None,
-                   help="sensor reading std [mm] (default: the model's reference scenario)")  # fmt: skip
+    p.add_argument(
+        "--sigma-a",
+        type=float,
+        default=None,
+        help="actuator reading std [mm or rad] (default: the model's reference scenario)",
+    )
+    p.add_argument(
+        "--sigma-s",
+        type=float,
+        default=None,
+        help="sensor reading std [mm] (default: the model's reference scenario)",
+    )
 
 
 def add_parameters(p: argparse.ArgumentParser, prior: bool = True) -> None:
-    p.add_argument("--fix", nargs="+", action="extend", default=[], metavar="NAME",
-                   help="parameters held at their nominal (or --geometry) values")
-    p.add_argument("--extra-params", nargs="+", action="extend", default=[], metavar="NAME",
-                   help="optional parameters to estimate too (e.g. off_sx off_sy off_sz)")
-    p.add_argument("--geometry", type=Path, help="geometry file (JSON) to start from / hold fixed values")
+    p.add_argument(
+        "--fix",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="NAME",
+        help="parameters held at their nominal (or --geometry) values",
+    )
+    p.add_argument(
+        "--extra-params",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="NAME",
+        help="optional parameters to estimate too (e.g. off_sx off_sy off_sz)",
+    )
+    p.add_argument(
+        "--geometry", type=Path, help="geometry file (JSON) to start from / hold fixed values"
+    )
     if prior:
-        p.add_argument("--prior", help="'tolerances' or a prior file (JSON: names, mean, covariance)")  # fmt: skip
+        p.add_argument(
+            "--prior", help="'tolerances' or a prior file (JSON: names, mean, covariance)"
+        )
 
 
 def add_outputs(p: argparse.ArgumentParser, report: bool = True) -> None:
@@ -94,7 +125,9 @@ def guard_outputs(inputs, outputs) -> None:
     ins = {Path(p).resolve() for p in inputs if p is not None}
     for o in outputs:
         if o is not None and Path(o).resolve() in ins:
-            raise _input_error(f"{o}: refusing to overwrite an input file; choose another output path")
+            raise _input_error(
+                f"{o}: refusing to overwrite an input file; choose another output path"
+            )
 
 
 def emit_json(data: dict, path: Path | None) -> None:
@@ -134,7 +167,9 @@ def calibrator_options(args, model: Mechanism) -> dict:
         else:
             names, mean, cov = read_prior(Path(args.prior), model, list(model.parameter_names))
             prior = Prior(list(names), mean, cov, label=str(args.prior))
-    opts = dict(fix=args.fix, extra=args.extra_params, sigma_a=sigma_a, sigma_s=sigma_s, g0=g0, prior=prior)
+    opts = dict(
+        fix=args.fix, extra=args.extra_params, sigma_a=sigma_a, sigma_s=sigma_s, g0=g0, prior=prior
+    )
     for key in ("form", "robust", "optimizer"):
         if getattr(args, key, None) is not None:
             opts[key] = getattr(args, key)
@@ -147,8 +182,11 @@ def provenance(args, model: Mechanism, data_path: Path | None) -> dict:
     from estimation.io import file_hash
     from redcal import __version__
 
-    options = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()
-               if k not in ("run", "command")}  # fmt: skip
+    options = {
+        k: (str(v) if isinstance(v, Path) else v)
+        for k, v in vars(args).items()
+        if k not in ("run", "command")
+    }
     return dict(
         redcal_version=__version__,
         command=args.command,

@@ -8,9 +8,16 @@ from redcal.commands.common import command
 
 
 def register(sub) -> None:
-    p = command(sub, "demo", "simulate the paper's 25-pose experiment on tetra2dof, check which "
-                "parameters are identifiable, calibrate the rest and print the verdict", "redcal demo")  # fmt: skip
-    p.add_argument("--seed", type=int, default=None, help="noise seed (default: the shipped dataset's)")
+    p = command(
+        sub,
+        "demo",
+        "simulate the paper's 25-pose experiment on tetra2dof, check which "
+        "parameters are identifiable, calibrate the rest and print the verdict",
+        "redcal demo",
+    )
+    p.add_argument(
+        "--seed", type=int, default=None, help="noise seed (default: the shipped dataset's)"
+    )
     p.set_defaults(run=run)
 
 
@@ -20,6 +27,8 @@ def run(args) -> int:
     t0 = time.perf_counter()
     exp = run_experiment(args.seed)
     print(text(exp))
-    print(f"\n(model compilation, simulation, identifiability and calibration: "
-          f"{time.perf_counter() - t0:.1f} s)")  # fmt: skip
+    print(
+        f"\n(model compilation, simulation, identifiability and calibration: "
+        f"{time.perf_counter() - t0:.1f} s)"
+    )
     return 0

@@ -7,28 +7,57 @@ from pathlib import Path
 
 from estimation import FORMS
 from redcal.commands.common import (
-    add_model, add_noise, add_outputs, add_parameters, calibrator_options, command, emit_json,
-    guard_outputs, load_readings, model_of, provenance,
-)  # fmt: skip
+    add_model,
+    add_noise,
+    add_outputs,
+    add_parameters,
+    calibrator_options,
+    command,
+    emit_json,
+    guard_outputs,
+    load_readings,
+    model_of,
+    provenance,
+)
 
 
 def register(sub) -> None:
-    p = command(sub, "online", "replay a measurement stream pose by pose (iSAM2): the estimate and std "
-                "after every update", "redcal online data/tetra2dof_demo.csv --fix l_post --out updates.csv")  # fmt: skip
+    p = command(
+        sub,
+        "online",
+        "replay a measurement stream pose by pose (iSAM2): the estimate and std after every update",
+        "redcal online data/tetra2dof_demo.csv --fix l_post --out updates.csv",
+    )
     p.add_argument("file", type=Path, help="measurement file (.csv or .parquet), in stream order")
     add_model(p)
     p.add_argument("--form", choices=FORMS, default="ml", help="forward-transform form")
     add_parameters(p)
     add_noise(p)
-    p.add_argument("--relinearize", type=float, default=1.0,
-                   help="re-linearise a summary when the estimate moved this many predicted std")
-    p.add_argument("--drift", type=float, default=None,
-                   help="random-walk std of every free parameter per segment [mm] (thermal drift)")
+    p.add_argument(
+        "--relinearize",
+        type=float,
+        default=1.0,
+        help="re-linearise a summary when the estimate moved this many predicted std",
+    )
+    p.add_argument(
+        "--drift",
+        type=float,
+        default=None,
+        help="random-walk std of every free parameter per segment [mm] (thermal drift)",
+    )
     seg = p.add_mutually_exclusive_group()
     seg.add_argument("--segment-poses", type=int, help="with --drift: poses per segment")
-    seg.add_argument("--segment-seconds", type=float, help="with --drift: seconds per segment (column t)")
-    p.add_argument("--every", type=int, default=None, help="print every N-th update (default: ~20 lines)")
-    p.add_argument("--out", type=Path, help="CSV with one row per update (estimate and std of each free parameter)")
+    seg.add_argument(
+        "--segment-seconds", type=float, help="with --drift: seconds per segment (column t)"
+    )
+    p.add_argument(
+        "--every", type=int, default=None, help="print every N-th update (default: ~20 lines)"
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="CSV with one row per update (estimate and std of each free parameter)",
+    )
     add_outputs(p)
     p.set_defaults(run=run)
 
@@ -48,7 +77,6 @@ def updates_frame(history: list[dict], names: list[str]):
 
 
 def run(args) -> int:
-    import numpy as np
 
     from estimation.io import write_table
     from estimation.online import OnlineCalibrator
@@ -62,8 +90,14 @@ def run(args) -> int:
         raise ValueError("--drift needs --segment-poses or --segment-seconds")
     if args.segment_seconds is not None and meas.t is None:
         raise ValueError(f"{args.file}: --segment-seconds needs a 't' column")
-    oc = OnlineCalibrator(model, relinearize=args.relinearize, drift=args.drift,
-                          segment_poses=args.segment_poses, segment_seconds=args.segment_seconds, **opts)  # fmt: skip
+    oc = OnlineCalibrator(
+        model,
+        relinearize=args.relinearize,
+        drift=args.drift,
+        segment_poses=args.segment_poses,
+        segment_seconds=args.segment_seconds,
+        **opts,
+    )
     names = oc.names
     every = args.every or max(1, len(meas.q) // 20)
     print(f"{'n':>6} {'pose':>8}  " + "  ".join(f"{n:>22}" for n in names))
@@ -71,9 +105,14 @@ def run(args) -> int:
         h = oc.update(meas.q[i], [meas.pose[i]], None if meas.t is None else [meas.t[i]])
         if (i + 1) % every == 0 or i + 1 == len(meas.q):
             if h["std"] is None:
-                print(f"{h['n']:>6} {h['pose']:>8}  (collecting poses until every free direction is identified)")
+                print(
+                    f"{h['n']:>6} {h['pose']:>8}  "
+                    "(collecting poses until every free direction is identified)"
+                )
                 continue
-            cells = "  ".join(f"{e:>11.6f} ±{s:>9.2e}" for e, s in zip(h["estimate"], h["std"], strict=True))
+            cells = "  ".join(
+                f"{e:>11.6f} ±{s:>9.2e}" for e, s in zip(h["estimate"], h["std"], strict=True)
+            )
             print(f"{h['n']:>6} {h['pose']:>8}  {cells}")
     result = oc.finalize()
     print()

@@ -9,24 +9,42 @@ from redcal.commands.common import add_model, add_noise, command, guard_outputs,
 
 
 def register(sub) -> None:
-    p = command(sub, "simulate", "simulate a measurement file (readings with Gaussian noise)",
-                "redcal simulate --model tetra2dof --grid 5 --seed 1 --out meas.csv")  # fmt: skip
+    p = command(
+        sub,
+        "simulate",
+        "simulate a measurement file (readings with Gaussian noise)",
+        "redcal simulate --model tetra2dof --grid 5 --seed 1 --out meas.csv",
+    )
     add_model(p)
     src = p.add_mutually_exclusive_group()
     src.add_argument("--grid", type=int, default=None, help="N x N grid over the actuator ranges")
-    src.add_argument("--poses", type=Path, help="CSV with the actuator columns (e.g. from redcal design)")
+    src.add_argument(
+        "--poses", type=Path, help="CSV with the actuator columns (e.g. from redcal design)"
+    )
     add_noise(p)
     p.add_argument("--seed", type=int, default=0, help="noise seed")
-    p.add_argument("--truth", type=Path, help="true geometry (JSON); default: the reference scenario's")
-    p.add_argument("--dt", type=float, default=None, help="add a timestamp column t with this step [s]")
-    p.add_argument("--out", type=Path, required=True, help="measurement file to write (.csv or .parquet)")
+    p.add_argument(
+        "--truth", type=Path, help="true geometry (JSON); default: the reference scenario's"
+    )
+    p.add_argument(
+        "--dt", type=float, default=None, help="add a timestamp column t with this step [s]"
+    )
+    p.add_argument(
+        "--out", type=Path, required=True, help="measurement file to write (.csv or .parquet)"
+    )
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     import numpy as np
 
-    from estimation.io import InputError, measurement_frame, read_geometry, read_settings, write_table
+    from estimation.io import (
+        InputError,
+        measurement_frame,
+        read_geometry,
+        read_settings,
+        write_table,
+    )
     from estimation.simulate import UnreachableError, grid, simulate
     from estimation.transforms import reading_covariance
 
