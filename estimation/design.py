@@ -58,7 +58,7 @@ from estimation.identifiability import (
 from estimation.mechanism import Mechanism
 from estimation.redundancy import redundancy
 from estimation.simulate import grid as settings_grid
-from estimation.transforms import kinematics, left, reading_covariance, whitener
+from estimation.transforms import Forward, kinematics, left, reading_covariance, whitener
 
 CRITERIA = ("D", "A", "E", "task")
 ALGORITHMS = ("exchange", "greedy")
@@ -184,7 +184,10 @@ def candidate_set(
         keep = ~bad_fk & ~near
         if near.any():
             dropped["near singular"] = rows[near].tolist()
-        H, ok = redundancy_at_settings(model, q_a[rows[keep]], g, Sigma_as, form)
+        sel = Forward(
+            *(getattr(fk, f)[keep] for f in ("p", "q_c", "q_a", "converged", "iterations", "x"))
+        )
+        H, ok = redundancy_at_settings(model, q_a[rows[keep]], g, Sigma_as, form, sel)
         keep[np.flatnonzero(keep)[~ok]] = False
         bad = bad_fk | (~near & ~keep)
         if bad.any():
@@ -726,9 +729,11 @@ def design(
     out = Design(
         cands, idx, crit, algorithm, P, cert, efficiency_bound(cands, idx, cert, P), replicate
     )
-    if not np.isfinite(out.log_det):
+    ident = out.identifiability()
+    if not np.isfinite(out.log_det) or (P is None and not ident.full_rank):
         raise DesignError(
-            f"the {n}-pose design found does not identify the parameters; use more poses"
+            f"the {n}-pose design found identifies only {ident.rank} of {cands.m} parameter "
+            f"directions (no information on {'; '.join(ident.null_combinations())}); use more poses"
         )
     return out
 

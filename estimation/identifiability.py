@@ -37,7 +37,7 @@ import scipy.linalg
 from estimation.mechanism import Mechanism
 from estimation.redundancy import redundancy
 from estimation.simulate import check_reachable, random_settings, true_readings
-from estimation.transforms import left, reading_covariance, whitener
+from estimation.transforms import Forward, kinematics, left, reading_covariance, whitener
 
 H_PRECISION = 1e-8  # relative; H matches finite differences to ~3e-10 (tests)
 WEAK = 1.0  # singular value in tolerance units below which a direction is weak
@@ -405,17 +405,21 @@ def _noise(model: Mechanism, Sigma_as: np.ndarray | None) -> np.ndarray:
 
 
 def redundancy_at_settings(
-    model: Mechanism, q_a: np.ndarray, g: np.ndarray, Sigma_as: np.ndarray, form: str = "ml"
+    model: Mechanism,
+    q_a: np.ndarray,
+    g: np.ndarray,
+    Sigma_as: np.ndarray,
+    form: str = "ml",
+    fk: Forward | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """H (K, n_q, n_g) at the noise-free readings of actuator settings q_a (K, n_a), and a
-    mask of the poses whose kinematics and transforms converged."""
-    from estimation.transforms import kinematics
-
+    mask of the poses whose kinematics and transforms converged. ``fk``: the forward
+    kinematics at q_a when already computed."""
     q_a = np.asarray(q_a, float).reshape(-1, model.n_a)
     H = np.zeros((len(q_a), model.n_q, len(model.parameter_names)))
     if len(q_a) == 0:
         return H, np.zeros(0, bool)
-    fk = kinematics(model, q_a, g)
+    fk = kinematics(model, q_a, g) if fk is None else fk
     f_s = model.evaluate(fk.p, q_a, fk.q_c, g)["f_s"]
     q = np.hstack([q_a, f_s])
     ok = fk.converged & np.all(np.isfinite(q), axis=1)

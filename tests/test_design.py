@@ -504,3 +504,30 @@ def test_cli_design_report(tmp_path):
     ]
     assert main(argv) == 0
     assert (tmp_path / "rep" / "report.html").exists()
+
+
+@pytest.mark.slow
+def test_design_study_runs(tmp_path):
+    from studies import design as study
+
+    assert (
+        study.main(
+            [
+                "--sizes",
+                "10",
+                "25",
+                "--trials",
+                "20",
+                "--random",
+                "1",
+                "--quiet",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["d_optimal_beats_grid_at_25"] is True
+    assert 5 <= s["smallest_matching_n"]["A"] <= 25
+    assert read_settings(tmp_path / "poses_D_N25.csv", get_tetra()).shape == (25, 2)

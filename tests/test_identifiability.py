@@ -478,3 +478,31 @@ def test_cli_identify_report(tmp_path):
         == 0
     )
     assert (tmp_path / "rep" / "report.html").exists()
+
+
+@pytest.mark.slow
+def test_identifiability_study_runs(tmp_path):
+    from studies import identifiability as study
+
+    assert (
+        study.main(
+            [
+                "--random",
+                "60",
+                "--trials",
+                "20",
+                "--levels",
+                "1",
+                "100",
+                "--quiet",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 0
+    )
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["models"]["tetra2dof"]["practical"]["rank"] == 10
+    assert s["models"]["planar2r"]["structural"]["structural_rank"] == 6
+    flagged = {r["parameter"] for r in s["nonlinearity"] if r["flagged"] and r["level"] == 100}
+    assert "h_apex" in flagged
