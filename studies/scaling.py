@@ -1,0 +1,344 @@
+"""Cost versus the number of poses K: the redundancy matrix, batch calibration, online updates
+and the full joint problem, on tetra2dof (l_post fixed, the spec's noise, random reachable
+settings).
+
+    python -m studies.scaling [--out DIR] [--quick] [--quiet] [--seed N] [--repeats R]
+
+Measured, as wall-clock medians of up to R repeats in one process (fewer when a case's repeats
+pass a time budget), after a warm-up that compiles the model:
+
+- ``H``: Delta_q and H of all poses at the nominal geometry (estimation.redundancy), us/pose;
+- ``batch``: Calibrator(fix=["l_post"]).fit from nominal (GTSAM, block factors), seconds;
+- ``joint_gtsam`` / ``joint_scipy``: the full joint problem (estimation.joint), seconds, and
+  the largest difference of its estimate from the batch estimate, in predicted std;
+- ``online``: one single-pose OnlineCalibrator.update after K poses, ms (median over the
+  updates; the occasional re-linearisation of the summary is included in the mean).
+
+BLAS runs single-threaded (OPENBLAS_NUM_THREADS=1 etc., set before numpy loads when this
+module is the entry point): on the shared 2-core machine multi-threaded BLAS made vector
+norms 100x slower under load (measured: the scipy joint solver at K = 1,000 took 17 s with
+threaded BLAS, 3 s without). Writes scaling.json, scaling.csv and scaling.png to --out and
+prints a table.
+"""
+
+from __future__ import annotations
+
+import os
+
+BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+for _var in BLAS_VARS:
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import platform  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from estimation.calibrate import Calibrator  # noqa: E402
+from estimation.io import write_json, write_table  # noqa: E402
+from estimation.joint import solve_joint_gtsam, solve_joint_scipy  # noqa: E402
+from estimation.mechanisms import get  # noqa: E402
+from estimation.redundancy import redundancy  # noqa: E402
+from estimation.simulate import random_settings, simulate  # noqa: E402
+from estimation.transforms import reading_covariance  # noqa: E402
+
+MODEL = "tetra2dof"
+FIX = ["l_post"]
+SIZES = {
+    "full": dict(
+        H=[100, 1_000, 10_000, 100_000],
+        batch=[100, 1_000, 10_000, 100_000],
+        online=[100, 1_000, 10_000, 100_000],
+        joint_gtsam=[100, 300, 1_000, 2_000],
+        joint_scipy=[100, 300, 1_000, 2_000],
+    ),
+    "quick": dict(
+        H=[100, 1_000, 10_000],
+        batch=[100, 1_000, 10_000],
+        online=[100, 1_000, 10_000],
+        joint_gtsam=[100, 1_000],
+        joint_scipy=[100, 1_000],
+    ),
+}
+BUDGET = 15.0  # seconds of repeats per case before the median is taken
+ONLINE_UPDATES = 20
+
+
+def _time(fn: Callable[[], object], repeats: int, budget: float = BUDGET):
+    """Median and minimum wall time of up to ``repeats`` calls (stops early past budget),
+    with the last call's return value."""
+    times, out = [], None
+    while len(times) < repeats and (not times or sum(times) < budget):
+        t = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)), float(min(times)), len(times), out
+
+
+class Data:
+    """Readings of K random reachable settings at the true geometry with the spec's noise;
+    the first K of a larger draw are the readings of K poses."""
+
+    def __init__(self, K: int, seed: int):
+        self.model = get(MODEL)
+        sc = self.model.scenario
+        self.Sigma = reading_covariance(self.model, sc["sigma_a"], sc["sigma_s"])
+        q_a = random_settings(self.model, K, seed=seed)
+        self.q = simulate(self.model, q_a, self.model.true_geometry(), self.Sigma, seed=seed + 1)
+        self.free = [n for n in self.model.default_names if n not in FIX]
+        self.idx = self.model.index(self.free)
+
+
+def bench_H(data: Data, K: int, repeats: int) -> dict:
+    m, q = data.model, data.q[:K]
+    med, best, n, red = _time(lambda: redundancy(m, q, m.nominal, data.Sigma), repeats)
+    assert red.converged.all()
+    return dict(median_s=med, min_s=best, repeats=n, us_per_pose=1e6 * med / K)
+
+
+def bench_batch(data: Data, K: int, repeats: int, cache: dict) -> dict:
+    cal = Calibrator(data.model, fix=FIX, Sigma_as=data.Sigma)
+    med, best, n, res = _time(lambda: cal.fit(data.q[:K]), repeats)
+    cache[K] = res
+    return dict(
+        median_s=med,
+        min_s=best,
+        repeats=n,
+        iterations=int(res.iterations),
+        converged=bool(res.converged),
+        us_per_pose=1e6 * med / K,
+    )
+
+
+def bench_joint(data: Data, K: int, repeats: int, solver, batch: dict) -> dict:
+    q = data.q[:K]
+    med, best, n, res = _time(lambda: solver(data.model, q, data.Sigma, data.free), repeats)
+    row = dict(
+        median_s=med,
+        min_s=best,
+        repeats=n,
+        iterations=res.iterations,
+        outer=res.outer,
+        converged=res.converged,
+        violation=res.violation,
+        us_per_pose=1e6 * med / K,
+    )
+    if K in batch:
+        ref = batch[K]
+        row["vs_batch_std"] = float(np.abs((res.g - ref.g)[data.idx] / ref.bse.to_numpy()).max())
+        row["vs_batch_rel"] = float(np.abs(res.g - ref.g).max() / np.abs(ref.g).max())
+    return row
+
+
+def bench_online(data: Data, K: int) -> dict | None:
+    try:
+        from estimation.online import OnlineCalibrator
+    except ImportError:
+        return None
+    oc = OnlineCalibrator(data.model, fix=FIX, Sigma_as=data.Sigma)
+    oc.update(data.q[:K])  # the first K poses in one batch
+    before = oc.relinearizations
+    times = []
+    for i in range(ONLINE_UPDATES):
+        t = time.perf_counter()
+        oc.update(data.q[K + i])
+        times.append(time.perf_counter() - t)
+    times = np.array(times)
+    return dict(
+        median_s=float(np.median(times)),
+        min_s=float(times.min()),
+        mean_s=float(times.mean()),
+        max_s=float(times.max()),
+        repeats=len(times),
+        ms_per_update=1e3 * float(np.median(times)),
+        relinearizations=int(oc.relinearizations - before),
+    )
+
+
+def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print) -> dict:
+    sizes = SIZES[mode]
+    K_max = max(max(v) for v in sizes.values()) + ONLINE_UPDATES
+    t0 = time.perf_counter()
+    data = Data(K_max, seed)
+    Calibrator(data.model, fix=FIX, Sigma_as=data.Sigma).fit(data.q[:50])  # warm-up, compile
+    solve_joint_gtsam(data.model, data.q[:10], data.Sigma, data.free)
+    log(
+        f"data: {K_max} poses of {MODEL} simulated and the model compiled "
+        f"in {time.perf_counter() - t0:.1f} s"
+    )
+    rows: list[dict] = []
+    batch: dict = {}
+
+    def add(method: str, K: int, row: dict | None) -> None:
+        if row is None:
+            return
+        rows.append(dict(method=method, K=K, **row))
+        extra = f", {row['vs_batch_std']:.1e} std from batch" if "vs_batch_std" in row else ""
+        log(f"  {method:<12} K={K:>7}: {row['median_s']:.4g} s ({row['repeats']} runs){extra}")
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # convergence warnings would repeat per run
+        for K in sizes["H"]:
+            add("H", K, bench_H(data, K, repeats))
+        for K in sizes["batch"]:
+            add("batch", K, bench_batch(data, K, repeats if K < 100_000 else 1, batch))
+        for K in sizes["joint_gtsam"]:
+            add("joint_gtsam", K, bench_joint(data, K, repeats, solve_joint_gtsam, batch))
+        for K in sizes["joint_scipy"]:
+            add("joint_scipy", K, bench_joint(data, K, repeats, solve_joint_scipy, batch))
+        for K in sizes["online"]:
+            add("online", K, bench_online(data, K))
+    return dict(
+        model=MODEL,
+        fixed=FIX,
+        mode=mode,
+        seed=seed,
+        repeats=repeats,
+        environment=dict(
+            python=platform.python_version(),
+            numpy=np.__version__,
+            cpus=os.cpu_count(),
+            load_average=list(os.getloadavg()),
+            blas_threads={v: os.environ.get(v) for v in BLAS_VARS},
+        ),
+        total_s=time.perf_counter() - t0,
+        rows=rows,
+        headline=headline(rows),
+    )
+
+
+def _value(rows: list[dict], method: str, K: int, key: str = "median_s"):
+    for r in rows:
+        if r["method"] == method and r["K"] == K:
+            return r.get(key)
+    return None
+
+
+def headline(rows: list[dict]) -> dict:
+    """The figures the issue asks for (None where not measured)."""
+    out = {
+        f"H_us_per_pose_K{K}": _value(rows, "H", K, "us_per_pose") for K in (1_000, 10_000, 100_000)
+    }
+    out.update({f"batch_s_K{K}": _value(rows, "batch", K) for K in (1_000, 10_000, 100_000)})
+    b = _value(rows, "batch", 1_000)
+    for method in ("joint_gtsam", "joint_scipy"):
+        j = _value(rows, method, 1_000)
+        out[f"{method}_s_K1000"] = j
+        out[f"{method}_over_batch_K1000"] = None if (j is None or not b) else j / b
+        out[f"{method}_vs_batch_std_K1000"] = _value(rows, method, 1_000, "vs_batch_std")
+    out.update(
+        {
+            f"online_ms_K{K}": _value(rows, "online", K, "ms_per_update")
+            for K in (100, 1_000, 10_000, 100_000)
+        }
+    )
+    return out
+
+
+def table(summary: dict) -> str:
+    frame = pd.DataFrame(summary["rows"])
+    lines = [
+        f"scaling of {summary['model']} (l_post fixed), medians; total {summary['total_s']:.0f} s",
+        f"{'method':<12} {'K':>7} {'time [s]':>10} {'us/pose':>9} {'runs':>4}  notes",
+    ]
+    for _, r in frame.iterrows():
+        notes = []
+        if r["method"] == "online":
+            notes.append(
+                f"{r['ms_per_update']:.2f} ms/update, mean {1e3 * r['mean_s']:.2f}, "
+                f"{int(r['relinearizations'])} relinearisations"
+            )
+        if "vs_batch_std" in r and pd.notna(r.get("vs_batch_std")):
+            notes.append(f"{r['vs_batch_std']:.1e} std from batch")
+        if "violation" in r and pd.notna(r.get("violation")):
+            notes.append(f"|f_c| {r['violation']:.1e}")
+        per_pose = f"{r['us_per_pose']:>9.3g}" if pd.notna(r.get("us_per_pose")) else f"{'-':>9}"
+        lines.append(
+            f"{r['method']:<12} {int(r['K']):>7} {r['median_s']:>10.4g} "
+            f"{per_pose} {int(r['repeats']):>4}  {'; '.join(notes)}"
+        )
+    h = summary["headline"]
+    ratio = h.get("joint_scipy_over_batch_K1000")
+    if ratio is not None:
+        lines.append(
+            f"K = 1,000: scipy joint / batch = {ratio:.1f}x, "
+            f"GTSAM joint / batch = {h['joint_gtsam_over_batch_K1000']:.1f}x"
+        )
+    return "\n".join(lines)
+
+
+def plot(summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    frame = pd.DataFrame(summary["rows"])
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    labels = dict(
+        H="Delta_q + H",
+        batch="batch calibration",
+        joint_gtsam="joint (GTSAM)",
+        joint_scipy="joint (scipy)",
+    )
+    for method, label in labels.items():
+        f = frame[frame.method == method]
+        if len(f):
+            ax1.loglog(f.K, f.median_s, "o-", label=label)
+    ax1.set_xlabel("poses K")
+    ax1.set_ylabel("wall time [s]")
+    ax1.set_title(f"{summary['model']}: cost versus K")
+    ax1.grid(True, which="both", alpha=0.3)
+    ax1.legend()
+    f = frame[frame.method == "online"]
+    if len(f):
+        ax2.semilogx(f.K, 1e3 * f.median_s, "o-", label="median")
+        ax2.semilogx(f.K, 1e3 * f.mean_s, "s--", label="mean (with re-linearisations)")
+        ax2.set_ylim(bottom=0)
+        ax2.legend()
+    ax2.set_xlabel("poses already in the estimate K")
+    ax2.set_ylabel("one single-pose update [ms]")
+    ax2.set_title("online calibration (iSAM2)")
+    ax2.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_outputs(summary: dict, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(summary, out / "scaling.json")
+    write_table(pd.DataFrame(summary["rows"]), out / "scaling.csv")
+    plot(summary, out / "scaling.png")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="python -m studies.scaling",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument("--out", type=Path, default=None, help="folder for scaling.json/.csv/.png")
+    ap.add_argument("--quick", action="store_true", help="smaller K (up to 10,000; about a minute)")
+    ap.add_argument("--quiet", action="store_true", help="print nothing")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the settings and the noise")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs per case (median)")
+    args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error("--repeats must be at least 1")
+    log = (lambda *a, **k: None) if args.quiet else print
+    summary = run("quick" if args.quick else "full", args.seed, args.repeats, log)
+    log(table(summary))
+    if args.out is not None:
+        write_outputs(summary, args.out)
+        log(f"wrote {args.out / 'scaling.json'}, scaling.csv, scaling.png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
