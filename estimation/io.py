@@ -257,6 +257,20 @@ def read_prior(
     return np.asarray(pnames), mean, cov
 
 
+def read_result(path: str | Path):
+    """A calibration result file (``calibrate --json``) as a CalibrationResult."""
+    from estimation.results import CalibrationResult
+
+    path = Path(path)
+    data = _load_json(path)
+    try:
+        return CalibrationResult.from_dict(data)
+    except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
+        raise InputError(
+            f"{path}: not a calibration result ({type(exc).__name__}: {exc})"
+        ) from None
+
+
 def write_json(data: dict, path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

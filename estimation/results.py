@@ -174,6 +174,43 @@ class CalibrationResult:
             )
         return "\n".join(lines)
 
+    @classmethod
+    def from_dict(cls, data: dict) -> CalibrationResult:
+        """A result back from its JSON form (``to_dict``, e.g. ``calibrate --json``)."""
+        from estimation.mechanisms import get
+
+        model = get(data["model"])
+        by_name = {p["name"]: p for p in data["parameters"]}
+        g = np.array(
+            [
+                by_name[n]["estimate"] if n in by_name else v
+                for n, v in zip(model.parameter_names, model.nominal, strict=True)
+            ]
+        )
+        free = model.index(data["free"])
+        res = data.get("residuals") or {}
+        readings = data.get("readings")
+        weights = res.get("weights")
+        return cls(
+            model=model,
+            g=g,
+            free=free,
+            information=np.linalg.inv(np.asarray(data["covariance"], float)),
+            residuals=np.asarray(res.get("whitened", np.zeros((0, model.n_q))), float),
+            dof=int(data["dof"]),
+            iterations=int(data["iterations"]),
+            converged=bool(data["converged"]),
+            form=data["form"],
+            method=data.get("method", "batch"),
+            weights=None if weights is None else np.asarray(weights, float),
+            excluded=list(data.get("excluded", [])),
+            pose_ids=np.asarray(res.get("pose", []), str) if res.get("pose") else None,
+            prior=data.get("prior"),
+            options=data.get("options") or {},
+            history=data.get("history"),
+            q=None if readings is None else np.asarray(readings["values"], float),
+        )
+
     def to_dict(self) -> dict:
         cov = self.covariance
         std = np.sqrt(np.diag(cov))

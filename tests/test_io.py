@@ -108,3 +108,25 @@ def test_shipped_demo_data_is_what_the_code_simulates():
     assert np.allclose(
         read_geometry(DATA / "tetra2dof_demo_truth.json", m), m.true_geometry(), atol=0
     )
+
+
+def test_result_round_trip(tmp_path):
+    from estimation.calibrate import Calibrator
+    from estimation.io import read_result
+    from estimation.simulate import simulate
+
+    m = get("tetra2dof")
+    g, S, q_a, _ = scenario(m)
+    fit = Calibrator(m, fix=["l_post"], Sigma_as=S, robust="huber").fit(
+        simulate(m, q_a, g, S, seed=3)
+    )
+    write_json(fit.to_dict(), tmp_path / "r.json")
+    back = read_result(tmp_path / "r.json")
+    assert np.array_equal(back.g, fit.g) and back.names == fit.names
+    assert np.allclose(back.covariance, fit.covariance, rtol=1e-6, atol=0)  # inverted twice
+    assert back.chi2 == pytest.approx(fit.chi2, rel=1e-12) and back.dof == fit.dof
+    assert back.summary() == fit.summary()
+    assert np.allclose(read_geometry(tmp_path / "r.json", m), fit.g, rtol=0, atol=0)
+    (tmp_path / "x.json").write_text(json.dumps({"model": "tetra2dof", "parameters": []}))
+    with pytest.raises(InputError, match="not a calibration result"):
+        read_result(tmp_path / "x.json")
