@@ -162,3 +162,15 @@ def test_constrained_lstsq_against_the_kkt_system():
     bad[2, :, :m_c] = 0.0  # eliminated block singular at pose 2 only
     _, ok = constrained_lstsq(c, bad, r, J)
     assert not ok[2] and ok[[0, 1, 3]].all()
+
+
+def test_newton_converges_from_nominal_over_the_whole_workspace(model):
+    from estimation.simulate import grid
+
+    g, S, _, _ = scenario(model)
+    q = true_readings(model, grid(model, 21), g)  # 441 settings over the reference ranges
+    noisy = q + np.random.default_rng(8).standard_normal(q.shape) * np.sqrt(np.diag(S))
+    for form in ("ml", "paper"):
+        red = redundancy(model, noisy, model.nominal, S, form)  # nominal start, nominal g
+        assert red.converged.all(), (form, red.failed)
+        assert red.fwd.iterations.max() <= 10
