@@ -18,6 +18,7 @@ from matplotlib.patches import Rectangle
 from scipy import stats
 
 DPI = 110
+MANY = 120  # poses above which per-pose bars become points
 ML, PAPER = "#1f77b4", "#d62728"
 
 
@@ -148,14 +149,20 @@ def residuals(
     ax, bx = fig.subplots(2, 1, sharex=True)
     width = 0.8 / max(whitened.shape[1], 1)
     for j, name in enumerate(reading_names):
-        ax.bar(x - 0.4 + (j + 0.5) * width, whitened[:, j], width, label=name)
+        if K <= MANY:
+            ax.bar(x - 0.4 + (j + 0.5) * width, whitened[:, j], width, label=name)
+        else:
+            ax.plot(x, whitened[:, j], ".", ms=2, label=name)
     for v in (-2, 2):
         ax.axhline(v, color="0.4", ls=":", lw=0.8)
     ax.set_ylabel("whitened residual [std]")
     ax.set_title("Per-pose whitened residuals W Δq_k (dotted: ±2 std)")
-    ax.legend(ncol=len(reading_names), fontsize=8, loc="upper right")
+    ax.legend(ncol=len(reading_names), fontsize=8, loc="upper right", markerscale=4)
     ax.grid(axis="y", alpha=0.3)
-    bx.bar(x, pose_chi2, color="0.45")
+    if K <= MANY:
+        bx.bar(x, pose_chi2, color="0.45")
+    else:
+        bx.plot(x, pose_chi2, ".", ms=2, color="0.35")
     bx.axhline(
         expected_mean,
         color=ML,
@@ -184,7 +191,11 @@ def weights(pose: Sequence[str], w: np.ndarray, loss: str | None = None) -> Figu
     fig = new_figure(9, 3.4)
     ax = fig.add_subplot()
     x = np.arange(len(pose))
-    ax.bar(x, w, color=np.where(np.asarray(w) < 0.5, PAPER, ML))
+    colour = np.where(np.asarray(w) < 0.5, PAPER, ML)
+    if len(pose) <= MANY:
+        ax.bar(x, w, color=colour)
+    else:
+        ax.scatter(x, w, c=colour, s=3)
     ax.axhline(0.5, color="0.4", ls=":", lw=1, label="half weight")
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("robust weight [-]")
@@ -325,28 +336,33 @@ def history(
     units: Sequence[str],
     final: np.ndarray | None = None,
 ) -> Figure:
-    """Online estimate +- 1 std of each parameter against the number of poses so far."""
+    """Online estimate +- 1 std of each parameter against the number of poses so far.
+
+    Each panel shows the estimate relative to a reference value written in its title (the
+    final estimate when given, else the last one), so the ticks stay readable at any scale."""
     P = len(names)
     cols = min(3, P)
     rows = int(np.ceil(P / cols))
-    fig = new_figure(4.0 * cols, 2.4 * rows + 0.4)
-    axs = np.atleast_1d(fig.subplots(rows, cols, sharex=True, squeeze=False)).ravel()
+    fig = new_figure(4.0 * cols, 2.5 * rows + 0.5)
+    axs = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
+    ref = estimate[-1] if final is None else np.asarray(final, float)
     for j, ax in enumerate(axs):
         if j >= P:
             ax.set_visible(False)
             continue
-        e, s = estimate[:, j], std[:, j]
+        e, s = estimate[:, j] - ref[j], std[:, j]
         ax.fill_between(n, e - s, e + s, color=ML, alpha=0.25, lw=0, label="± 1 std")
-        ax.plot(n, e, color=ML, lw=1.2, label="estimate")
-        if final is not None:
-            ax.axhline(final[j], color="k", ls=":", lw=0.9, label="final estimate")
-        ax.set_title(names[j], fontsize=9)
-        ax.set_ylabel(f"[{units[j]}]", fontsize=8)
+        ax.plot(n, e, color=ML, lw=1.2, marker="." if len(n) < 40 else None, label="estimate")
+        ax.axhline(
+            0.0, color="k", ls=":", lw=0.9, label="final estimate" if final is not None else "last"
+        )
+        ax.set_title(f"{names[j]}  (reference {ref[j]:.7g} {units[j]})", fontsize=8.5)
+        ax.set_ylabel(f"estimate - reference [{units[j]}]", fontsize=7.5)
+        ax.set_xlim(n.min(), n.max())
         ax.tick_params(labelsize=7)
-        ax.yaxis.get_major_formatter().set_useOffset(True)
+        ax.yaxis.get_major_formatter().set_powerlimits((-3, 4))
         ax.grid(alpha=0.3)
-        if j >= P - cols:
-            ax.set_xlabel("poses so far")
+        ax.set_xlabel("poses so far", fontsize=8)
     axs[0].legend(fontsize=7, loc="best")
     fig.suptitle("Online calibration: estimate ± 1 std against pose count")
     return fig

@@ -119,13 +119,14 @@ class Report:
         formats: dict[str, str] | None = None,
         left: Sequence[str] = (),
         show: Sequence[str] | None = None,
+        max_rows: int = 60,
     ) -> None:
         """An HTML table of ``frame`` (columns formatted by ``formats``; only the columns
-        ``show`` when given), saved whole as ``<name>.csv``."""
+        ``show`` when given; the first ``max_rows`` rows), saved whole as ``<name>.csv``."""
         path = self.out / f"{name}.csv"
         frame.to_csv(path, index=False)
         self.files.append(path)
-        shown = frame if show is None else frame[list(show)]
+        shown = (frame if show is None else frame[list(show)]).head(max_rows)
         formats = formats or {}
         left = set(left) | {c for c in shown.columns if not is_numeric_dtype(shown[c])}
         cls = {c: ' class="l"' if c in left else "" for c in shown.columns}
@@ -138,7 +139,9 @@ class Report:
             )
             rows.append(f"<tr>{cells}</tr>")
         cap = f"<caption>{_esc(caption)}</caption>" if caption else ""
-        more = "" if show is None else f" (all {frame.shape[1]} columns)"
+        cut = [f"{frame.shape[1]} columns"] if show is not None else []
+        cut += [f"{len(frame)} rows"] if len(frame) > max_rows else []
+        more = f" (all {' and '.join(cut)})" if cut else ""
         self.parts.append(
             f'<div class="scroll"><table>{cap}<thead><tr>{head}</tr></thead>'
             f"<tbody>{''.join(rows)}</tbody></table></div>"
