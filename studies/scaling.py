@@ -26,8 +26,9 @@ from __future__ import annotations
 import os
 
 BLAS_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-for _var in BLAS_VARS:
-    os.environ.setdefault(_var, "1")
+if __name__ == "__main__":  # before numpy loads; imported, the caller's setting stands
+    for _var in BLAS_VARS:
+        os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
 import platform  # noqa: E402
@@ -52,7 +53,7 @@ FIX = ["l_post"]
 SIZES = {
     "full": dict(
         H=[100, 1_000, 10_000, 100_000],
-        batch=[100, 1_000, 10_000, 100_000],
+        batch=[100, 300, 1_000, 2_000, 10_000, 100_000],
         online=[100, 1_000, 10_000, 100_000],
         joint_gtsam=[100, 300, 1_000, 2_000],
         joint_scipy=[100, 300, 1_000, 2_000],
@@ -160,13 +161,14 @@ def bench_online(data: Data, K: int) -> dict | None:
     )
 
 
-def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print) -> dict:
-    sizes = SIZES[mode]
-    K_max = max(max(v) for v in sizes.values()) + ONLINE_UPDATES
+def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
+    """Every measurement of ``sizes`` (default: those of ``mode``, "full" or "quick")."""
+    sizes = SIZES[mode] if sizes is None else sizes
+    K_max = max(50, max(max(v) for v in sizes.values())) + ONLINE_UPDATES
     t0 = time.perf_counter()
     data = Data(K_max, seed)
     Calibrator(data.model, fix=FIX, Sigma_as=data.Sigma).fit(data.q[:50])  # warm-up, compile
-    solve_joint_gtsam(data.model, data.q[:10], data.Sigma, data.free)
+    solve_joint_gtsam(data.model, data.q[:25], data.Sigma, data.free)
     log(
         f"data: {K_max} poses of {MODEL} simulated and the model compiled "
         f"in {time.perf_counter() - t0:.1f} s"
@@ -183,15 +185,15 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print) -> dict:
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # convergence warnings would repeat per run
-        for K in sizes["H"]:
+        for K in sizes.get("H", []):
             add("H", K, bench_H(data, K, repeats))
-        for K in sizes["batch"]:
+        for K in sizes.get("batch", []):
             add("batch", K, bench_batch(data, K, repeats if K < 100_000 else 1, batch))
-        for K in sizes["joint_gtsam"]:
+        for K in sizes.get("joint_gtsam", []):
             add("joint_gtsam", K, bench_joint(data, K, repeats, solve_joint_gtsam, batch))
-        for K in sizes["joint_scipy"]:
+        for K in sizes.get("joint_scipy", []):
             add("joint_scipy", K, bench_joint(data, K, repeats, solve_joint_scipy, batch))
-        for K in sizes["online"]:
+        for K in sizes.get("online", []):
             add("online", K, bench_online(data, K))
     return dict(
         model=MODEL,

@@ -171,3 +171,26 @@ def test_bad_input_is_rejected_by_name():
         solve_joint_scipy(m, q, Sigma, free, form="exact")
     with pytest.raises(ValueError, match="not positive definite"):
         solve_joint_gtsam(m, q, np.diag([1.0, 1.0, 1.0, 1.0, 0.0]), free)
+
+
+def test_scaling_study_writes_its_outputs(tmp_path):
+    """studies.scaling on tiny K: every case measured, joint answers equal to the batch
+    answer, and its JSON, CSV and PNG written (no speed is asserted here)."""
+    import json
+
+    from studies import scaling
+
+    sizes = dict(H=[30], batch=[30], joint_gtsam=[30], joint_scipy=[30], online=[30])
+    summary = scaling.run(sizes=sizes, repeats=1, log=lambda *a, **k: None)
+    rows = {r["method"]: r for r in summary["rows"]}
+    assert set(rows) == set(sizes)
+    assert all(r["median_s"] > 0 and r["K"] == 30 for r in rows.values())
+    for method in ("joint_gtsam", "joint_scipy"):
+        assert rows[method]["vs_batch_std"] < 1e-4
+    scaling.write_outputs(summary, tmp_path)
+    saved = json.loads((tmp_path / "scaling.json").read_text())
+    assert [r["method"] for r in saved["rows"]] == [r["method"] for r in summary["rows"]]
+    assert len((tmp_path / "scaling.csv").read_text().splitlines()) == len(sizes) + 1
+    assert (tmp_path / "scaling.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = scaling.table(summary)
+    assert all(method in text for method in sizes)
