@@ -52,7 +52,7 @@ constraints, and a huge penalty weight would lose the digits the cross-check nee
 constraints are held by the method of multipliers (augmented Lagrangian): each outer
 iteration minimises ||W r||^2 + ||sqrt(mu) f_c + nu||^2 with a moderate mu (its rows
 weighted ``penalty`` times the whitened measurement rows), then updates nu += sqrt(mu) f_c.
-The multipliers converge linearly (two or three outer iterations here with penalty = 100; a
+The multipliers converge linearly (two to five outer iterations here with penalty = 100; a
 row weight 100 times the measurement rows costs about two digits of conditioning, nothing
 like the 1e12 of a pure penalty), and at the limit f_c = 0 and the stationarity of the
 Lagrangian hold exactly: the constrained optimum itself, not a penalised approximation.
@@ -62,8 +62,9 @@ linear change of variables (_ChangeOfVariables), rebuilt at the start of each ou
 iteration, makes the Jacobian's columns orthonormal there. It changes the path, not the
 minimiser. What remains is a floor: the trust region compares costs, and the roundoff in
 the readings' residuals (poses of 100-500 mm resolved in units of 20 nm - 5 um) hides
-violations below about 1e-13 - 3e-10 mm; the g it leaves differs from the exact optimum by
-< 1e-6 of its std.
+violations below about 1e-13 - 3e-10 mm; the g it leaves differs from the GTSAM joint
+estimate by at most about 1e-6 of its std (1.3e-6 the largest over 16 simulated data sets of
+both models and forms, 1e-7 typical).
 """
 
 from __future__ import annotations
