@@ -50,6 +50,7 @@ import pandas as pd
 import scipy.linalg
 
 from estimation.identifiability import (
+    H_PRECISION,
     Identifiability,
     analyse_matrix,
     column_scale,
@@ -545,6 +546,14 @@ class Design:
     certificate: Certificate
     bound: dict
     replicate: bool = False
+    measured_information: np.ndarray | None = None  # poses measured before (scaled units)
+    n_measured: int = 0
+
+    @property
+    def fixed_information(self) -> np.ndarray:
+        """Information that the design does not choose: prior plus poses measured before."""
+        M = _prior(self.prior_information, self.candidates.m)
+        return M if self.measured_information is None else M + self.measured_information
 
     @property
     def n(self) -> int:
@@ -556,13 +565,11 @@ class Design:
 
     @property
     def information(self) -> np.ndarray:
-        return _prior(self.prior_information, self.candidates.m) + self.candidates.total(
-            self.indices
-        )
+        return self.fixed_information + self.candidates.total(self.indices)
 
     @property
     def log_det(self) -> float:
-        """log det of the information in scaled units (prior included)."""
+        """log det of the information in scaled units (prior and measured poses included)."""
         sign, v = np.linalg.slogdet(self.information)
         return float(v) if sign > 0 else float("-inf")
 
@@ -580,13 +587,26 @@ class Design:
         return self.bound["d_efficiency_lower_bound"]
 
     def identifiability(self) -> Identifiability:
+        """Analysis of the chosen poses, with the prior and the poses measured before as
+        prior information (the SVD, hence the rank and O1-O5, is of the chosen poses)."""
         c = self.candidates
-        P = self.prior_information
-        prior = None if P is None else P / np.outer(c.scale, c.scale)
+        F = self.fixed_information
+        prior = F / np.outer(c.scale, c.scale) if np.any(F) else None
         tol = c.model.tolerances[c.model.index(list(c.names))]
         return analyse_matrix(
             c.U[self.indices].reshape(-1, c.m), c.names, c.scale, tol, self.n, c.scaling, prior
         )
+
+    @property
+    def total_rank(self) -> int:
+        """Rank of the whole information (chosen poses, prior, poses measured before)."""
+        F = self.fixed_information
+        ev, vec = np.linalg.eigh(F)
+        rows = [self.candidates.U[self.indices].reshape(-1, self.candidates.m)]
+        rows.append((vec * np.sqrt(np.clip(ev, 0.0, None))).T)
+        J = np.vstack(rows)
+        s = np.linalg.svd(J, compute_uv=False)
+        return int(np.sum(s > H_PRECISION * s[0])) if len(s) and s[0] > 0 else 0
 
     def frame(self) -> pd.DataFrame:
         """The poses as a table with the actuator columns (readable by ``redcal simulate
@@ -609,11 +629,13 @@ class Design:
             algorithm=self.algorithm,
             replicate=self.replicate,
             prior=self.prior_information is not None,
+            measured_poses=self.n_measured,
             log_det=self.log_det,
             log_det_unit=self.log_det_unit,
             d_efficiency_lower_bound=self.d_efficiency_lower_bound,
             efficiency=dict(self.bound, multiplicative=self.certificate.to_dict()),
             rank=ident.rank,
+            total_rank=self.total_rank,
             indices=ident.indices,
             condition_number=ident.condition_number,
             std=[float(s) if np.isfinite(s) else None for s in ident.std],
@@ -676,6 +698,7 @@ def design(
     scaling: str = "tolerance",
     singular_tol: float = SINGULAR,
     source: str | None = None,
+    measured: np.ndarray | None = None,
 ) -> Design:
     """An n-pose design for the parameters ``names`` (default: the default set).
 
@@ -685,6 +708,11 @@ def design(
     task criterion averages (default: the usable candidates); ``task_function(p)`` replaces
     the mechanism's tool point. Geometry ``g`` (default nominal) and noise ``Sigma_as``
     (default the reference scenario's) set the redundancy matrices.
+
+    Sequential design: ``measured`` readings (K, n_q) of the poses measured so far, with
+    ``g`` the current (online) estimate, add their information (H at the actual readings) to
+    the prior; the n poses chosen are then the best next ones, and the efficiency bound is
+    for those n given the measured ones.
     """
     if criterion not in CRITERIA:
         raise DesignError(f"unknown criterion {criterion!r}; choose one of {', '.join(CRITERIA)}")
@@ -715,24 +743,35 @@ def design(
         P = np.asarray(prior, float) * np.outer(cands.scale, cands.scale)
         if P.shape != (cands.m, cands.m):
             raise DesignError(f"the prior information must be {cands.m} x {cands.m}, got {P.shape}")
-    _check_identifiable(cands, P, n)
+    M0 = None if measured is None else measured_information(model, measured, cands.g, cands)
+    fixed = P if M0 is None else (M0 if P is None else P + M0)
+    _check_identifiable(cands, fixed, n)
     weight = None
     if criterion == "task":
         ws = cands.q_a if workspace is None else np.asarray(workspace, float)
         weight = task_weight(model, ws, cands.names, cands.scale, cands.g, task_function)
     crit = Criterion(criterion, weight)
     if algorithm == "greedy":
-        idx = greedy(cands, n, crit, P, replicate)
+        idx = greedy(cands, n, crit, fixed, replicate)
     else:
-        idx = exchange(cands, n, crit, P, replicate, restarts, seed)
-    cert = multiplicative(cands, n, P)
+        idx = exchange(cands, n, crit, fixed, replicate, restarts, seed)
+    cert = multiplicative(cands, n, fixed)
     out = Design(
-        cands, idx, crit, algorithm, P, cert, efficiency_bound(cands, idx, cert, P), replicate
+        cands,
+        idx,
+        crit,
+        algorithm,
+        P,
+        cert,
+        efficiency_bound(cands, idx, cert, fixed),
+        replicate,
+        M0,
+        0 if measured is None else len(measured),
     )
-    ident = out.identifiability()
-    if not np.isfinite(out.log_det) or (P is None and not ident.full_rank):
+    if not np.isfinite(out.log_det) or out.total_rank < cands.m:
+        ident = out.identifiability()
         raise DesignError(
-            f"the {n}-pose design found identifies only {ident.rank} of {cands.m} parameter "
+            f"the {n}-pose design found identifies only {out.total_rank} of {cands.m} parameter "
             f"directions (no information on {'; '.join(ident.null_combinations())}); use more poses"
         )
     return out

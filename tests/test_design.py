@@ -531,3 +531,42 @@ def test_design_study_runs(tmp_path):
     assert s["d_optimal_beats_grid_at_25"] is True
     assert 5 <= s["smallest_matching_n"]["A"] <= 25
     assert read_settings(tmp_path / "poses_D_N25.csv", get_tetra()).shape == (25, 2)
+
+
+def test_design_given_measured_poses_is_the_sequential_next_pose(tetra):
+    g = tetra.true_geometry()
+    measured = true_readings(tetra, grid(tetra, 3)[[0, 4, 8, 2]], g)
+    cand_q = grid(tetra, 6)
+    nxt = D.design(
+        tetra, 1, "D", candidates=cand_q, names=FREE, g=g, measured=measured, algorithm="greedy"
+    )
+    seq = D.sequential(tetra, measured, g, cand_q, FREE)
+    assert np.array_equal(nxt.q_a[0], seq["q_a"]) and nxt.n_measured == 4
+    assert nxt.total_rank == 10 and nxt.identifiability().rank == tetra.redundancy
+    two = D.design(tetra, 3, "D", candidates=cand_q, names=FREE, g=g, measured=measured)
+    M0 = seq["information"]
+    assert two.log_det == pytest.approx(logdet(M0 + two.candidates.total(two.indices)), rel=1e-12)
+    assert 0 < two.d_efficiency_lower_bound <= 1
+
+
+def test_cli_design_next_poses_after_measured(tmp_path, capsys):
+    meas, poses = tmp_path / "meas.csv", tmp_path / "next.csv"
+    assert main(["simulate", "--grid", "3", "--out", str(meas)]) == 0
+    argv = [
+        "design",
+        "--n",
+        "2",
+        "--grid",
+        "9",
+        "--fix",
+        "l_post",
+        "--measured",
+        str(meas),
+        "--out",
+        str(poses),
+        "--restarts",
+        "0",
+    ]
+    assert main(argv) == 0
+    assert "given the 9 poses measured so far" in capsys.readouterr().out
+    assert read_settings(poses, get_tetra()).shape == (2, 2)

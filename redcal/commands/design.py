@@ -16,6 +16,7 @@ from redcal.commands.common import (
     command,
     emit_json,
     guard_outputs,
+    load_readings,
     model_of,
     provenance,
 )
@@ -61,6 +62,13 @@ def register(sub) -> None:
     p.add_argument("--restarts", type=int, default=3, help="random restarts of the exchange")
     p.add_argument("--seed", type=int, default=0, help="seed of the random restarts")
     p.add_argument(
+        "--measured",
+        type=Path,
+        metavar="FILE",
+        help="measurement file of the poses measured so far: choose the next --n poses given "
+        "them (linearised at --geometry, e.g. the current estimate from calibrate --json)",
+    )
+    p.add_argument(
         "--replicate", action="store_true", help="allow a candidate to be chosen more than once"
     )
     p.add_argument(
@@ -75,11 +83,13 @@ def run(args) -> int:
     from estimation.design import design
 
     model = model_of(args)
-    guard_outputs([args.candidates, args.geometry, args.prior], [args.out, args.json])
+    inputs = [args.candidates, args.geometry, args.prior, args.measured]
+    guard_outputs(inputs, [args.out, args.json])
     if args.restarts < 0:
         raise ValueError(f"--restarts must not be negative, got {args.restarts}")
     cal = Calibrator(model, **calibrator_options(args, model))
     candidates = None if args.candidates is None else read_settings(args.candidates, model)
+    measured = None if args.measured is None else load_readings(args.measured, model).q
     result = design(
         model,
         args.n,
@@ -95,6 +105,7 @@ def run(args) -> int:
         args.seed,
         args.replicate,
         source=None if args.candidates is None else str(args.candidates),
+        measured=measured,
     )
     data = dict(result.to_dict(), provenance=provenance(args, model, args.candidates))
     c = data["candidates"]
@@ -102,6 +113,8 @@ def run(args) -> int:
         f"{args.criterion}-optimal design of {result.n} poses for {len(cal.names)} parameters of "
         f"{model.name} ({args.algorithm}; {c['usable']} usable candidates of {c['total']})"
     )
+    if measured is not None:
+        print(f"  given the {len(measured)} poses measured so far ({args.measured})")
     for reason, rows in c["dropped"].items():
         print(f"  dropped {len(rows)} candidates: {reason}")
     print(
@@ -109,8 +122,9 @@ def run(args) -> int:
         f"(tolerance units); rank {data['rank']} of {len(cal.names)}"
     )
     print(
-        f"D-efficiency >= {result.d_efficiency_lower_bound:.4f} (Kiefer-Wolfowitz certificate "
-        f"of the multiplicative algorithm, {result.certificate.iterations} iterations)"
+        f"D-efficiency >= {result.d_efficiency_lower_bound:.4f} against the best {result.n}-pose "
+        f"design (Kiefer-Wolfowitz certificate of the multiplicative algorithm, "
+        f"{result.certificate.iterations} iterations)"
     )
     print("indices: " + ", ".join(f"{k} {v:.4g}" for k, v in data["indices"].items()))
     write_table(result.frame(), args.out)
