@@ -711,7 +711,10 @@ def _history(rep: Report, result: dict, model: Mechanism | None) -> None:
     try:
         n = np.array([h["n"] for h in hist], float)
         est = np.array([h["estimate"] for h in hist], float).reshape(len(hist), -1)
-        std = np.array([h["std"] for h in hist], float).reshape(len(hist), -1)
+        # std is None before the first update that has a covariance: NaN, left blank
+        blank = [np.nan] * len(names)
+        std = np.array([blank if h.get("std") is None else h["std"] for h in hist], float)
+        std = std.reshape(len(hist), -1)
     except (KeyError, TypeError, ValueError) as exc:
         rep.omit("Online history", f"the history is not a list of {{n, estimate, std}} ({exc})")
         return
@@ -833,8 +836,9 @@ def _design(rep: Report, design: dict) -> None:
         if w is not None:
             frame["weight"] = w
         rep.table("design_poses", frame, formats={c: ".6g" for c in frame.columns})
+    done = set(SETTINGS_KEYS) | {"weights"} | _design_parameters(rep, design)
     for key, v in design.items():
-        if key in SETTINGS_KEYS or _scalar(v) or key == "weights":
+        if key in done or _scalar(v):
             continue
         frame = _as_frame(v)
         if frame is not None:
@@ -842,13 +846,45 @@ def _design(rep: Report, design: dict) -> None:
             rep.table(f"design_{_slug(key)}", frame)
 
 
+def _design_parameters(rep: Report, design: dict) -> set[str]:
+    """One table of everything the design gives per parameter (lists as long as its
+    'parameters', objects keyed by them); returns the keys it used."""
+    names = design.get("parameters")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+        return set()
+    columns: dict[str, list] = {}
+    for key, v in design.items():
+        if key == "parameters":
+            continue
+        if isinstance(v, list) and len(v) == len(names) and all(_scalar(x) for x in v):
+            columns[key] = v
+        elif isinstance(v, dict) and set(v) == set(names) and all(_scalar(x) for x in v.values()):
+            columns[key] = [v[n] for n in names]
+    if not columns:
+        return set()
+    rep.heading("Per parameter")
+    frame = pd.DataFrame({"parameter": names, **columns})
+    rep.table("design_parameters", frame, left=("parameter",))
+    return {"parameters", *columns}
+
+
+def _flatten(v: dict, prefix: str = "") -> dict:
+    out: dict = {}
+    for k, x in v.items():
+        if isinstance(x, dict):
+            out.update(_flatten(x, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = x if _scalar(x) else json.dumps(x)[:200]
+    return out
+
+
 def _slug(key: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in key)[:40]
 
 
 def _as_frame(v: object) -> pd.DataFrame | None:
-    """A table from a JSON value: an object of scalars, an object of objects, a list of
-    objects, or a list of scalars (anything else is not shown)."""
+    """A table from a JSON value: an object (of scalars, of objects, or nested: flattened to
+    dotted fields), a list of objects, or a list of scalars (anything else is not shown)."""
     if isinstance(v, dict) and v:
         if all(_scalar(x) for x in v.values()):
             return pd.DataFrame({"field": list(v), "value": [_fmt(x) for x in v.values()]})
@@ -858,6 +894,8 @@ def _as_frame(v: object) -> pd.DataFrame | None:
                 for k, x in v.items()
             ]
             return pd.DataFrame(rows)
+        flat = _flatten(v)
+        return pd.DataFrame({"field": list(flat), "value": [_fmt(x) for x in flat.values()]})
     if isinstance(v, list) and v:
         if all(isinstance(x, dict) for x in v):
             return pd.DataFrame(

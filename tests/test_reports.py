@@ -75,6 +75,10 @@ def design(tetra):
         poses=q_a.tolist(),
         weights=np.linspace(0.5, 1.5, 12).tolist(),
         criteria=dict(logdet=12.5, trace=3.1e-6),
+        parameters=["a_base", "h_apex"],
+        std=[0.01, 2e-5],
+        verdicts=dict(a_base="identifiable", h_apex="weak"),
+        efficiency=dict(bound=0.95, multiplicative=dict(iterations=416)),
         comparison=[dict(design="grid", logdet=10.1), dict(design="optimised", logdet=12.5)],
     )
 
@@ -212,6 +216,20 @@ def test_design_section_tolerates_its_input(full, design):
     got = pd.read_csv(full[0] / "design_poses.csv")
     np.testing.assert_allclose(got[["qx [mm]", "qy [mm]"]], np.array(design["poses"]), atol=1e-12)
     assert "Pose design" in page and "comparison" in page and "optimised" in page
+    per = pd.read_csv(full[0] / "design_parameters.csv")  # per-parameter lists, one table
+    assert list(per.columns) == ["parameter", "std", "verdicts"] and per["verdicts"][1] == "weak"
+    eff = pd.read_csv(full[0] / "design_efficiency.csv").set_index("field")["value"]
+    assert float(eff["multiplicative.iterations"]) == 416  # nested objects flattened
+
+
+def test_history_before_the_first_covariance(tmp_path, demo, online_like):
+    """The online calibrator writes std None until it has a covariance: left blank."""
+    history = [dict(online_like[0], std=None)] + online_like[1:]
+    out = tmp_path / "h"
+    write_report(out, result=dict(demo[2].to_dict(), history=history))
+    hist = pd.read_csv(out / "history.csv")
+    assert hist[hist["n"] == 10]["std"].isna().all() and hist[hist["n"] > 10]["std"].notna().all()
+    assert (out / "history.png").exists()
 
 
 # the workspace map against finite differences ------------------------------------------
