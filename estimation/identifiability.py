@@ -694,11 +694,11 @@ def monte_carlo(
     that only the noise and the nonlinearity of the model separate the estimate from the
     truth. ``method``: ``calibrator`` fits each dataset with estimation.calibrate.Calibrator
     (GTSAM LM, the production estimator); ``batched`` runs Gauss-Newton on all datasets at
-    once (same estimator, eq. 19, about 20x faster). ``prior``: None or ``"tolerances"``.
-    With the prior, each dataset also draws the prior mean around the truth (the prior is a
-    pseudo-measurement), so that in the linear regime the spread of the estimates is the
-    posterior covariance (J^T J + P)^-1. Returns the estimates and a mask of the fits that
-    converged.
+    once (same estimator, eq. 19; 8x faster for 50 fits on tetra2dof's 25-pose grid).
+    ``prior``: None or ``"tolerances"``. With the prior, each dataset also draws the prior
+    mean around the truth (the prior is a pseudo-measurement), so that in the linear regime
+    the spread of the estimates is the posterior covariance (J^T J + P)^-1. Returns the
+    estimates and a mask of the fits that converged.
     """
     idx = model.index(list(names))
     g_true = np.asarray(g_true, float)
@@ -822,9 +822,11 @@ def nonlinearity_check(
     """Compare the linearised covariance (J^T J + prior)^-1 at the truth with a quick Monte
     Carlo on the same design, and warn when they disagree.
 
-    The band (0.7, 1.4) on the std ratio suits about 50 trials: the sample std of 50
-    Gaussian draws leaves it with probability ~5e-4 per parameter. A bias beyond half a
-    predicted std also counts as disagreement. ``g_true`` defaults to the model's reference
+    The band (0.7, 1.4) on the std ratio suits about 50 trials: when the linear covariance
+    is right, the sample std of 50 Gaussian draws leaves it with probability 1.1e-3 per
+    parameter (chi-square with 49 dof). A bias beyond half a predicted std also counts as
+    disagreement (probability 4e-4 per parameter for 50 trials); with 10 parameters about
+    1.5% of checks of a linear problem warn. ``g_true`` defaults to the model's reference
     true geometry.
     """
     g_true = model.true_geometry() if g_true is None else np.asarray(g_true, float)

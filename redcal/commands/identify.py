@@ -130,6 +130,10 @@ def run(args) -> int:
             print(
                 "\nMonte Carlo check skipped: the parameters are not identifiable", file=sys.stderr
             )
+        elif args.prior not in (None, "tolerances"):
+            print(
+                "\nMonte Carlo check skipped: it supports --prior tolerances only", file=sys.stderr
+            )
         else:
             check = ident.nonlinearity_check(
                 model,
