@@ -79,6 +79,7 @@ import numpy as np
 from scipy import sparse
 from scipy.optimize import least_squares
 
+from estimation.factors import gaussian
 from estimation.mechanism import Mechanism
 from estimation.transforms import FORMS, forward, left, whitener
 
@@ -291,7 +292,7 @@ def joint_graph(problem: JointProblem) -> tuple[gtsam.NonlinearFactorGraph, _Gra
     form) and a loop-closure factor f_c(x_k, g) = 0 with a Constrained (hard) noise model."""
     ev = _GraphEvaluator(problem)
     graph = gtsam.NonlinearFactorGraph()
-    measurement = gtsam.noiseModel.Gaussian.Covariance(problem.Sigma_r)
+    measurement = gaussian(problem.Sigma_r)
     closure = gtsam.noiseModel.Constrained.All(problem.model.n_fc)
     for k in range(problem.K):
         keys = [pose_key(k), G]

@@ -83,7 +83,8 @@ class OnlineCalibrator:
             self.drift = d
         self.segment_poses, self.segment_seconds = segment_poses, segment_seconds
         self.W = factors.whitener(self.config.Sigma_as, "Sigma_as")
-        self.q = np.empty((0, model.n_q))
+        self._q = np.empty((64, model.n_q))  # grows by doubling: appending is O(1) per pose
+        self._n = 0
         self.ids: list[str] = []
         self.t: list[float] = []
         self.state = np.empty((0, 0))  # per-pose forward states, to warm-start
@@ -98,6 +99,19 @@ class OnlineCalibrator:
     @property
     def names(self) -> list[str]:
         return self.config.names
+
+    @property
+    def q(self) -> np.ndarray:
+        """The stored readings, (K, n_q)."""
+        return self._q[: self._n]
+
+    def _append(self, q: np.ndarray) -> None:
+        if self._n + len(q) > len(self._q):
+            grown = np.empty((max(2 * len(self._q), self._n + len(q)), self._q.shape[1]))
+            grown[: self._n] = self._q[: self._n]
+            self._q = grown
+        self._q[self._n : self._n + len(q)] = q
+        self._n += len(q)
 
     def _key(self, j: int) -> int:
         return gtsam.symbol("g", j)
@@ -249,7 +263,7 @@ class OnlineCalibrator:
             self.segments[j].rows.append(start + i)
             groups.setdefault(j, []).append(start + i)
             self.t.append(np.nan if tt[i] is None else float(tt[i]))
-        self.q = np.vstack([self.q, q])
+        self._append(q)
         self.ids += ids
         current = self._current() if self.isam is not None else {}
         try:
@@ -258,7 +272,7 @@ class OnlineCalibrator:
                 x = current.get(self.segments[j].key, self._x0)
                 lin[j] = (x, *self._linearise(np.array(rows), x))
         except CalibrationError as exc:  # the poses are not kept
-            self.q = self.q[:start]
+            self._n = start
             del self.ids[start:], self.t[start:]
             for seg in self.segments:
                 seg.rows = [r for r in seg.rows if r < start]
