@@ -90,3 +90,15 @@ def test_bad_online_options(tetra):
         OnlineCalibrator(tetra, fix=["l_post"], drift=1e-3)
     with pytest.raises(ValueError, match="drift std must be positive"):
         OnlineCalibrator(tetra, fix=["l_post"], drift=-1.0, segment_poses=5)
+
+
+def test_online_study_end_to_end(tmp_path):
+    import json
+
+    from studies import online
+
+    assert online.main(["--poses", "60", "--segment", "20", "--out", str(tmp_path), "--quiet"]) == 0
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["constant"]["final_vs_batch_max_std"] < 1e-3
+    assert (tmp_path / "drift_tracking.png").stat().st_size > 10_000
+    assert (tmp_path / "report" / "report.html").exists()
