@@ -20,6 +20,7 @@ import numpy as np
 from scipy import stats
 
 from estimation import OPTIMIZERS, ROBUST, factors
+from estimation.errors import CalibrationError, RankDeficientError
 from estimation.identifiability import analyse
 from estimation.mechanism import Mechanism
 from estimation.redundancy import redundancy
@@ -27,14 +28,6 @@ from estimation.results import CalibrationResult
 from estimation.transforms import FORMS, left, reading_covariance, whitener
 
 G = gtsam.symbol("g", 0)
-
-
-class CalibrationError(RuntimeError):
-    """The calibration could not be carried out; the message says why and what to do."""
-
-
-class RankDeficientError(CalibrationError):
-    """The free parameters are not identifiable from the poses."""
 
 
 @dataclass

@@ -49,6 +49,7 @@ import numpy as np
 import pandas as pd
 import scipy.linalg
 
+from estimation import ALGORITHMS, CRITERIA, DEFAULT_GRID
 from estimation.identifiability import (
     H_PRECISION,
     Identifiability,
@@ -61,11 +62,8 @@ from estimation.redundancy import redundancy
 from estimation.simulate import grid as settings_grid
 from estimation.transforms import Forward, kinematics, left, reading_covariance, whitener
 
-CRITERIA = ("D", "A", "E", "task")
-ALGORITHMS = ("exchange", "greedy")
 SINGULAR = 1e-5  # relative smallest singular value of the column-equilibrated Jacobians
 RIDGE = 1e-10  # relative ridge that keeps the information invertible while it is singular
-DEFAULT_GRID = 17  # candidates: a 17 x 17 grid (for tetra2dof it contains the paper's 5 x 5)
 
 
 class DesignError(ValueError):

@@ -19,14 +19,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from estimation.errors import InputError
 from estimation.mechanism import Mechanism
 
 OPTIONAL = ("pose", "t")
 PARQUET = (".parquet", ".pq")
-
-
-class InputError(ValueError):
-    """Bad user input: the message names the file, row and column (or the name)."""
 
 
 @dataclass
@@ -181,7 +178,7 @@ def read_settings(path: str | Path, model: Mechanism) -> np.ndarray:
     return np.column_stack([_numeric(path, frame, c) for c in model.actuator_names])
 
 
-def _load_json(path: Path) -> dict:
+def load_json(path: Path) -> dict:
     if not path.exists():
         raise InputError(f"{path}: no such file")
     try:
@@ -197,7 +194,7 @@ def read_geometry(path: str | Path, model: Mechanism) -> np.ndarray:
     """Full g from a geometry file {"model": ..., "parameters": {name: value}} (missing
     names stay nominal); also accepts a result file of ``calibrate --json``."""
     path = Path(path)
-    data = _load_json(path)
+    data = load_json(path)
     if data.get("model", model.name) != model.name:
         raise InputError(f"{path}: geometry of model '{data['model']}', not '{model.name}'")
     params = data.get("parameters")
@@ -232,7 +229,7 @@ def read_prior(
     """A Gaussian prior {"names": [...], "mean": [...], "covariance": [[...]]} restricted to
     ``names``; names missing from the file get no prior (zero information)."""
     path = Path(path)
-    data = _load_json(path)
+    data = load_json(path)
     try:
         pnames = list(data["names"])
         mean = np.asarray(data["mean"], float)
@@ -262,7 +259,7 @@ def read_result(path: str | Path):
     from estimation.results import CalibrationResult
 
     path = Path(path)
-    data = _load_json(path)
+    data = load_json(path)
     try:
         return CalibrationResult.from_dict(data)
     except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:

@@ -12,13 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from estimation.errors import CalibrationError
 from estimation.mechanism import Mechanism
 from estimation.redundancy import Redundancy, redundancy
 from estimation.transforms import left, whitener
-
-
-class CalibrationError(RuntimeError):
-    """The calibration could not be carried out (non-convergence, rank deficiency)."""
 
 
 @dataclass

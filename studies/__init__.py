@@ -1,1 +1,1 @@
-"""Runnable experiments: each module runs as ``python -m studies.NAME`` and ``redcal study NAME``."""
+"""Runnable experiments: each runs as ``python -m studies.NAME`` and ``redcal study NAME``."""

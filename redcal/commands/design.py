@@ -6,7 +6,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from estimation.io import read_settings, write_table
 from redcal.commands.common import (
     add_model,
     add_noise,
@@ -23,7 +22,7 @@ from redcal.commands.common import (
 
 
 def register(sub) -> None:
-    from estimation.design import ALGORITHMS, CRITERIA, DEFAULT_GRID
+    from estimation import ALGORITHMS, CRITERIA, DEFAULT_GRID
 
     p = command(
         sub,
@@ -81,6 +80,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from estimation.calibrate import Calibrator
     from estimation.design import design
+    from estimation.io import read_settings, write_table
 
     model = model_of(args)
     inputs = [args.candidates, args.geometry, args.prior, args.measured]

@@ -5,8 +5,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from estimation.io import InputError, read_settings
-from estimation.simulate import UnreachableError, check_reachable, grid
 from redcal.commands.common import (
     add_model,
     add_noise,
@@ -72,6 +70,9 @@ def register(sub) -> None:
 
 def settings(args, model):
     """Actuator settings from --poses or --grid, checked reachable; and their source."""
+    from estimation.io import InputError, read_settings
+    from estimation.simulate import UnreachableError, check_reachable, grid
+
     if args.poses is not None:
         q_a = read_settings(args.poses, model)
         try:
@@ -88,6 +89,7 @@ def settings(args, model):
 def run(args) -> int:
     from estimation import identifiability as ident
     from estimation.calibrate import Calibrator
+    from estimation.io import InputError
 
     model = model_of(args)
     guard_outputs([args.poses, args.geometry, args.prior], [args.json])

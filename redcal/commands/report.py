@@ -6,7 +6,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from estimation.io import _load_json
 from redcal.commands.common import command, guard_outputs
 
 
@@ -44,6 +43,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from estimation.io import load_json
     from reports.html import check_design, check_identify, check_result, write_report
 
     inputs = [args.result, args.identify, args.design]
@@ -57,7 +57,7 @@ def run(args) -> int:
         ("design", args.design, check_design),
     ):
         if path is not None:
-            docs[key] = _load_json(path)
+            docs[key] = load_json(path)
             check(docs[key], str(path))
     html = write_report(args.out, **docs)
     print(f"wrote {html}", file=sys.stderr)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 from importlib import import_module
 
-from estimation.io import InputError
 from redcal.commands.common import command
 
 STUDIES = {
@@ -34,6 +33,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from estimation.io import InputError
+
     module = f"studies.{args.name}"
     try:
         study = import_module(module)
