@@ -128,10 +128,14 @@ def main(argv: list[str] | None = None) -> int:
         write_data(exp)
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        write_json(
-            dict(exp.result.to_dict(), model=exp.result.model.name), args.out / "result.json"
-        )
-        write_json(exp.nominal.to_dict(), args.out / "identify.json")
+        from reports.html import write_report
+
+        result, ident = exp.result.to_dict(), dict(exp.nominal.to_dict(), model="tetra2dof")
+        write_json(result, args.out / "result.json")
+        write_json(ident, args.out / "identify.json")
+        html = write_report(args.out / "report", result=result, identify=ident)
+        if not args.quiet:
+            print(f"wrote {html}")
     return 0
 
 

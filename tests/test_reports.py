@@ -26,13 +26,13 @@ from estimation.io import InputError, read_measurements
 from estimation.redundancy import redundancy
 from estimation.simulate import random_settings, simulate
 from reports.html import write_report
+from reports.screenshot import chromium, screenshot
 from reports.workspace import std_map, tool_points, tool_std
 
 from .conftest import scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 DEMO = ROOT / "data" / "tetra2dof_demo.csv"
-CHROMIUM = Path("/usr/bin/chromium")
 
 
 # inputs: real results of the library --------------------------------------------------
@@ -307,26 +307,10 @@ def test_wrong_input_kinds_are_refused(tmp_path, demo):
 
 
 # the page in a browser ----------------------------------------------------------------
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="headless Chromium not installed")
+@pytest.mark.skipif(chromium() is None, reason="headless Chromium not installed")
 def test_renders_in_headless_chromium(full, tmp_path):
     shot = tmp_path / "shot.png"
-    cmd = [
-        str(CHROMIUM),
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-quic",
-        "--no-first-run",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        f"--user-data-dir={tmp_path / 'profile'}",
-        f"--screenshot={shot}",
-        "--window-size=1200,3000",
-        full[1].resolve().as_uri(),
-    ]
-    subprocess.run(cmd, capture_output=True, timeout=120, check=False)
-    assert shot.exists(), "Chromium wrote no screenshot"
+    screenshot(full[1], shot, 1200, 3000)
     img = np.asarray(Image.open(shot).convert("RGB"), float) / 255
     assert img.shape[:2] == (3000, 1200)
     assert img.std() > 0.05  # not a blank page
