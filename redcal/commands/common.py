@@ -22,8 +22,14 @@ def _input_error(message: str) -> Exception:
     return InputError(message)
 
 
-class Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    pass
+class Formatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the example's line breaks; shows a flag's default when it has a real one."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text or action.default in (None, [], False, argparse.SUPPRESS):
+            return text
+        return text + " (default: %(default)s)"
 
 
 def command(sub, name: str, help: str, example: str) -> argparse.ArgumentParser:
