@@ -62,7 +62,7 @@ def _compile(
                 scalar.append(sp.lambdify(list(args), exprs, modules="math", cse=True))
             stacked = template.copy()[None, :]
             try:
-                stacked[0, varying] = scalar[0](*(float(np.ravel(c)[0]) for c in columns))
+                stacked[0, varying] = scalar[0](*np.hstack(columns).tolist())
             except (
                 ValueError,
                 OverflowError,

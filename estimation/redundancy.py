@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimation.mechanism import Mechanism
-from estimation.transforms import Forward, forward, inverse
+from estimation.transforms import Forward, forward, inverse, inverse_jacobians
 
 
 @dataclass
@@ -117,14 +117,28 @@ def redundancy(
         x0=None if warm is None else warm.fwd.x,
     )
     # eq. 15: map the fitted pose back through the inverse transform (eq. 3, 10)
-    inv = inverse(model, fwd.p, g, q_a0=fwd.q_a, q_c0=fwd.q_c, M_c=M_c, jacobians=jacobians)
-    b = inv.blocks
-    h = np.hstack([inv.q_a, b["f_s"]])
-    converged = fwd.converged & inv.converged
+    if M_c is None:
+        # loop closure held exactly: the fitted pose is reached with (q_a', q_c), which is
+        # then the inverse transform of p (the least squares of eq. 4 have zero residual
+        # there); one evaluation at the solution gives f_s and the blocks of eq. 9
+        b = model.evaluate(fwd.p, fwd.q_a, fwd.q_c, g)
+        q_a_h = fwd.q_a
+        scale = 1.0 + np.abs(fwd.x).max(axis=1)
+        converged = fwd.converged & np.all(np.abs(b["f_c"]) <= 1e-8 * scale[:, None], axis=1)
+        if jacobians:
+            b.update(fwd.param_blocks)  # at the same point
+            A_c_minus, L_c_minus, ok = inverse_jacobians(model, b)
+            converged &= ok
+    else:
+        inv = inverse(model, fwd.p, g, q_a0=fwd.q_a, q_c0=fwd.q_c, M_c=M_c, jacobians=jacobians)
+        b, q_a_h = inv.blocks, inv.q_a
+        A_c_minus, L_c_minus = inv.A_c_minus, inv.L_c_minus
+        converged = fwd.converged & inv.converged
+    h = np.hstack([q_a_h, b["f_s"]])
     if not jacobians:
         return Redundancy(h - q, None, h, fwd.p, fwd.q_c, fwd.q_a, converged, fwd)
-    A_minus = np.concatenate([inv.A_c_minus, b["A_s"]], axis=1)  # eq. 10
-    L_minus = np.concatenate([inv.L_c_minus, b["L_s"]], axis=1)
+    A_minus = np.concatenate([A_c_minus, b["A_s"]], axis=1)  # eq. 10
+    L_minus = np.concatenate([L_c_minus, b["L_s"]], axis=1)
     H = A_minus @ fwd.L_plus + L_minus  # eq. 20
     converged &= np.all(np.isfinite(H), axis=(1, 2))
     return Redundancy(h - q, H, h, fwd.p, fwd.q_c, fwd.q_a, converged, fwd)

@@ -122,9 +122,22 @@ def left(W: np.ndarray, A: np.ndarray) -> np.ndarray:
     return np.tensordot(A, W, axes=([1], [1])).transpose(0, 2, 1)
 
 
+_WHITENERS: dict[bytes, np.ndarray] = {}  # the few reading covariances of a process
+
+
 def whitener(Sigma: np.ndarray, what: str = "covariance") -> np.ndarray:
-    """W with W^T W = Sigma^-1 (W = L^-1 for Sigma = L L^T); clear error if not SPD."""
+    """W with W^T W = Sigma^-1 (W = L^-1 for Sigma = L L^T); clear error if not SPD.
+    Cached by value: the single-pose path (online updates) asks for the same one often."""
     Sigma = np.asarray(Sigma, float)
+    key = Sigma.tobytes() + repr(Sigma.shape).encode()
+    if key not in _WHITENERS:
+        if len(_WHITENERS) > 64:
+            _WHITENERS.clear()
+        _WHITENERS[key] = _whitener(Sigma, what)
+    return _WHITENERS[key].copy()
+
+
+def _whitener(Sigma: np.ndarray, what: str) -> np.ndarray:
     if Sigma.ndim != 2 or Sigma.shape[0] != Sigma.shape[1]:
         raise ValueError(f"{what} must be a square matrix, got shape {Sigma.shape}")
     if not np.all(np.isfinite(Sigma)) or not np.allclose(Sigma, Sigma.T, rtol=1e-10, atol=0):
@@ -242,17 +255,24 @@ def inverse(
     sol = _newton(linearise, x0, max_iter, xtol)
     out = Inverse(sol.x[:, :n_a], sol.x[:, n_a:], sol.converged, sol.iterations, sol.blocks)
     if jacobians:
-        # eq. 9 by least squares, with the blocks of the last Newton step (converged: the
-        # step taken after them is below xtol, so their error is second order in it)
+        # blocks of the last Newton step (converged: the step taken after them is below
+        # xtol, so their error is second order in it)
         b = dict(sol.blocks, **model.evaluate_param(p, out.q_a, out.q_c, g))
-        WB = left(W_c, np.concatenate([b["B_a"], b["B_c"]], axis=2))
-        rhs = -left(W_c, np.concatenate([b["A_c"], b["L_c"]], axis=2))
-        d, ok = lstsq(WB, rhs)
-        out.A_c_minus = d[:, :n_a, : model.n_p]
-        out.L_c_minus = d[:, :n_a, model.n_p :]
+        out.A_c_minus, out.L_c_minus, ok = inverse_jacobians(model, b, W_c)
         out.blocks = b
         out.converged &= ok
     return out
+
+
+def inverse_jacobians(
+    model: Mechanism, b: dict, W_c: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A_c^- = dq_a/dp and L_c^- = dq_a/dg of the inverse transform (eq. 7-9), solved as the
+    least-squares problem behind eq. 9 (no normal equations), from the blocks at a solution."""
+    W_c = np.eye(model.n_fc) if W_c is None else W_c
+    WB = left(W_c, np.concatenate([b["B_a"], b["B_c"]], axis=2))
+    d, ok = lstsq(WB, -left(W_c, np.concatenate([b["A_c"], b["L_c"]], axis=2)))
+    return d[:, : model.n_a, : model.n_p], d[:, : model.n_a, model.n_p :], ok
 
 
 # forward transform (eq. 11-14) -------------------------------------------------------
@@ -268,6 +288,7 @@ class Forward:
     iterations: np.ndarray
     x: np.ndarray
     L_plus: np.ndarray | None = None
+    param_blocks: dict | None = None  # L_c, L_s at the solution (with jacobians)
 
 
 def _forward_parts(model, form, q_a, q_s, W, W_s, W_c):
@@ -377,6 +398,7 @@ def forward(
         c_g, r_g = sensitivity(b, bp)
         dx, ok = constrained_lstsq(c_g, C if c_g is not None else None, r_g, J)
         out.L_plus = dx[:, : model.n_p, :]
+        out.param_blocks = bp
         out.converged &= ok
     return out
 

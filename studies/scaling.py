@@ -7,7 +7,10 @@ settings).
 Measured, as wall-clock medians of up to R repeats in one process (fewer when a case's repeats
 pass a time budget), after a warm-up that compiles the model:
 
-- ``H``: Delta_q and H of all poses at the nominal geometry (estimation.redundancy), us/pose;
+- ``H``: Delta_q and H of all poses at the nominal geometry from the nominal pose (a cold
+  start 0.3 mm of geometry away from the readings: the slowest case), us/pose;
+- ``H_warm``: the same at the true geometry, warm-started from an evaluation at a geometry
+  1e-4 mm away (what every iteration of a calibration does), us/pose;
 - ``batch``: Calibrator(fix=["l_post"]).fit from nominal (GTSAM, block factors), seconds;
 - ``joint_gtsam`` / ``joint_scipy``: the full joint problem (estimation.joint), seconds, and
   the largest difference of its estimate from the batch estimate, in predicted std;
@@ -53,6 +56,7 @@ FIX = ["l_post"]
 SIZES = {
     "full": dict(
         H=[100, 1_000, 10_000, 100_000],
+        H_warm=[100, 1_000, 10_000, 100_000],
         batch=[100, 300, 1_000, 2_000, 10_000, 100_000],
         online=[100, 1_000, 10_000, 100_000],
         joint_gtsam=[100, 300, 1_000, 2_000],
@@ -60,6 +64,7 @@ SIZES = {
     ),
     "quick": dict(
         H=[100, 1_000, 10_000],
+        H_warm=[100, 1_000, 10_000],
         batch=[100, 1_000, 10_000],
         online=[100, 1_000, 10_000],
         joint_gtsam=[100, 1_000],
@@ -98,6 +103,14 @@ class Data:
 def bench_H(data: Data, K: int, repeats: int) -> dict:
     m, q = data.model, data.q[:K]
     med, best, n, red = _time(lambda: redundancy(m, q, m.nominal, data.Sigma), repeats)
+    assert red.converged.all()
+    return dict(median_s=med, min_s=best, repeats=n, us_per_pose=1e6 * med / K)
+
+
+def bench_H_warm(data: Data, K: int, repeats: int) -> dict:
+    m, q, g = data.model, data.q[:K], data.model.true_geometry()
+    prev = redundancy(m, q, g + 1e-4, data.Sigma)
+    med, best, n, red = _time(lambda: redundancy(m, q, g, data.Sigma, warm=prev), repeats)
     assert red.converged.all()
     return dict(median_s=med, min_s=best, repeats=n, us_per_pose=1e6 * med / K)
 
@@ -187,6 +200,8 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=No
         warnings.simplefilter("ignore")  # convergence warnings would repeat per run
         for K in sizes.get("H", []):
             add("H", K, bench_H(data, K, repeats))
+        for K in sizes.get("H_warm", []):
+            add("H_warm", K, bench_H_warm(data, K, repeats))
         for K in sizes.get("batch", []):
             add("batch", K, bench_batch(data, K, repeats if K < 100_000 else 1, batch))
         for K in sizes.get("joint_gtsam", []):
@@ -224,7 +239,9 @@ def _value(rows: list[dict], method: str, K: int, key: str = "median_s"):
 def headline(rows: list[dict]) -> dict:
     """The figures the issue asks for (None where not measured)."""
     out = {
-        f"H_us_per_pose_K{K}": _value(rows, "H", K, "us_per_pose") for K in (1_000, 10_000, 100_000)
+        f"{name}_us_per_pose_K{K}": _value(rows, name, K, "us_per_pose")
+        for name in ("H", "H_warm")
+        for K in (1_000, 10_000, 100_000)
     }
     out.update({f"batch_s_K{K}": _value(rows, "batch", K) for K in (1_000, 10_000, 100_000)})
     b = _value(rows, "batch", 1_000)
@@ -283,7 +300,8 @@ def plot(summary: dict, path: Path) -> None:
     frame = pd.DataFrame(summary["rows"])
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     labels = dict(
-        H="Delta_q + H",
+        H="Delta_q + H (cold, nominal)",
+        H_warm="Delta_q + H (warm)",
         batch="batch calibration",
         joint_gtsam="joint (GTSAM)",
         joint_scipy="joint (scipy)",
