@@ -240,8 +240,8 @@ class Calibrator:
             params = gtsam.GaussNewtonParams()
             make = gtsam.GaussNewtonOptimizer
         params.setMaxIterations(self.max_iter)
-        params.setRelativeErrorTol(1e-14)
-        params.setAbsoluteErrorTol(1e-14)
+        params.setRelativeErrorTol(1e-10)  # chi2 to 1e-10: the step is then ~1e-5 std
+        params.setAbsoluteErrorTol(0.0)
         opt = make(graph, values, params)
         try:
             result = opt.optimize()

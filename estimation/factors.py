@@ -56,19 +56,13 @@ class PoseEvaluator:
         return g
 
     def __call__(self, x: np.ndarray, jacobians: bool = True) -> Redundancy:
-        """The poses at g(x); H only when asked (GTSAM's error-only calls skip it)."""
+        """The poses at g(x), with H always: GTSAM asks for the error at a trial point and,
+        once it accepts it (nearly always, with LM's small damping), linearises there next;
+        computing H with the error costs less than fitting every pose twice."""
         x = np.asarray(x, float)
-        stale = self._x is None or not np.array_equal(x, self._x)
-        if stale or (jacobians and self._red.H is None):
+        if self._x is None or not np.array_equal(x, self._x):
             red = redundancy(
-                self.model,
-                self.q,
-                self.g(x),
-                self.Sigma_as,
-                self.form,
-                self.M_c,
-                warm=self._warm,
-                jacobians=jacobians,
+                self.model, self.q, self.g(x), self.Sigma_as, self.form, self.M_c, warm=self._warm
             )
             bad = ~red.converged
             if bad.any():

@@ -36,13 +36,16 @@ class Redundancy:
 
 def _slice(red: Redundancy, sl: slice) -> Redundancy:
     """The poses ``sl`` of a result (enough of it to warm-start the Newton iterations)."""
+    f = red.fwd
     fwd = Forward(
-        red.fwd.p[sl],
-        red.fwd.q_c[sl],
-        red.fwd.q_a[sl],
-        red.fwd.converged[sl],
-        red.fwd.iterations[sl],
-        red.fwd.x[sl],
+        f.p[sl],
+        f.q_c[sl],
+        f.q_a[sl],
+        f.converged[sl],
+        f.iterations[sl],
+        f.x[sl],
+        dx_dg=None if f.dx_dg is None else f.dx_dg[sl],
+        g=None if f.g is None else (f.g[sl] if f.g.ndim == 2 else f.g),
     )
     return Redundancy(
         red.delta_q[sl],
@@ -54,6 +57,24 @@ def _slice(red: Redundancy, sl: slice) -> Redundancy:
         red.converged[sl],
         fwd,
     )
+
+
+def _predicted_start(warm: Redundancy | None, g: np.ndarray) -> np.ndarray | None:
+    """The previous solution moved along its sensitivity dx/dg to the new g: a first-order
+    prediction that saves the calibration loop about one Newton iteration per evaluation."""
+    if warm is None:
+        return None
+    fwd = warm.fwd
+    if fwd.dx_dg is None or fwd.g is None:
+        return fwd.x
+    dg = np.asarray(g, float) - fwd.g
+    step = (
+        np.einsum("kij,...j->ki", fwd.dx_dg, dg)
+        if dg.ndim == 1
+        else np.einsum("kij,kj->ki", fwd.dx_dg, dg)
+    )
+    x0 = fwd.x + step
+    return np.where(np.isfinite(x0), x0, fwd.x)
 
 
 def split_readings(model: Mechanism, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -71,7 +92,10 @@ def _concat(parts: list[Redundancy]) -> Redundancy:
         return None if first is None else np.concatenate([getattr(o, name) for o in objs])
 
     fields = ("p", "q_c", "q_a", "converged", "iterations", "x")
-    fwd = Forward(*(cat("fwd", f) for f in fields))
+    g = parts[0].fwd.g
+    if g is not None and g.ndim == 2:
+        g = cat("fwd", "g")
+    fwd = Forward(*(cat("fwd", f) for f in fields), dx_dg=cat("fwd", "dx_dg"), g=g)
     names = ("delta_q", "H", "h", "p", "q_c", "q_a_fit", "converged")
     return Redundancy(*(cat("", n) for n in names), fwd)
 
@@ -114,7 +138,7 @@ def redundancy(
         form=form,
         M_c=M_c,
         jacobians=jacobians,
-        x0=None if warm is None else warm.fwd.x,
+        x0=_predicted_start(warm, g),
     )
     # eq. 15: map the fitted pose back through the inverse transform (eq. 3, 10)
     if M_c is None:

@@ -289,6 +289,8 @@ class Forward:
     x: np.ndarray
     L_plus: np.ndarray | None = None
     param_blocks: dict | None = None  # L_c, L_s at the solution (with jacobians)
+    dx_dg: np.ndarray | None = None  # (K, n_x, n_g) sensitivity of the whole state
+    g: np.ndarray | None = None  # the geometry it was solved at
 
 
 def _forward_parts(model, form, q_a, q_s, W, W_s, W_c):
@@ -389,7 +391,7 @@ def forward(
         x0 = np.hstack(parts + ([q_a] if form == "ml" else []))
     sol = _newton(lambda x: linearise(x, g), x0, max_iter, xtol)
     p, qa, qc = split(sol.x)
-    out = Forward(p, qc, np.array(qa), sol.converged, sol.iterations, sol.x)
+    out = Forward(p, qc, np.array(qa), sol.converged, sol.iterations, sol.x, g=np.asarray(g, float))
     if jacobians:
         # eq. 14: differentiate the (constrained) fit by g, with the blocks of the last
         # Newton step (the step taken after them is below xtol)
@@ -399,6 +401,7 @@ def forward(
         dx, ok = constrained_lstsq(c_g, C if c_g is not None else None, r_g, J)
         out.L_plus = dx[:, : model.n_p, :]
         out.param_blocks = bp
+        out.dx_dg = dx
         out.converged &= ok
     return out
 

@@ -38,14 +38,19 @@ def meas(tmp_path_factory):
 def test_version_and_help():
     r = redcal("--version")
     assert r.returncode == 0 and r.stdout.startswith("redcal ")
-    for cmd in ("demo", "simulate", "calibrate", "online"):
+    from redcal.commands import NAMES
+
+    for cmd in NAMES:
         h = redcal(cmd, "--help")
         assert h.returncode == 0 and "example:" in h.stdout, cmd
 
 
-def test_demo():
-    r = redcal("demo")
+def test_demo(tmp_path):
+    r = redcal("demo", "--json", tmp_path / "demo.json", "--report", tmp_path / "rep")
     assert r.returncode == 0, r.stderr
+    demo = json.loads((tmp_path / "demo.json").read_text())
+    assert demo["claim_holds"] is False and "l_post" not in demo["free"]
+    assert (tmp_path / "rep" / "report.html").stat().st_size > 50_000
     assert "REFUTED" in r.stdout and "0.62 l_post - 0.62 h_apex - 0.47 a_base" in r.stdout
     assert "Fixed at nominal: l_post" in r.stdout
 

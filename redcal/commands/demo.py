@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from redcal.commands.common import command
+from redcal.commands.common import add_outputs, command, emit_json
 
 
 def register(sub) -> None:
@@ -18,6 +18,7 @@ def register(sub) -> None:
     p.add_argument(
         "--seed", type=int, default=None, help="noise seed (default: the shipped dataset's)"
     )
+    add_outputs(p)
     p.set_defaults(run=run)
 
 
@@ -31,4 +32,11 @@ def run(args) -> int:
         f"\n(model compilation, simulation, identifiability and calibration: "
         f"{time.perf_counter() - t0:.1f} s)"
     )
+    result = dict(exp.result.to_dict(), verdict=exp.verdict(), claim_holds=exp.claim_holds)
+    emit_json(result, args.json)
+    if args.report is not None:
+        from reports.html import write_report
+
+        ident = dict(exp.nominal.to_dict(), model=exp.result.model.name)
+        print(f"wrote {write_report(args.report, result=result, identify=ident)}")
     return 0
