@@ -53,14 +53,16 @@ def true_readings(model: Mechanism, q_a: np.ndarray, g: np.ndarray) -> np.ndarra
     q_a = np.asarray(q_a, float).reshape(-1, model.n_a)
     check_reachable(model, q_a)
     fk = kinematics(model, q_a, g)
-    if not fk.converged.all():
-        rows = np.flatnonzero(~fk.converged)
+    b = model.evaluate(fk.p, q_a, fk.q_c, g)
+    closed = np.all(np.abs(b["f_c"]) <= 1e-9 * (1.0 + np.abs(fk.x).max(axis=1, keepdims=True)), 1)
+    if not (fk.converged & closed).all():
+        rows = np.flatnonzero(~(fk.converged & closed))
         raise UnreachableError(
             f"the kinematics of model {model.name} do not converge at rows "
             f"{', '.join(str(r + 1) for r in rows[:10])}",
             rows,
         )
-    f_s = model.evaluate(fk.p, q_a, fk.q_c, g)["f_s"]
+    f_s = b["f_s"]
     return np.hstack([q_a, f_s])
 
 

@@ -72,7 +72,7 @@ SIZES = {
     ),
 }
 BUDGET = 15.0  # seconds of repeats per case before the median is taken
-ONLINE_UPDATES = 20
+ONLINE_UPDATES = 200  # single-pose updates timed after the first K (median)
 
 
 def _time(fn: Callable[[], object], repeats: int, budget: float = BUDGET):
