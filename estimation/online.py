@@ -346,22 +346,24 @@ class OnlineCalibrator:
         return self.isam.marginalCovariance(self.segments[segment].key)
 
     def finalize(self, max_passes: int = 50) -> CalibrationResult:
-        """Re-linearise every segment until converged and return the result of the latest
-        segment (without drift: the batch estimate, on all poses)."""
+        """Re-linearise every segment until converged and return the estimate of the latest
+        segment with its marginal covariance (without drift: the batch estimate), and the
+        residuals of all poses, each at its own segment's estimate."""
         if self.isam is None:
             raise CalibrationError(
                 f"{len(self.q)} poses do not identify the free parameters; fix some or give a prior"
             )
         self._settle(max_passes=max_passes, tol=1e-9)
-        seg = self.segments[-1]
-        x = self._current()[seg.key]
-        rows = np.array(seg.rows)
-        e, J = self._linearise(rows, x)
-        J2 = J.reshape(-1, len(self.free))
-        dof = len(rows) * self.model.redundancy - len(self.free)
-        if self.drift is None:
-            parts = self.config._prior_parts()
-            dof += 0 if parts is None else len(parts[0])
+        est = self._current()
+        x = est[self.segments[-1].key]
+        # residuals of every pose at its own segment's estimate; the random-walk links add
+        # n_free equations per link, so the dof are those of one g: K r (+ prior) - n_free
+        e = np.empty((len(self.q), self.model.n_q))
+        for seg in self.segments:
+            e[seg.rows] = self._linearise(np.array(seg.rows), est[seg.key])[0]
+        dof = len(self.q) * self.model.redundancy - len(self.free)
+        parts = self.config._prior_parts()
+        dof += 0 if parts is None else len(parts[0])
         return CalibrationResult(
             model=self.model,
             g=self._g(x),
@@ -374,7 +376,7 @@ class OnlineCalibrator:
             form=self.config.form,
             method="online (iSAM2)"
             + (f", {len(self.segments)} drift segments" if self.drift is not None else ""),
-            pose_ids=np.array(self.ids)[rows],
+            pose_ids=np.array(self.ids),
             prior=None if self.config.prior is None else self.config.prior.label,
             options=dict(
                 relinearize=self.relinearize,
@@ -382,8 +384,8 @@ class OnlineCalibrator:
                 segment_poses=self.segment_poses,
                 segment_seconds=self.segment_seconds,
                 Sigma_as=self.config.Sigma_as.tolist(),
-                data_chi2_rows=int(J2.shape[0]),
+                segments=len(self.segments),
             ),
             history=self.history,
-            q=self.q[rows],
+            q=self.q.copy(),
         )

@@ -239,7 +239,7 @@ class CalibrationResult:
             correlation=self.correlation().to_numpy().tolist(),
             chi2=self.chi2,
             dof=self.dof,
-            pvalue=self.pvalue,
+            pvalue=self.pvalue if np.isfinite(self.pvalue) else None,
             iterations=int(self.iterations),
             converged=bool(self.converged),
             prior=self.prior,

@@ -79,6 +79,9 @@ def test_drift_is_tracked_within_the_predicted_std(tetra):
         z.append((np.array(h["estimate"]) - truths[j][free]) / np.array(h["std"]))
     z = np.array(z)
     assert np.mean(np.abs(z) < 3) >= 0.95 and np.mean(z**2) < 2.0, z
+    fin = oc.finalize()  # smoothed: every segment re-linearised, every pose's residual kept
+    assert len(fin.residuals) == len(q) and fin.dof == len(q) * 3 - len(free)
+    assert 0.001 < fin.pvalue < 0.999
     # a model without drift cannot follow: its final errors are many std
     still = Calibrator(tetra, fix=["l_post"], Sigma_as=S).fit(q)
     z_still = (still.g - truths[-1])[free] / still.bse.to_numpy()
