@@ -363,7 +363,14 @@ class OnlineCalibrator:
             e[seg.rows] = self._linearise(np.array(seg.rows), est[seg.key])[0]
         dof = len(self.q) * self.model.redundancy - len(self.free)
         parts = self.config._prior_parts()
-        dof += 0 if parts is None else len(parts[0])
+        prior_chi2 = 0.0
+        if parts is not None:
+            pos, mean, cov = parts
+            d = est[self.segments[0].key][pos] - mean
+            prior_chi2, dof = float(d @ np.linalg.solve(cov, d)), dof + len(pos)
+        for a, b in zip(self.segments, self.segments[1:], strict=False):
+            step = est[b.key] - est[a.key]
+            prior_chi2 += float(np.sum((step / self.drift) ** 2))
         return CalibrationResult(
             model=self.model,
             g=self._g(x),
@@ -378,6 +385,7 @@ class OnlineCalibrator:
             + (f", {len(self.segments)} drift segments" if self.drift is not None else ""),
             pose_ids=np.array(self.ids),
             prior=None if self.config.prior is None else self.config.prior.label,
+            prior_chi2=prior_chi2,
             options=dict(
                 relinearize=self.relinearize,
                 drift=None if self.drift is None else self.drift.tolist(),

@@ -78,9 +78,10 @@ class CalibrationResult:
 
     @property
     def chi2(self) -> float:
-        """Sum of squared whitened residuals (robust weights applied), eq. 17."""
+        """Sum of squared whitened residuals (robust weights applied), eq. 17, plus the
+        prior's (and drift links') terms, whose rows ``dof`` counts too."""
         w = np.ones(len(self.residuals)) if self.weights is None else self.weights
-        return float(np.sum(w[:, None] * self.residuals**2))
+        return float(np.sum(w[:, None] * self.residuals**2)) + self.prior_chi2
 
     @property
     def pvalue(self) -> float:
@@ -206,6 +207,7 @@ class CalibrationResult:
             excluded=list(data.get("excluded", [])),
             pose_ids=np.asarray(res.get("pose", []), str) if res.get("pose") else None,
             prior=data.get("prior"),
+            prior_chi2=float(data.get("prior_chi2", 0.0)),
             options=data.get("options") or {},
             history=data.get("history"),
             q=None if readings is None else np.asarray(readings["values"], float),
@@ -243,6 +245,7 @@ class CalibrationResult:
             iterations=int(self.iterations),
             converged=bool(self.converged),
             prior=self.prior,
+            prior_chi2=self.prior_chi2,
             n_poses=len(self.residuals),
             excluded=self.excluded,
             residuals=dict(
