@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from estimation import FORMS, OPTIMIZERS, ROBUST
@@ -13,11 +12,10 @@ from redcal.commands.common import (
     add_parameters,
     calibrator_options,
     command,
-    emit_json,
+    emit_result,
     guard_outputs,
     load_readings,
     model_of,
-    provenance,
 )
 
 
@@ -66,10 +64,5 @@ def run(args) -> int:
     else:
         result = Calibrator(model, **opts).fit(meas.q, meas.pose)
     print(result.summary(truth))
-    data = dict(result.to_dict(), provenance=provenance(args, model, args.file))
-    emit_json(data, args.json)
-    if args.report is not None:
-        from reports.html import write_report
-
-        print(f"wrote {write_report(args.report, result=data)}", file=sys.stderr)
+    emit_result(args, model, result)
     return 0 if result.converged else 1

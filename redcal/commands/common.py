@@ -202,3 +202,14 @@ def provenance(args, model: Mechanism, data_path: Path | None) -> dict:
         options=options,
         timestamp=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     )
+
+
+def emit_result(args, model: Mechanism, result) -> dict:
+    """A calibration result with its provenance: to --json and --report when asked."""
+    data = dict(result.to_dict(), provenance=provenance(args, model, args.file))
+    emit_json(data, args.json)
+    if args.report is not None:
+        from reports.html import write_report
+
+        print(f"wrote {write_report(args.report, result=data)}", file=sys.stderr)
+    return data

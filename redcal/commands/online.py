@@ -13,11 +13,10 @@ from redcal.commands.common import (
     add_parameters,
     calibrator_options,
     command,
-    emit_json,
+    emit_result,
     guard_outputs,
     load_readings,
     model_of,
-    provenance,
 )
 
 
@@ -120,10 +119,5 @@ def run(args) -> int:
     if args.out is not None:
         write_table(updates_frame(oc.history, names), args.out)
         print(f"wrote {args.out}", file=sys.stderr)
-    data = dict(result.to_dict(), provenance=provenance(args, model, args.file))
-    emit_json(data, args.json)
-    if args.report is not None:
-        from reports.html import write_report
-
-        print(f"wrote {write_report(args.report, result=data)}", file=sys.stderr)
+    emit_result(args, model, result)
     return 0
