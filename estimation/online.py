@@ -65,7 +65,8 @@ class OnlineCalibrator:
         segment_seconds: float | None = None,
         **options,
     ):
-        options.pop("robust", None)
+        if options.get("robust"):
+            raise ValueError("robust losses are available in batch calibration only")
         self.config = Calibrator(model, **options)
         self.model = model
         self.free = self.config.free
@@ -93,7 +94,6 @@ class OnlineCalibrator:
         self.history: list[dict] = []
         self.relinearizations = 0
         self._x0 = self.config.g0[self.free]
-        self._estimate: dict[int, np.ndarray] = {}
 
     # ----------------------------------------------------------------------------
     @property
@@ -138,15 +138,32 @@ class OnlineCalibrator:
         g[self.free] = x
         return g
 
-    def _segment_for(self, t: float | None) -> int:
-        if self.drift is None or not self.segments:
-            return 0
-        seg = self.segments[-1]
-        if self.segment_poses is not None:
-            full = len(seg.rows) >= self.segment_poses
-        else:
-            full = t is not None and t - self.t[seg.rows[0]] >= self.segment_seconds
-        return len(self.segments) if full else len(self.segments) - 1
+    def _assign(self, start: int, n: int) -> dict[int, np.ndarray]:
+        """Put the poses start..start+n-1 into segments (opening new ones as the current one
+        fills up: by pose count or by the time column); returns the rows of each segment.
+        Works segment by segment, not pose by pose."""
+        groups: dict[int, np.ndarray] = {}
+        t = np.asarray(self.t[start : start + n], float)
+        if not self.segments:
+            self._new_segment()
+        i = 0
+        while i < n:
+            seg = self.segments[-1]
+            if self.drift is None:
+                take = n - i
+            elif self.segment_poses is not None:
+                take = self.segment_poses - len(seg.rows)
+            else:  # time segments; without times (NaN) every pose stays in this one
+                t0 = self.t[seg.rows[0]] if seg.rows else t[i]
+                take = int(np.searchsorted(t[i:], t0 + self.segment_seconds, side="left"))
+            if take <= 0:
+                self._new_segment()
+                continue
+            rows = np.arange(start + i, start + min(i + take, n))
+            seg.rows.extend(rows.tolist())
+            groups[len(self.segments) - 1] = rows
+            i += len(rows)
+        return groups
 
     def _summarise(self, seg: _Segment, x: np.ndarray) -> None:
         """Rebuild a segment's summary from its stored readings, linearised at x."""
@@ -254,23 +271,17 @@ class OnlineCalibrator:
             if pose_ids is None
             else [str(p) for p in pose_ids]
         )
-        tt = [None] * len(q) if t is None else list(np.atleast_1d(t))
-        groups: dict[int, list[int]] = {}
-        for i in range(len(q)):
-            j = self._segment_for(tt[i] if tt[i] is None else float(tt[i]))
-            if j == len(self.segments):
-                self._new_segment()
-            self.segments[j].rows.append(start + i)
-            groups.setdefault(j, []).append(start + i)
-            self.t.append(np.nan if tt[i] is None else float(tt[i]))
+        tt = np.full(len(q), np.nan) if t is None else np.atleast_1d(np.asarray(t, float))
+        self.t.extend(tt.tolist())
         self._append(q)
         self.ids += ids
+        groups = self._assign(start, len(q))
         current = self._current() if self.isam is not None else {}
         try:
             lin = {}
             for j, rows in groups.items():
                 x = current.get(self.segments[j].key, self._x0)
-                lin[j] = (x, *self._linearise(np.array(rows), x))
+                lin[j] = (x, *self._linearise(rows, x))
         except CalibrationError as exc:  # the poses are not kept
             self._n = start
             del self.ids[start:], self.t[start:]
@@ -286,7 +297,7 @@ class OnlineCalibrator:
             for j in groups:
                 self._swap(self.segments[j])
             self._settle()
-        return self._record(ids[-1], tt[-1])
+        return self._record(ids[-1], None if np.isnan(tt[-1]) else tt[-1])
 
     def _new_segment(self) -> None:
         j = len(self.segments)

@@ -105,3 +105,8 @@ def test_online_study_end_to_end(tmp_path):
     assert summary["constant"]["final_vs_batch_max_std"] < 1e-3
     assert (tmp_path / "drift_tracking.png").stat().st_size > 10_000
     assert (tmp_path / "report" / "report.html").exists()
+
+
+def test_robust_loss_is_refused_not_ignored(tetra):
+    with pytest.raises(ValueError, match="batch calibration only"):
+        OnlineCalibrator(tetra, fix=["l_post"], robust="huber")

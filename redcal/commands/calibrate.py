@@ -4,12 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from estimation import FORMS, OPTIMIZERS, ROBUST
+from estimation import OPTIMIZERS, ROBUST
 from redcal.commands.common import (
-    add_model,
-    add_noise,
+    add_measurements,
     add_outputs,
-    add_parameters,
     calibrator_options,
     command,
     emit_result,
@@ -27,11 +25,7 @@ def register(sub) -> None:
         "redcal calibrate data/tetra2dof_demo.csv --model tetra2dof --fix l_post "
         "--json result.json",
     )
-    p.add_argument("file", type=Path, help="measurement file (.csv or .parquet)")
-    add_model(p)
-    p.add_argument("--form", choices=FORMS, default="ml", help="forward-transform form")
-    add_parameters(p)
-    add_noise(p)
+    add_measurements(p, "")
     p.add_argument("--robust", choices=ROBUST, default=None, help="robust loss per pose")
     p.add_argument(
         "--method",
@@ -57,9 +51,6 @@ def run(args) -> int:
     if args.method == "online":
         from estimation.online import OnlineCalibrator
 
-        opts.pop("optimizer", None)
-        if opts.pop("robust", None):
-            raise ValueError("--robust is available with --method batch only")
         result = OnlineCalibrator(model, **opts).replay(meas.q, meas.pose, meas.t).finalize()
     else:
         result = Calibrator(model, **opts).fit(meas.q, meas.pose)

@@ -5,12 +5,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from estimation import FORMS
 from redcal.commands.common import (
-    add_model,
-    add_noise,
+    add_measurements,
     add_outputs,
-    add_parameters,
     calibrator_options,
     command,
     emit_result,
@@ -27,11 +24,7 @@ def register(sub) -> None:
         "replay a measurement stream pose by pose (iSAM2): the estimate and std after every update",
         "redcal online data/tetra2dof_demo.csv --fix l_post --out updates.csv",
     )
-    p.add_argument("file", type=Path, help="measurement file (.csv or .parquet), in stream order")
-    add_model(p)
-    p.add_argument("--form", choices=FORMS, default="ml", help="forward-transform form")
-    add_parameters(p)
-    add_noise(p)
+    add_measurements(p, ", in stream order")
     p.add_argument(
         "--relinearize",
         type=float,
@@ -84,7 +77,6 @@ def run(args) -> int:
     guard_outputs([args.file, args.geometry, args.prior], [args.out, args.json])
     meas = load_readings(args.file, model)
     opts = calibrator_options(args, model)
-    opts.pop("robust", None), opts.pop("optimizer", None)
     if args.drift is not None and args.segment_poses is None and args.segment_seconds is None:
         raise ValueError("--drift needs --segment-poses or --segment-seconds")
     if args.segment_seconds is not None and meas.t is None:
