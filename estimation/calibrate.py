@@ -23,9 +23,8 @@ from estimation import OPTIMIZERS, ROBUST, factors
 from estimation.errors import CalibrationError, RankDeficientError
 from estimation.identifiability import analyse
 from estimation.mechanism import Mechanism
-from estimation.redundancy import redundancy
 from estimation.results import CalibrationResult
-from estimation.transforms import FORMS, left, reading_covariance, whitener
+from estimation.transforms import FORMS, reading_covariance, whitener
 
 G = gtsam.symbol("g", 0)
 
@@ -256,7 +255,7 @@ class Calibrator:
 
     def _weights(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray, loss: str):
         """Per-pose IRLS weights of a robust loss at the estimate x."""
-        r = np.linalg.norm(ev(x, jacobians=False).delta_q[rows] @ ev.W.T, axis=1)
+        r = np.linalg.norm(ev(x).delta_q[rows] @ ev.W.T, axis=1)
         return robust_weight(loss, self.robust_k, r)
 
     def _robust_fit(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray):
@@ -319,14 +318,13 @@ class Calibrator:
                 f"transforms stopped converging during the calibration at poses "
                 f"{', '.join(ids[i] for i in failed_late[:20])}; the geometry moved too far"
             )
-        red = ev(x)
-        e = red.delta_q[rows] @ ev.W.T
-        Hw = left(ev.W, red.H[rows][:, :, self.free])
-        weights = None
+        e = ev(x).delta_q[rows] @ ev.W.T
+        weights = sqrt_w = None
         if self.robust:
             weights = self._weights(ev, x, rows, self.robust)
-            Hw = Hw * np.sqrt(weights)[:, None, None]
-        J = Hw.reshape(-1, len(self.free))
+            sqrt_w = np.zeros(len(ev.q))
+            sqrt_w[rows] = np.sqrt(weights)
+        _, J = ev.whitened(x, rows, sqrt_w)
         R = np.linalg.qr(J, mode="r")
         info = R.T @ R
         prior_chi2, n_prior = 0.0, 0
@@ -376,5 +374,4 @@ __all__ = [
     "RankDeficientError",
     "Prior",
     "calibrate",
-    "redundancy",
 ]

@@ -55,7 +55,7 @@ class PoseEvaluator:
         g[self.free] = x
         return g
 
-    def __call__(self, x: np.ndarray, jacobians: bool = True) -> Redundancy:
+    def __call__(self, x: np.ndarray) -> Redundancy:
         """The poses at g(x), with H always: GTSAM asks for the error at a trial point and,
         once it accepts it (nearly always, with LM's small damping), linearises there next;
         computing H with the error costs less than fitting every pose twice."""
@@ -79,7 +79,7 @@ class PoseEvaluator:
     def whitened(self, x: np.ndarray, rows: np.ndarray, sqrt_w=None, jacobians: bool = True):
         """W Delta_q and W H[:, :, free] of ``rows`` (J None unless asked), times
         sqrt(weight) per pose."""
-        red = self(x, jacobians)
+        red = self(x)
         e = red.delta_q[rows] @ self.W.T
         if sqrt_w is not None:
             e = e * sqrt_w[rows, None]
@@ -92,7 +92,7 @@ class PoseEvaluator:
 
 
 def _pose_error(ev: PoseEvaluator, k: int, this: gtsam.CustomFactor, values: gtsam.Values, H):
-    red = ev(values.atVector(this.keys()[0]), H is not None)
+    red = ev(values.atVector(this.keys()[0]))
     if H is not None:
         H[0] = red.H[k][:, ev.free]
     return red.delta_q[k]

@@ -223,11 +223,10 @@ def geometry_dict(model: Mechanism, g: np.ndarray, **extra) -> dict:
     )
 
 
-def read_prior(
-    path: str | Path, model: Mechanism, names: list[str]
-) -> tuple[np.ndarray, np.ndarray]:
-    """A Gaussian prior {"names": [...], "mean": [...], "covariance": [[...]]} restricted to
-    ``names``; names missing from the file get no prior (zero information)."""
+def read_prior(path: str | Path, model: Mechanism) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A Gaussian prior {"names": [...], "mean": [...], "covariance": [[...]]}: (names, mean,
+    covariance), checked for size, names and finiteness. Parameters it does not name get no
+    prior (zero information); the calibrator restricts it to the free parameters."""
     path = Path(path)
     data = load_json(path)
     try:

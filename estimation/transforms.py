@@ -324,7 +324,7 @@ def _forward_parts(model, form, q_a, q_s, W, W_s, W_c):
             Jx[:, n_a:, :n_p] = b["A_s"]
             return b["f_c"], C, e @ W.T, left(W, Jx), b
 
-        def sensitivity(b, bp):
+        def sensitivity(bp):
             r_g = np.concatenate([np.zeros((K, n_a, bp["L_s"].shape[2])), bp["L_s"]], axis=1)
             return bp["L_c"], left(W, r_g)
 
@@ -348,7 +348,7 @@ def _forward_parts(model, form, q_a, q_s, W, W_s, W_c):
             return None, None, rc, Jc, b
         return None, None, np.hstack([rc, r]), np.concatenate([Jc, J], axis=1), b
 
-    def sensitivity(b, bp):
+    def sensitivity(bp):
         if W_c is None:
             return bp["L_c"], left(W_s, bp["L_s"]) if use_s else None
         r_c = left(W_c, bp["L_c"])
@@ -403,11 +403,11 @@ def forward(
     p, qa, qc = split(sol.x)
     out = Forward(p, qc, np.array(qa), sol.converged, sol.iterations, sol.x, g=np.asarray(g, float))
     if jacobians:
-        # eq. 14: differentiate the (constrained) fit by g, with the blocks of the last
+        # eq. 14: differentiate the (constrained) fit by g, with the Jacobians of the last
         # Newton step (the step taken after them is below xtol)
-        C, J, b = sol.C, sol.J, sol.blocks
+        C, J = sol.C, sol.J
         bp = model.evaluate_param(p, qa, qc, g)
-        c_g, r_g = sensitivity(b, bp)
+        c_g, r_g = sensitivity(bp)
         dx, ok = constrained_lstsq(c_g, C if c_g is not None else None, r_g, J)
         out.L_plus = dx[:, : model.n_p, :]
         out.param_blocks = bp

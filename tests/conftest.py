@@ -28,6 +28,7 @@ def scenario(model):
 
 
 FIX = {"tetra2dof": ["l_post"], "planar2r": []}
+FREE_TETRA = [n for n in get("tetra2dof").default_names if n not in FIX["tetra2dof"]]
 
 
 @pytest.fixture(params=["tetra2dof", "planar2r"], scope="session")

@@ -107,7 +107,7 @@ def test_prior_of_wrong_size_and_bad_covariances_are_clear_errors(tetra):
     with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
         json.dump(bad, f)
     with pytest.raises(InputError, match="wrong size"):
-        read_prior(f.name, tetra, list(tetra.parameter_names))
+        read_prior(f.name, tetra)
 
 
 def test_non_converging_pose_excluded_with_a_warning(tetra):

@@ -20,18 +20,7 @@ from estimation.simulate import grid, true_readings
 from estimation.transforms import kinematics
 from redcal.cli import main
 
-FREE = [
-    "a_base",
-    "h_apex",
-    "x_apex",
-    "y_apex",
-    "y_push_x",
-    "z_push_x",
-    "x_push_y",
-    "z_push_y",
-    "off_qx",
-    "off_qy",
-]
+from .conftest import FREE_TETRA as FREE  # free with l_post fixed
 
 
 def logdet(M):

@@ -17,18 +17,7 @@ from estimation.simulate import grid, true_readings
 from estimation.transforms import reading_covariance
 from redcal.cli import main
 
-NAMES10 = [
-    "a_base",
-    "h_apex",
-    "x_apex",
-    "y_apex",
-    "y_push_x",
-    "z_push_x",
-    "x_push_y",
-    "z_push_y",
-    "off_qx",
-    "off_qy",
-]
+from .conftest import FREE_TETRA as NAMES10  # free with l_post fixed
 
 
 @pytest.fixture(scope="module")

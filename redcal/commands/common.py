@@ -88,6 +88,18 @@ def add_parameters(p: argparse.ArgumentParser, prior: bool = True) -> None:
         )
 
 
+def add_measurements(p: argparse.ArgumentParser, what: str) -> None:
+    """The inputs of a calibration: a measurement file, the model, the form, the parameter
+    flags and the noise flags (calibrate and online)."""
+    from estimation import FORMS
+
+    p.add_argument("file", type=Path, help=f"measurement file (.csv or .parquet){what}")
+    add_model(p)
+    p.add_argument("--form", choices=FORMS, default="ml", help="forward-transform form")
+    add_parameters(p)
+    add_noise(p)
+
+
 def add_outputs(p: argparse.ArgumentParser, report: bool = True) -> None:
     p.add_argument("--json", type=Path, metavar="OUT.json", help="write the result as JSON")
     if report:
@@ -171,7 +183,7 @@ def calibrator_options(args, model: Mechanism) -> dict:
         if args.prior == "tolerances":
             prior = "tolerances"
         else:
-            names, mean, cov = read_prior(Path(args.prior), model, list(model.parameter_names))
+            names, mean, cov = read_prior(Path(args.prior), model)
             prior = Prior(list(names), mean, cov, label=str(args.prior))
     opts = dict(
         fix=args.fix, extra=args.extra_params, sigma_a=sigma_a, sigma_s=sigma_s, g0=g0, prior=prior
