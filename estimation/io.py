@@ -118,16 +118,16 @@ def read_measurements(path: str | Path, model: Mechanism) -> Measurements:
             raise InputError(
                 f"{path}: row {empty[0] + 1} (line {empty[0] + 2}), column 'pose': empty"
             )
-        seen: dict[str, int] = {}
-        for i, p in enumerate(pose):
-            if p in seen:
-                raise InputError(
-                    f"{path}: row {i + 1} (line {i + 2}), column 'pose': duplicate pose id "
-                    f"'{p}' (first at row {seen[p] + 1})"
-                )
-            seen[p] = i
+        dup = np.flatnonzero(pd.Series(pose).duplicated().to_numpy())
+        if len(dup):
+            i = int(dup[0])
+            first = int(np.flatnonzero(pose == pose[i])[0])
+            raise InputError(
+                f"{path}: row {i + 1} (line {i + 2}), column 'pose': duplicate pose id "
+                f"'{pose[i]}' (first at row {first + 1})"
+            )
     else:
-        pose = np.array([str(i) for i in range(len(frame))])
+        pose = np.arange(len(frame)).astype(str)
     t = None
     if "t" in frame.columns:
         t = _numeric(path, frame, "t")

@@ -195,7 +195,8 @@ def _newton(linearise, x0: np.ndarray, max_iter: int, xtol: float) -> Solution:
         ok = regular & np.all(np.isfinite(dx), axis=1)
         dx[~ok] = 0.0
         step = np.max(np.abs(dx) / (1.0 + np.abs(x)), axis=1, initial=0.0)
-        rate = np.where(np.isfinite(previous) & (previous > 0), step / previous, 1.0)
+        known = np.isfinite(previous) & (previous > 0)
+        rate = np.divide(step, previous, out=np.ones_like(step), where=known)
         small = (step <= xtol) | (step * np.minimum(1.0, rate) <= ETOL)
         previous = np.where(done, previous, step)
         iterations += ~done
