@@ -17,14 +17,13 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from redcal.estimation import OPTIMIZERS, ROBUST, factors
+from redcal.estimation.errors import CalibrationError, RankDeficientError
+from redcal.estimation.identifiability import analyse
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.results import CalibrationResult
+from redcal.estimation.transforms import FORMS, reading_covariance, whitener
 from scipy import stats
-
-from estimation import OPTIMIZERS, ROBUST, factors
-from estimation.errors import CalibrationError, RankDeficientError
-from estimation.identifiability import analyse
-from estimation.mechanism import Mechanism
-from estimation.results import CalibrationResult
-from estimation.transforms import FORMS, reading_covariance, whitener
 
 G = gtsam.symbol("g", 0)
 

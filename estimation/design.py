@@ -48,19 +48,18 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 import scipy.linalg
-
-from estimation import ALGORITHMS, CRITERIA, DEFAULT_GRID
-from estimation.identifiability import (
+from redcal.estimation import ALGORITHMS, CRITERIA, DEFAULT_GRID
+from redcal.estimation.identifiability import (
     H_PRECISION,
     Identifiability,
     analyse_matrix,
     column_scale,
     redundancy_at_settings,
 )
-from estimation.mechanism import Mechanism
-from estimation.redundancy import redundancy
-from estimation.simulate import grid as settings_grid
-from estimation.transforms import Forward, kinematics, left, reading_covariance, whitener
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.simulate import grid as settings_grid
+from redcal.estimation.transforms import Forward, kinematics, left, reading_covariance, whitener
 
 SINGULAR = 1e-5  # relative smallest singular value of the column-equilibrated Jacobians
 RIDGE = 1e-10  # relative ridge that keeps the information invertible while it is singular

@@ -33,11 +33,10 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 import scipy.linalg
-
-from estimation.mechanism import Mechanism
-from estimation.redundancy import redundancy
-from estimation.simulate import check_reachable, random_settings, true_readings
-from estimation.transforms import Forward, kinematics, left, reading_covariance, whitener
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.simulate import check_reachable, random_settings, true_readings
+from redcal.estimation.transforms import Forward, kinematics, left, reading_covariance, whitener
 
 H_PRECISION = 1e-8  # relative; H matches finite differences to ~3e-10 (tests)
 WEAK = 1.0  # singular value in tolerance units below which a direction is weak
@@ -467,7 +466,7 @@ def structural(
     form: str = "ml",
 ) -> Identifiability:
     """Structural (generic) identifiability: the rank from K random reachable poses drawn
-    uniformly over the actuator ranges (estimation.simulate.random_settings). The rank of a
+    uniformly over the actuator ranges (redcal.estimation.simulate.random_settings). The rank of a
     generic pose set is the largest any pose set can reach; more poses add information,
     not rank."""
     g = model.nominal if g is None else np.asarray(g, float)
@@ -692,7 +691,7 @@ def monte_carlo(
 
     Fixed parameters are held at their true values and the free ones start at nominal, so
     that only the noise and the nonlinearity of the model separate the estimate from the
-    truth. ``method``: ``calibrator`` fits each dataset with estimation.calibrate.Calibrator
+    truth. ``method``: ``calibrator`` fits each dataset with redcal.estimation.calibrate.Calibrator
     (GTSAM LM, the production estimator); ``batched`` runs Gauss-Newton on all datasets at
     once (same estimator, eq. 19; 8x faster for 50 fits on tetra2dof's 25-pose grid).
     ``prior``: None or ``"tolerances"``. With the prior, each dataset also draws the prior
@@ -718,7 +717,11 @@ def monte_carlo(
         return _batched_gauss_newton(model, data, Sigma_as, idx, g0, p)
     if method != "calibrator":
         raise ValueError(f"unknown Monte Carlo method {method!r}; choose batched or calibrator")
-    from estimation.calibrate import CalibrationError, Calibrator, Prior  # calibrate imports us
+    from redcal.estimation.calibrate import (  # calibrate imports us
+        CalibrationError,
+        Calibrator,
+        Prior,
+    )
 
     est = np.full((trials, len(idx)), np.nan)
     ok = np.zeros(trials, bool)

@@ -18,9 +18,8 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
-from estimation.errors import InputError
-from estimation.mechanism import Mechanism
+from redcal.estimation.errors import InputError
+from redcal.estimation.mechanism import Mechanism
 
 OPTIONAL = ("pose", "t")
 PARQUET = (".parquet", ".pq")
@@ -255,7 +254,7 @@ def read_prior(path: str | Path, model: Mechanism) -> tuple[np.ndarray, np.ndarr
 
 def read_result(path: str | Path):
     """A calibration result file (``calibrate --json``) as a CalibrationResult."""
-    from estimation.results import CalibrationResult
+    from redcal.estimation.results import CalibrationResult
 
     path = Path(path)
     data = load_json(path)

@@ -76,12 +76,11 @@ from functools import partial
 
 import gtsam
 import numpy as np
+from redcal.estimation.factors import gaussian
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.transforms import FORMS, forward, left, whitener
 from scipy import sparse
 from scipy.optimize import least_squares
-
-from estimation.factors import gaussian
-from estimation.mechanism import Mechanism
-from estimation.transforms import FORMS, forward, left, whitener
 
 G = gtsam.symbol("g", 0)
 POSE_CHAR = "x"

@@ -27,12 +27,11 @@ from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
-
-from estimation import factors
-from estimation.calibrate import CalibrationError, Calibrator
-from estimation.identifiability import WEAK
-from estimation.redundancy import redundancy
-from estimation.results import CalibrationResult
+from redcal.estimation import factors
+from redcal.estimation.calibrate import CalibrationError, Calibrator
+from redcal.estimation.identifiability import WEAK
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.results import CalibrationResult
 
 
 @dataclass

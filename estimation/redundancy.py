@@ -10,9 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from estimation.mechanism import Mechanism
-from estimation.transforms import Forward, forward, inverse, inverse_jacobians
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.transforms import Forward, forward, inverse, inverse_jacobians
 
 
 @dataclass

@@ -11,11 +11,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-
-from estimation.errors import CalibrationError
-from estimation.mechanism import Mechanism
-from estimation.redundancy import Redundancy, redundancy
-from estimation.transforms import left, whitener
+from redcal.estimation.errors import CalibrationError
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.redundancy import Redundancy, redundancy
+from redcal.estimation.transforms import left, whitener
 
 
 @dataclass

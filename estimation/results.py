@@ -10,9 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
+from redcal.estimation.mechanism import Mechanism
 from scipy import stats
-
-from estimation.mechanism import Mechanism
 
 
 @dataclass
@@ -178,7 +177,7 @@ class CalibrationResult:
     @classmethod
     def from_dict(cls, data: dict) -> CalibrationResult:
         """A result back from its JSON form (``to_dict``, e.g. ``calibrate --json``)."""
-        from estimation.mechanisms import get
+        from redcal.estimation.mechanisms import get
 
         model = get(data["model"])
         by_name = {p["name"]: p for p in data["parameters"]}

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-
-from estimation.mechanism import Mechanism
-from estimation.transforms import kinematics
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.transforms import kinematics
 
 
 class UnreachableError(ValueError):

@@ -19,9 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from estimation import FORMS
-from estimation.mechanism import Mechanism
+from redcal.estimation import FORMS
+from redcal.estimation.mechanism import Mechanism
 
 
 # batched linear algebra ------------------------------------------------------------

@@ -35,7 +35,7 @@ def _warning(message, category, filename, lineno, file=None, line=None):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from estimation.errors import CalibrationError, InputError
+    from redcal.estimation.errors import CalibrationError, InputError
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -22,12 +22,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from pandas.api.types import is_numeric_dtype
+from redcal.estimation.io import InputError
+from redcal.estimation.mechanism import Mechanism
+from redcal.reports import figures
+from redcal.reports.workspace import std_map, tool_points
 from scipy import stats
-
-from estimation.io import InputError
-from estimation.mechanism import Mechanism
-from reports import figures
-from reports.workspace import std_map, tool_points
 
 CSS = """
 body { font-family: -apple-system, "Segoe UI", Helvetica, Arial, sans-serif; margin: 0 auto;
@@ -253,7 +252,7 @@ def check_design(data: object, source: str = "design") -> None:
 
 
 def _model(name: object) -> Mechanism | None:
-    from estimation.mechanisms import BUILTIN, get
+    from redcal.estimation.mechanisms import BUILTIN, get
 
     return get(str(name)) if name in BUILTIN else None
 

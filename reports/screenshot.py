@@ -1,6 +1,6 @@
 """A PNG screenshot of a report page in headless Chromium (when it is installed).
 
-python -m reports.screenshot REPORT.html OUT.png [--width 1200] [--height 2400]
+python -m redcal.reports.screenshot REPORT.html OUT.png [--width 1200] [--height 2400]
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def screenshot(html: Path, png: Path, width: int = 1200, height: int = 2400) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m reports.screenshot", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m redcal.reports.screenshot", description=__doc__)
     ap.add_argument("html", type=Path)
     ap.add_argument("png", type=Path)
     ap.add_argument("--width", type=int, default=1200)

@@ -18,9 +18,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from estimation.mechanism import Mechanism
-from estimation.transforms import kinematics
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.transforms import kinematics
 
 
 @dataclass

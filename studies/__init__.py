@@ -1,1 +1,2 @@
-"""Runnable experiments: each runs as ``python -m studies.NAME`` and ``redcal study NAME``."""
+"""Runnable experiments: each runs as ``python -m redcal.studies.NAME`` and as
+``redcal study NAME``."""

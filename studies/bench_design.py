@@ -1,16 +1,16 @@
 """Speed benchmark of identifiability and pose design on tetra2dof (l_post fixed).
 
-    python -m studies.bench_design [--repeats 5] [--candidates 10000] [--poses 10000]
+    python -m redcal.studies.bench_design [--repeats 5] [--candidates 10000] [--poses 10000]
                                    [--n 25] [--out DIR]
 
 Targets (issue 4): greedy D-optimal selection of 25 poses from 10,000 candidates in <= 2 s;
 identifiability of 10,000 poses in <= 1 s, H evaluation included. Timed, each as the median
 of ``--repeats`` runs in one process after one warm-up run (which compiles the model):
 
-- ``greedy_selection``: estimation.design.greedy on precomputed candidates;
+- ``greedy_selection``: redcal.estimation.design.greedy on precomputed candidates;
 - ``candidates_and_greedy``: candidate_set (kinematics, singularity check, H of every
   candidate) plus the greedy selection;
-- ``identifiability``: estimation.identifiability.practical on the poses: kinematics and
+- ``identifiability``: redcal.estimation.identifiability.practical on the poses: kinematics and
   noise-free readings, H by the forward-inverse composition, stacking, SVD and analysis;
 - ``multiplicative`` and ``exchange`` on the same candidates, for reference (no target).
 """
@@ -30,12 +30,11 @@ import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-
-from estimation import design as D  # noqa: E402
-from estimation.identifiability import practical  # noqa: E402
-from estimation.io import write_json  # noqa: E402
-from estimation.mechanisms import get  # noqa: E402
-from estimation.simulate import random_settings  # noqa: E402
+from redcal.estimation import design as D  # noqa: E402
+from redcal.estimation.identifiability import practical  # noqa: E402
+from redcal.estimation.io import write_json  # noqa: E402
+from redcal.estimation.mechanisms import get  # noqa: E402
+from redcal.estimation.simulate import random_settings  # noqa: E402
 
 TARGETS = dict(greedy_selection=2.0, candidates_and_greedy=2.0, identifiability=1.0)
 
@@ -92,7 +91,7 @@ def run(
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m studies.bench_design",
+        prog="python -m redcal.studies.bench_design",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -1,7 +1,7 @@
 """Monte Carlo consistency of both forward-transform forms (``ml`` and ``paper``) on tetra2dof's
 reference grid with l_post fixed, versus noise level (the onset of nonlinearity).
 
-    python -m studies.consistency [--trials 200] [--levels 1 10 100 1000] [--out DIR]
+    python -m redcal.studies.consistency [--trials 200] [--levels 1 10 100 1000] [--out DIR]
                                   [--seed 0] [--workers N] [--scheduler ADDRESS] [--quiet]
 
 Each trial simulates the reference grid at the true geometry with both reading sigmas
@@ -31,15 +31,14 @@ from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
+from redcal.estimation.calibrate import CalibrationError, Calibrator
+from redcal.estimation.io import write_json
+from redcal.estimation.mechanisms import get
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.simulate import grid, simulate, true_readings
+from redcal.estimation.transforms import FORMS, left, reading_covariance, whitener
+from redcal.studies.runner import Runner, study_parser, trial_seeds
 from scipy import special, stats
-
-from estimation.calibrate import CalibrationError, Calibrator
-from estimation.io import write_json
-from estimation.mechanisms import get
-from estimation.redundancy import redundancy
-from estimation.simulate import grid, simulate, true_readings
-from estimation.transforms import FORMS, left, reading_covariance, whitener
-from studies.runner import Runner, study_parser, trial_seeds
 
 MODEL = "tetra2dof"
 FIX = ("l_post",)
@@ -294,8 +293,8 @@ def verdicts(summary: dict) -> list[str]:
 
 
 def write_outputs(summary: dict, out) -> None:
-    from reports import figures
-    from reports.html import Report
+    from redcal.reports import figures
+    from redcal.reports.html import Report
 
     out.mkdir(parents=True, exist_ok=True)
     main, params, per_trial = tables(summary)
@@ -423,7 +422,7 @@ def write_outputs(summary: dict, out) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = study_parser("python -m studies.consistency", __doc__, trials=TRIALS)
+    ap = study_parser("python -m redcal.studies.consistency", __doc__, trials=TRIALS)
     ap.add_argument(
         "--levels",
         type=float,

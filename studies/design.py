@@ -1,7 +1,7 @@
 """Pose-set design study on tetra2dof: optimised versus grid versus random pose sets at equal
 pose count N, with l_post fixed (the full set is rank deficient on every pose set).
 
-    python -m studies.design [--sizes 10 15 25 40] [--trials 100] [--random 5]
+    python -m redcal.studies.design [--sizes 10 15 25 40] [--trials 100] [--random 5]
                              [--criteria D A] [--out DIR] [--seed 0] [--quiet]
 
 For each N: the D-optimal (and A-optimal) design (modified Fedorov exchange from the greedy
@@ -12,7 +12,7 @@ units), O1-O5, the D-efficiency lower bound of the Kiefer-Wolfowitz certificate 
 on the candidate grid; random poses are off it), the D-efficiency relative to the best
 design of that N, the predicted accuracy, and a Monte Carlo at the reference true geometry
 and noise (``--trials`` datasets, all designs of one N on the same noise stream; vectorised
-Gauss-Newton, the estimator the Calibrator runs, see estimation.identifiability.monte_carlo).
+Gauss-Newton, the estimator the Calibrator runs, see redcal.estimation.identifiability.monte_carlo).
 
 Accuracy is the scaled RMSE sqrt(mean_i (error_i / tolerance_i)^2) over the parameters and
 trials (predicted: sqrt(trace(C_scaled) / m)); also per-parameter RMSE [mm] and the predicted
@@ -30,13 +30,12 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
-from estimation import design as D
-from estimation.identifiability import analyse_matrix, monte_carlo
-from estimation.io import write_json, write_table
-from estimation.mechanisms import get
-from estimation.simulate import grid, random_settings
-from estimation.transforms import reading_covariance
+from redcal.estimation import design as D
+from redcal.estimation.identifiability import analyse_matrix, monte_carlo
+from redcal.estimation.io import write_json, write_table
+from redcal.estimation.mechanisms import get
+from redcal.estimation.simulate import grid, random_settings
+from redcal.estimation.transforms import reading_covariance
 
 MODEL = "tetra2dof"
 FIX = ("l_post",)
@@ -255,7 +254,7 @@ def text(summary: dict) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m studies.design",
+        prog="python -m redcal.studies.design",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -2,7 +2,7 @@
 identify, structurally (random reachable poses) and practically (the reference grid), and
 whether the linearised covariance can be trusted (Monte Carlo check versus noise level).
 
-    python -m studies.identifiability [--random 500] [--trials 50] [--levels 1 10 100]
+    python -m redcal.studies.identifiability [--random 500] [--trials 50] [--levels 1 10 100]
                                       [--out DIR] [--seed 0] [--quiet]
 
 Per model: the reference grid's singular values, rank, null space in names, base set and
@@ -21,12 +21,11 @@ import warnings
 from pathlib import Path
 
 import pandas as pd
-
-from estimation import identifiability as ident
-from estimation.io import write_json, write_table
-from estimation.mechanisms import BUILTIN, get
-from estimation.simulate import grid
-from estimation.transforms import reading_covariance
+from redcal.estimation import identifiability as ident
+from redcal.estimation.io import write_json, write_table
+from redcal.estimation.mechanisms import BUILTIN, get
+from redcal.estimation.simulate import grid
+from redcal.estimation.transforms import reading_covariance
 
 RANDOM = 500
 TRIALS = 50
@@ -207,7 +206,7 @@ def write(out: Path, res: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m studies.identifiability",
+        prog="python -m redcal.studies.identifiability",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

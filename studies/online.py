@@ -6,7 +6,7 @@ error against the truth, and its final value against the batch estimate on all p
 Stream 2: the pusher mounts and actuator zeros drift (a random walk, one step per segment);
 the online calibrator with a drift model tracks them, one without cannot.
 
-    python -m studies.online [--out DIR] [--seed N] [--poses N] [--segment N] [--quiet]
+    python -m redcal.studies.online [--out DIR] [--seed N] [--poses N] [--segment N] [--quiet]
 """
 
 from __future__ import annotations
@@ -16,14 +16,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from estimation.calibrate import Calibrator
-from estimation.io import write_json
-from estimation.mechanisms import get
-from estimation.online import OnlineCalibrator
-from estimation.simulate import random_settings, true_readings
-from estimation.transforms import reading_covariance
-from studies.runner import study_parser
+from redcal.estimation.calibrate import Calibrator
+from redcal.estimation.io import write_json
+from redcal.estimation.mechanisms import get
+from redcal.estimation.online import OnlineCalibrator
+from redcal.estimation.simulate import random_settings, true_readings
+from redcal.estimation.transforms import reading_covariance
+from redcal.studies.runner import study_parser
 
 DRIFTING = ("z_push_x", "z_push_y", "off_qx", "off_qy")  # thermal expansion of the pushers
 
@@ -123,7 +122,7 @@ def run(
 
 
 def plot(path: Path, tracked: OnlineCalibrator, still: OnlineCalibrator, truth: np.ndarray) -> None:
-    from reports.figures import new_figure, png
+    from redcal.reports.figures import new_figure, png
 
     names = tracked.names
     fig = new_figure(10, 2.4 * len(DRIFTING))
@@ -153,7 +152,7 @@ def plot(path: Path, tracked: OnlineCalibrator, still: OnlineCalibrator, truth: 
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = study_parser("python -m studies.online", __doc__)
+    ap = study_parser("python -m redcal.studies.online", __doc__)
     ap.add_argument("--poses", type=int, default=600, help="poses per stream")
     ap.add_argument("--segment", type=int, default=50, help="poses per drift segment")
     args = ap.parse_args(argv)
@@ -177,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"|z| < 3 in {100 * r['z_within_3']:.1f}% of updates, rms z {r['z_rms']:.2f}"
             )
     if args.out is not None:
-        from reports.html import write_report
+        from redcal.reports.html import write_report
 
         args.out.mkdir(parents=True, exist_ok=True)
         write_json(summary, args.out / "summary.json")

@@ -1,7 +1,7 @@
 """The paper's experiment: tetra2dof on the 25-pose grid, simulated with the spec's true
 geometry and noise, checked for identifiability, then calibrated (what ``redcal demo`` runs).
 
-    python -m studies.paper [--out DIR] [--seed N] [--quiet]
+    python -m redcal.studies.paper [--out DIR] [--seed N] [--quiet]
 """
 
 from __future__ import annotations
@@ -11,15 +11,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from estimation.calibrate import Calibrator
-from estimation.identifiability import Identifiability, analyse
-from estimation.io import geometry_dict, measurement_frame, write_json, write_table
-from estimation.mechanisms import get
-from estimation.redundancy import redundancy
-from estimation.results import CalibrationResult
-from estimation.simulate import grid, simulate
-from estimation.transforms import reading_covariance
+from redcal.estimation.calibrate import Calibrator
+from redcal.estimation.identifiability import Identifiability, analyse
+from redcal.estimation.io import geometry_dict, measurement_frame, write_json, write_table
+from redcal.estimation.mechanisms import get
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.results import CalibrationResult
+from redcal.estimation.simulate import grid, simulate
+from redcal.estimation.transforms import reading_covariance
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 
@@ -112,7 +111,7 @@ def text(exp: PaperExperiment) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m studies.paper",
+        prog="python -m redcal.studies.paper",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -128,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         write_data(exp)
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        from reports.html import write_report
+        from redcal.reports.html import write_report
 
         result, ident = exp.result.to_dict(), dict(exp.nominal.to_dict(), model="tetra2dof")
         write_json(result, args.out / "result.json")

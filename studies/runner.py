@@ -7,7 +7,7 @@ processes, or on a Dask cluster, with a progress bar on a terminal.
 
 ``one_trial`` must be a module-level function (it is pickled by reference) and must build
 what it needs from its task's plain arguments: a model by name through
-``estimation.mechanisms.get`` (cached per process), never a compiled model passed in, as
+``redcal.estimation.mechanisms.get`` (cached per process), never a compiled model passed in, as
 the compiled sympy lambdas do not pickle. Each trial draws its noise from its own seed, so
 results do not depend on the number of workers or on the order in which they finish.
 
@@ -29,8 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from estimation.io import InputError
+from redcal.estimation.io import InputError
 
 
 class TrialError(RuntimeError):
@@ -47,7 +46,7 @@ def trial_seeds(seed: int, n: int) -> list[int]:
 
 def _warm(models: Sequence[str]) -> None:
     """Worker initializer: build and compile the named models once per process."""
-    from estimation.mechanisms import get
+    from redcal.estimation.mechanisms import get
 
     for name in models:
         get(name).compiled  # noqa: B018 (compiles the model's Jacobians)

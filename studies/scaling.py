@@ -2,7 +2,7 @@
 and the full joint problem, on tetra2dof (l_post fixed, the spec's noise, random reachable
 settings).
 
-    python -m studies.scaling [--out DIR] [--quick] [--quiet] [--seed N] [--repeats R]
+    python -m redcal.studies.scaling [--out DIR] [--quick] [--quiet] [--seed N] [--repeats R]
 
 Measured, as wall-clock medians of up to R repeats in one process (fewer when a case's repeats
 pass a time budget), after a warm-up that compiles the model:
@@ -12,7 +12,7 @@ pass a time budget), after a warm-up that compiles the model:
 - ``H_warm``: the same at the true geometry, warm-started from an evaluation at a geometry
   1e-4 mm away (what every iteration of a calibration does), us/pose;
 - ``batch``: Calibrator(fix=["l_post"]).fit from nominal (GTSAM, block factors), seconds;
-- ``joint_gtsam`` / ``joint_scipy``: the full joint problem (estimation.joint), seconds, and
+- ``joint_gtsam`` / ``joint_scipy``: the full joint problem (redcal.estimation.joint), seconds, and
   the largest difference of its estimate from the batch estimate, in predicted std;
 - ``online``: one single-pose OnlineCalibrator.update after K poses, ms (median over the
   updates; the occasional re-linearisation of the summary is included in the mean).
@@ -42,14 +42,13 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
-
-from estimation.calibrate import Calibrator  # noqa: E402
-from estimation.io import write_json, write_table  # noqa: E402
-from estimation.joint import solve_joint_gtsam, solve_joint_scipy  # noqa: E402
-from estimation.mechanisms import get  # noqa: E402
-from estimation.redundancy import redundancy  # noqa: E402
-from estimation.simulate import random_settings, simulate  # noqa: E402
-from estimation.transforms import reading_covariance  # noqa: E402
+from redcal.estimation.calibrate import Calibrator  # noqa: E402
+from redcal.estimation.io import write_json, write_table  # noqa: E402
+from redcal.estimation.joint import solve_joint_gtsam, solve_joint_scipy  # noqa: E402
+from redcal.estimation.mechanisms import get  # noqa: E402
+from redcal.estimation.redundancy import redundancy  # noqa: E402
+from redcal.estimation.simulate import random_settings, simulate  # noqa: E402
+from redcal.estimation.transforms import reading_covariance  # noqa: E402
 
 MODEL = "tetra2dof"
 FIX = ["l_post"]
@@ -151,7 +150,7 @@ def bench_joint(data: Data, K: int, repeats: int, solver, batch: dict) -> dict:
 
 def bench_online(data: Data, K: int) -> dict | None:
     try:
-        from estimation.online import OnlineCalibrator
+        from redcal.estimation.online import OnlineCalibrator
     except ImportError:
         return None
     oc = OnlineCalibrator(data.model, fix=FIX, Sigma_as=data.Sigma)
@@ -339,7 +338,7 @@ def write_outputs(summary: dict, out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
-        prog="python -m studies.scaling",
+        prog="python -m redcal.studies.scaling",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

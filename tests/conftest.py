@@ -2,10 +2,9 @@
 
 import numpy as np
 import pytest
-
-from estimation.mechanisms import get
-from estimation.simulate import grid, true_readings
-from estimation.transforms import reading_covariance
+from redcal.estimation.mechanisms import get
+from redcal.estimation.simulate import grid, true_readings
+from redcal.estimation.transforms import reading_covariance
 
 
 @pytest.fixture(scope="session")

@@ -4,11 +4,10 @@ factors, priors, rank deficiency, robust losses, and bad input."""
 import gtsam
 import numpy as np
 import pytest
-
-from estimation import factors
-from estimation.calibrate import Calibrator, Prior, RankDeficientError, robust_weight
-from estimation.reference import gauss_newton
-from estimation.simulate import random_settings, simulate
+from redcal.estimation import factors
+from redcal.estimation.calibrate import Calibrator, Prior, RankDeficientError, robust_weight
+from redcal.estimation.reference import gauss_newton
+from redcal.estimation.simulate import random_settings, simulate
 
 from .conftest import FIX, rel, scenario
 
@@ -98,7 +97,7 @@ def test_prior_of_wrong_size_and_bad_covariances_are_clear_errors(tetra):
         Calibrator(tetra, sigma_s=-1e-5)
     with pytest.raises(ValueError, match="must be 5 x 5"):
         Calibrator(tetra, Sigma_as=np.eye(4))
-    from estimation.io import InputError, read_prior
+    from redcal.estimation.io import InputError, read_prior
 
     bad = {"names": ["l_post", "a_base"], "mean": [100.0], "covariance": [[1.0]]}
     import json

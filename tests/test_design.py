@@ -10,14 +10,14 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+from redcal.estimation import design as D
+from redcal.estimation.identifiability import practical
+from redcal.estimation.io import read_settings
+from redcal.estimation.simulate import grid, true_readings
+from redcal.estimation.transforms import kinematics
 from scipy.optimize import minimize
 from scipy.special import softmax
 
-from estimation import design as D
-from estimation.identifiability import practical
-from estimation.io import read_settings
-from estimation.simulate import grid, true_readings
-from estimation.transforms import kinematics
 from redcal.cli import main
 
 from .conftest import FREE_TETRA as FREE  # free with l_post fixed
@@ -422,7 +422,7 @@ def test_cli_design_candidates_file_and_prior(tmp_path):
 
 
 def get_tetra():
-    from estimation.mechanisms import get
+    from redcal.estimation.mechanisms import get
 
     return get("tetra2dof")
 
@@ -473,7 +473,7 @@ def test_cli_design_unknown_criterion_and_rank_deficiency(tmp_path, capsys):
 
 
 @pytest.mark.skipif(
-    importlib.util.find_spec("reports.html") is None, reason="reports.html not there"
+    importlib.util.find_spec("redcal.reports.html") is None, reason="redcal.reports.html not there"
 )
 def test_cli_design_report(tmp_path):
     argv = [
@@ -497,7 +497,7 @@ def test_cli_design_report(tmp_path):
 
 @pytest.mark.slow
 def test_design_study_runs(tmp_path):
-    from studies import design as study
+    from redcal.studies import design as study
 
     assert (
         study.main(

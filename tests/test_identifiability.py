@@ -10,11 +10,11 @@ import warnings
 import numpy as np
 import pytest
 import scipy.linalg
+from redcal.estimation import identifiability as ident
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.simulate import grid, true_readings
+from redcal.estimation.transforms import reading_covariance
 
-from estimation import identifiability as ident
-from estimation.redundancy import redundancy
-from estimation.simulate import grid, true_readings
-from estimation.transforms import reading_covariance
 from redcal.cli import main
 
 from .conftest import FREE_TETRA as NAMES10  # free with l_post fixed
@@ -447,7 +447,7 @@ def test_cli_identify_unreachable_poses(tmp_path, capsys):
 
 
 @pytest.mark.skipif(
-    importlib.util.find_spec("reports.html") is None, reason="reports.html not there"
+    importlib.util.find_spec("redcal.reports.html") is None, reason="redcal.reports.html not there"
 )
 def test_cli_identify_report(tmp_path):
     assert (
@@ -471,7 +471,7 @@ def test_cli_identify_report(tmp_path):
 
 @pytest.mark.slow
 def test_identifiability_study_runs(tmp_path):
-    from studies import identifiability as study
+    from redcal.studies import identifiability as study
 
     assert (
         study.main(

@@ -7,8 +7,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-from estimation.io import (
+from redcal.estimation.io import (
     InputError,
     geometry_dict,
     measurement_frame,
@@ -17,7 +16,7 @@ from estimation.io import (
     write_json,
     write_table,
 )
-from estimation.mechanisms import get
+from redcal.estimation.mechanisms import get
 
 from .conftest import scenario
 
@@ -99,7 +98,7 @@ def test_geometry_round_trip_and_errors(tmp_path):
 
 
 def test_shipped_demo_data_is_what_the_code_simulates():
-    from studies.paper import DATA, run_experiment
+    from redcal.studies.paper import DATA, run_experiment
 
     m = get("tetra2dof")
     shipped = read_measurements(DATA / "tetra2dof_demo.csv", m)
@@ -111,9 +110,9 @@ def test_shipped_demo_data_is_what_the_code_simulates():
 
 
 def test_result_round_trip(tmp_path):
-    from estimation.calibrate import Calibrator
-    from estimation.io import read_result
-    from estimation.simulate import simulate
+    from redcal.estimation.calibrate import Calibrator
+    from redcal.estimation.io import read_result
+    from redcal.estimation.simulate import simulate
 
     m = get("tetra2dof")
     g, S, q_a, _ = scenario(m)

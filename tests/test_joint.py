@@ -11,17 +11,16 @@ from functools import cache
 
 import numpy as np
 import pytest
-
-from estimation.calibrate import Calibrator
-from estimation.joint import (
+from redcal.estimation.calibrate import Calibrator
+from redcal.estimation.joint import (
     JointProblem,
     _MultiplierMethod,
     solve_joint_gtsam,
     solve_joint_scipy,
 )
-from estimation.mechanisms import get
-from estimation.simulate import grid, simulate, true_readings
-from estimation.transforms import reading_covariance
+from redcal.estimation.mechanisms import get
+from redcal.estimation.simulate import grid, simulate, true_readings
+from redcal.estimation.transforms import reading_covariance
 
 FIX = {"tetra2dof": ["l_post"], "planar2r": []}  # tetra2dof: rank 10/11 unless l_post fixed
 CASES = [(name, form) for name in FIX for form in ("ml", "paper")]
@@ -174,11 +173,11 @@ def test_bad_input_is_rejected_by_name():
 
 
 def test_scaling_study_writes_its_outputs(tmp_path):
-    """studies.scaling on tiny K: every case measured, joint answers equal to the batch
+    """redcal.studies.scaling on tiny K: every case measured, joint answers equal to the batch
     answer, and its JSON, CSV and PNG written (no speed is asserted here)."""
     import json
 
-    from studies import scaling
+    from redcal.studies import scaling
 
     sizes = dict(H=[30], batch=[30], joint_gtsam=[30], joint_scipy=[30], online=[30])
     summary = scaling.run(sizes=sizes, repeats=1, log=lambda *a, **k: None)

@@ -6,10 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from estimation.mechanisms import get
-from estimation.simulate import random_settings
-from estimation.transforms import kinematics
+from redcal.estimation.mechanisms import get
+from redcal.estimation.simulate import random_settings
+from redcal.estimation.transforms import kinematics
 
 from .conftest import rel
 
@@ -102,10 +101,10 @@ def _readme_mechanism():
 
 
 def test_readme_example_mechanism_works():
-    from estimation.calibrate import Calibrator
-    from estimation.redundancy import redundancy
-    from estimation.simulate import grid, simulate, true_readings
-    from estimation.transforms import reading_covariance
+    from redcal.estimation.calibrate import Calibrator
+    from redcal.estimation.redundancy import redundancy
+    from redcal.estimation.simulate import grid, simulate, true_readings
+    from redcal.estimation.transforms import reading_covariance
 
     m = _readme_mechanism()
     g = m.true_geometry()
@@ -121,7 +120,7 @@ def test_readme_example_mechanism_works():
 
 
 def test_readme_shows_the_current_demo_output():
-    from studies.paper import run_experiment, text
+    from redcal.studies.paper import run_experiment, text
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert text(run_experiment()) in readme

@@ -3,10 +3,9 @@ predicted covariance the real one? For the ml form it must be; the paper form's 
 
 import numpy as np
 import pytest
+from redcal.estimation.calibrate import Calibrator
+from redcal.estimation.simulate import simulate
 from scipy import stats
-
-from estimation.calibrate import Calibrator
-from estimation.simulate import simulate
 
 from .conftest import scenario
 

@@ -3,10 +3,9 @@ about warm-up, constant-size state, and tracking a drifting geometry within its 
 
 import numpy as np
 import pytest
-
-from estimation.calibrate import CalibrationError, Calibrator
-from estimation.online import OnlineCalibrator
-from estimation.simulate import random_settings, simulate, true_readings
+from redcal.estimation.calibrate import CalibrationError, Calibrator
+from redcal.estimation.online import OnlineCalibrator
+from redcal.estimation.simulate import random_settings, simulate, true_readings
 
 from .conftest import scenario
 
@@ -98,7 +97,7 @@ def test_bad_online_options(tetra):
 def test_online_study_end_to_end(tmp_path):
     import json
 
-    from studies import online
+    from redcal.studies import online
 
     assert online.main(["--poses", "60", "--segment", "20", "--out", str(tmp_path), "--quiet"]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())

@@ -18,16 +18,15 @@ import numpy as np
 import pandas as pd
 import pytest
 from PIL import Image
+from redcal.estimation.calibrate import Calibrator
+from redcal.estimation.identifiability import analyse
+from redcal.estimation.io import InputError, read_measurements
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.simulate import random_settings, simulate
+from redcal.reports.html import write_report
+from redcal.reports.screenshot import chromium, screenshot
+from redcal.reports.workspace import std_map, tool_points, tool_std
 from scipy import stats
-
-from estimation.calibrate import Calibrator
-from estimation.identifiability import analyse
-from estimation.io import InputError, read_measurements
-from estimation.redundancy import redundancy
-from estimation.simulate import random_settings, simulate
-from reports.html import write_report
-from reports.screenshot import chromium, screenshot
-from reports.workspace import std_map, tool_points, tool_std
 
 from .conftest import scenario
 

@@ -11,12 +11,11 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
+from redcal.estimation.io import InputError
+from redcal.estimation.simulate import grid, true_readings
+from redcal.studies import consistency
+from redcal.studies.runner import Runner, TrialError, study_parser, trial_seeds
 from scipy import stats
-
-from estimation.io import InputError
-from estimation.simulate import grid, true_readings
-from studies import consistency
-from studies.runner import Runner, TrialError, study_parser, trial_seeds
 
 
 def _tasks(n=3, levels=(1.0, 100.0)):

@@ -5,10 +5,9 @@ batched linear algebra against independent solvers, and per-pose convergence fla
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from estimation.redundancy import redundancy
-from estimation.simulate import random_settings, true_readings
-from estimation.transforms import constrained_lstsq, forward, inverse, kinematics, lstsq
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.simulate import random_settings, true_readings
+from redcal.estimation.transforms import constrained_lstsq, forward, inverse, kinematics, lstsq
 
 from .conftest import rel, scenario
 
@@ -50,7 +49,7 @@ def test_H_at_noisy_readings_differs_only_at_second_order(tetra):
 @settings(max_examples=25, deadline=None)
 @given(st.floats(0.0, 1.0), st.floats(0.0, 1.0))
 def test_round_trips_tetra(u, v):
-    from estimation.mechanisms import get
+    from redcal.estimation.mechanisms import get
 
     m = get("tetra2dof")
     g = m.true_geometry()
@@ -71,7 +70,7 @@ def test_round_trips_tetra(u, v):
 @settings(max_examples=25, deadline=None)
 @given(st.floats(0.0, 1.0), st.floats(0.0, 1.0))
 def test_round_trips_planar(u, v):
-    from estimation.mechanisms import get
+    from redcal.estimation.mechanisms import get
 
     m = get("planar2r")
     g = m.true_geometry()
@@ -165,7 +164,7 @@ def test_constrained_lstsq_against_the_kkt_system():
 
 
 def test_newton_converges_from_nominal_over_the_whole_workspace(model):
-    from estimation.simulate import grid
+    from redcal.estimation.simulate import grid
 
     g, S, _, _ = scenario(model)
     q = true_readings(model, grid(model, 21), g)  # 441 settings over the reference ranges

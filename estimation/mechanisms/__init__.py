@@ -3,7 +3,7 @@
 from functools import cache
 from importlib import import_module
 
-from estimation.mechanism import Mechanism
+from redcal.estimation.mechanism import Mechanism
 
 BUILTIN = ("tetra2dof", "planar2r")
 
@@ -13,4 +13,4 @@ def get(name: str) -> Mechanism:
     """The mechanism registered under ``name``, built (and later compiled) once per process."""
     if name not in BUILTIN:
         raise KeyError(f"unknown model {name!r}; known models: {', '.join(BUILTIN)}")
-    return import_module(f"estimation.mechanisms.{name}").build()
+    return import_module(f"redcal.estimation.mechanisms.{name}").build()

@@ -7,8 +7,7 @@ tip position (u, v) in W. Units: mm and rad.
 """
 
 import sympy as sp
-
-from estimation.mechanism import Mechanism, Parameter
+from redcal.estimation.mechanism import Mechanism, Parameter
 
 PARAMETERS = (
     Parameter("l_1", 300.0, "mm", 0.1, "first link length"),

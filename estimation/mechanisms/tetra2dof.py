@@ -6,8 +6,7 @@ three distance sensors against the planes X=0, Y=0, Z=0. Units: mm and rad.
 """
 
 import sympy as sp
-
-from estimation.mechanism import Mechanism, Parameter
+from redcal.estimation.mechanism import Mechanism, Parameter
 
 # name, nominal, tolerance (1 sigma). Tolerances: the tetrahedron is one ground part
 # (+-0.1 mm on its dimensions); the post and pusher mounts are assembled (+-0.3 mm on

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from estimation import OPTIMIZERS, ROBUST
 from redcal.commands.common import (
     add_measurements,
     add_outputs,
@@ -15,6 +14,7 @@ from redcal.commands.common import (
     load_readings,
     model_of,
 )
+from redcal.estimation import OPTIMIZERS, ROBUST
 
 
 def register(sub) -> None:
@@ -40,8 +40,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from estimation.calibrate import Calibrator
-    from estimation.io import read_geometry
+    from redcal.estimation.calibrate import Calibrator
+    from redcal.estimation.io import read_geometry
 
     model = model_of(args)
     guard_outputs([args.file, args.geometry, args.truth, args.prior], [args.json])
@@ -49,7 +49,7 @@ def run(args) -> int:
     opts = calibrator_options(args, model)
     truth = None if args.truth is None else read_geometry(args.truth, model)
     if args.method == "online":
-        from estimation.online import OnlineCalibrator
+        from redcal.estimation.online import OnlineCalibrator
 
         result = OnlineCalibrator(model, **opts).replay(meas.q, meas.pose, meas.t).finalize()
     else:

@@ -8,16 +8,16 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from estimation.mechanism import Mechanism
+    from redcal.estimation.mechanism import Mechanism
 
 BUILTIN = (
     "tetra2dof",
     "planar2r",
-)  # listed in --help; estimation.mechanisms.BUILTIN is the registry
+)  # listed in --help; redcal.estimation.mechanisms.BUILTIN is the registry
 
 
 def _input_error(message: str) -> Exception:
-    from estimation.io import InputError
+    from redcal.estimation.io import InputError
 
     return InputError(message)
 
@@ -91,7 +91,7 @@ def add_parameters(p: argparse.ArgumentParser, prior: bool = True) -> None:
 def add_measurements(p: argparse.ArgumentParser, what: str) -> None:
     """The inputs of a calibration: a measurement file, the model, the form, the parameter
     flags and the noise flags (calibrate and online)."""
-    from estimation import FORMS
+    from redcal.estimation import FORMS
 
     p.add_argument("file", type=Path, help=f"measurement file (.csv or .parquet){what}")
     add_model(p)
@@ -107,7 +107,7 @@ def add_outputs(p: argparse.ArgumentParser, report: bool = True) -> None:
 
 
 def model_of(args) -> Mechanism:
-    from estimation.mechanisms import get
+    from redcal.estimation.mechanisms import get
 
     try:
         return get(args.model)
@@ -149,7 +149,7 @@ def guard_outputs(inputs, outputs) -> None:
 
 
 def emit_json(data: dict, path: Path | None) -> None:
-    from estimation.io import write_json
+    from redcal.estimation.io import write_json
 
     if path is not None:
         write_json(data, path)
@@ -158,8 +158,8 @@ def emit_json(data: dict, path: Path | None) -> None:
 
 def load_readings(path: Path, model: Mechanism):
     """Measurements of ``model`` from ``path``, with actuator readings checked reachable."""
-    from estimation.io import read_measurements
-    from estimation.simulate import UnreachableError, check_reachable
+    from redcal.estimation.io import read_measurements
+    from redcal.estimation.simulate import UnreachableError, check_reachable
 
     meas = read_measurements(path, model)
     try:
@@ -171,8 +171,8 @@ def load_readings(path: Path, model: Mechanism):
 
 def calibrator_options(args, model: Mechanism) -> dict:
     """Calibrator keyword arguments from the shared flags (names, noise, prior, geometry)."""
-    from estimation.calibrate import Prior
-    from estimation.io import read_geometry, read_prior
+    from redcal.estimation.calibrate import Prior
+    from redcal.estimation.io import read_geometry, read_prior
 
     check_names(model, args.fix, "--fix")
     check_names(model, args.extra_params, "--extra-params")
@@ -197,8 +197,8 @@ def calibrator_options(args, model: Mechanism) -> dict:
 def provenance(args, model: Mechanism, data_path: Path | None) -> dict:
     import datetime
 
-    from estimation.io import file_hash
     from redcal import __version__
+    from redcal.estimation.io import file_hash
 
     options = {
         k: (str(v) if isinstance(v, Path) else v)
@@ -221,7 +221,7 @@ def emit_result(args, model: Mechanism, result) -> dict:
     data = dict(result.to_dict(), provenance=provenance(args, model, args.file))
     emit_json(data, args.json)
     if args.report is not None:
-        from reports.html import write_report
+        from redcal.reports.html import write_report
 
         print(f"wrote {write_report(args.report, result=data)}", file=sys.stderr)
     return data

@@ -23,7 +23,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from studies.paper import run_experiment, text
+    from redcal.studies.paper import run_experiment, text
 
     t0 = time.perf_counter()
     exp = run_experiment(args.seed)
@@ -35,7 +35,7 @@ def run(args) -> int:
     result = dict(exp.result.to_dict(), verdict=exp.verdict(), claim_holds=exp.claim_holds)
     emit_json(result, args.json)
     if args.report is not None:
-        from reports.html import write_report
+        from redcal.reports.html import write_report
 
         ident = dict(exp.nominal.to_dict(), model=exp.result.model.name)
         print(f"wrote {write_report(args.report, result=result, identify=ident)}")

@@ -22,7 +22,7 @@ from redcal.commands.common import (
 
 
 def register(sub) -> None:
-    from estimation import ALGORITHMS, CRITERIA, DEFAULT_GRID
+    from redcal.estimation import ALGORITHMS, CRITERIA, DEFAULT_GRID
 
     p = command(
         sub,
@@ -78,9 +78,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from estimation.calibrate import Calibrator
-    from estimation.design import design
-    from estimation.io import read_settings, write_table
+    from redcal.estimation.calibrate import Calibrator
+    from redcal.estimation.design import design
+    from redcal.estimation.io import read_settings, write_table
 
     model = model_of(args)
     inputs = [args.candidates, args.geometry, args.prior, args.measured]
@@ -131,7 +131,7 @@ def run(args) -> int:
     print(f"wrote {result.n} poses to {args.out}", file=sys.stderr)
     emit_json(data, args.json)
     if args.report is not None:
-        from reports.html import write_report
+        from redcal.reports.html import write_report
 
         print(f"wrote {write_report(args.report, design=data)}", file=sys.stderr)
     return 0

@@ -70,8 +70,8 @@ def register(sub) -> None:
 
 def settings(args, model):
     """Actuator settings from --poses or --grid, checked reachable; and their source."""
-    from estimation.io import InputError, read_settings
-    from estimation.simulate import UnreachableError, check_reachable, grid
+    from redcal.estimation.io import InputError, read_settings
+    from redcal.estimation.simulate import UnreachableError, check_reachable, grid
 
     if args.poses is not None:
         q_a = read_settings(args.poses, model)
@@ -87,9 +87,9 @@ def settings(args, model):
 
 
 def run(args) -> int:
-    from estimation import identifiability as ident
-    from estimation.calibrate import Calibrator
-    from estimation.io import InputError
+    from redcal.estimation import identifiability as ident
+    from redcal.estimation.calibrate import Calibrator
+    from redcal.estimation.io import InputError
 
     model = model_of(args)
     guard_outputs([args.poses, args.geometry, args.prior], [args.json])
@@ -152,7 +152,7 @@ def run(args) -> int:
     data["provenance"] = provenance(args, model, args.poses)
     emit_json(data, args.json)
     if args.report is not None:
-        from reports.html import write_report
+        from redcal.reports.html import write_report
 
         print(f"wrote {write_report(args.report, identify=data)}", file=sys.stderr)
     return 0

@@ -70,8 +70,8 @@ def updates_frame(history: list[dict], names: list[str]):
 
 def run(args) -> int:
 
-    from estimation.io import write_table
-    from estimation.online import OnlineCalibrator
+    from redcal.estimation.io import write_table
+    from redcal.estimation.online import OnlineCalibrator
 
     model = model_of(args)
     guard_outputs([args.file, args.geometry, args.prior], [args.out, args.json])

@@ -43,8 +43,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from estimation.io import load_json
-    from reports.html import check_design, check_identify, check_result, write_report
+    from redcal.estimation.io import load_json
+    from redcal.reports.html import check_design, check_identify, check_result, write_report
 
     inputs = [args.result, args.identify, args.design]
     if all(i is None for i in inputs):

@@ -38,15 +38,15 @@ def register(sub) -> None:
 def run(args) -> int:
     import numpy as np
 
-    from estimation.io import (
+    from redcal.estimation.io import (
         InputError,
         measurement_frame,
         read_geometry,
         read_settings,
         write_table,
     )
-    from estimation.simulate import UnreachableError, grid, simulate
-    from estimation.transforms import reading_covariance
+    from redcal.estimation.simulate import UnreachableError, grid, simulate
+    from redcal.estimation.transforms import reading_covariance
 
     model = model_of(args)
     guard_outputs([args.poses, args.truth], [args.out])

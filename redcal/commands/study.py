@@ -1,5 +1,5 @@
 """redcal study: run one of the studies (the experiments under studies/), each also runnable
-as ``python -m studies.NAME``."""
+as ``python -m redcal.studies.NAME``."""
 
 from __future__ import annotations
 
@@ -33,9 +33,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from estimation.io import InputError
+    from redcal.estimation.io import InputError
 
-    module = f"studies.{args.name}"
+    module = f"redcal.studies.{args.name}"
     try:
         study = import_module(module)
     except ModuleNotFoundError as exc:
