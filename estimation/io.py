@@ -9,10 +9,14 @@ evaluation of code from any data file.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import hashlib
 import json
 import math
+import os
+import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,6 +41,18 @@ def file_hash(path: str | Path) -> str:
     return "sha256:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def _parquet_engine(path: Path) -> None:
+    """Parquet needs pyarrow, an optional extra: say how to get it (pandas' own message names
+    fastparquet, which redcal does not use)."""
+    import importlib.util
+
+    if importlib.util.find_spec("pyarrow") is None:
+        raise InputError(
+            f"{path}: Parquet files need pyarrow, which is not installed: "
+            "pip install 'redcal[parquet]'"
+        )
+
+
 def _read_table(path: Path) -> pd.DataFrame:
     if not path.exists():
         raise InputError(f"{path}: no such file")
@@ -46,10 +62,9 @@ def _read_table(path: Path) -> pd.DataFrame:
         raise InputError(f"{path}: the file is empty")
     try:
         if path.suffix.lower() in PARQUET:
-            return pd.read_parquet(path)
+            _parquet_engine(path)
+            return pd.read_parquet(path, engine="pyarrow")
         return pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
-    except ImportError as exc:
-        raise InputError(f"{path}: reading Parquet needs pyarrow ({exc})") from None
     except (
         pd.errors.ParserError,
         pd.errors.EmptyDataError,
@@ -151,13 +166,46 @@ def measurement_frame(
     return frame
 
 
-def write_table(frame: pd.DataFrame, path: str | Path) -> None:
+@contextlib.contextmanager
+def atomic_write(path: str | Path) -> Iterator[Path]:
+    """Write ``path`` all at once: yields a temporary path in the same folder, which is
+    fsynced and renamed onto ``path`` (``os.replace``, atomic on POSIX) when the block ends
+    without an exception, and removed otherwise. An interrupted write leaves either the old
+    file or the complete new one, never a torn one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix.lower() in PARQUET:
-        frame.to_parquet(path, index=False)
-    else:
-        frame.to_csv(path, index=False, float_format="%.17g")
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        yield tmp
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    with contextlib.suppress(OSError):  # the rename itself durable; not every FS allows it
+        dir_fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+
+
+def write_bytes(data: bytes, path: str | Path) -> None:
+    with atomic_write(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def write_table(frame: pd.DataFrame, path: str | Path) -> None:
+    path = Path(path)
+    with atomic_write(path) as tmp:
+        if path.suffix.lower() in PARQUET:
+            _parquet_engine(path)
+            frame.to_parquet(tmp, index=False, engine="pyarrow")
+        else:
+            frame.to_csv(tmp, index=False, float_format="%.17g")
 
 
 def read_settings(path: str | Path, model: Mechanism) -> np.ndarray:
@@ -267,9 +315,8 @@ def read_result(path: str | Path):
 
 
 def write_json(data: dict, path: str | Path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(data, indent=2, allow_nan=False, default=_jsonable) + "\n")
+    text = json.dumps(data, indent=2, allow_nan=False, default=_jsonable) + "\n"
+    write_bytes(text.encode(), path)
 
 
 def _jsonable(o):

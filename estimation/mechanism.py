@@ -119,6 +119,7 @@ class Mechanism:
     scenario: dict | None = None  # reference experiment: deviation, sigma_a, sigma_s, grid
     _compiled: Compiled | None = field(default=None, repr=False)
     _tool: Callable | None = field(default=None, repr=False)
+    _fingerprint: str | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         self.actuator_ranges = np.asarray(self.actuator_ranges, float).reshape(-1, 2)
@@ -209,6 +210,29 @@ class Mechanism:
                 f"known: {', '.join(self.parameter_names)}"
             )
         return np.array([lookup[n] for n in names], dtype=int)
+
+    @property
+    def fingerprint(self) -> str:
+        """SHA-256 of what defines the model: its symbols, expressions (f_c, f_s, tool),
+        parameters (name, nominal, unit, tolerance) and reading names. Result and state
+        files record it, so that they are re-opened only with the model they came from."""
+        if self._fingerprint is None:
+            import hashlib
+
+            parts = [
+                self.name,
+                *(sp.srepr(s) for s in (*self.p, *self.q_a, *self.q_c, *self.g)),
+                sp.srepr(self.f_c),
+                sp.srepr(self.f_s),
+                "" if self.tool is None else sp.srepr(self.tool),
+                *(
+                    f"{q.name}|{q.nominal!r}|{q.unit}|{q.tolerance!r}|{q.extra}"
+                    for q in self.parameters
+                ),
+                *self.reading_names,
+            ]
+            self._fingerprint = hashlib.sha256("\n".join(parts).encode()).hexdigest()
+        return self._fingerprint
 
     # compiled model (eq. 1-2) ------------------------------------------------------
     @property

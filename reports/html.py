@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from pandas.api.types import is_numeric_dtype
-from redcal.estimation.io import InputError
+from redcal.estimation.io import InputError, atomic_write, write_bytes
 from redcal.estimation.mechanism import Mechanism
 from redcal.reports import figures
 from redcal.reports.workspace import std_map, tool_points
@@ -122,9 +122,7 @@ class Report:
     ) -> None:
         """An HTML table of ``frame`` (columns formatted by ``formats``; only the columns
         ``show`` when given; the first ``max_rows`` rows), saved whole as ``<name>.csv``."""
-        path = self.out / f"{name}.csv"
-        frame.to_csv(path, index=False)
-        self.files.append(path)
+        path = self.csv(name, frame)
         shown = (frame if show is None else frame[list(show)]).head(max_rows)
         formats = formats or {}
         left = set(left) | {c for c in shown.columns if not is_numeric_dtype(shown[c])}
@@ -147,11 +145,19 @@ class Report:
             f'<p class="files">table{more}: <code>{_esc(path.name)}</code></p>'
         )
 
+    def csv(self, name: str, frame: pd.DataFrame) -> Path:
+        """Write ``frame`` whole as ``<name>.csv`` (atomically) and list it."""
+        path = self.out / f"{name}.csv"
+        with atomic_write(path) as tmp:
+            frame.to_csv(tmp, index=False)
+        self.files.append(path)
+        return path
+
     def figure(self, name: str, fig, caption: str = "") -> None:
         """Embed a matplotlib Figure (and write it as ``<name>.png``)."""
         data = figures.png(fig)
         path = self.out / f"{name}.png"
-        path.write_bytes(data)
+        write_bytes(data, path)
         self.files.append(path)
         src = "data:image/png;base64," + base64.b64encode(data).decode("ascii")
         self.parts.append(
@@ -176,7 +182,7 @@ class Report:
             f"<nav><ul>{toc}</ul></nav>\n{body}\n</body></html>\n"
         )
         path = self.out / filename
-        path.write_text(page, encoding="utf-8")
+        write_bytes(page.encode("utf-8"), path)
         return path
 
 
@@ -696,8 +702,7 @@ def _std_map(
     grid = smap.settings
     frame = pd.DataFrame(grid, columns=_axis_labels(model))
     frame["tool std norm [mm]"] = smap.norm.ravel()
-    frame.to_csv(rep.out / "tool_std_map.csv", index=False)
-    rep.files.append(rep.out / "tool_std_map.csv")
+    rep.csv("tool_std_map", frame)
     rep.markup('<p class="files">grid values: <code>tool_std_map.csv</code></p>')
 
 
@@ -745,8 +750,7 @@ def _history(rep: Report, result: dict, model: Mechanism | None) -> None:
         for j, k in enumerate(names)
     ]
     frame = pd.DataFrame(rows)
-    frame.to_csv(rep.out / "history.csv", index=False)
-    rep.files.append(rep.out / "history.csv")
+    rep.csv("history", frame)
     rep.markup('<p class="files">table: <code>history.csv</code></p>')
 
 

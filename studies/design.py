@@ -12,7 +12,7 @@ units), O1-O5, the D-efficiency lower bound of the Kiefer-Wolfowitz certificate 
 on the candidate grid; random poses are off it), the D-efficiency relative to the best
 design of that N, the predicted accuracy, and a Monte Carlo at the reference true geometry
 and noise (``--trials`` datasets, all designs of one N on the same noise stream; vectorised
-Gauss-Newton, the estimator the Calibrator runs, see redcal.estimation.identifiability.monte_carlo).
+Gauss-Newton, the estimator the Calibrator runs, see redcal.estimation.montecarlo.monte_carlo).
 
 Accuracy is the scaled RMSE sqrt(mean_i (error_i / tolerance_i)^2) over the parameters and
 trials (predicted: sqrt(trace(C_scaled) / m)); also per-parameter RMSE [mm] and the predicted
@@ -31,9 +31,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from redcal.estimation import design as D
-from redcal.estimation.identifiability import analyse_matrix, monte_carlo
+from redcal.estimation.identifiability import analyse_matrix
 from redcal.estimation.io import write_json, write_table
 from redcal.estimation.mechanisms import get
+from redcal.estimation.montecarlo import monte_carlo
 from redcal.estimation.simulate import grid, random_settings
 from redcal.estimation.transforms import reading_covariance
 

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import pandas as pd
 from redcal.estimation import identifiability as ident
+from redcal.estimation import montecarlo
 from redcal.estimation.io import write_json, write_table
 from redcal.estimation.mechanisms import BUILTIN, get
 from redcal.estimation.simulate import grid
@@ -103,7 +104,7 @@ def nonlinearity_part(levels, trials: int, seed: int) -> list[dict]:
         method = "calibrator" if level == 1 else "batched"
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the verdict is recorded below
-            check = ident.nonlinearity_check(
+            check = montecarlo.nonlinearity_check(
                 model, grid(model, 5), names, Sigma_as=S, trials=trials, seed=seed, method=method
             )
         for i, n in enumerate(names):

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 from redcal.estimation import identifiability as ident
+from redcal.estimation import montecarlo
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, true_readings
 from redcal.estimation.transforms import reading_covariance
@@ -331,8 +332,10 @@ def test_batched_monte_carlo_equals_calibrator(tetra):
     g = tetra.true_geometry()
     S = prac_noise(tetra)
     q_a = grid(tetra, 5)
-    a, oka = ident.monte_carlo(tetra, q_a, g, S, NAMES10, trials=3, seed=5, method="batched")
-    b, okb = ident.monte_carlo(tetra, q_a, g, S, NAMES10, trials=3, seed=5, method="calibrator")
+    a, oka = montecarlo.monte_carlo(tetra, q_a, g, S, NAMES10, trials=3, seed=5, method="batched")
+    b, okb = montecarlo.monte_carlo(
+        tetra, q_a, g, S, NAMES10, trials=3, seed=5, method="calibrator"
+    )
     std = ident.practical(tetra, q_a, g, S, NAMES10).std
     assert oka.all() and okb.all()
     assert np.max(np.abs(a - b) / std) < 1e-4
@@ -341,7 +344,7 @@ def test_batched_monte_carlo_equals_calibrator(tetra):
 def test_nonlinearity_check_confirms_the_paper_scenario(tetra):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no warning expected
-        check = ident.nonlinearity_check(
+        check = montecarlo.nonlinearity_check(
             tetra, grid(tetra, 5), NAMES10, trials=50, method="batched"
         )
     assert check.ok and check.converged == 50
@@ -354,7 +357,7 @@ def test_nonlinearity_check_warns_at_100x_noise(tetra):
     second-order effect of the other parameters' spread: the check must say so."""
     S = reading_covariance(tetra, 5e-3, 2e-3)
     with pytest.warns(UserWarning, match="not to be trusted.*h_apex"):
-        check = ident.nonlinearity_check(
+        check = montecarlo.nonlinearity_check(
             tetra, grid(tetra, 5), NAMES10, Sigma_as=S, trials=50, method="batched"
         )
     assert not check.ok and "h_apex" in check.disagree
@@ -363,7 +366,7 @@ def test_nonlinearity_check_warns_at_100x_noise(tetra):
 def test_monte_carlo_with_prior_matches_posterior_covariance(tetra):
     names = list(tetra.default_names)  # rank deficient: the prior covers l_post
     q_a = grid(tetra, 5)
-    check = ident.nonlinearity_check(
+    check = montecarlo.nonlinearity_check(
         tetra, q_a, names, prior="tolerances", trials=50, method="batched"
     )
     assert check.ok, check.message

@@ -124,3 +124,25 @@ def test_readme_shows_the_current_demo_output():
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert text(run_experiment()) in readme
+
+
+def test_fingerprint_is_stable_across_processes_and_tells_models_apart():
+    """The model hash in result and state files: the same in a fresh process with another
+    hash seed, different for a changed nominal value."""
+    import dataclasses
+    import os
+    import subprocess
+    import sys
+
+    from redcal.estimation.mechanisms import get
+
+    m = get("tetra2dof")
+    code = "from redcal.estimation.mechanisms import get; print(get('tetra2dof').fingerprint)"
+    env = dict(os.environ, PYTHONHASHSEED="12345")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.stdout.strip() == m.fingerprint
+    pars = list(m.parameters)
+    pars[0] = dataclasses.replace(pars[0], nominal=pars[0].nominal + 1e-9)
+    changed = dataclasses.replace(m, parameters=tuple(pars), _compiled=None, _fingerprint=None)
+    assert changed.fingerprint != m.fingerprint
+    assert get("planar2r").fingerprint != m.fingerprint

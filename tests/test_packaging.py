@@ -47,3 +47,47 @@ def test_no_generic_top_level_modules_importable():
         [sys.executable, "-c", code], capture_output=True, text=True, cwd="/", timeout=60
     )
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def _imports(path: Path) -> set[str]:
+    """The redcal modules a source file imports, at any depth (lazy imports count too)."""
+    import ast
+
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("redcal"):
+            out.add(node.module)
+            out.update(f"{node.module}.{a.name}" for a in node.names)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names if a.name.startswith("redcal"))
+    return out
+
+
+def test_library_layering_is_one_way():
+    """No import circle inside redcal.estimation, and the library never imports the studies,
+    the reports or the command line."""
+    folder = ROOT / "estimation"
+    modules = {
+        "redcal.estimation." + ".".join(p.relative_to(folder).with_suffix("").parts): p
+        for p in folder.rglob("*.py")
+    }
+    modules = {k.removesuffix(".__init__"): v for k, v in modules.items()}
+    graph = {m: {i for i in _imports(p) if i in modules and i != m} for m, p in modules.items()}
+    for m, p in modules.items():
+        upward = {i for i in _imports(p) if i.split(".")[1] in ("studies", "reports", "commands")}
+        assert not upward, f"{m} imports {upward}"
+        assert "redcal.cli" not in _imports(p)
+
+    def reach(start: str) -> set[str]:
+        seen, todo = set(), [start]
+        while todo:
+            for nxt in graph[todo.pop()]:
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        return seen
+
+    # the package root and the registry are allowed to be imported by their members
+    roots = {"redcal.estimation", "redcal.estimation.mechanisms"}
+    circles = [m for m in graph if m not in roots and m in reach(m) - roots]
+    assert not circles, f"import circles through {circles}"

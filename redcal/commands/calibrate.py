@@ -44,7 +44,9 @@ def run(args) -> int:
     from redcal.estimation.io import read_geometry
 
     model = model_of(args)
-    guard_outputs([args.file, args.geometry, args.truth, args.prior], [args.json])
+    guard_outputs(
+        args, [args.file, args.geometry, args.truth, args.prior], [args.json], [args.report]
+    )
     meas = load_readings(args.file, model)
     opts = calibrator_options(args, model)
     truth = None if args.truth is None else read_geometry(args.truth, model)

@@ -104,6 +104,7 @@ def add_outputs(p: argparse.ArgumentParser, report: bool = True) -> None:
     p.add_argument("--json", type=Path, metavar="OUT.json", help="write the result as JSON")
     if report:
         p.add_argument("--report", type=Path, metavar="DIR", help="write an HTML report to DIR")
+    add_force(p)
 
 
 def model_of(args) -> Mechanism:
@@ -138,14 +139,49 @@ def check_names(model: Mechanism, names, flag: str) -> None:
         )
 
 
-def guard_outputs(inputs, outputs) -> None:
-    """Refuse to write over any file the user gave as input."""
+def add_force(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="overwrite existing output files and write into non-empty report folders "
+        "(inputs are never overwritten)",
+    )
+
+
+def guard_outputs(args, inputs, files=(), folders=()) -> None:
+    """Check the outputs before any work: an output that is one of the inputs is refused
+    always; an existing output file, or a non-empty output folder, unless ``--force``. A
+    folder that holds an input is refused too (its tables could land on the input)."""
+    force = bool(getattr(args, "force", False))
     ins = {Path(p).resolve() for p in inputs if p is not None}
-    for o in outputs:
-        if o is not None and Path(o).resolve() in ins:
+    for o in files:
+        if o is None:
+            continue
+        o = Path(o)
+        if o.resolve() in ins:
+            raise _input_error(f"{o}: refusing to overwrite an input file; choose another path")
+        if o.is_dir():
+            raise _input_error(f"{o}: is a folder; give a file name")
+        if o.exists() and not force:
+            raise _input_error(f"{o}: exists; refusing to overwrite it (--force to replace it)")
+    for d in folders:
+        if d is None:
+            continue
+        d = Path(d)
+        if d.exists() and not d.is_dir():
+            raise _input_error(f"{d}: exists and is not a folder")
+        inside = [i for i in ins if d.resolve() in i.parents]
+        if inside:
             raise _input_error(
-                f"{o}: refusing to overwrite an input file; choose another output path"
+                f"{d}: holds the input {inside[0]}; write the report to another folder"
             )
+        if d.is_dir() and any(d.iterdir()) and not force:
+            raise _input_error(
+                f"{d}: folder is not empty; refusing to write into it (--force to do so)"
+            )
+    outs = [Path(o).resolve() for o in (*files, *folders) if o is not None]
+    if len(set(outs)) < len(outs):
+        raise _input_error("two outputs are the same path; give each its own")
 
 
 def emit_json(data: dict, path: Path | None) -> None:

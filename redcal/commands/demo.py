@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from redcal.commands.common import add_outputs, command, emit_json
+from redcal.commands.common import add_outputs, command, emit_json, guard_outputs
 
 
 def register(sub) -> None:
@@ -25,6 +25,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from redcal.studies.paper import run_experiment, text
 
+    guard_outputs(args, [], [args.json], [args.report])
     t0 = time.perf_counter()
     exp = run_experiment(args.seed)
     print(text(exp))

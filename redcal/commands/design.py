@@ -84,7 +84,7 @@ def run(args) -> int:
 
     model = model_of(args)
     inputs = [args.candidates, args.geometry, args.prior, args.measured]
-    guard_outputs(inputs, [args.out, args.json])
+    guard_outputs(args, inputs, [args.out, args.json], [args.report])
     if args.restarts < 0:
         raise ValueError(f"--restarts must not be negative, got {args.restarts}")
     cal = Calibrator(model, **calibrator_options(args, model))

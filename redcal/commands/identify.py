@@ -88,11 +88,12 @@ def settings(args, model):
 
 def run(args) -> int:
     from redcal.estimation import identifiability as ident
+    from redcal.estimation import montecarlo
     from redcal.estimation.calibrate import Calibrator
     from redcal.estimation.io import InputError
 
     model = model_of(args)
-    guard_outputs([args.poses, args.geometry, args.prior], [args.json])
+    guard_outputs(args, [args.poses, args.geometry, args.prior], [args.json], [args.report])
     if args.structural < 0 or args.monte_carlo < 0:
         raise InputError("--structural and --monte-carlo must not be negative")
     q_a, source = settings(args, model)
@@ -137,7 +138,7 @@ def run(args) -> int:
                 "\nMonte Carlo check skipped: it supports --prior tolerances only", file=sys.stderr
             )
         else:
-            check = ident.nonlinearity_check(
+            check = montecarlo.nonlinearity_check(
                 model,
                 q_a,
                 names,

@@ -74,7 +74,9 @@ def run(args) -> int:
     from redcal.estimation.online import OnlineCalibrator
 
     model = model_of(args)
-    guard_outputs([args.file, args.geometry, args.prior], [args.out, args.json])
+    guard_outputs(
+        args, [args.file, args.geometry, args.prior], [args.out, args.json], [args.report]
+    )
     meas = load_readings(args.file, model)
     opts = calibrator_options(args, model)
     if args.drift is not None and args.segment_poses is None and args.segment_seconds is None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from redcal.commands.common import command, guard_outputs
+from redcal.commands.common import add_force, command, guard_outputs
 
 
 def register(sub) -> None:
@@ -39,6 +39,7 @@ def register(sub) -> None:
         metavar="DIR",
         help="folder for report.html, the figures (PNG) and the tables (CSV)",
     )
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -49,7 +50,7 @@ def run(args) -> int:
     inputs = [args.result, args.identify, args.design]
     if all(i is None for i in inputs):
         raise ValueError("give a RESULT.json, --identify IDENT.json or --design DESIGN.json")
-    guard_outputs(inputs, [args.out])
+    guard_outputs(args, inputs, folders=[args.out])
     docs = {}
     for key, path, check in (
         ("result", args.result, check_result),

@@ -5,7 +5,15 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from redcal.commands.common import add_model, add_noise, command, guard_outputs, model_of, sigmas
+from redcal.commands.common import (
+    add_force,
+    add_model,
+    add_noise,
+    command,
+    guard_outputs,
+    model_of,
+    sigmas,
+)
 
 
 def register(sub) -> None:
@@ -32,6 +40,7 @@ def register(sub) -> None:
     p.add_argument(
         "--out", type=Path, required=True, help="measurement file to write (.csv or .parquet)"
     )
+    add_force(p)
     p.set_defaults(run=run)
 
 
@@ -49,7 +58,7 @@ def run(args) -> int:
     from redcal.estimation.transforms import reading_covariance
 
     model = model_of(args)
-    guard_outputs([args.poses, args.truth], [args.out])
+    guard_outputs(args, [args.poses, args.truth], [args.out])
     sigma_a, sigma_s = sigmas(args, model)
     g = model.true_geometry() if args.truth is None else read_geometry(args.truth, model)
     if args.poses is not None:
