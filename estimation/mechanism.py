@@ -98,6 +98,11 @@ class Mechanism:
     actuator_ranges: (n_a, 2) reference range of each actuator (grids, designs).
     actuator_limits: (n_a, 2) travel limits: readings outside are not reachable.
     p0, q_c0: nominal start of the Newton iterations.
+    length_unit: the unit of lengths in readings and parameters (``mm``, or ``m`` for URDF
+        models); readings files are in this unit.
+    groups: reading groups of the noise model, name -> reading names (variance components,
+        one sigma each); default: ``actuators`` and ``sensors``.
+    spec: how the model was loaded (``load_model``), so that a result file can re-open it.
     """
 
     name: str
@@ -117,6 +122,9 @@ class Mechanism:
     description: str = ""
     tool: sp.Matrix | None = None  # a point of interest in W, in (p, g): the task of design
     scenario: dict | None = None  # reference experiment: deviation, sigma_a, sigma_s, grid
+    length_unit: str = "mm"
+    groups: dict[str, tuple[str, ...]] | None = None
+    spec: str | None = None
     _compiled: Compiled | None = field(default=None, repr=False)
     _tool: Callable | None = field(default=None, repr=False)
     _fingerprint: str | None = field(default=None, repr=False)
@@ -140,6 +148,12 @@ class Mechanism:
         free = self.f_s.free_symbols - set(self.p) - set(self.g)
         if free:
             raise ValueError(f"mechanism {self.name}: f_s depends on {sorted(map(str, free))}")
+        if self.groups is not None:
+            named = [r for names in self.groups.values() for r in names]
+            if sorted(named) != sorted(self.reading_names):
+                raise ValueError(
+                    f"mechanism {self.name}: groups must name every reading once, got {named}"
+                )
         if self.dof < 1:
             raise ValueError(f"mechanism {self.name}: loop closure leaves {self.dof} DoF")
 
@@ -182,6 +196,13 @@ class Mechanism:
     @property
     def reading_names(self) -> tuple[str, ...]:
         return self.actuator_names + self.sensor_names
+
+    @property
+    def reading_groups(self) -> dict[str, tuple[str, ...]]:
+        """Reading groups of the noise model (name -> reading names), in reading order."""
+        if self.groups is not None:
+            return {k: tuple(v) for k, v in self.groups.items()}
+        return {"actuators": self.actuator_names, "sensors": self.sensor_names}
 
     @property
     def parameter_names(self) -> tuple[str, ...]:

@@ -107,6 +107,7 @@ def build() -> Mechanism:
         f_s=f_s,
         actuator_names=("qx", "qy"),
         sensor_names=("sx", "sy", "sz"),
+        groups={"actuators": ("qx", "qy"), "probes": ("sx", "sy", "sz")},
         actuator_ranges=[[1.5, 17.5], [1.5, 17.5]],
         actuator_limits=[[0.0, 19.0], [0.0, 19.0]],
         p0=[0.0, 0.0, 100.0, 0.0, 0.0, 0.0],
