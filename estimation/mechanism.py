@@ -103,6 +103,12 @@ class Mechanism:
     groups: reading groups of the noise model, name -> reading names (variance components,
         one sigma each); default: ``actuators`` and ``sensors``.
     spec: how the model was loaded (``load_model``), so that a result file can re-open it.
+    gauges: name -> function of g giving an (n_g, k) basis of parameter directions that no
+        reading can see because they only re-choose a frame (e.g. the hexapod's platform
+        frame); the identifiability report names null directions that lie in them.
+    parameter_sets: named candidate free-parameter sets (model selection), name -> names.
+    start: readings (K, n_q) -> a starting geometry (e.g. a base frame found by rigid
+        registration), used where no start is given.
     """
 
     name: str
@@ -125,6 +131,9 @@ class Mechanism:
     length_unit: str = "mm"
     groups: dict[str, tuple[str, ...]] | None = None
     spec: str | None = None
+    gauges: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None
+    parameter_sets: dict[str, tuple[str, ...]] | None = None
+    start: Callable[[np.ndarray], np.ndarray] | None = None
     _compiled: Compiled | None = field(default=None, repr=False)
     _tool: Callable | None = field(default=None, repr=False)
     _fingerprint: str | None = field(default=None, repr=False)
