@@ -21,11 +21,20 @@ from redcal.estimation import OPTIMIZERS, ROBUST, factors
 from redcal.estimation.errors import CalibrationError, RankDeficientError
 from redcal.estimation.identifiability import analyse
 from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.noise import (
+    NoiseEstimate,
+    component_statistics,
+    group_masks,
+    group_sigma,
+    pose_projectors,
+    scaled,
+)
 from redcal.estimation.results import CalibrationResult
 from redcal.estimation.transforms import FORMS, reading_covariance, whitener
 from scipy import stats
 
 G = gtsam.symbol("g", 0)
+NOISE_FLOOR = 1e-6  # smallest variance factor on the configured noise (sigma >= 1e-3 x)
 
 
 @dataclass
@@ -94,6 +103,11 @@ class Calibrator:
     robust: None or ``huber``, ``cauchy``, ``tukey`` (threshold ``robust_k``).
     optimizer: ``lm`` (Levenberg-Marquardt) or ``gn`` (Gauss-Newton).
     factors: ``block`` (vectorised, ``block_size`` poses each) or ``pose`` (one per pose).
+    estimate_noise: estimate the reading noise per reading group (``model.reading_groups``)
+        by iterative variance-component estimation (redcal.estimation.noise, Förstner 1979)
+        and report the covariance under the estimated noise; ``sigma_a``/``sigma_s`` are then
+        the starting values (and the configured noise the result compares with). With a
+        robust loss the noise comes from the inliers (poses of robust weight >= 0.5).
     """
 
     def __init__(
@@ -116,6 +130,9 @@ class Calibrator:
         g0: np.ndarray | None = None,
         max_iter: int = 100,
         check_rank: bool = True,
+        estimate_noise: bool = False,
+        noise_tol: float = 1e-4,
+        noise_max_iter: int = 50,
     ):
         if form not in FORMS:
             raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
@@ -156,6 +173,18 @@ class Calibrator:
         self.g0 = model.nominal.copy() if g0 is None else np.asarray(g0, float).copy()
         self.prior = Prior.tolerances(model) if prior == "tolerances" else prior
         self.robust = robust
+        self.estimate_noise, self.noise_tol, self.noise_max_iter = (
+            estimate_noise,
+            noise_tol,
+            noise_max_iter,
+        )
+        if estimate_noise:
+            if form != "ml":
+                raise ValueError(
+                    "noise estimation needs the ml form (the paper form treats the actuator "
+                    "readings as exact, so their residuals carry no information on their noise)"
+                )
+            group_masks(model, self.Sigma_as)  # correlated groups: clear error now
         self.robust_k = (
             robust_threshold(robust, model.redundancy) if robust and robust_k is None else robust_k
         )
@@ -254,7 +283,7 @@ class Calibrator:
 
     def _weights(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray, loss: str):
         """Per-pose IRLS weights of a robust loss at the estimate x."""
-        r = np.linalg.norm(ev(x).delta_q[rows] @ ev.W.T, axis=1)
+        r = np.linalg.norm(ev.residuals(x, rows), axis=1)
         return robust_weight(loss, self.robust_k, r)
 
     def _robust_fit(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray):
@@ -278,46 +307,136 @@ class Calibrator:
                     break
         return x, total, ok
 
-    def fit(self, q: np.ndarray, pose_ids: Sequence | None = None) -> CalibrationResult:
-        """Calibrate from readings q (K, n_q); returns a CalibrationResult."""
+    def fit(
+        self,
+        q: np.ndarray,
+        pose_ids: Sequence | None = None,
+        weights: np.ndarray | None = None,
+    ) -> CalibrationResult:
+        """Calibrate from readings q (K, n_q); returns a CalibrationResult.
+
+        ``weights`` (K,): known per-pose weights, pose k's reading covariance being
+        Sigma_as / weights[k] (e.g. a measurement file's ``w`` column)."""
         q = np.asarray(q, float)
         if q.ndim != 2 or q.shape[1] != self.model.n_q or len(q) == 0:
             raise ValueError(f"readings must have shape (K, {self.model.n_q}), got {q.shape}")
         if not np.all(np.isfinite(q)):
             raise ValueError("readings contain NaN or inf")
+        if weights is not None:
+            weights = np.asarray(weights, float)
+            if weights.shape != (len(q),) or not np.all(np.isfinite(weights) & (weights > 0)):
+                raise ValueError(f"pose weights must be {len(q)} positive finite numbers")
         ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
+        if self.estimate_noise:
+            return self._fit_noise(q, ids, weights)
+        fit = self._solve(q, ids, self.Sigma_as, weights, self.g0[self.free], check=True)
+        return self._result(*fit, ids)
+
+    def _solve(self, q, ids, Sigma_as, weights, x0, check: bool = False, quiet: bool = False):
+        """One fit at the reading covariance Sigma_as: (ev, x, rows, excluded, iterations,
+        converged)."""
         ev = factors.PoseEvaluator(
-            self.model, q, self.Sigma_as, self.free, self.g0, self.form, self.M_c
+            self.model, q, Sigma_as, self.free, self.g0, self.form, self.M_c, weights
         )
-        x0 = self.g0[self.free]
         red0 = ev(x0)
         rows = np.flatnonzero(red0.converged)
         excluded = [ids[i] for i in np.flatnonzero(~red0.converged)]
-        if excluded:
+        if excluded and not quiet:
             warnings.warn(
                 f"{len(excluded)} pose(s) excluded, their transforms did not converge: "
                 f"{', '.join(excluded[:20])}",
-                stacklevel=2,
+                stacklevel=3,
             )
         if len(rows) == 0:
             raise CalibrationError("no pose's transforms converged at the starting geometry")
-        if self.check_rank:
+        if check and self.check_rank:
             self.check_identifiable(red0.H[rows])
-
         if self.robust:
             x, iterations, ok = self._robust_fit(ev, x0, rows)
         else:
             x, iterations, ok = self._optimize(self._graph(ev, rows, None, None), x0)
-        return self._result(ev, x, rows, ids, excluded, iterations, ok)
+        return ev, x, rows, excluded, iterations, ok
 
-    def _result(self, ev, x, rows, ids, excluded, iterations, ok) -> CalibrationResult:
+    def _fit_noise(self, q, ids, weights) -> CalibrationResult:
+        """Iterative variance-component estimation (redcal.estimation.noise): fit, estimate
+        each group's variance factor from its residuals, rescale Sigma_as, refit from the
+        last estimate until the factors settle. The step is Helmert's (S^-1 q, REML's
+        Fisher scoring: a few iterations), or Förstner's q_g / r_g where that would turn a
+        factor negative; a factor that falls to NOISE_FLOOR is reported at the bound.
+        With a robust loss: the robust fit picks the inliers (weight >= 0.5), and the noise
+        comes from a least-squares fit of the inliers."""
+        groups, E = group_masks(self.model, self.Sigma_as)
+        Sigma, total = self.Sigma_as.copy(), np.ones(len(groups))
+        x, iterations, settled = self.g0[self.free], 0, False
+        for it in range(1, self.noise_max_iter + 1):
+            ev, x, rows, excluded, its, ok = self._solve(
+                q, ids, Sigma, weights, x, check=it == 1, quiet=it > 1
+            )
+            iterations += its
+            used, x_in = rows, x
+            if self.robust:
+                used = rows[self._weights(ev, x, rows, self.robust) >= 0.5]
+                x_in, its, _ = self._optimize(self._graph(ev, used, None, None), x)
+                iterations += its
+            st = self._component_statistics(ev, x_in, used)
+            step = st.scoring
+            if np.any(step <= 0):  # Fisher scoring overshoots to <= 0: Förstner's step
+                step = st.factors
+            step = np.maximum(step, NOISE_FLOOR / total)
+            total = total * step
+            Sigma = scaled(Sigma, E, step)
+            if np.max(np.abs(step - 1.0)) < self.noise_tol:
+                settled = True
+                break
+            if np.any(total <= NOISE_FLOOR) and np.all(
+                (np.abs(step - 1.0) < self.noise_tol) | (total <= NOISE_FLOOR)
+            ):
+                break  # a component stuck at the floor: the REML maximum is on the boundary
+        cov = 2.0 * np.linalg.inv(st.S) * np.outer(total, total)
+        noise = NoiseEstimate(
+            groups=groups,
+            sigma=group_sigma(Sigma, E),
+            configured=group_sigma(self.Sigma_as, E),
+            factor=total,
+            redundancy=st.r,
+            cov_factor=cov,
+            iterations=it,
+            converged=settled,
+            n_poses=len(used),
+            inliers_only=bool(self.robust),
+            at_bound=total <= NOISE_FLOOR * (1 + 1e-9),
+        )
+        noise.warn()
+        if not settled:  # refit at the last estimate, so that the result matches it
+            ev, x, rows, excluded, its, ok = self._solve(q, ids, Sigma, weights, x, quiet=True)
+            iterations += its
+        return self._result(ev, x, rows, excluded, iterations, ok, ids, noise=noise)
+
+    def _component_statistics(self, ev, x, rows):
+        """The variance-component statistics of a least-squares fit of ``rows`` at x."""
+        red = ev(x)
+        P = pose_projectors(
+            self.model, red.p[rows], red.q_a_fit[rows], red.q_c[rows], ev.g(x), ev.W
+        )
+        _, J = ev.whitened(x, rows)
+        info = J.T @ J
+        prior = self.prior_information()
+        if prior is not None:
+            info = info + prior
+        J = J.reshape(len(rows), self.model.n_q, len(self.free))
+        E = group_masks(self.model, ev.Sigma_as)[1]
+        return component_statistics(P, ev.residuals(x, rows), J, info, E)
+
+    def _result(
+        self, ev, x, rows, excluded, iterations, ok, ids, noise: NoiseEstimate | None = None
+    ) -> CalibrationResult:
         failed_late = sorted(ev.failed - set(np.flatnonzero(np.isin(ids, excluded))))
         if failed_late:
             raise CalibrationError(
                 f"transforms stopped converging during the calibration at poses "
                 f"{', '.join(ids[i] for i in failed_late[:20])}; the geometry moved too far"
             )
-        e = ev(x).delta_q[rows] @ ev.W.T
+        e = ev.residuals(x, rows)
         weights = sqrt_w = None
         if self.robust:
             weights = self._weights(ev, x, rows, self.robust)
@@ -351,13 +470,17 @@ class Calibrator:
             prior=None if self.prior is None else self.prior.label,
             prior_chi2=prior_chi2,
             q=ev.q[rows],
+            noise=noise,
+            pose_weights=None if ev.weights is None else ev.weights[rows],
             options=dict(
                 robust=self.robust,
                 robust_k=self.robust_k,
                 factors=self.factors,
                 block_size=self.block_size,
                 optimizer=self.optimizer,
-                Sigma_as=self.Sigma_as.tolist(),
+                Sigma_as=ev.Sigma_as.tolist(),
+                configured_Sigma_as=self.Sigma_as.tolist(),
+                estimate_noise=self.estimate_noise,
             ),
         )
 

@@ -26,7 +26,9 @@ class PoseEvaluator:
 
     ``free`` indexes the parameters the GTSAM variable holds; the others stay at their
     values in ``g_base``. Poses whose transforms fail at some g are recorded in ``failed``
-    and contribute nothing (never silently kept).
+    and contribute nothing (never silently kept). ``weights`` (K,) are known per-pose
+    weights: pose k's reading covariance is Sigma_as / weights[k] (a per-pose weight column;
+    a uniform scale of Sigma_as does not move the ml fit, so only the whitening changes).
     """
 
     def __init__(
@@ -38,7 +40,9 @@ class PoseEvaluator:
         g_base: np.ndarray,
         form: str = "ml",
         M_c: np.ndarray | None = None,
+        weights: np.ndarray | None = None,
     ):
+        self.weights = None if weights is None else np.asarray(weights, float)
         self.model, self.q, self.Sigma_as, self.form, self.M_c = model, q, Sigma_as, form, M_c
         self.free = np.asarray(free, int)
         self.g_base = np.asarray(g_base, float).copy()
@@ -75,10 +79,23 @@ class PoseEvaluator:
             self.evaluations += 1
         return self._red
 
+    def pose_scale(self, rows: np.ndarray, sqrt_w: np.ndarray | None = None) -> np.ndarray | None:
+        """Per-pose factor on the whitened rows: sqrt of the known weights times sqrt_w."""
+        if self.weights is None:
+            return sqrt_w
+        s = np.sqrt(self.weights)
+        return s if sqrt_w is None else s * sqrt_w
+
+    def residuals(self, x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Whitened discrepancies (len(rows), n_q), known per-pose weights applied."""
+        e = self(x).delta_q[rows] @ self.W.T
+        return e if self.weights is None else e * np.sqrt(self.weights[rows, None])
+
     def whitened(self, x: np.ndarray, rows: np.ndarray, sqrt_w=None, jacobians: bool = True):
         """W Delta_q and W H[:, :, free] of ``rows`` (J None unless asked), times
-        sqrt(weight) per pose."""
+        sqrt(weight) per pose (the known weights and ``sqrt_w``)."""
         red = self(x)
+        sqrt_w = self.pose_scale(rows, sqrt_w)
         e = red.delta_q[rows] @ self.W.T
         if sqrt_w is not None:
             e = e * sqrt_w[rows, None]
@@ -107,8 +124,9 @@ def gaussian(cov: np.ndarray) -> gtsam.noiseModel.Base:
 def pose_factor(
     ev: PoseEvaluator, k: int, key: int, robust: gtsam.noiseModel.mEstimator.Base | None = None
 ) -> gtsam.CustomFactor:
-    """Pose k's factor: error Delta_q_k, Jacobian H_k, noise Sigma_as (optionally robust)."""
-    noise = gaussian(ev.Sigma_as)
+    """Pose k's factor: error Delta_q_k, Jacobian H_k, noise Sigma_as / weight_k (optionally
+    robust)."""
+    noise = gaussian(ev.Sigma_as if ev.weights is None else ev.Sigma_as / ev.weights[k])
     if robust is not None:
         noise = gtsam.noiseModel.Robust.Create(robust, noise)
     return gtsam.CustomFactor(noise, [key], partial(_pose_error, ev, k))

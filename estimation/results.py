@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.noise import NoiseEstimate
 from scipy import stats
 
 
@@ -42,6 +43,9 @@ class CalibrationResult:
     options: dict = field(default_factory=dict)
     history: list[dict] | None = None  # online: estimate and std after each update
     q: np.ndarray | None = None  # (K, n_q) readings of the poses used (for reports)
+    noise: NoiseEstimate | None = None  # variance components (estimate_noise)
+    pose_weights: np.ndarray | None = None  # known per-pose weights (covariance Sigma_as / w)
+    uncertainty: dict | None = None  # bootstrap / profile intervals (redcal.estimation.uncertainty)
 
     # statsmodels-like accessors --------------------------------------------------
     @property
@@ -91,12 +95,12 @@ class CalibrationResult:
         return np.sum(self.residuals**2, axis=1)
 
     @property
-    def downweighted(self) -> list[str]:
-        """Poses a robust loss gave less than half weight, by id."""
+    def downweighted(self) -> dict[str, float]:
+        """Poses a robust loss gave less than half weight: id -> weight."""
         if self.weights is None:
-            return []
+            return {}
         ids = self.pose_ids if self.pose_ids is not None else np.arange(len(self.weights))
-        return [str(ids[i]) for i in np.flatnonzero(self.weights < 0.5)]
+        return {str(ids[i]): float(self.weights[i]) for i in np.flatnonzero(self.weights < 0.5)}
 
     # presentation ----------------------------------------------------------------
     def table(self, truth: np.ndarray | None = None) -> pd.DataFrame:
@@ -170,8 +174,11 @@ class CalibrationResult:
         if self.weights is not None:
             down = self.downweighted
             lines.append(
-                f"down-weighted poses ({len(down)}): {', '.join(down) if down else 'none'}"
+                f"down-weighted poses ({len(down)}): "
+                + (", ".join(f"{i} (w {w:.2f})" for i, w in down.items()) if down else "none")
             )
+        if self.noise is not None:
+            lines += self.noise.summary_lines()
         return "\n".join(lines)
 
     @classmethod
@@ -210,6 +217,11 @@ class CalibrationResult:
             options=data.get("options") or {},
             history=data.get("history"),
             q=None if readings is None else np.asarray(readings["values"], float),
+            noise=None if data.get("noise") is None else NoiseEstimate.from_dict(data["noise"]),
+            pose_weights=None
+            if res.get("pose_weights") is None
+            else np.asarray(res["pose_weights"], float),
+            uncertainty=data.get("uncertainty"),
         )
 
     def to_dict(self) -> dict:
@@ -252,8 +264,11 @@ class CalibrationResult:
                 whitened=self.residuals.tolist(),
                 chi2=self.pose_chi2.tolist(),
                 weights=None if self.weights is None else self.weights.tolist(),
+                pose_weights=None if self.pose_weights is None else self.pose_weights.tolist(),
             ),
             downweighted=self.downweighted,
+            noise=None if self.noise is None else self.noise.to_dict(),
+            uncertainty=self.uncertainty,
             readings=None
             if self.q is None
             else dict(columns=list(self.model.reading_names), values=self.q.tolist()),

@@ -372,6 +372,59 @@ def _calibration(rep: Report, result: dict, model: Mechanism | None) -> None:
     _provenance(rep, result)
 
 
+def _noise(rep: Report, result: dict) -> None:
+    """Variance components: estimated sigma per reading group against the configured."""
+    noise = result.get("noise")
+    if not noise:
+        rep.omit("Reading noise", "the noise was not estimated (calibrate --estimate-noise)")
+        return
+    rep.heading("Reading noise (variance components)")
+    rows = [
+        dict(
+            group=g,
+            sigma=v["sigma"],
+            ci_lower=v["ci"][0],
+            ci_upper=v["ci"][1],
+            configured=v["configured"],
+            ratio=v["sigma"] / v["configured"],
+            redundancy=v["redundancy"],
+            effective_dof=v["dof"],
+        )
+        for g, v in noise["groups"].items()
+    ]
+    rep.table("noise", pd.DataFrame(rows), left=("group",))
+    rep.text(
+        f"Estimated by iterative variance-component estimation (REML fixed point, "
+        f"{noise['iterations']} iterations, {noise['n_poses']} poses"
+        + (", inliers of the robust fit only" if noise.get("inliers_only") else "")
+        + f"); {noise.get('level', 0.95):.0%} intervals from chi-square with the effective "
+        "dof. The parameter covariance above is under the estimated noise."
+    )
+    for p in noise.get("problems") or []:
+        rep.text(f"Warning: {p}.", "note")
+
+
+def _uncertainty(rep: Report, result: dict) -> None:
+    """Linear against bootstrap / profile-likelihood std and intervals per parameter."""
+    unc = result.get("uncertainty")
+    if not unc:
+        return
+    rep.heading(f"Uncertainty beyond the linear covariance ({unc['method']})")
+    frame = pd.DataFrame(unc["parameters"])
+    rep.table("uncertainty", frame, left=("parameter",))
+    if unc.get("disagree"):
+        rep.text(
+            "Linear and "
+            + unc["method"]
+            + " std disagree by more than 20% on: "
+            + ", ".join(unc["disagree"])
+            + ". The linear covariance is not to be trusted there.",
+            "note",
+        )
+    else:
+        rep.text(f"Linear and {unc['method']} std agree within 20% on every parameter.")
+
+
 def _correlation(rep: Report, result: dict | None, identify: dict | None) -> None:
     if result is not None:
         names = list(result["free"])
@@ -593,10 +646,12 @@ def _residuals(rep: Report, result: dict, model: Mechanism | None) -> None:
         figures.weights(pose, np.asarray(weights, float), loss),
         "IRLS weight of each pose at the estimate (1: full weight).",
     )
-    down = result.get("downweighted") or []
-    rep.text(
-        f"Poses with less than half weight ({len(down)}): {', '.join(map(str, down)) or 'none'}."
-    )
+    down = result.get("downweighted") or {}
+    if isinstance(down, dict):  # id -> weight
+        listed = ", ".join(f"{i} (weight {w:.3f})" for i, w in down.items())
+    else:  # older result files: ids only
+        listed = ", ".join(map(str, down))
+    rep.text(f"Poses with less than half weight ({len(down)}): {listed or 'none'}.")
 
 
 def _geometry(result: dict, model: Mechanism) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -941,6 +996,8 @@ def write_report(
 
     if result is not None:
         _calibration(rep, result, model)
+        _noise(rep, result)
+        _uncertainty(rep, result)
     else:
         rep.omit("Calibration", "no calibration result given")
     _correlation(rep, result, identify)

@@ -35,8 +35,31 @@ def register(sub) -> None:
     )
     p.add_argument("--optimizer", choices=OPTIMIZERS, default="lm", help="batch optimizer")
     p.add_argument("--truth", type=Path, help="true geometry (JSON) to print errors against")
+    add_real_data(p)
     add_outputs(p)
     p.set_defaults(run=run)
+
+
+# real measurements: noise estimation, uncertainty beyond the linear covariance ---------
+def add_real_data(p) -> None:
+    p.add_argument(
+        "--estimate-noise",
+        action="store_true",
+        help="estimate the reading noise per reading group (variance components); "
+        "--sigma-a/--sigma-s are then the starting values",
+    )
+
+
+def real_data_options(args) -> dict:
+    from redcal.estimation.io import InputError
+
+    if args.estimate_noise and args.method == "online":
+        raise InputError("--estimate-noise needs --method batch")
+    if args.estimate_noise and args.form != "ml":
+        raise InputError(
+            "--estimate-noise needs --form ml (the paper form treats actuator readings as exact)"
+        )
+    return dict(estimate_noise=True) if args.estimate_noise else {}
 
 
 def run(args) -> int:
@@ -48,7 +71,7 @@ def run(args) -> int:
         args, [args.file, args.geometry, args.truth, args.prior], [args.json], [args.report]
     )
     meas = load_readings(args.file, model)
-    opts = calibrator_options(args, model)
+    opts = dict(calibrator_options(args, model), **real_data_options(args))
     truth = None if args.truth is None else read_geometry(args.truth, model)
     if args.method == "online":
         from redcal.estimation.online import OnlineCalibrator
