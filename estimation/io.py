@@ -244,6 +244,14 @@ def read_geometry(path: str | Path, model: Mechanism) -> np.ndarray:
     data = load_json(path)
     if data.get("model", model.name) != model.name:
         raise InputError(f"{path}: geometry of model '{data['model']}', not '{model.name}'")
+    prov = data.get("provenance")
+    if isinstance(prov, dict) and prov.get("model_hash") is not None:
+        if prov["model_hash"] != model.fingerprint:
+            raise InputError(
+                f"{path}: made with another model {prov.get('model_spec') or data.get('model')} "
+                f"(model hash {str(prov['model_hash'])[:12]}) than --model "
+                f"{model.spec or model.name} (hash {model.fingerprint[:12]})"
+            )
     params = data.get("parameters")
     if isinstance(params, list):  # a calibration result
         params = {p.get("name"): p.get("estimate") for p in params if isinstance(p, dict)}
@@ -307,7 +315,9 @@ def read_result(path: str | Path):
     path = Path(path)
     data = load_json(path)
     try:
-        return CalibrationResult.from_dict(data)
+        return CalibrationResult.from_dict(data, str(path))
+    except InputError:
+        raise
     except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
         raise InputError(
             f"{path}: not a calibration result ({type(exc).__name__}: {exc})"

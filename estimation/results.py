@@ -175,11 +175,13 @@ class CalibrationResult:
         return "\n".join(lines)
 
     @classmethod
-    def from_dict(cls, data: dict) -> CalibrationResult:
-        """A result back from its JSON form (``to_dict``, e.g. ``calibrate --json``)."""
-        from redcal.estimation.mechanisms import get
+    def from_dict(cls, data: dict, source: str = "result") -> CalibrationResult:
+        """A result back from its JSON form (``to_dict``, e.g. ``calibrate --json``), with the
+        model it came from re-opened from its recorded spec and checked against its hash
+        (``redcal.estimation.models.model_of_record``)."""
+        from redcal.estimation.models import model_of_record
 
-        model = get(data["model"])
+        model = model_of_record(data, source)
         by_name = {p["name"]: p for p in data["parameters"]}
         g = np.array(
             [
@@ -232,6 +234,7 @@ class CalibrationResult:
         ids = self.pose_ids if self.pose_ids is not None else np.arange(len(self.residuals))
         return dict(
             model=self.model.name,
+            provenance=dict(model_spec=self.model.spec, model_hash=self.model.fingerprint),
             form=self.form,
             method=self.method,
             parameters=params,

@@ -257,10 +257,18 @@ def check_design(data: object, source: str = "design") -> None:
         )
 
 
-def _model(name: object) -> Mechanism | None:
-    from redcal.estimation.mechanisms import BUILTIN, get
+def _model(doc: dict | None) -> Mechanism | None:
+    """The model a document came from, re-opened from its recorded spec and checked against
+    its hash (InputError when that fails); None for an older file naming no built-in model."""
+    from redcal.estimation.mechanisms import BUILTIN
+    from redcal.estimation.models import model_of_record
 
-    return get(str(name)) if name in BUILTIN else None
+    if not doc:
+        return None
+    prov = doc.get("provenance") if isinstance(doc.get("provenance"), dict) else {}
+    if prov.get("model_spec") is None and doc.get("model") not in BUILTIN:
+        return None
+    return model_of_record(doc, "report input")
 
 
 def reading_units(model: Mechanism) -> list[str]:
@@ -628,7 +636,7 @@ def _axis_labels(model: Mechanism) -> list[str]:
 
 def _poses(rep: Report, result: dict, model: Mechanism | None) -> np.ndarray | None:
     if model is None:
-        rep.omit("Pose layout", f"model {result['model']!r} is not a built-in model")
+        rep.omit("Pose layout", f"model {result['model']!r} could not be re-opened")
         return None
     q_a = _settings(result, model)
     if q_a is None:
@@ -793,7 +801,7 @@ def _scalar(v: object) -> bool:
 
 def _design(rep: Report, design: dict) -> None:
     rep.section("Pose design")
-    model = _model(design.get("model"))
+    model = _model(design)
     scalars = [(k, v) for k, v in design.items() if _scalar(v)]
     if scalars:
         rep.table(
@@ -937,7 +945,7 @@ def write_report(
         if d
     ]
     rep = Report(out_dir, f"redcal report{f': {name}' if name else ''}", " · ".join(what))
-    model = _model(result["model"]) if result is not None else None
+    model = _model(result)
 
     if result is not None:
         _calibration(rep, result, model)

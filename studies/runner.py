@@ -6,8 +6,8 @@ processes, or on a Dask cluster, with a progress bar on a terminal.
     results = runner.map(one_trial, tasks, desc="trials")
 
 ``one_trial`` must be a module-level function (it is pickled by reference) and must build
-what it needs from its task's plain arguments: a model by name through
-``redcal.estimation.mechanisms.get`` (cached per process), never a compiled model passed in, as
+what it needs from its task's plain arguments: a model by its spec through
+``redcal.estimation.models.load_model`` (cached per process), never a compiled model passed in, as
 the compiled sympy lambdas do not pickle. Each trial draws its noise from its own seed, so
 results do not depend on the number of workers or on the order in which they finish.
 
@@ -46,10 +46,10 @@ def trial_seeds(seed: int, n: int) -> list[int]:
 
 def _warm(models: Sequence[str]) -> None:
     """Worker initializer: build and compile the named models once per process."""
-    from redcal.estimation.mechanisms import get
+    from redcal.estimation.models import load_model
 
     for name in models:
-        get(name).compiled  # noqa: B018 (compiles the model's Jacobians)
+        load_model(name).compiled  # noqa: B018 (compiles the model's Jacobians)
 
 
 def _call(fn: Callable, task: Any, index: int) -> Any:

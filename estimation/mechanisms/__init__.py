@@ -13,4 +13,6 @@ def get(name: str) -> Mechanism:
     """The mechanism registered under ``name``, built (and later compiled) once per process."""
     if name not in BUILTIN:
         raise KeyError(f"unknown model {name!r}; known models: {', '.join(BUILTIN)}")
-    return import_module(f"redcal.estimation.mechanisms.{name}").build()
+    model = import_module(f"redcal.estimation.mechanisms.{name}").build()
+    model.spec = name
+    return model

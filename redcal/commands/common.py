@@ -44,7 +44,14 @@ def command(sub, name: str, help: str, example: str) -> argparse.ArgumentParser:
 
 
 def add_model(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default="tetra2dof", help=f"mechanism ({', '.join(BUILTIN)})")
+    p.add_argument(
+        "--model",
+        default="tetra2dof",
+        metavar="MODEL",
+        help=f"mechanism: a built-in name ({', '.join(BUILTIN)}), a Python file defining "
+        "build() (mech.py), package.module:function, an installed plugin's name, or a model "
+        "file (model.toml)",
+    )
 
 
 def add_noise(p: argparse.ArgumentParser) -> None:
@@ -108,12 +115,10 @@ def add_outputs(p: argparse.ArgumentParser, report: bool = True) -> None:
 
 
 def model_of(args) -> Mechanism:
-    from redcal.estimation.mechanisms import get
+    """The model that ``--model`` names (``redcal.estimation.models.load_model``)."""
+    from redcal.estimation.models import load_model
 
-    try:
-        return get(args.model)
-    except KeyError as exc:
-        raise _input_error(exc.args[0]) from None
+    return load_model(args.model)
 
 
 def sigmas(args, model: Mechanism) -> tuple[float, float]:
@@ -245,6 +250,8 @@ def provenance(args, model: Mechanism, data_path: Path | None) -> dict:
         redcal_version=__version__,
         command=args.command,
         mechanism=model.name,
+        model_spec=model.spec,
+        model_hash=model.fingerprint,
         data_file=None if data_path is None else str(data_path),
         data_hash=None if data_path is None else file_hash(data_path),
         options=options,

@@ -45,6 +45,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from redcal.estimation.io import load_json
+    from redcal.estimation.models import model_of_record
     from redcal.reports.html import check_design, check_identify, check_result, write_report
 
     inputs = [args.result, args.identify, args.design]
@@ -60,6 +61,8 @@ def run(args) -> int:
         if path is not None:
             docs[key] = load_json(path)
             check(docs[key], str(path))
+            if key != "identify" and "model_spec" in (docs[key].get("provenance") or {}):
+                model_of_record(docs[key], path)  # refused here, naming the file
     html = write_report(args.out, **docs)
     print(f"wrote {html}", file=sys.stderr)
     return 0
