@@ -555,10 +555,14 @@ def sensor_subset(model: Mechanism, keep: Sequence[str]) -> SensorSubset:
     base = model.parent if isinstance(model, SensorSubset) else model
     rows = tuple(model.rows[i] for i in rows) if isinstance(model, SensorSubset) else rows
     kw = {f.name: getattr(base, f.name) for f in fields(Mechanism) if not f.name.startswith("_")}
+    sensors = tuple(base.sensor_names[i] for i in rows)
+    kept = {*base.actuator_names, *sensors}
+    groups = {k: tuple(r for r in v if r in kept) for k, v in base.reading_groups.items()}
     kw.update(
-        name=f"{base.name}[{','.join(base.sensor_names[i] for i in rows)}]",
+        name=f"{base.name}[{','.join(sensors)}]",
         f_s=base.f_s.extract(list(rows), [0]),
-        sensor_names=tuple(base.sensor_names[i] for i in rows),
+        sensor_names=sensors,
+        groups={k: v for k, v in groups.items() if v} if base.groups is not None else None,
     )
     return SensorSubset(**kw, parent=base, rows=rows)
 
