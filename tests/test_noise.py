@@ -149,8 +149,11 @@ def test_inseparable_groups_warn(planar):
     q = simulate(planar, grid(planar, 3), g, S, seed=1)
     sc = planar.scenario
     cal = Calibrator(planar, sigma_a=sc["sigma_a"], sigma_s=sc["sigma_s"], estimate_noise=True)
-    with pytest.warns(UserWarning, match="noise estimation: group"):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         r = cal.fit(q)
+    said = [str(w.message) for w in caught]
+    assert any(m.startswith("noise estimation: group") for m in said), said
     assert r.noise.problems
     assert "warning:" in r.summary()
 
