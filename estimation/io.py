@@ -44,13 +44,13 @@ def file_hash(path: str | Path) -> str:
 def _parquet_engine(path: Path) -> None:
     """Parquet needs pyarrow, an optional extra: say how to get it (pandas' own message names
     fastparquet, which redcal does not use)."""
-    import importlib.util
-
-    if importlib.util.find_spec("pyarrow") is None:
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
         raise InputError(
             f"{path}: Parquet files need pyarrow, which is not installed: "
             "pip install 'redcal[parquet]'"
-        )
+        ) from None
 
 
 def _read_table(path: Path) -> pd.DataFrame:

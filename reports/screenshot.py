@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -26,7 +27,9 @@ def screenshot(html: Path, png: Path, width: int = 1200, height: int = 2400) -> 
     """Render ``html`` offline and write the top ``width`` x ``height`` pixels to ``png``."""
     exe = chromium()
     if exe is None:
-        raise FileNotFoundError("no chromium on this machine (apt-get install chromium)")
+        raise FileNotFoundError(
+            "screenshots need Chromium, which is not on this machine: apt-get install chromium"
+        )
     with tempfile.TemporaryDirectory() as profile:
         subprocess.run(
             [exe, *FLAGS, f"--user-data-dir={profile}", f"--screenshot={Path(png).resolve()}",
@@ -43,8 +46,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("png", type=Path)
     ap.add_argument("--width", type=int, default=1200)
     ap.add_argument("--height", type=int, default=2400)
+    ap.add_argument("--force", action="store_true", help="overwrite an existing OUT.png")
     args = ap.parse_args(argv)
-    screenshot(args.html, args.png, args.width, args.height)
+    problem = (
+        f"{args.html}: no such file"
+        if not args.html.is_file()
+        else f"{args.png}: exists; refusing to overwrite it (--force to replace it)"
+        if args.png.exists() and not args.force
+        else None
+    )
+    try:
+        if problem:
+            raise FileNotFoundError(problem)
+        screenshot(args.html, args.png, args.width, args.height)
+    except (FileNotFoundError, RuntimeError, subprocess.SubprocessError) as exc:
+        print(f"redcal.reports.screenshot: error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -98,15 +98,22 @@ def test_geometry_round_trip_and_errors(tmp_path):
 
 
 def test_shipped_demo_data_is_what_the_code_simulates():
+    """The shipped demo data equal a fresh simulation to 1e-12 relative: far below the
+    noise (2e-5 mm on 100 mm, 2e-7 relative) so a real change of the model, the seed or the
+    noise is caught, but not bit for bit: another CPU or numpy rounds the last few ulps
+    differently (4.9e-15 mm measured on one)."""
     from redcal.studies.paper import DATA, run_experiment
 
     m = get("tetra2dof")
     shipped = read_measurements(DATA / "tetra2dof_demo.csv", m)
     exp = run_experiment()
-    assert np.allclose(shipped.q, exp.q, rtol=0, atol=0)
-    assert np.allclose(
-        read_geometry(DATA / "tetra2dof_demo_truth.json", m), m.true_geometry(), atol=0
+    scale = np.abs(exp.q).max()
+    np.testing.assert_allclose(shipped.q, exp.q, rtol=1e-12, atol=1e-12 * scale)
+    np.testing.assert_allclose(
+        read_geometry(DATA / "tetra2dof_demo_truth.json", m), m.true_geometry(), rtol=1e-15
     )
+    sigma = m.scenario["sigma_s"]
+    assert np.abs(shipped.q - exp.q).max() < 1e-6 * sigma  # the noise draw itself is the same
 
 
 def test_result_round_trip(tmp_path):

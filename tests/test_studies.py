@@ -32,6 +32,24 @@ def _fails_on_second(task):
     return task
 
 
+def _same(a, b) -> None:
+    """Equal results, numbers to 1e-12 relative: each trial draws from its own seed, so the
+    worker count does not matter, but a worker's BLAS may run other kernels or threads than
+    the main process and round the last bits differently."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys()
+        for k in a:
+            _same(a[k], b[k])
+    elif isinstance(a, list | tuple):
+        assert isinstance(b, list | tuple) and len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            _same(x, y)
+    elif isinstance(a, float | np.floating | np.ndarray):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, equal_nan=True)
+    else:
+        assert a == b
+
+
 @pytest.fixture(scope="module")
 def serial():
     return Runner(workers=1, quiet=True).map(consistency.trial, _tasks())
@@ -47,7 +65,7 @@ def test_trial_seeds_are_reproducible_and_distinct():
 
 def test_processes_give_the_serial_results(serial):
     parallel = Runner(workers=2, quiet=True, warm=("tetra2dof",)).map(consistency.trial, _tasks())
-    assert parallel == serial  # bit for bit: each trial draws from its own seed
+    _same(parallel, serial)
 
 
 def test_dask_local_cluster_gives_the_serial_results(serial):
@@ -58,7 +76,7 @@ def test_dask_local_cluster_gives_the_serial_results(serial):
         got = Runner(scheduler=cluster.scheduler_address, quiet=True).map(
             consistency.trial, _tasks()
         )
-    assert got == serial
+    _same(got, serial)
 
 
 def test_missing_dask_is_a_clear_error(monkeypatch):
