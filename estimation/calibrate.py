@@ -84,7 +84,9 @@ class Calibrator:
     Parameters
     ----------
     model: the mechanism.
-    fix: parameters held at their values in ``g0`` (default: nominal).
+    fix: parameters held at their values in ``g0`` (default: nominal); ``"auto"`` (alone or
+        among names) also fixes, at each fit, the parameters the identifiability analysis of
+        the fit's own poses names as dependent (null space, pivoted: ``dependent``).
     extra: optional extra parameters to estimate too (e.g. sensor offsets).
     free: the free parameters explicitly (overrides ``fix``/``extra``).
     sigma_a, sigma_s / Sigma_as: reading noise (mm, or rad for revolute joints); a full
@@ -99,7 +101,7 @@ class Calibrator:
     def __init__(
         self,
         model: Mechanism,
-        fix: Sequence[str] = (),
+        fix: Sequence[str] | str = (),
         extra: Sequence[str] = (),
         free: Sequence[str] | None = None,
         sigma_a: float = 5e-5,
@@ -128,12 +130,15 @@ class Calibrator:
         if robust is not None and robust not in ROBUST:
             raise ValueError(f"unknown robust loss {robust!r}; choose one of {', '.join(ROBUST)}")
         self.model = model
+        fix = [fix] if isinstance(fix, str) else list(fix)
+        self.fix_auto = "auto" in fix
+        fix = [n for n in fix if n != "auto"]
         model.index(list(fix) + list(extra))  # unknown names raise here, by name
         if free is None:
             free = [n for n in model.default_names if n not in set(fix)] + [
                 n for n in extra if n not in model.default_names
             ]
-        self.free = model.index(list(free))
+        self.free = self.candidates = model.index(list(free))
         if len(self.free) == 0:
             raise ValueError("no free parameters left to calibrate")
         self.Sigma_as = (
@@ -189,10 +194,16 @@ class Calibrator:
         info[np.ix_(pos, pos)] = np.linalg.inv(cov)
         return info
 
+    def auto_fixed(self, H: np.ndarray) -> list[str]:
+        """The candidates' dependent parameters at these poses (``fix="auto"``): fixing them
+        leaves a full-rank problem."""
+        names = [self.model.parameter_names[i] for i in self.candidates]
+        return analyse(self.model, H, self.Sigma_as, names, g=self.g0).dependent
+
     def check_identifiable(self, H: np.ndarray) -> None:
         """Raise RankDeficientError naming the unidentifiable combinations, unless a prior
         covers them."""
-        ident = analyse(self.model, H, self.Sigma_as, self.names)
+        ident = analyse(self.model, H, self.Sigma_as, self.names, g=self.g0)
         if ident.full_rank:
             return
         info = self.prior_information()
@@ -200,12 +211,13 @@ class Calibrator:
             N = ident.null_space
             if np.linalg.matrix_rank(N.T @ info @ N) == N.shape[1]:
                 return
-        combos = "; ".join(ident.null_combinations())
+        combos = "; ".join(ident.null_statements())
         fix = " ".join(f"--fix {n}" for n in ident.dependent)
         raise RankDeficientError(
             f"the free parameters are not identifiable from these {H.shape[0]} poses: "
-            f"rank {ident.rank} of {len(self.names)}; no information on {combos}. "
-            f"Fix {' and '.join(ident.dependent)} ({fix}) or give a prior (--prior tolerances)."
+            f"rank {ident.rank} of {len(self.names)}; {combos}. "
+            f"Fix {' and '.join(ident.dependent)} ({fix}, or --fix auto) or give a prior "
+            "(--prior tolerances)."
         )
 
     # ------------------------------------------------------------------------------
@@ -301,6 +313,16 @@ class Calibrator:
             )
         if len(rows) == 0:
             raise CalibrationError("no pose's transforms converged at the starting geometry")
+        self.free = self.candidates
+        if self.fix_auto:
+            dep = set(self.auto_fixed(red0.H[rows]))
+            self.free = np.array(
+                [i for i in self.candidates if self.model.parameter_names[i] not in dep], int
+            )
+            if len(self.free) == 0:
+                raise CalibrationError("--fix auto leaves no free parameter")
+            ev.set_free(self.free)
+            x0 = self.g0[self.free]
         if self.check_rank:
             self.check_identifiable(red0.H[rows])
 
@@ -352,6 +374,11 @@ class Calibrator:
             prior_chi2=prior_chi2,
             q=ev.q[rows],
             options=dict(
+                auto_fixed=[
+                    self.model.parameter_names[i] for i in self.candidates if i not in self.free
+                ]
+                if self.fix_auto
+                else [],
                 robust=self.robust,
                 robust_k=self.robust_k,
                 factors=self.factors,

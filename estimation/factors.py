@@ -49,6 +49,15 @@ class PoseEvaluator:
         self._red: Redundancy | None = None
         self._warm: Redundancy | None = None
 
+    def set_free(self, free: np.ndarray) -> None:
+        """Hold other parameters at their current values; the cached evaluation stays valid
+        (g itself does not change)."""
+        if self._x is not None:
+            self.g_base = self.g(self._x)
+        self.free = np.asarray(free, int)
+        if self._x is not None:
+            self._x = self.g_base[self.free]
+
     def g(self, x: np.ndarray) -> np.ndarray:
         g = self.g_base.copy()
         g[self.free] = x

@@ -127,6 +127,7 @@ class Identifiability:
     tolerance: np.ndarray  # tolerances of the parameters (for verdicts)
     prior_information: np.ndarray | None = None
     extras: dict = field(default_factory=dict)
+    gauges: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (n, k), param units
 
     @property
     def rank(self) -> int:
@@ -168,6 +169,94 @@ class Identifiability:
 
     def weak_combinations(self) -> list[str]:
         return [combination(self.names, v) for v in self.weak_directions.T]
+
+    def gauge_parts(self, tol: float = 1e-4) -> list[tuple[str, np.ndarray]]:
+        """The declared gauges (``Mechanism.gauges``) found in the null space: each gauge's
+        name and an orthonormal basis (tolerance-scaled units) of the null directions that
+        lie in it, by principal angles (sin < ``tol``) between the two subspaces."""
+        N = self.V[:, self.singular_values <= self.rank_threshold]
+        out = []
+        for name, G in self.gauges.items():
+            Gs = np.asarray(G, float) / self.scale[:, None]
+            if N.shape[1] == 0 or not np.any(Gs):
+                continue
+            U, sv, _ = np.linalg.svd(Gs, full_matrices=False)
+            Q = U[:, sv > 1e-12 * sv.max()]
+            u, cos, _ = np.linalg.svd(Q.T @ N, full_matrices=False)
+            inside = np.sqrt(np.clip(1.0 - cos**2, 0.0, None)) < tol
+            if inside.any():
+                out.append((name, Q @ u[:, inside]))
+        return out
+
+    def reduced_null(self, cutoff: float = 0.01) -> list[dict]:
+        """The null space in reduced form, for people: declared gauges first, by name; then,
+        for the rest, each dependent parameter (chosen by pivoting) with the combination of
+        the others that no reading can tell apart from it.
+
+        With Z = N N_D^-1 (N a basis of the rest, D the dependent rows, so Z_D = I), moving
+        dependent d by 1 and every other parameter o by Z_od changes no reading: a change of
+        d looks exactly like the change -Z_od of the others. Terms are ordered and cut in
+        scaled (tolerance) units, where the sizes compare across units: those below
+        ``cutoff`` of d's own move are dropped and counted. Coefficients are printed in
+        parameter units."""
+        N = self.V[:, self.singular_values <= self.rank_threshold]  # scaled, orthonormal
+        out: list[dict] = []
+        for name, Q in self.gauge_parts():
+            fix = [self.names[i] for i in select_dependent(Q * self.scale[:, None])]
+            out.append(dict(kind="gauge", name=name, directions=Q.shape[1], fix=fix))
+            N = N - Q @ (Q.T @ N)
+            U, sv, _ = np.linalg.svd(N, full_matrices=False)
+            N = U[:, sv > 1e-6]
+        if N.shape[1] == 0:
+            return out
+        Np = N * self.scale[:, None]  # parameter units
+        dep = select_dependent(Np)
+        Z = Np @ np.linalg.inv(Np[dep])
+        Zs = Z * self.scale[dep][None, :] / self.scale[:, None]  # in tolerance (scale) units
+        for j, d in enumerate(dep):
+            order = [
+                i
+                for i in np.argsort(-np.abs(Zs[:, j]), kind="stable")
+                if i not in dep and abs(Zs[i, j]) > H_PRECISION  # below: round-off of H
+            ]
+            terms = {self.names[i]: float(-Z[i, j]) for i in order}
+            shown = [self.names[i] for i in order if abs(Zs[i, j]) >= cutoff] or [
+                self.names[i] for i in order[:1]
+            ]
+            out.append(
+                dict(
+                    kind="dependent",
+                    name=self.names[d],
+                    equivalent=terms,
+                    shown={n: terms[n] for n in shown},
+                    smaller=len(terms) - len(shown),
+                )
+            )
+        return out
+
+    def null_statements(self, cutoff: float = 0.01) -> list[str]:
+        """``reduced_null`` as sentences: 'platform frame (6 directions): ...', 'ax3 is not
+        identifiable apart from -0.41 ay1 + 0.37 ax6 (+ 14 smaller terms)'."""
+        lines = []
+        for part in self.reduced_null(cutoff):
+            if part["kind"] == "gauge":
+                lines.append(
+                    f"{part['name']} ({part['directions']} direction"
+                    f"{'s' if part['directions'] > 1 else ''}): a choice of frame that no "
+                    f"reading can see; fix e.g. {' '.join(part['fix'])} or give a prior"
+                )
+                continue
+            shown = part["shown"]
+            if not shown:
+                lines.append(f"{part['name']} is not identifiable at all (no reading sees it)")
+                continue
+            text = ""
+            for k, (name, c) in enumerate(shown.items()):
+                sign = "-" if c < 0 else ("+" if k else "")
+                text += f"{' ' if k else ''}{sign}{' ' if k else ''}{abs(c):.2f} {name}"
+            more = f" (+ {part['smaller']} smaller terms)" if part["smaller"] else ""
+            lines.append(f"{part['name']} is not identifiable apart from {text}{more}")
+        return lines
 
     @property
     def dependent(self) -> list[str]:
@@ -276,8 +365,11 @@ class Identifiability:
             f"{self.informative_rank} directions above the tolerances (sigma >= {WEAK:g}); "
             f"condition number {self.condition_number:.4g}"
         )
-        for c in self.null_combinations():
-            lines.append(f"  not identifiable: {c}")
+        if self.rank < len(self.names) <= 12 and not self.gauge_parts():
+            for c in self.null_combinations():
+                lines.append(f"  not identifiable: {c}")
+        for c in self.null_statements():
+            lines.append(f"  {c}")
         for c in self.weak_combinations():
             lines.append(f"  weak:             {c}")
         if self.dependent:
@@ -307,6 +399,8 @@ class Identifiability:
             n_poses=self.n_poses,
             null_space=self.null_dicts(),
             null_combinations=self.null_combinations(),
+            null_reduced=self.reduced_null(),
+            null_statements=self.null_statements(),
             weak_combinations=self.weak_combinations(),
             base_parameters=self.base_parameters,
             dependent_parameters=self.dependent,
@@ -372,16 +466,19 @@ def analyse(
     names: Sequence[str] | None = None,
     scaling: str = "tolerance",
     prior_information: np.ndarray | None = None,
+    g: np.ndarray | None = None,
 ) -> Identifiability:
     """Identifiability of the parameters ``names`` from redundancy matrices H (K, n_q, n_g).
 
     ``prior_information`` (n, n, parameter units) is added to the information matrix (a
     prior covers null directions); the SVD is of the data alone, as the indices require.
+    ``g``: the geometry H was computed at (default nominal), where the model's declared
+    gauge directions are evaluated, so that null directions lying in one are named.
     """
     idx = model.index(model.default_names if names is None else list(names))
     scale = column_scale(model, idx, scaling)
     J = stacked(H, Sigma_as, idx, scale)
-    return analyse_matrix(
+    out = analyse_matrix(
         J,
         [model.parameter_names[i] for i in idx],
         scale,
@@ -390,6 +487,9 @@ def analyse(
         scaling,
         prior_information,
     )
+    g = model.nominal if g is None else np.asarray(g, float)
+    out.gauges = {name: np.asarray(f(g), float)[idx] for name, f in (model.gauges or {}).items()}
+    return out
 
 
 # pose sets: practical and structural identifiability ------------------------------------
@@ -449,7 +549,7 @@ def practical(
         raise ValueError(
             f"the transforms of model {model.name} do not converge at pose rows {rows}"
         )
-    out = analyse(model, H, Sigma_as, names, scaling, prior_information)
+    out = analyse(model, H, Sigma_as, names, scaling, prior_information, g)
     out.extras["kind"] = "practical"
     return out
 
@@ -473,7 +573,7 @@ def structural(
     H, ok = redundancy_at_settings(model, random_settings(model, K, seed), g, Sigma_as, form)
     if not ok.any():
         raise ValueError(f"no random pose of model {model.name} was reachable")
-    out = analyse(model, H[ok], Sigma_as, names, scaling)
+    out = analyse(model, H[ok], Sigma_as, names, scaling, g=g)
     out.extras.update(kind="structural", random_poses=int(ok.sum()), seed=seed)
     return out
 
@@ -555,10 +655,14 @@ def sensor_subset(model: Mechanism, keep: Sequence[str]) -> SensorSubset:
     base = model.parent if isinstance(model, SensorSubset) else model
     rows = tuple(model.rows[i] for i in rows) if isinstance(model, SensorSubset) else rows
     kw = {f.name: getattr(base, f.name) for f in fields(Mechanism) if not f.name.startswith("_")}
+    sensors = tuple(base.sensor_names[i] for i in rows)
+    kept = set(base.actuator_names) | set(sensors)
+    groups = {k: tuple(r for r in v if r in kept) for k, v in base.reading_groups.items()}
     kw.update(
-        name=f"{base.name}[{','.join(base.sensor_names[i] for i in rows)}]",
+        name=f"{base.name}[{','.join(sensors)}]",
         f_s=base.f_s.extract(list(rows), [0]),
-        sensor_names=tuple(base.sensor_names[i] for i in rows),
+        sensor_names=sensors,
+        groups={k: v for k, v in groups.items() if v},
     )
     return SensorSubset(**kw, parent=base, rows=rows)
 

@@ -255,6 +255,7 @@ def test_sensor_subset_equals_recompiled_mechanism(tetra, subset_parts):
         name="fresh",
         f_s=tetra.f_s.extract([0, 2], [0]),
         sensor_names=("sx", "sz"),
+        groups=None,
         _compiled=None,
         _tool=None,
     )

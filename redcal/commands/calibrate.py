@@ -57,5 +57,8 @@ def run(args) -> int:
     else:
         result = Calibrator(model, **opts).fit(meas.q, meas.pose)
     print(result.summary(truth))
+    auto = (result.options or {}).get("auto_fixed")
+    if auto:
+        print(f"fixed automatically (not identifiable from these poses): {', '.join(auto)}")
     emit_result(args, model, result)
     return 0 if result.converged else 1

@@ -69,7 +69,8 @@ def add_parameters(p: argparse.ArgumentParser, prior: bool = True) -> None:
         action="extend",
         default=[],
         metavar="NAME",
-        help="parameters held at their nominal (or --geometry) values",
+        help="parameters held at their nominal (or --geometry) values; 'auto' (calibrate) "
+        "also fixes those the poses cannot identify (identify's dependent parameters)",
     )
     p.add_argument(
         "--extra-params",
@@ -210,7 +211,12 @@ def calibrator_options(args, model: Mechanism) -> dict:
     from redcal.estimation.calibrate import Prior
     from redcal.estimation.io import read_geometry, read_prior
 
-    check_names(model, args.fix, "--fix")
+    if "auto" in args.fix and not (args.command == "calibrate" and args.method == "batch"):
+        raise _input_error(
+            "--fix auto: only batch calibration (redcal calibrate) fixes parameters "
+            "automatically; run redcal identify to see which, and name them"
+        )
+    check_names(model, [n for n in args.fix if n != "auto"], "--fix")
     check_names(model, args.extra_params, "--extra-params")
     sigma_a, sigma_s = sigmas(args, model)
     g0 = None if args.geometry is None else read_geometry(args.geometry, model)
