@@ -457,3 +457,56 @@ def histogram_vs_chi2(samples: dict[str, np.ndarray], dof: int, xlabel: str, tit
     ax.set_title(title)
     ax.legend(fontsize=8)
     return fig
+
+
+def heldout(
+    pose: Sequence[str],
+    error_norm: np.ndarray,
+    nominal_norm: np.ndarray,
+    mahalanobis2: np.ndarray,
+    threshold: float,
+    unit: str,
+) -> Figure:
+    """Held-out poses: error norm with the calibrated and the nominal geometry (log scale),
+    and each pose's e^T C^-1 e against its 95% threshold."""
+    fig = new_figure(9, 6.0)
+    top, bottom = fig.subplots(2, 1, sharex=True)
+    x = np.arange(len(pose))
+    top.semilogy(x, nominal_norm, "s", color="0.55", ms=4, label="nominal geometry")
+    top.semilogy(x, error_norm, "o", color=ML, ms=4, label="calibrated geometry")
+    top.set_ylabel(f"|measured - predicted| [{unit}]")
+    top.set_title("Held-out prediction errors per pose")
+    top.legend(fontsize=8)
+    top.grid(alpha=0.3)
+    out = np.asarray(mahalanobis2) > threshold
+    bottom.scatter(x[~out], mahalanobis2[~out], color=ML, s=14, label="inside 95% region")
+    bottom.scatter(x[out], mahalanobis2[out], color=PAPER, s=14, label="outside")
+    bottom.axhline(threshold, color="0.3", ls=":", label=f"95% threshold {threshold:.2f}")
+    bottom.set_yscale("log")
+    bottom.set_ylabel("e_k^T C_k^-1 e_k [-]")
+    bottom.set_xlabel("held-out pose")
+    bottom.legend(fontsize=8)
+    bottom.grid(alpha=0.3)
+    _pose_ticks(bottom, pose)
+    return fig
+
+
+def candidates(names: Sequence[str], d_bic: np.ndarray, d_aic: np.ndarray, cv_rmse, unit) -> Figure:
+    """Model selection: BIC and AIC above the best candidate, and cross-validated RMSE."""
+    fig = new_figure(9, 0.9 + 0.45 * len(names) + 1.2)
+    left, right = fig.subplots(1, 2, sharey=True)
+    y = np.arange(len(names))[::-1]
+    h = 0.38
+    left.barh(y + h / 2, np.maximum(d_bic, 0) + 1e-3, h, color=ML, label="BIC - min")
+    left.barh(y - h / 2, np.maximum(d_aic, 0) + 1e-3, h, color="0.6", label="AIC - min")
+    left.set_xscale("symlog", linthresh=1.0)
+    left.axvline(10.0, color=PAPER, ls=":", lw=1, label="10: very strong evidence")
+    left.set_yticks(y, list(names))
+    left.set_xlabel("difference to the best candidate [-]")
+    left.legend(fontsize=8)
+    left.grid(axis="x", alpha=0.3)
+    right.barh(y, cv_rmse, color=ML)
+    right.set_xlabel(f"cross-validated RMSE [{unit}]")
+    right.grid(axis="x", alpha=0.3)
+    fig.suptitle("Candidate parameter sets")
+    return fig

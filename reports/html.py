@@ -909,6 +909,151 @@ def _as_frame(v: object) -> pd.DataFrame | None:
     return None
 
 
+# held-out validation and model selection ----------------------------------------------
+def check_validation(data: object, source: str = "validation") -> None:
+    _need(
+        data,
+        ("rmse", "max", "nominal_rmse", "coverage_95", "chi2", "dof", "per_pose"),
+        source,
+        "a held-out validation (validate --json)",
+    )
+
+
+def check_comparison(data: object, source: str = "comparison") -> None:
+    _need(data, ("candidates", "choice", "verdict"), source, "a model comparison (compare --json)")
+
+
+def _validation(rep: Report, val: dict) -> None:
+    units = val.get("units") or ["mm"]
+    unit = units[0] if len(set(units)) == 1 else "reading unit"
+    rep.section("Held-out validation")
+    dof, chi2 = int(val["dof"]), float(val["chi2"])
+    lo, hi = stats.chi2.ppf([0.025, 0.975], dof)
+    inside = lo <= chi2 <= hi
+    cov = float(val["coverage_95"])
+    rep.markup(
+        f"<p>{int(val.get('n_poses', 0))} held-out poses, predicted from their actuator "
+        "readings by the forward kinematics. Each pose's predicted error covariance is "
+        "C<sub>k</sub> = D<sub>k</sub> Σ<sub>g</sub> D<sub>k</sub><sup>T</sup> + Σ<sub>s</sub> + "
+        "S<sub>k</sub> Σ<sub>a</sub> S<sub>k</sub><sup>T</sup> (calibration covariance plus "
+        f"reading noise). Coverage of the predicted 95% regions: <b>{cov:.3f}</b> (0.95 when "
+        f"the calibration's covariance and noise model are right). Chi-square of the held-out "
+        f"errors {chi2:.2f} on {dof} dof (ratio {chi2 / dof:.3f}); 95% band "
+        f"[{lo:.1f}, {hi:.1f}]: "
+        f'<span class="{"ok" if inside else "bad"}">{"inside" if inside else "outside"}</span>.'
+        "</p>"
+    )
+    summary = pd.DataFrame(
+        [
+            ("calibrated", val["rmse"], val["max"]),
+            ("nominal", val["nominal_rmse"], val.get("nominal_max")),
+        ],
+        columns=["geometry", f"rmse [{unit}]", f"max [{unit}]"],
+    )
+    rep.table("validation_summary", summary, formats={c: ".4e" for c in summary.columns[1:]})
+    axis = val.get("per_axis")
+    if isinstance(axis, dict) and axis:
+        frame = pd.DataFrame([dict(sensor=k, **v) for k, v in axis.items()])
+        rep.table(
+            "validation_per_axis",
+            frame,
+            caption="Per sensor: calibrated errors, predicted std (mean over poses), nominal ones",
+            formats={c: ".4e" for c in frame.columns if c not in ("sensor", "unit")},
+        )
+    per = pd.DataFrame(val["per_pose"])
+    if {"error_norm", "nominal_error_norm", "mahalanobis2"} <= set(per.columns):
+        rep.figure(
+            "heldout",
+            figures.heldout(
+                per["pose"].astype(str).tolist(),
+                per["error_norm"].to_numpy(float),
+                per["nominal_error_norm"].to_numpy(float),
+                per["mahalanobis2"].to_numpy(float),
+                float(val.get("coverage_threshold", stats.chi2.ppf(0.95, 1))),
+                unit,
+            ),
+            "Top: error norm of each held-out pose, calibrated and nominal. Bottom: "
+            "e_k^T C_k^-1 e_k against the 95% point of chi-square(n_s).",
+        )
+    rep.table(
+        "validation_per_pose",
+        per,
+        formats={c: ".3e" for c in per.columns if c not in ("pose", "inside_95")},
+    )
+
+
+def _comparison(rep: Report, cmp: dict) -> None:
+    rep.section("Model selection")
+    crit = cmp.get("criteria") or {}
+    rep.text(
+        f"AIC = {crit.get('aic', 'chi2 + 2k')}, BIC = {crit.get('bic', 'chi2 + k ln K')}, for the "
+        "Gaussian likelihood with known noise (constant terms dropped). Rule: "
+        f"{crit.get('rule', 'smallest BIC')}. Cross-validation: "
+        + (
+            f"{cmp['cv_folds']} folds by pose, seed {cmp.get('cv_seed')}."
+            if cmp.get("cv_folds")
+            else "none."
+        )
+    )
+    cols = [
+        "candidate",
+        "k",
+        "status",
+        "rank",
+        "condition",
+        "chi2",
+        "dof",
+        "chi2_per_dof",
+        "pvalue",
+        "aic",
+        "bic",
+        "d_aic",
+        "d_bic",
+        "cv_rmse",
+    ]
+    frame = pd.DataFrame([{c: r.get(c) for c in cols} for r in cmp["candidates"]], columns=cols)
+    rep.table(
+        "comparison",
+        frame,
+        formats={
+            "condition": ".3g",
+            "chi2": ".2f",
+            "dof": ".0f",
+            "chi2_per_dof": ".3f",
+            "pvalue": ".3g",
+            "aic": ".2f",
+            "bic": ".2f",
+            "d_aic": ".2f",
+            "d_bic": ".2f",
+            "cv_rmse": ".4e",
+        },
+    )
+    ok = frame["status"] == "ok"
+    if ok.any():
+        f = frame[ok]
+        rep.figure(
+            "comparison",
+            figures.candidates(
+                f["candidate"].tolist(),
+                f["d_bic"].to_numpy(float),
+                f["d_aic"].to_numpy(float),
+                np.nan_to_num(f["cv_rmse"].to_numpy(float)),
+                str(cmp.get("unit", "mm")),
+            ),
+            "BIC and AIC of each identifiable candidate above the best one, and its "
+            "cross-validated RMSE.",
+        )
+    verdict = str(cmp.get("verdict", ""))
+    rep.markup('<p class="note">' + "<br>".join(_esc(v) for v in verdict.splitlines()) + "</p>")
+    free = pd.DataFrame(
+        [
+            dict(candidate=r["candidate"], free=" ".join(r.get("free") or []))
+            for r in cmp["candidates"]
+        ]
+    )
+    rep.table("comparison_sets", free, left=("candidate", "free"))
+
+
 # entry point --------------------------------------------------------------------------
 def write_report(
     out_dir: str | Path,
@@ -916,24 +1061,40 @@ def write_report(
     identify: dict | None = None,
     design: dict | None = None,
     map_grid: int = 41,
+    validation: dict | None = None,
+    comparison: dict | None = None,
 ) -> Path:
     """Write the report of a calibration result, an identifiability analysis and/or a pose
     design into ``out_dir``; returns the path of the HTML file (``report.html``).
 
     Each input is the JSON document (as a dict) that ``redcal calibrate|identify|design
     --json`` writes. ``map_grid`` is the size of the workspace grid of the std map."""
-    if result is None and identify is None and design is None:
-        raise ValueError("write_report needs a result, an identifiability analysis or a design")
+    if all(d is None for d in (result, identify, design, validation, comparison)):
+        raise ValueError(
+            "write_report needs a result, an identifiability analysis, a design, a validation "
+            "or a comparison"
+        )
+    if validation is not None:
+        check_validation(validation)
+    if comparison is not None:
+        check_comparison(comparison)
     if result is not None:
         check_result(result)
     if identify is not None:
         check_identify(identify)
     if design is not None:
         check_design(design)
-    name = next((d.get("model") for d in (result, identify, design) if d and d.get("model")), None)
+    inputs = (result, identify, design, validation, comparison)
+    name = next((d.get("model") for d in inputs if d and d.get("model")), None)
     what = [
         w
-        for w, d in (("calibration", result), ("identifiability", identify), ("design", design))
+        for w, d in (
+            ("calibration", result),
+            ("identifiability", identify),
+            ("design", design),
+            ("validation", validation),
+            ("model selection", comparison),
+        )
         if d
     ]
     rep = Report(out_dir, f"redcal report{f': {name}' if name else ''}", " · ".join(what))
@@ -959,4 +1120,8 @@ def write_report(
         _design(rep, design)
     else:
         rep.omit("Pose design", "no design given (--design)")
+    if validation is not None:
+        _validation(rep, validation)
+    if comparison is not None:
+        _comparison(rep, comparison)
     return rep.write()

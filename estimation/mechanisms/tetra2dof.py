@@ -28,6 +28,14 @@ PARAMETERS = (
     Parameter("off_sz", 0.0, "mm", 0.1, "zero offset of sensor reading sz", extra=True),
 )
 
+# Candidate free sets for model selection (redcal compare): the default set less l_post (the
+# paper's 25 poses cannot tell it from h_apex and a_base), with and without the probe zeros.
+BASE = tuple(p.name for p in PARAMETERS if not p.extra and p.name != "l_post")
+PARAMETER_SETS = {
+    "base": BASE,
+    "base+sensor_offsets": BASE + ("off_sx", "off_sy", "off_sz"),
+}
+
 # The spec's true geometry for the demo dataset: nominal plus these deviations (mm).
 DEVIATION = (0.0, -0.10, 0.15, 0.05, -0.08, 0.30, -0.20, 0.10, 0.25, 0.12, -0.07)
 
@@ -113,6 +121,7 @@ def build() -> Mechanism:
         p0=[0.0, 0.0, 100.0, 0.0, 0.0, 0.0],
         q_c0=[0.0, 0.0],
         tool=apex,
+        parameter_sets=PARAMETER_SETS,
         scenario=dict(
             deviation=dict(
                 zip([p.name for p in PARAMETERS if not p.extra], DEVIATION, strict=True)

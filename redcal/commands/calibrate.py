@@ -35,13 +35,21 @@ def register(sub) -> None:
     )
     p.add_argument("--optimizer", choices=OPTIMIZERS, default="lm", help="batch optimizer")
     p.add_argument("--truth", type=Path, help="true geometry (JSON) to print errors against")
+    p.add_argument(
+        "--cv",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also K-fold cross-validate the sensor predictions (folds by pose; 0: no)",
+    )
+    p.add_argument("--cv-seed", type=int, default=0, help="seed of the --cv fold assignment")
     add_outputs(p)
     p.set_defaults(run=run)
 
 
 def run(args) -> int:
     from redcal.estimation.calibrate import Calibrator
-    from redcal.estimation.io import read_geometry
+    from redcal.estimation.io import InputError, read_geometry
 
     model = model_of(args)
     guard_outputs(
@@ -50,6 +58,10 @@ def run(args) -> int:
     meas = load_readings(args.file, model)
     opts = calibrator_options(args, model)
     truth = None if args.truth is None else read_geometry(args.truth, model)
+    if args.cv and (args.cv < 2 or args.cv > len(meas.q)):
+        raise InputError(f"--cv must be between 2 and the {len(meas.q)} poses, got {args.cv}")
+    if args.cv and args.method == "online":
+        raise InputError("--cv cross-validates the batch calibration; drop --method online")
     if args.method == "online":
         from redcal.estimation.online import OnlineCalibrator
 
@@ -57,5 +69,12 @@ def run(args) -> int:
     else:
         result = Calibrator(model, **opts).fit(meas.q, meas.pose)
     print(result.summary(truth))
-    emit_result(args, model, result)
+    extra = {}
+    if args.cv:
+        from redcal.estimation.selection import cross_validate
+
+        cv = cross_validate(Calibrator(model, **opts), meas.q, args.cv, args.cv_seed, meas.pose)
+        print(cv.summary())
+        extra["cv"] = cv.to_dict()
+    emit_result(args, model, result, extra)
     return 0 if result.converged else 1

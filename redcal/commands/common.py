@@ -252,9 +252,10 @@ def provenance(args, model: Mechanism, data_path: Path | None) -> dict:
     )
 
 
-def emit_result(args, model: Mechanism, result) -> dict:
-    """A calibration result with its provenance: to --json and --report when asked."""
-    data = dict(result.to_dict(), provenance=provenance(args, model, args.file))
+def emit_result(args, model: Mechanism, result, extra: dict | None = None) -> dict:
+    """A calibration result with its provenance (and ``extra`` keys, e.g. ``cv``): to --json
+    and --report when asked."""
+    data = dict(result.to_dict(), **(extra or {}), provenance=provenance(args, model, args.file))
     emit_json(data, args.json)
     if args.report is not None:
         from redcal.reports.html import write_report

@@ -1,0 +1,331 @@
+"""Held-out validation: predict the sensor readings of poses the calibration did not see,
+from their actuator readings alone, and compare them with what was measured.
+
+The prediction of pose k is the forward kinematics at the measured actuators (loop closure
+alone, eq. 1), mapped through the metrology:
+
+    s_hat_k = f_s(p(q_a,k; g), g),   f_c(p, q_a,k, q_c, g) = 0.
+
+Its derivatives follow from the implicit-function theorem on the loop closure: with the
+state x = (p, q_c) and X = [A_c  B_c] (square where the actuators fix the pose),
+
+    dx/dq_a = -X^-1 B_a,   dx/dg = -X^-1 L_c,
+    S_k = ds_hat/dq_a = A_s dp/dq_a,   D_k = ds_hat/dg = A_s dp/dg + L_s.
+
+To first order the held-out error e_k = q_s,k - s_hat_k = n_s - S_k n_a - D_k dg, with the
+reading noise (n_a, n_s) ~ N(0, Sigma_as) of the held-out pose and the calibration's error
+dg ~ N(0, Sigma_g), independent of it. Hence each pose's predicted error covariance
+
+    C_k = D_k Sigma_g D_k^T + [-S_k  I] Sigma_as [-S_k  I]^T
+        = D_k Sigma_g D_k^T + Sigma_s + S_k Sigma_a S_k^T   (independent q_a and q_s),
+
+the coverage (fraction of e_k^T C_k^-1 e_k <= chi2_0.95(n_s)), and a chi-square of all
+held-out residuals together, e^T C^-1 e with the joint covariance C = B + D Sigma_g D^T
+(B = blockdiag of the reading terms): the poses share dg, so their errors are correlated,
+and the sum of the per-pose terms is not chi-square distributed, while the joint form is
+chi2(K n_s) exactly in the linear model. It is evaluated by the Woodbury identity, so it
+costs O(K) (Harville, *Matrix Algebra from a Statistician's Perspective*, 1997, 18.2).
+
+Arrays over poses have the pose axis first: (K, n) and (K, rows, cols).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from redcal.estimation.errors import InputError
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.results import CalibrationResult
+from redcal.estimation.simulate import UnreachableError, check_reachable
+from redcal.estimation.transforms import kinematics, lstsq, whitener
+from scipy import stats
+
+COVERAGE_LEVEL = 0.95
+
+
+@dataclass
+class Prediction:
+    """Predicted sensor readings s (K, n_s) at actuator settings, with the pose, a mask of
+    the poses whose kinematics converged and, when asked, S = ds/dq_a (K, n_s, n_a) and
+    D = ds/dg (K, n_s, n_g, every parameter of the model)."""
+
+    s: np.ndarray
+    p: np.ndarray
+    q_c: np.ndarray
+    converged: np.ndarray
+    S: np.ndarray | None = None
+    D: np.ndarray | None = None
+
+
+def predict(model: Mechanism, q_a: np.ndarray, g: np.ndarray, jacobians: bool = True) -> Prediction:
+    """Sensor readings predicted from actuator settings q_a (K, n_a) at geometry g, by the
+    forward kinematics; with their implicit-function derivatives (module docstring)."""
+    if model.dof != model.n_a:
+        raise ValueError(
+            f"model {model.name}: the actuators ({model.n_a}) do not fix the pose "
+            f"({model.dof} degrees of freedom), so sensor readings cannot be predicted from them"
+        )
+    q_a = np.asarray(q_a, float).reshape(-1, model.n_a)
+    g = np.asarray(g, float)
+    fk = kinematics(model, q_a, g)
+    b = model.evaluate(fk.p, q_a, fk.q_c, g)
+    scale = 1.0 + np.abs(fk.x).max(axis=1, initial=0.0)
+    closed = np.all(np.abs(b["f_c"]) <= 1e-8 * scale[:, None], axis=1)
+    ok = fk.converged & closed & np.all(np.isfinite(b["f_s"]), axis=1)
+    out = Prediction(b["f_s"], fk.p, fk.q_c, ok)
+    if not jacobians:
+        return out
+    bp = model.evaluate_param(fk.p, q_a, fk.q_c, g)
+    X = np.concatenate([b["A_c"], b["B_c"]], axis=2)
+    d, regular = lstsq(X, -np.concatenate([b["B_a"], bp["L_c"]], axis=2))
+    dp = d[:, : model.n_p]
+    out.S = b["A_s"] @ dp[:, :, : model.n_a]
+    out.D = b["A_s"] @ dp[:, :, model.n_a :] + bp["L_s"]
+    out.converged = ok & regular
+    return out
+
+
+def reading_terms(S: np.ndarray, Sigma_as: np.ndarray) -> np.ndarray:
+    """[-S_k  I] Sigma_as [-S_k  I]^T for every pose (K, n_s, n_s): the reading noise of a
+    held-out pose carried into its prediction error."""
+    K, n_s, n_a = S.shape
+    T = np.concatenate([-S, np.broadcast_to(np.eye(n_s), (K, n_s, n_s))], axis=2)
+    return T @ Sigma_as @ T.mT
+
+
+@dataclass
+class Validation:
+    """Held-out errors of a calibrated geometry, and of the nominal one, with what the
+    calibration predicted for them. Errors are measured minus predicted, in the units of
+    the readings (``units``); ``C`` (K, n_s, n_s) is each pose's predicted error covariance."""
+
+    model: Mechanism
+    pose_ids: np.ndarray
+    measured: np.ndarray  # (K, n_s)
+    predicted: np.ndarray  # (K, n_s) at the calibrated geometry
+    nominal_predicted: np.ndarray  # (K, n_s) at the nominal geometry
+    C: np.ndarray  # (K, n_s, n_s)
+    chi2: float  # joint chi-square of all errors (module docstring)
+    n_free: int
+    units: list[str]
+
+    @property
+    def errors(self) -> np.ndarray:
+        return self.measured - self.predicted
+
+    @property
+    def nominal_errors(self) -> np.ndarray:
+        return self.measured - self.nominal_predicted
+
+    @property
+    def n_poses(self) -> int:
+        return len(self.measured)
+
+    @property
+    def dof(self) -> int:
+        """K n_s: every held-out reading is an independent check (nothing is fitted to it)."""
+        return int(self.measured.size)
+
+    @property
+    def rmse(self) -> float:
+        """Root mean square over all held-out sensor readings (poses x sensors)."""
+        return float(np.sqrt(np.mean(self.errors**2)))
+
+    @property
+    def max(self) -> float:
+        """Largest absolute error of any held-out reading."""
+        return float(np.max(np.abs(self.errors)))
+
+    @property
+    def nominal_rmse(self) -> float:
+        return float(np.sqrt(np.mean(self.nominal_errors**2)))
+
+    @property
+    def nominal_max(self) -> float:
+        return float(np.max(np.abs(self.nominal_errors)))
+
+    @property
+    def mahalanobis2(self) -> np.ndarray:
+        """e_k^T C_k^-1 e_k per pose (K,)."""
+        e = self.errors
+        return np.einsum("ki,ki->k", e, np.linalg.solve(self.C, e[..., None])[..., 0])
+
+    @property
+    def threshold(self) -> float:
+        return float(stats.chi2.ppf(COVERAGE_LEVEL, self.model.n_s))
+
+    @property
+    def inside(self) -> np.ndarray:
+        return self.mahalanobis2 <= self.threshold
+
+    @property
+    def coverage_95(self) -> float:
+        """Fraction of held-out poses inside their predicted 95% region (0.95 expected)."""
+        return float(np.mean(self.inside))
+
+    @property
+    def pvalue(self) -> float:
+        return float(stats.chi2.sf(self.chi2, self.dof))
+
+    def per_axis(self) -> pd.DataFrame:
+        e, n = self.errors, self.nominal_errors
+        return pd.DataFrame(
+            dict(
+                sensor=list(self.model.sensor_names),
+                unit=self.units,
+                rmse=np.sqrt(np.mean(e**2, axis=0)),
+                max=np.max(np.abs(e), axis=0),
+                mean=np.mean(e, axis=0),
+                predicted_std=np.sqrt(np.mean(np.diagonal(self.C, axis1=1, axis2=2), axis=0)),
+                nominal_rmse=np.sqrt(np.mean(n**2, axis=0)),
+                nominal_max=np.max(np.abs(n), axis=0),
+            )
+        )
+
+    def per_pose(self) -> pd.DataFrame:
+        frame = pd.DataFrame({"pose": [str(i) for i in self.pose_ids]})
+        for j, name in enumerate(self.model.sensor_names):
+            frame[f"e_{name}"] = self.errors[:, j]
+        for j, name in enumerate(self.model.sensor_names):
+            frame[f"std_{name}"] = np.sqrt(self.C[:, j, j])
+        frame["error_norm"] = np.linalg.norm(self.errors, axis=1)
+        frame["nominal_error_norm"] = np.linalg.norm(self.nominal_errors, axis=1)
+        frame["mahalanobis2"] = self.mahalanobis2
+        frame["inside_95"] = self.inside
+        return frame
+
+    def summary(self) -> str:
+        unit = self.units[0] if len(set(self.units)) == 1 else "reading units"
+        head = f"held-out validation of {self.model.name}: {self.n_poses} poses"
+        lo, hi = stats.chi2.ppf([0.025, 0.975], self.dof)
+        lines = [
+            head,
+            "=" * len(head),
+            f"{'':<12} {'rmse':>12} {'max':>12}   [{unit}]",
+            f"{'calibrated':<12} {self.rmse:>12.4e} {self.max:>12.4e}",
+            f"{'nominal':<12} {self.nominal_rmse:>12.4e} {self.nominal_max:>12.4e}",
+            f"{'sensor':<12} {'rmse':>12} {'max':>12} {'pred. std':>12} {'nominal rmse':>13}",
+        ]
+        for _, r in self.per_axis().iterrows():
+            lines.append(
+                f"{r['sensor']:<12} {r['rmse']:>12.4e} {r['max']:>12.4e} "
+                f"{r['predicted_std']:>12.4e} {r['nominal_rmse']:>13.4e}"
+            )
+        lines.append(
+            f"coverage of the predicted 95% regions: {self.coverage_95:.3f} "
+            f"({int(self.inside.sum())} of {self.n_poses} poses inside)"
+        )
+        lines.append(
+            f"chi2 of the held-out errors {self.chi2:.2f} on {self.dof} dof "
+            f"(chi2/dof {self.chi2 / self.dof:.3f}, p = {self.pvalue:.3g}; "
+            f"95% band [{lo:.1f}, {hi:.1f}])"
+        )
+        outside = [str(i) for i in self.pose_ids[~self.inside]]
+        if outside:
+            lines.append(
+                f"poses outside their 95% region ({len(outside)}): "
+                + ", ".join(outside[:20])
+                + (" ..." if len(outside) > 20 else "")
+            )
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        axis = self.per_axis()
+        return dict(
+            model=self.model.name,
+            n_poses=self.n_poses,
+            units=self.units,
+            rmse=self.rmse,
+            max=self.max,
+            nominal_rmse=self.nominal_rmse,
+            nominal_max=self.nominal_max,
+            per_axis={
+                r["sensor"]: {k: (r[k] if k == "unit" else float(r[k])) for k in axis.columns[1:]}
+                for _, r in axis.iterrows()
+            },
+            coverage_95=self.coverage_95,
+            coverage_threshold=self.threshold,
+            chi2=self.chi2,
+            dof=self.dof,
+            chi2_per_dof=self.chi2 / self.dof,
+            pvalue=self.pvalue,
+            n_free=self.n_free,
+            outside_95=[str(i) for i in self.pose_ids[~self.inside]],
+            per_pose=self.per_pose().to_dict(orient="list"),
+        )
+
+
+def joint_chi2(e: np.ndarray, B: np.ndarray, D: np.ndarray, information: np.ndarray) -> float:
+    """e^T (B + D Sigma_g D^T)^-1 e for stacked per-pose errors e (K, n_s), block-diagonal
+    reading terms B (K, n_s, n_s) and shared-parameter terms D (K, n_s, n_f), with
+    Sigma_g = information^-1, by Woodbury: e^T B^-1 e - u^T (I_g + D^T B^-1 D)^-1 u,
+    u = D^T B^-1 e."""
+    Be = np.linalg.solve(B, e[..., None])[..., 0]
+    BD = np.linalg.solve(B, D)
+    u = np.einsum("kin,ki->n", D, Be)
+    M = np.asarray(information, float) + np.einsum("kin,kim->nm", D, BD)
+    return float(np.einsum("ki,ki->", e, Be) - u @ np.linalg.solve(M, u))
+
+
+def validate(
+    result: CalibrationResult,
+    q: np.ndarray,
+    pose_ids: Sequence | None = None,
+    Sigma_as: np.ndarray | None = None,
+    units: Sequence[str] | None = None,
+) -> Validation:
+    """Validate a calibration on held-out readings q (K, n_q) of the result's model.
+
+    ``Sigma_as`` is the reading covariance of the held-out poses (default: the one the
+    calibration used, ``result.options["Sigma_as"]``). Settings outside the travel, or poses
+    whose kinematics do not converge at the calibrated or the nominal geometry, raise
+    InputError naming the poses (none is dropped)."""
+    model = result.model
+    q = np.asarray(q, float)
+    if q.ndim != 2 or q.shape[1] != model.n_q or len(q) == 0:
+        raise InputError(
+            f"held-out readings must have shape (K, {model.n_q}) for model {model.name} "
+            f"({', '.join(model.reading_names)}), got {q.shape}"
+        )
+    ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
+    if Sigma_as is None:
+        Sigma_as = (result.options or {}).get("Sigma_as")
+        if Sigma_as is None:
+            raise InputError("the result does not record its reading covariance; give Sigma_as")
+    Sigma_as = np.asarray(Sigma_as, float)
+    if Sigma_as.shape != (model.n_q, model.n_q):
+        raise InputError(f"Sigma_as must be {model.n_q} x {model.n_q}, got {Sigma_as.shape}")
+    whitener(Sigma_as, "Sigma_as")
+    q_a, q_s = q[:, : model.n_a], q[:, model.n_a :]
+    try:
+        check_reachable(model, q_a)
+    except UnreachableError as exc:
+        raise InputError(f"held-out poses: {exc}") from None
+    cal = predict(model, q_a, result.g)
+    nom = predict(model, q_a, model.nominal, jacobians=False)
+    for what, pr in (("calibrated", cal), ("nominal", nom)):
+        bad = np.flatnonzero(~pr.converged)
+        if len(bad):
+            raise InputError(
+                f"the kinematics of model {model.name} do not converge at the {what} geometry "
+                f"for {len(bad)} held-out pose(s): "
+                + ", ".join(f"'{ids[i]}' (row {i + 1})" for i in bad[:20])
+            )
+    D = cal.D[:, :, result.free]
+    B = reading_terms(cal.S, Sigma_as)
+    C = B + D @ result.covariance @ D.mT
+    e = q_s - cal.s
+    return Validation(
+        model=model,
+        pose_ids=ids,
+        measured=q_s,
+        predicted=cal.s,
+        nominal_predicted=nom.s,
+        C=C,
+        chi2=joint_chi2(e, B, D, result.information),
+        n_free=len(result.free),
+        units=list(units) if units is not None else [model.length_unit] * model.n_s,
+    )

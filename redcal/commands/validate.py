@@ -1,0 +1,50 @@
+"""redcal validate: predict the sensor readings of held-out poses with a calibrated geometry
+and compare them with what was measured (and with the nominal geometry's predictions)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from redcal.commands.common import add_outputs, command, emit_json, guard_outputs, provenance
+
+
+def register(sub) -> None:
+    p = command(
+        sub,
+        "validate",
+        "held-out validation of a calibration: RMSE, max and per-sensor errors (calibrated "
+        "and nominal), each pose's predicted error covariance, coverage of the predicted 95% "
+        "regions and the chi-square of the held-out errors",
+        "redcal validate result.json heldout.csv --json validation.json --report validation/",
+    )
+    p.add_argument("result", type=Path, help="calibration result (calibrate --json)")
+    p.add_argument(
+        "file", type=Path, help="held-out measurement file of the same model (.csv or .parquet)"
+    )
+    add_outputs(p)
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from redcal.estimation.io import InputError, load_json, read_measurements, read_result
+    from redcal.estimation.validate import validate
+
+    guard_outputs(args, [args.result, args.file], [args.json], [args.report])
+    result = read_result(args.result)
+    model = result.model
+    meas = read_measurements(args.file, model)
+    try:
+        val = validate(result, meas.q, meas.pose)
+    except InputError as exc:
+        raise InputError(f"{args.file}: {exc}") from None
+    print(val.summary())
+    data = dict(val.to_dict(), provenance=provenance(args, model, args.file))
+    data["provenance"]["result_file"] = str(args.result)
+    emit_json(data, args.json)
+    if args.report is not None:
+        from redcal.reports.html import write_report
+
+        html = write_report(args.report, result=load_json(args.result), validation=data)
+        print(f"wrote {html}", file=sys.stderr)
+    return 0
