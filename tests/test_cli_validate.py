@@ -130,3 +130,40 @@ def test_compare_table_json_and_report(files, capsys):
 def test_compare_bad_input(files, capsys, args, expect):
     code, _, err = run(capsys, "compare", files / "cal.csv", *args)
     assert code == 2 and expect in err and "Traceback" not in err, err
+
+
+def _readme_section():
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    return re.search(r"### Held-out validation and model selection\n(.*?)\n## ", text, re.S).group(
+        1
+    )
+
+
+def test_readme_commands_run(tmp_path, capsys, monkeypatch):
+    import re
+    import shlex
+
+    block = re.search(r"```sh\n(.*?)```", _readme_section(), re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    for line in block.strip().splitlines():
+        argv = shlex.split(line)
+        assert argv[0] == "redcal"
+        code, _, err = run(capsys, *argv[1:])
+        assert code == 0, (line, err)
+    c = json.loads((tmp_path / "compare.json").read_text())
+    assert c["choice"] == "base"  # the demo truth has no probe offsets
+    assert (tmp_path / "validation" / "report.html").exists()
+
+
+def test_readme_python_example_runs(capsys):
+    import re
+
+    block = re.search(r"```python\n(.*?)```", _readme_section(), re.S).group(1)
+    namespace: dict = {}
+    exec(compile(block, "README.md", "exec"), namespace)  # the project's own README, not data
+    v, cmp = namespace["v"], namespace["cmp"]
+    assert cmp.choice.name == "base" and v.rmse < v.nominal_rmse / 100
+    assert "coverage of the predicted 95% regions" in capsys.readouterr().out
