@@ -2,7 +2,11 @@
 
 Measurement schema, per mechanism: one row per pose, the reading columns in mm or rad
 (``model.reading_names``, e.g. ``qx, qy, sx, sy, sz`` for tetra2dof), an optional ``pose``
-identifier (unique) and an optional ``t`` timestamp in seconds (non-decreasing).
+identifier (unique), an optional ``t`` timestamp in seconds (non-decreasing) and an optional
+``w`` per-pose weight (positive: the pose's reading covariance is Sigma_as / w, e.g. 1/s^2
+for a point whose tracker uncertainty is s times the nominal one). A file in another length
+unit than the model's is converted on load when the unit is given explicitly
+(``length_unit=``, the CLI's ``--units``), never guessed.
 Everything is validated on load; errors name the file, row and column. No pickle, and no
 evaluation of code from any data file.
 """
@@ -25,7 +29,8 @@ import pandas as pd
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 
-OPTIONAL = ("pose", "t")
+OPTIONAL = ("pose", "t", "w")
+LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6}  # metres per unit
 PARQUET = (".parquet", ".pq")
 
 
@@ -35,6 +40,7 @@ class Measurements:
     pose: np.ndarray  # (K,) pose identifiers (strings)
     t: np.ndarray | None  # (K,) timestamps [s]
     path: str
+    w: np.ndarray | None = None  # (K,) per-pose weights (covariance Sigma_as / w)
 
 
 def file_hash(path: str | Path) -> str:
@@ -117,14 +123,46 @@ def _numeric(path: Path, frame: pd.DataFrame, column: str) -> np.ndarray:
     return values
 
 
-def read_measurements(path: str | Path, model: Mechanism) -> Measurements:
-    """Load and validate a measurement table for ``model`` (CSV, or Parquet by suffix)."""
+def unit_factor(model: Mechanism, length_unit: str | None) -> np.ndarray:
+    """Per-reading factor from a file's length unit to the model's (1 for angles)."""
+    ones = np.ones(model.n_q)
+    if length_unit is None or length_unit == model.length_unit:
+        return ones
+    if length_unit not in LENGTH_UNITS or model.length_unit not in LENGTH_UNITS:
+        raise InputError(
+            f"unknown length unit {length_unit!r}; choose one of {', '.join(LENGTH_UNITS)}"
+        )
+    if model.reading_units is None:
+        raise InputError(
+            f"model {model.name} does not declare the units of its readings, so a file in "
+            f"{length_unit} cannot be converted to its {model.length_unit}; convert the file"
+        )
+    f = LENGTH_UNITS[length_unit] / LENGTH_UNITS[model.length_unit]
+    return np.where(np.asarray(model.reading_units) == model.length_unit, f, 1.0)
+
+
+def read_measurements(
+    path: str | Path, model: Mechanism, length_unit: str | None = None
+) -> Measurements:
+    """Load and validate a measurement table for ``model`` (CSV, or Parquet by suffix).
+    ``length_unit``: the file's unit of lengths when it is not the model's (converted)."""
     path = Path(path)
+    factor = unit_factor(model, length_unit)
     frame = _read_table(path)
     if frame.shape[0] == 0:
         raise InputError(f"{path}: the file has a header but no data rows")
     _columns(path, frame, model.reading_names)
-    q = np.column_stack([_numeric(path, frame, c) for c in model.reading_names])
+    q = np.column_stack([_numeric(path, frame, c) for c in model.reading_names]) * factor
+    w = None
+    if "w" in frame.columns:
+        w = _numeric(path, frame, "w")
+        bad = np.flatnonzero(w <= 0)
+        if len(bad):
+            i = int(bad[0])
+            raise InputError(
+                f"{path}: row {i + 1} (line {i + 2}), column 'w': weight {w[i]:g} is not "
+                "positive (a pose weight scales its inverse covariance)"
+            )
     if "pose" in frame.columns:
         pose = frame["pose"].astype(str).str.strip().to_numpy()
         empty = np.flatnonzero(pose == "")
@@ -152,7 +190,7 @@ def read_measurements(path: str | Path, model: Mechanism) -> Measurements:
                 f"{path}: row {i + 1} (line {i + 2}), column 't': timestamp {t[i]:g} is earlier "
                 f"than the previous row's {t[i - 1]:g} (timestamps must not decrease)"
             )
-    return Measurements(q, pose, t, str(path))
+    return Measurements(q, pose, t, str(path), w)
 
 
 def measurement_frame(

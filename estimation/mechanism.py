@@ -100,6 +100,8 @@ class Mechanism:
     p0, q_c0: nominal start of the Newton iterations.
     length_unit: the unit of lengths in readings and parameters (``mm``, or ``m`` for URDF
         models); readings files are in this unit.
+    reading_units: the unit of each reading (``length_unit`` or ``rad``), in reading order;
+        declared, it lets a measurement file in another length unit be converted on load.
     groups: reading groups of the noise model, name -> reading names (variance components,
         one sigma each); default: ``actuators`` and ``sensors``.
     spec: how the model was loaded (``load_model``), so that a result file can re-open it.
@@ -129,6 +131,7 @@ class Mechanism:
     tool: sp.Matrix | None = None  # a point of interest in W, in (p, g): the task of design
     scenario: dict | None = None  # reference experiment: deviation, sigma_a, sigma_s, grid
     length_unit: str = "mm"
+    reading_units: tuple[str, ...] | None = None
     groups: dict[str, tuple[str, ...]] | None = None
     spec: str | None = None
     gauges: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None
@@ -157,6 +160,11 @@ class Mechanism:
         free = self.f_s.free_symbols - set(self.p) - set(self.g)
         if free:
             raise ValueError(f"mechanism {self.name}: f_s depends on {sorted(map(str, free))}")
+        if self.reading_units is not None and len(self.reading_units) != len(self.reading_names):
+            raise ValueError(
+                f"mechanism {self.name}: reading_units names {len(self.reading_units)} units "
+                f"for {len(self.reading_names)} readings"
+            )
         if self.groups is not None:
             named = [r for names in self.groups.values() for r in names]
             if sorted(named) != sorted(self.reading_names):

@@ -59,4 +59,5 @@ def build() -> Mechanism:
             seed=2007,
         ),
         description="serial two-link planar arm with a tip position sensor (forward type)",
+        reading_units=("rad", "rad", "mm", "mm"),
     )

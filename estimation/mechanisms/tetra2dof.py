@@ -132,4 +132,5 @@ def build() -> Mechanism:
             seed=2007,
         ),
         description="tetrahedron on a universal-joint post, two pushers, three apex probes",
+        reading_units=("mm",) * 5,
     )

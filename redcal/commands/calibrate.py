@@ -57,9 +57,83 @@ def add_real_data(p) -> None:
         "--sigma-a/--sigma-s are then the starting values",
     )
 
+    p.add_argument(
+        "--units",
+        choices=("m", "mm", "um"),
+        default=None,
+        help="length unit of the measurement file when it is not the model's (converted on "
+        "load; angles stay rad)",
+    )
+    p.add_argument(
+        "--uncertainty",
+        choices=("linear", "bootstrap", "profile"),
+        default="linear",
+        help="uncertainty beyond the linear covariance: parametric bootstrap at the estimate, "
+        "or profile-likelihood intervals per parameter, shown next to the linear std",
+    )
+    p.add_argument(
+        "--n-boot", type=int, default=200, metavar="N", help="bootstrap replicates (>= 2)"
+    )
+    p.add_argument("--boot-seed", type=int, default=0, help="seed of the bootstrap noise")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="local processes for the bootstrap replicates (1: in this process)",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run the bootstrap replicates on this dask.distributed scheduler (redcal[dask])",
+    )
 
-def real_data_options(args) -> dict:
+
+def uncertainty(args, cal, result, meas) -> None:
+    """--uncertainty bootstrap|profile: stored in the result, printed, warned about."""
+    import sys
+
+    from redcal.estimation.parallel import Runner
+    from redcal.estimation.uncertainty import bootstrap, profile
+
+    if args.uncertainty == "bootstrap":
+        runner = Runner(workers=args.workers, scheduler=args.scheduler, warm=[result.model.spec])
+        unc = bootstrap(cal, result, args.n_boot, args.boot_seed, runner)
+    else:
+        used = _used(result, meas)
+        unc = profile(cal, result, meas.q[used], None if meas.w is None else meas.w[used])
+    result.uncertainty = unc.to_dict()
+    print("\n".join(unc.summary_lines()))
+    if unc.disagree:
+        print(
+            f"warning: the linear covariance is not to be trusted for {', '.join(unc.disagree)} "
+            f"({unc.method} std differs by more than 20%)",
+            file=sys.stderr,
+        )
+
+
+def _used(result, meas):
+    """Rows of the measurements the calibration used (poses not excluded)."""
+    import numpy as np
+
+    return np.isin(meas.pose, result.pose_ids)
+
+
+def real_data_options(args, meas) -> dict:
     from redcal.estimation.io import InputError
+
+    if args.method == "online" and meas.w is not None:
+        raise InputError("a per-pose weight column 'w' needs --method batch")
+    if args.uncertainty != "linear" and args.method == "online":
+        raise InputError("--uncertainty bootstrap|profile needs --method batch")
+    if args.uncertainty == "bootstrap" and args.n_boot < 2:
+        raise InputError(f"--n-boot must be at least 2, got {args.n_boot}")
+    if args.uncertainty == "profile" and args.robust:
+        raise InputError(
+            "--uncertainty profile needs a least-squares fit; with --robust use bootstrap"
+        )
+    if args.workers < 1:
+        raise InputError(f"--workers must be at least 1, got {args.workers}")
 
     if args.estimate_noise and args.method == "online":
         raise InputError("--estimate-noise needs --method batch")
@@ -78,8 +152,8 @@ def run(args) -> int:
     guard_outputs(
         args, [args.file, args.geometry, args.truth, args.prior], [args.json], [args.report]
     )
-    meas = load_readings(args.file, model)
-    opts = dict(calibrator_options(args, model), **real_data_options(args))
+    meas = load_readings(args.file, model, args.units)
+    opts = dict(calibrator_options(args, model), **real_data_options(args, meas))
     truth = None if args.truth is None else read_geometry(args.truth, model)
     if args.cv and (args.cv < 2 or args.cv > len(meas.q)):
         raise InputError(f"--cv must be between 2 and the {len(meas.q)} poses, got {args.cv}")
@@ -90,8 +164,11 @@ def run(args) -> int:
 
         result = OnlineCalibrator(model, **opts).replay(meas.q, meas.pose, meas.t).finalize()
     else:
-        result = Calibrator(model, **opts).fit(meas.q, meas.pose)
+        cal = Calibrator(model, **opts)
+        result = cal.fit(meas.q, meas.pose, weights=meas.w)
     print(result.summary(truth))
+    if args.uncertainty != "linear":
+        uncertainty(args, cal, result, meas)
     auto = (result.options or {}).get("auto_fixed")
     if auto:
         print(f"fixed automatically (not identifiable from these poses): {', '.join(auto)}")

@@ -198,12 +198,13 @@ def emit_json(data: dict, path: Path | None) -> None:
         print(f"wrote {path}", file=sys.stderr)
 
 
-def load_readings(path: Path, model: Mechanism):
-    """Measurements of ``model`` from ``path``, with actuator readings checked reachable."""
+def load_readings(path: Path, model: Mechanism, length_unit: str | None = None):
+    """Measurements of ``model`` from ``path`` (lengths in ``length_unit``, default the
+    model's), with actuator readings checked reachable."""
     from redcal.estimation.io import read_measurements
     from redcal.estimation.simulate import UnreachableError, check_reachable
 
-    meas = read_measurements(path, model)
+    meas = read_measurements(path, model, length_unit)
     try:
         check_reachable(model, meas.q[:, : model.n_a])
     except UnreachableError as exc:
