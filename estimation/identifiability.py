@@ -663,6 +663,10 @@ def sensor_subset(model: Mechanism, keep: Sequence[str]) -> SensorSubset:
         f_s=base.f_s.extract(list(rows), [0]),
         sensor_names=sensors,
         groups={k: v for k, v in groups.items() if v} if base.groups is not None else None,
+        reading_units=None
+        if base.reading_units is None
+        else tuple(base.reading_units[: base.n_a])
+        + tuple(base.reading_units[base.n_a + r] for r in rows),
     )
     return SensorSubset(**kw, parent=base, rows=rows)
 

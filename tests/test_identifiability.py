@@ -256,6 +256,7 @@ def test_sensor_subset_equals_recompiled_mechanism(tetra, subset_parts):
         f_s=tetra.f_s.extract([0, 2], [0]),
         sensor_names=("sx", "sz"),
         groups=sub.groups,
+        reading_units=sub.reading_units,
         _compiled=None,
         _tool=None,
     )
