@@ -25,34 +25,23 @@ from redcal.estimation.mechanism import Mechanism
 
 # batched linear algebra ------------------------------------------------------------
 def lstsq(A: np.ndarray, b: np.ndarray, rcond: float = 1e-13) -> tuple[np.ndarray, np.ndarray]:
-    """Batched min ||A x - b|| by Householder QR, vectorised over the pose axis.
+    """Batched min ||A x - b|| by Householder QR (LAPACK, one call for all poses), then
+    Q^T b and a back substitution vectorised over the pose axis.
 
     A (K, m, n) with m >= n, b (K, m, k) -> x (K, n, k) and a mask of the poses whose A
     has full column rank (the others get x = 0). The loop runs over columns, not poses.
     """
     K, m, n = A.shape
     ok = np.all(np.isfinite(A), axis=(1, 2)) & np.all(np.isfinite(b), axis=(1, 2))
-    if K <= SMALL_BATCH and n:
-        return _lstsq_lapack(A, b, ok, rcond)
-    R = np.where(ok[:, None, None], A, 0.0)
-    y = np.where(ok[:, None, None], b, 0.0)
-    R, y = R.copy(), y.copy()
-    diag = np.empty((K, n))
-    for j in range(n):
-        v = R[:, j:, j].copy()
-        norm = np.sqrt(np.einsum("ki,ki->k", v, v))
-        alpha = -np.where(v[:, 0] >= 0, 1.0, -1.0) * norm
-        v[:, 0] -= alpha
-        vn = np.sqrt(np.einsum("ki,ki->k", v, v))
-        v /= np.where(vn > 0, vn, 1.0)[:, None]
-        R[:, j:, j:] -= 2.0 * v[:, :, None] * np.einsum("ki,kij->kj", v, R[:, j:, j:])[:, None, :]
-        y[:, j:] -= 2.0 * v[:, :, None] * np.einsum("ki,kij->kj", v, y[:, j:])[:, None, :]
-        diag[:, j] = R[:, j, j]
+    if n == 0:
+        return np.zeros((K, 0, b.shape[-1])), ok
+    Q, R = np.linalg.qr(np.where(ok[:, None, None], A, 0.0))
+    diag = np.diagonal(R, axis1=1, axis2=2)
     scale = np.abs(diag).max(axis=1, initial=0.0)
-    regular = np.all(np.abs(diag) > rcond * np.maximum(scale, 1e-300)[:, None], axis=1)
-    ok &= regular
+    ok &= np.all(np.abs(diag) > rcond * np.maximum(scale, 1e-300)[:, None], axis=1)
+    y = Q.mT @ np.where(ok[:, None, None], b, 0.0)
     d = np.where(ok[:, None], diag, 1.0)
-    x = np.zeros((K, n, b.shape[-1]))
+    x = np.empty((K, n, b.shape[-1]))
     for j in range(n - 1, -1, -1):
         acc = y[:, j] - np.einsum("ki,kij->kj", R[:, j, j + 1 : n], x[:, j + 1 : n])
         x[:, j] = acc / d[:, j, None]
@@ -60,31 +49,23 @@ def lstsq(A: np.ndarray, b: np.ndarray, rcond: float = 1e-13) -> tuple[np.ndarra
     return x, ok
 
 
-SMALL_BATCH = 8  # below this many poses LAPACK's per-matrix QR beats the vectorised loop
-
-
-def _lstsq_lapack(A, b, ok, rcond):
-    A = np.where(ok[:, None, None], A, 0.0)
-    Q, R = np.linalg.qr(A)
-    d = np.abs(np.diagonal(R, axis1=1, axis2=2))
-    ok = ok & np.all(d > rcond * np.maximum(d.max(axis=1, keepdims=True), 1e-300), axis=1)
-    R = np.where(ok[:, None, None], R, np.eye(A.shape[2]))
-    x = np.linalg.solve(R, Q.mT @ np.where(ok[:, None, None], b, 0.0))
-    x[~ok] = 0.0
-    return x, ok
-
-
 def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched square solve (LU); singular or non-finite poses get x = 0 and ok = False."""
+    """Batched square solve (LU); singular or non-finite poses get x = 0 and ok = False.
+
+    With more right-hand sides than unknowns the LU inverse times b is used: numpy's
+    stacked solve costs about 8x more there (measured: 6 x 6 with 51 right-hand sides on
+    4096 poses, 49 ms against 6 ms), for the same accuracy at regular poses."""
     ok = np.all(np.isfinite(A), axis=(1, 2))
+    many = b.shape[-1] > A.shape[-1]
     if ok.all():
         try:
-            return np.linalg.solve(A, b), ok
+            return (np.linalg.inv(A) @ b if many else np.linalg.solve(A, b)), ok
         except np.linalg.LinAlgError:
             pass
     ok &= np.abs(np.linalg.det(np.where(ok[:, None, None], A, 0.0))) > 0
     A = np.where(ok[:, None, None], A, np.eye(A.shape[-1]))
-    x = np.linalg.solve(A, np.where(ok[:, None, None], b, 0.0))
+    b = np.where(ok[:, None, None], b, 0.0)
+    x = np.linalg.inv(A) @ b if many else np.linalg.solve(A, b)
     x[~ok] = 0.0
     return x, ok
 
@@ -281,7 +262,9 @@ def inverse_jacobians(
     least-squares problem behind eq. 9 (no normal equations), from the blocks at a solution."""
     W_c = np.eye(model.n_fc) if W_c is None else W_c
     WB = left(W_c, np.concatenate([b["B_a"], b["B_c"]], axis=2))
-    d, ok = lstsq(WB, -left(W_c, np.concatenate([b["A_c"], b["L_c"]], axis=2)))
+    rhs = -left(W_c, np.concatenate([b["A_c"], b["L_c"]], axis=2))
+    # a square system (as many loop closures as joints) has the exact solution
+    d, ok = (_solve if WB.shape[1] == WB.shape[2] else lstsq)(WB, rhs)
     return d[:, : model.n_a, : model.n_p], d[:, : model.n_a, model.n_p :], ok
 
 

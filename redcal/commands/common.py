@@ -13,6 +13,7 @@ if TYPE_CHECKING:
 BUILTIN = (
     "tetra2dof",
     "planar2r",
+    "hexapod",
 )  # listed in --help; redcal.estimation.mechanisms.BUILTIN is the registry
 
 

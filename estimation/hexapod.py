@@ -1,0 +1,341 @@
+"""The 6-6 Gough-Stewart platform (hexapod): six prismatic legs between base joints b_i and
+platform joints a_i, the paper's inverse type (closed-form inverse, numerical forward).
+
+Pose p = (x, y, z, rx, ry, rz): the platform frame's origin t in the base frame (mm) and
+its orientation R = Rz(rz) Ry(ry) Rx(rx) (rad). Leg i reads q_i, with its zero length l0_i:
+
+    f_c,i = |t + R a_i - b_i| - (q_i + l0_i) = 0        (loop closure, one per leg)
+    f_s   = t + R c_j                                     (tracked points c_j, platform frame)
+    f_s   = (t + R c, rx, ry, rz)                         (measure = "pose")
+
+Parameters (mm): ``b1_x .. b6_z`` (base joints, base frame), ``a1_x .. a6_z`` (platform
+joints, platform frame), ``l0_1 .. l0_6`` (leg zero lengths) and the tracked point(s)
+``c_x, c_y, c_z`` (several: ``c1_x``, ...): 45 with one tracked point.
+
+Gauge: with sensors on the platform only, the platform frame is a choice no reading can
+see. A rigid motion of all a_i and c_j (δa = ω × a + v) compensated by the pose leaves
+every reading unchanged: 6 null directions, declared as the gauge ``platform frame``
+(``measure = "pose"`` reads the platform's orientation, leaving the 3 translations). A
+minimal fix (``GAUGE_FIX``): three coordinates of a1, two of a2, one of a3; or a prior.
+
+Built from a model file (``kind = "hexapod"``, keys in ``KEYS``) or from ``DEFAULT``, the
+documented default geometry that the built-in model ``hexapod`` uses. Angles in model files
+are in degrees.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import sympy as sp
+from redcal.estimation.errors import InputError
+from redcal.estimation.mechanism import Mechanism, Parameter
+from redcal.estimation.models import check_keys
+
+
+def _ring(radius: float, angles_deg) -> list[list[float]]:
+    a = np.radians(angles_deg)
+    return np.round(np.column_stack([radius * np.cos(a), radius * np.sin(a), 0 * a]), 6).tolist()
+
+
+# The default hexapod: base joints in three pairs on a 150 mm circle (120 k ± 12 deg),
+# platform joints in three pairs on a 100 mm circle (120 k ± 48 deg), leg i from base
+# joint i to platform joint i (each base pair feeds two platform pairs: the usual crossed
+# legs), platform 250 mm above the base at home, one tracked reflector 60 mm above the
+# platform centre. Workspace (about home): ±25 mm in x and y, ±20 mm in z, ±12 deg about x
+# and y, ±15 deg about z; leg travel ±75 mm about the home leg lengths (the zero lengths).
+BASE_ANGLES = (-12.0, 12.0, 108.0, 132.0, 228.0, 252.0)
+PLATFORM_ANGLES = (-48.0, 48.0, 72.0, 168.0, 192.0, 288.0)
+DEFAULT = {
+    "kind": "hexapod",
+    "name": "hexapod",
+    "base": _ring(150.0, BASE_ANGLES),
+    "platform": _ring(100.0, PLATFORM_ANGLES),
+    "home": [0.0, 0.0, 250.0, 0.0, 0.0, 0.0],
+    "points": [[0.0, 0.0, 60.0]],
+    "measure": "points",
+    "workspace": [
+        [-25.0, 25.0],
+        [-25.0, 25.0],
+        [-20.0, 20.0],
+        [-12.0, 12.0],
+        [-12.0, 12.0],
+        [-15.0, 15.0],
+    ],
+    "travel": [-75.0, 75.0],
+    "tolerance": {"base": 0.05, "platform": 0.05, "leg_zero": 0.05, "points": 0.1},
+    "sigma_legs": 1e-3,
+    "sigma_tracker": 1e-3,
+    "deviation_seed": 8,
+}
+OPTIONAL = (
+    "name",
+    "base",
+    "platform",
+    "leg_zero",
+    "home",
+    "points",
+    "measure",
+    "sensors",
+    "workspace",
+    "travel",
+    "tolerance",
+    "sigma_legs",
+    "sigma_tracker",
+    "deviation_seed",
+    "description",
+)
+TOLERANCE_KEYS = ("base", "platform", "leg_zero", "points")
+GAUGE_FIX = ("a1_x", "a1_y", "a1_z", "a2_x", "a2_z", "a3_z")  # a minimal platform-frame fix
+
+
+def _corners(box: np.ndarray) -> np.ndarray:
+    """The 64 corners (64, 6) of a pose box (6, 2)."""
+    return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, 6)
+
+
+def rotation(angles: np.ndarray) -> np.ndarray:
+    """R = Rz(rz) Ry(ry) Rx(rx) for angles (K, 3) = (rx, ry, rz) in rad: (K, 3, 3)."""
+    angles = np.atleast_2d(np.asarray(angles, float))
+    cx, cy, cz = np.cos(angles).T
+    sx, sy, sz = np.sin(angles).T
+    return np.stack(
+        [
+            np.stack([cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx], -1),
+            np.stack([sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx], -1),
+            np.stack([-sy, cy * sx, cy * cx], -1),
+        ],
+        axis=1,
+    )
+
+
+def _rot_sym(rx, ry, rz) -> sp.Matrix:
+    c, s = sp.cos, sp.sin
+    Rx = sp.Matrix([[1, 0, 0], [0, c(rx), -s(rx)], [0, s(rx), c(rx)]])
+    Ry = sp.Matrix([[c(ry), 0, s(ry)], [0, 1, 0], [-s(ry), 0, c(ry)]])
+    Rz = sp.Matrix([[c(rz), -s(rz), 0], [s(rz), c(rz), 0], [0, 0, 1]])
+    return Rz * Ry * Rx
+
+
+def _array(config: dict, key: str, shape: tuple, source) -> np.ndarray:
+    try:
+        a = np.asarray(config[key], float)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or (shape[0] != -1 and a.shape != shape) or a.shape[1:] != shape[1:]:
+        want = " x ".join("n" if s == -1 else str(s) for s in shape)
+        raise InputError(f"{source}: key {key!r} must be an array of {want} numbers")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{source}: key {key!r} must hold finite numbers")
+    return a
+
+
+def _number(config: dict, key: str, source) -> float:
+    v = config[key]
+    if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0 or not np.isfinite(v):
+        raise InputError(f"{source}: key {key!r} must be a positive number, got {v!r}")
+    return float(v)
+
+
+def _leg_lengths(base, platform, poses) -> np.ndarray:
+    """|t + R a_i - b_i| for poses (K, 6) with angles in rad: (K, 6)."""
+    R = rotation(poses[:, 3:])
+    legs = poses[:, None, :3] + np.einsum("kij,nj->kni", R, platform) - base[None]
+    return np.linalg.norm(legs, axis=2)
+
+
+def from_config(config: dict, source: Path) -> Mechanism:
+    """The hexapod a model file describes (``kind = "hexapod"``); keys not given take the
+    values of ``DEFAULT``. ``source`` is the file, named in errors."""
+    check_keys(config, (), OPTIONAL, source)
+    cfg = {**DEFAULT, **{k: v for k, v in config.items() if k != "kind"}}
+    if "tolerance" in config:
+        check_keys(config["tolerance"], (), TOLERANCE_KEYS, source, section="tolerance")
+        cfg["tolerance"] = {**DEFAULT["tolerance"], **config["tolerance"]}
+    base = _array(cfg, "base", (6, 3), source)
+    platform = _array(cfg, "platform", (6, 3), source)
+    home = _array(cfg, "home", (6,), source)
+    home = np.concatenate([home[:3], np.radians(home[3:])])
+    points = _array(cfg, "points", (-1, 3), source)
+    box = _array(cfg, "workspace", (6, 2), source)
+    travel = _array(cfg, "travel", (2,), source)
+    if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
+        raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
+    l_home = _leg_lengths(base, platform, home[None])[0]
+    l0 = _array(cfg, "leg_zero", (6,), source) if "leg_zero" in config else l_home
+    measure = cfg["measure"]
+    if measure not in ("points", "pose"):
+        raise InputError(f"{source}: key 'measure' must be 'points' or 'pose', got {measure!r}")
+    if len(points) < 1 or (measure == "pose" and len(points) != 1):
+        raise InputError(
+            f"{source}: key 'points' needs one point (measure = 'pose') or more ('points')"
+        )
+    tol = {}
+    for key in TOLERANCE_KEYS:
+        tol[key] = _number(cfg["tolerance"], key, f"{source}: [tolerance]")
+    sigma_legs, sigma_tracker = (_number(cfg, k, source) for k in ("sigma_legs", "sigma_tracker"))
+
+    # parameters: b (18), a (18), l0 (6), c (3 per tracked point)
+    pars = []
+    for what, xyz, t, descr in (
+        ("b", base, tol["base"], "base"),
+        ("a", platform, tol["platform"], "platform"),
+    ):
+        for i, row in enumerate(xyz, 1):
+            for axis, v in zip("xyz", row, strict=True):
+                pars.append(
+                    Parameter(f"{what}{i}_{axis}", float(v), "mm", t, f"{descr} joint {i}, {axis}")
+                )
+    for i, v in enumerate(l0, 1):
+        pars.append(
+            Parameter(f"l0_{i}", float(v), "mm", tol["leg_zero"], f"zero length of leg {i}")
+        )
+    tags = [""] if len(points) == 1 else [str(j) for j in range(1, len(points) + 1)]
+    for tag, row in zip(tags, points, strict=True):
+        for axis, v in zip("xyz", row, strict=True):
+            pars.append(
+                Parameter(
+                    f"c{tag}_{axis}",
+                    float(v),
+                    "mm",
+                    tol["points"],
+                    f"tracked point {tag or 1}, {axis} (platform frame)",
+                )
+            )
+    pars = tuple(pars)
+
+    pose = sp.symbols("x y z rx ry rz")
+    q = sp.symbols("q1:7")
+    g = sp.symbols([p.name for p in pars])
+    t = sp.Matrix(pose[:3])
+    R = _rot_sym(*pose[3:])
+    b = [sp.Matrix(g[3 * i : 3 * i + 3]) for i in range(6)]
+    a = [sp.Matrix(g[18 + 3 * i : 18 + 3 * i + 3]) for i in range(6)]
+    l0s = g[36:42]
+    cs = [sp.Matrix(g[42 + 3 * j : 45 + 3 * j]) for j in range(len(points))]
+    legs = [t + R * a[i] - b[i] for i in range(6)]
+    f_c = sp.Matrix([sp.sqrt(leg.dot(leg)) - (q[i] + l0s[i]) for i, leg in enumerate(legs)])
+    tracked = [t + R * c for c in cs]
+    if measure == "pose":
+        f_s = sp.Matrix([*tracked[0], *pose[3:]])
+        sensors = ("x", "y", "z", "rx", "ry", "rz")
+    else:
+        f_s = sp.Matrix([e for pt in tracked for e in pt])
+        sensors = tuple(f"{axis}{tag}" for tag in tags for axis in "xyz")
+    if "sensors" in config:
+        named = config["sensors"]
+        if not (
+            isinstance(named, list)
+            and len(named) == len(sensors)
+            and all(isinstance(s, str) for s in named)
+            and len(set(named)) == len(named)
+        ):
+            raise InputError(
+                f"{source}: key 'sensors' must list {len(sensors)} distinct column names"
+            )
+        sensors = tuple(named)
+    actuators = tuple(f"leg{i}" for i in range(1, 7))
+
+    # the workspace box must stay inside the leg travel (checked at its 64 corners, at the
+    # nominal geometry). The reference leg ranges (grids, random settings) are the legs over
+    # the inner half of the box: a box in leg space reaches poses far outside the pose box
+    # at its corners (tens of degrees), and beyond the half box the forward kinematics
+    # fail there. Realistic pose sets come from workspace_settings.
+    workspace = home[:, None] + np.concatenate([box[:3], np.radians(box[3:])])
+    limits = np.column_stack([np.full(6, travel[0]), np.full(6, travel[1])])
+    reach = _leg_lengths(base, platform, _corners(workspace)) - l0
+    inner = _leg_lengths(base, platform, _corners((workspace + home[:, None]) / 2)) - l0
+    ranges = np.column_stack([inner.min(0), inner.max(0)])
+    if np.any(reach.min(0) < limits[:, 0]) or np.any(reach.max(0) > limits[:, 1]):
+        raise InputError(
+            f"{source}: the workspace needs leg readings outside the 'travel' {travel.tolist()}"
+        )
+    rng = np.random.default_rng(int(cfg["deviation_seed"]))
+    tols = np.array([p.tolerance for p in pars])
+    deviation = {
+        p.name: float(d)
+        for p, d in zip(pars, 0.5 * tols * rng.standard_normal(len(pars)), strict=True)
+    }
+    n_points = len(points)
+    rotations = measure != "pose"
+
+    def platform_frame(gv: np.ndarray) -> np.ndarray:
+        """The platform-frame gauge at g: (n_g, 6) columns v_x, v_y, v_z, w_x, w_y, w_z of
+        δa_i = ω × a_i + v and δc_j = ω × c_j + v (b and l0 unchanged); only the three
+        translations when the platform's orientation is read."""
+        gv = np.asarray(gv, float)
+        moved = np.concatenate([gv[18:36].reshape(6, 3), gv[42:].reshape(n_points, 3)])
+        rows = np.concatenate([np.arange(18, 36), np.arange(42, 42 + 3 * n_points)]).reshape(-1, 3)
+        basis = np.zeros((len(gv), 6))
+        for (ix, iy, iz), (px, py, pz) in zip(rows, moved, strict=True):
+            basis[[ix, iy, iz], 0:3] = np.eye(3)
+            # ω × p = (ω_y p_z - ω_z p_y, ω_z p_x - ω_x p_z, ω_x p_y - ω_y p_x)
+            basis[ix, 3:] = (0.0, pz, -py)
+            basis[iy, 3:] = (-pz, 0.0, px)
+            basis[iz, 3:] = (py, -px, 0.0)
+        return basis if rotations else basis[:, :3]
+
+    return Mechanism(
+        name=str(cfg["name"]),
+        p=pose,
+        q_a=q,
+        q_c=(),
+        parameters=pars,
+        g=tuple(g),
+        f_c=f_c,
+        f_s=f_s,
+        actuator_names=actuators,
+        sensor_names=sensors,
+        actuator_ranges=ranges,
+        actuator_limits=limits,
+        p0=home,
+        q_c0=[],
+        description=str(
+            cfg.get("description", "6-6 Gough-Stewart platform (hexapod), inverse type")
+        ),
+        tool=tracked[0],
+        scenario=dict(
+            deviation=deviation,
+            sigma_a=sigma_legs,
+            sigma_s=sigma_tracker,
+            grid=2,
+            workspace=workspace,
+            seed=int(cfg["deviation_seed"]),
+        ),
+        groups={"legs": actuators, "tracker": sensors},
+        gauges={"platform frame": platform_frame},
+        parameter_sets={
+            "gauge fixed": tuple(n for n in (p.name for p in pars) if n not in GAUGE_FIX)
+        },
+    )
+
+
+def leg_readings(model: Mechanism, poses: np.ndarray, g: np.ndarray | None = None) -> np.ndarray:
+    """The closed-form inverse: leg readings q_i = |t + R a_i - b_i| - l0_i (K, 6) of poses
+    (K, 6) (mm, rad) at geometry g (default nominal)."""
+    g = model.nominal if g is None else np.asarray(g, float)
+    poses = np.atleast_2d(np.asarray(poses, float))
+    return _leg_lengths(g[:18].reshape(6, 3), g[18:36].reshape(6, 3), poses) - g[36:42]
+
+
+def workspace_poses(
+    model: Mechanism, K: int, seed: int | None = 0, corners: bool = False
+) -> np.ndarray:
+    """K poses (K, 6) drawn uniformly over the model's workspace box (``scenario
+    ["workspace"]``, absolute, mm and rad); ``corners=True`` puts its 64 corners first
+    (then at least 64 poses)."""
+    box = np.asarray(model.scenario["workspace"], float)
+    rng = np.random.default_rng(seed)
+    out = box[:, 0] + (box[:, 1] - box[:, 0]) * rng.random((K, 6))
+    if corners:
+        out = np.concatenate([_corners(box), out])[: max(K, 64)]
+    return out
+
+
+def workspace_settings(
+    model: Mechanism, K: int, seed: int | None = 0, g: np.ndarray | None = None
+) -> np.ndarray:
+    """Leg settings (K, 6) of K random poses in the workspace box (closed-form inverse at g,
+    default nominal): reachable settings for grids, designs and tests."""
+    return leg_readings(model, workspace_poses(model, K, seed), g)

@@ -1,0 +1,288 @@
+"""The 6-6 Gough-Stewart platform (``hexapod``): Jacobians and H against finite differences,
+closed-form inverse against the forward kinematics over the workspace, the platform-frame
+gauge in the null space of H, noise-free recovery, model files, and Monte Carlo."""
+
+import numpy as np
+import pytest
+from redcal.estimation.calibrate import Calibrator
+from redcal.estimation.errors import InputError
+from redcal.estimation.hexapod import (
+    DEFAULT,
+    GAUGE_FIX,
+    from_config,
+    leg_readings,
+    workspace_poses,
+    workspace_settings,
+)
+from redcal.estimation.identifiability import practical
+from redcal.estimation.models import load_model
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.simulate import grid, true_readings
+from redcal.estimation.transforms import inverse, kinematics, left, reading_covariance, whitener
+from scipy import stats
+from scipy.linalg import subspace_angles
+
+from .conftest import rel
+
+
+@pytest.fixture(scope="module")
+def hexa():
+    return load_model("hexapod")
+
+
+@pytest.fixture(scope="module")
+def Sigma(hexa):
+    return reading_covariance(hexa, hexa.scenario["sigma_a"], hexa.scenario["sigma_s"])
+
+
+def test_sizes_groups_and_one_code_path(hexa, tmp_path):
+    assert len(hexa.parameters) == 45 and hexa.spec == "hexapod"
+    assert (hexa.n_p, hexa.n_a, hexa.n_c, hexa.n_s, hexa.dof, hexa.redundancy) == (6, 6, 0, 3, 6, 3)
+    assert hexa.reading_groups == {
+        "legs": ("leg1", "leg2", "leg3", "leg4", "leg5", "leg6"),
+        "tracker": ("x", "y", "z"),
+    }
+    assert all(p.unit == "mm" for p in hexa.parameters) and hexa.length_unit == "mm"
+    dev = np.abs(hexa.true_geometry() - hexa.nominal)
+    assert 0.005 < dev.mean() < 0.05  # deviations of tens of micrometres
+    # the built-in model is the default model file
+    path = tmp_path / "hexapod.toml"
+    path.write_text('kind = "hexapod"\n')
+    assert load_model(str(path)).fingerprint == hexa.fingerprint
+    assert from_config(DEFAULT, tmp_path).fingerprint == hexa.fingerprint
+
+
+def _state(model, K=8, seed=4):
+    p = workspace_poses(model, K, seed)
+    q_a = leg_readings(model, p, model.true_geometry())
+    rng = np.random.default_rng(seed)
+    return p + 1e-3 * rng.standard_normal(p.shape), q_a, np.zeros((K, 0)), model.true_geometry()
+
+
+def _fd(fun, x, h):
+    cols = []
+    for j in range(x.shape[-1]):
+        e = np.zeros(x.shape[-1])
+        e[j] = h
+        cols.append((fun(x + e) - fun(x - e)) / (2 * h))
+    return np.stack(cols, axis=-1)
+
+
+@pytest.mark.parametrize(
+    "block,value,arg",
+    [("A_c", "f_c", 0), ("B_a", "f_c", 1), ("L_c", "f_c", 3), ("A_s", "f_s", 0), ("L_s", "f_s", 3)],
+)
+def test_jacobians_against_finite_differences(hexa, block, value, arg):
+    args = list(_state(hexa))
+    b = hexa.evaluate(*args)
+    b.update(hexa.evaluate_param(*args))
+
+    def fun(x):
+        a = list(args)
+        a[arg] = x
+        return hexa.evaluate(*a)[value]
+
+    h = 1e-5 if arg == 3 else 1e-6 * max(1.0, float(np.abs(args[arg]).max()))
+    assert rel(b[block], _fd(fun, np.asarray(args[arg], float), h)) < 1e-6
+
+
+def test_H_against_finite_differences_of_delta_q(hexa, Sigma):
+    """At noise-free readings H matches central differences of Delta_q(g) (architecture:
+    about 1e-7 relative)."""
+    g = hexa.true_geometry()
+    q = true_readings(hexa, workspace_settings(hexa, 6, 7, g), g)
+    H = redundancy(hexa, q, g, Sigma).H
+    h = 1e-4
+
+    def dq(gv):
+        return redundancy(hexa, q, gv, Sigma, jacobians=False).delta_q
+
+    fd = _fd(dq, g, h)
+    assert rel(H, fd) < 1e-6
+
+
+def test_inverse_and_forward_kinematics_over_the_workspace(hexa):
+    """Closed-form legs of the workspace box's corners, a 3^6 grid of its interior and
+    random poses; Newton from home recovers every pose; the model's inverse transform gives
+    the closed-form legs."""
+    box = hexa.scenario["workspace"]
+    axes = [np.linspace(lo, hi, 3) for lo, hi in box]
+    inner = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 6)
+    poses = np.concatenate([workspace_poses(hexa, 200, 5, corners=True), inner])
+    g = hexa.true_geometry()
+    q_a = leg_readings(hexa, poses, g)
+    fk = kinematics(hexa, q_a, g)
+    assert fk.converged.all() and len(poses) == 200 + 3**6
+    assert np.abs(fk.p - poses).max() < 1e-9
+    inv = inverse(hexa, poses, g, jacobians=True)
+    assert inv.converged.all() and np.abs(inv.q_a - q_a).max() < 1e-9
+    lo, hi = hexa.actuator_limits.T
+    assert np.all((q_a > lo) & (q_a < hi))
+    # the reference leg ranges (grids, random settings) are reachable at their corners
+    assert kinematics(hexa, grid(hexa, 2), hexa.nominal).converged.all()
+
+
+def _whitened_H(model, q_a, g, Sigma):
+    red = redundancy(model, true_readings(model, q_a, g), g, Sigma)
+    assert red.converged.all()
+    return left(whitener(Sigma, "Sigma"), red.H).reshape(-1, len(g)) * model.tolerances
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_platform_frame_gauge_spans_the_null_space(hexa, Sigma, seed):
+    g = hexa.true_geometry()
+    J = _whitened_H(hexa, workspace_settings(hexa, 40, seed, g), g, Sigma)
+    _, s, Vt = np.linalg.svd(J)
+    assert s[-6] < 1e-9 * s[0] < s[-7] * 1e-2  # rank n - 6, with a clear gap
+    gauge = hexa.gauges["platform frame"](g) / hexa.tolerances[:, None]  # scaled like J
+    assert np.degrees(subspace_angles(Vt[-6:].T, gauge)).max() < 1e-6
+    ident = practical(hexa, workspace_settings(hexa, 40, seed, g), g, Sigma)
+    assert ident.rank == 39
+
+
+def test_noise_free_recovery_with_a_minimal_gauge_fix(hexa, Sigma):
+    """Truth with the six gauge-fixing coordinates at nominal: recovered to 1e-8."""
+    g = hexa.true_geometry()
+    idx = hexa.index(GAUGE_FIX)
+    g[idx] = hexa.nominal[idx]
+    q = true_readings(hexa, workspace_settings(hexa, 60, 3, g), g)
+    fit = Calibrator(hexa, fix=list(GAUGE_FIX), Sigma_as=Sigma).fit(q)
+    assert fit.converged and rel(fit.g, g) < 1e-8
+    # the full truth (gauge coordinates deviating too) is reproduced exactly in the gauge
+    # fix's frame: same readings, no residual
+    full = hexa.true_geometry()
+    fit = Calibrator(hexa, fix=list(GAUGE_FIX), Sigma_as=Sigma).fit(
+        true_readings(hexa, workspace_settings(hexa, 60, 3, full), full)
+    )
+    assert fit.chi2 < 1e-12
+
+
+@pytest.mark.parametrize("measure,n_s,n_gauge", [("points", 6, 6), ("pose", 6, 3)])
+def test_other_measurements(tmp_path, measure, n_s, n_gauge):
+    points = "[[0, 0, 60], [80, 0, 10]]" if measure == "points" else "[[0, 0, 60]]"
+    path = tmp_path / "m.toml"
+    path.write_text(f'kind = "hexapod"\nmeasure = "{measure}"\npoints = {points}\n')
+    m = load_model(str(path))
+    n_points = 2 if measure == "points" else 1
+    assert m.n_s == n_s and len(m.parameters) == 42 + 3 * n_points
+    g = m.true_geometry()
+    S = reading_covariance(m, 1e-3, 1e-3)
+    J = _whitened_H(m, workspace_settings(m, 30, 2, g), g, S)
+    _, s, Vt = np.linalg.svd(J)
+    assert s[-n_gauge] < 1e-9 * s[0] < s[-n_gauge - 1] * 1e-2
+    gauge = m.gauges["platform frame"](g) / m.tolerances[:, None]
+    assert gauge.shape == (len(g), n_gauge)
+    assert np.degrees(subspace_angles(Vt[-n_gauge:].T, gauge)).max() < 1e-6
+
+
+@pytest.mark.parametrize(
+    "text,expect",
+    [
+        ('kind = "hexapod"\nlegs = 6\n', r"unknown key 'legs'"),
+        ('kind = "hexapod"\nbase = [[0, 0, 0]]\n', r"key 'base' must be an array of 6 x 3"),
+        ('kind = "hexapod"\nmeasure = "angles"\n', r"key 'measure' must be 'points' or 'pose'"),
+        ('kind = "hexapod"\n[tolerance]\nlegs = 0.1\n', r"\[tolerance\] unknown key 'legs'"),
+        ('kind = "hexapod"\nsigma_legs = -1\n', r"key 'sigma_legs' must be a positive number"),
+        ('kind = "hexapod"\ntravel = [-1, 1]\n', r"workspace needs leg readings outside"),
+        ('kind = "hexapod"\nsensors = ["x"]\n', r"key 'sensors' must list 3 distinct"),
+    ],
+)
+def test_bad_model_files_through_the_cli(tmp_path, monkeypatch, capsys, text, expect):
+    import re
+    import warnings
+
+    from redcal.cli import main
+
+    path = tmp_path / "hexapod.toml"
+    path.write_text(text)
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
+    code = main(["identify", "--model", str(path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err and str(path) in err and re.search(expect, err), err
+    with pytest.raises(InputError):
+        load_model(str(path))
+
+
+def test_cli_calibrates_the_hexapod(tmp_path, hexa, monkeypatch, capsys):
+    """simulate at workspace poses, calibrate with the gauge fixed and with the tolerance
+    prior (the two ways of making the problem solvable); without either the CLI says why."""
+    import warnings
+
+    import pandas as pd
+    from redcal.estimation.io import read_result, write_table
+
+    from redcal.cli import main
+
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
+
+    def run(*args):
+        code = main([str(a) for a in args])
+        out = capsys.readouterr()
+        return code, out.out, out.err
+
+    poses, meas, out = tmp_path / "poses.csv", tmp_path / "m.csv", tmp_path / "r.json"
+    write_table(pd.DataFrame(workspace_settings(hexa, 60, 11), columns=hexa.actuator_names), poses)
+    code, _, err = run("simulate", "--model", "hexapod", "--poses", poses, "--out", meas)
+    assert code == 0, err
+    code, _, err = run("calibrate", meas, "--model", "hexapod", "--fix", *GAUGE_FIX, "--json", out)
+    assert code == 0, err
+    res = read_result(out)
+    assert res.model is hexa and len(res.free) == 39 and res.converged
+    code, text, err = run("calibrate", meas, "--model", "hexapod", "--prior", "tolerances")
+    assert code == 0 and "prior tolerances" in text, err
+    code, _, err = run("calibrate", meas, "--model", "hexapod")
+    assert code == 1 and "not identifiable" in err, err
+
+
+def _monte_carlo(model, K, trials, seed, prior=None):
+    """NEES and std ratios of the 39 gauge-free parameters (gauge fix held at the truth)."""
+    from redcal.estimation.montecarlo import monte_carlo
+
+    Sigma = reading_covariance(model, model.scenario["sigma_a"], model.scenario["sigma_s"])
+    g = model.true_geometry()
+    names = [n for n in model.parameter_names if n not in GAUGE_FIX]
+    idx = model.index(names)
+    q_a = workspace_settings(model, K, seed, g)
+    est, ok = monte_carlo(model, q_a, g, Sigma, names, trials=trials, seed=seed + 1, prior=prior)
+    assert ok.all()
+    J = _whitened_H(model, q_a, g, Sigma)[:, idx] / model.tolerances[idx]
+    info = J.T @ J + (np.diag(model.tolerances[idx] ** -2.0) if prior else 0.0)
+    d = est - g[idx]
+    nees = float(np.mean(np.einsum("ti,ij,tj->t", d, info, d)))
+    band = stats.chi2.ppf([0.025, 0.975], trials * len(idx)) / trials
+    ratio = d.std(axis=0) / np.sqrt(np.diag(np.linalg.inv(info)))
+    return nees, band, ratio
+
+
+def test_monte_carlo_in_the_reference_workspace(hexa):
+    """60 random workspace poses, 1 um noise on legs and tracker, 100 trials: the linear
+    covariance holds: NEES in its 95% band; the 39 std ratios within [0.8, 1.2] (with 100
+    trials a ratio's own sampling std is 7%: [0.85, 1.15] is only 2 of them, so one of 39
+    falls outside by chance; the slow test checks [0.85, 1.15] with 500 trials)."""
+    nees, (lo, hi), ratio = _monte_carlo(hexa, K=60, trials=100, seed=31)
+    assert lo <= nees <= hi, (nees, lo, hi)
+    assert 0.8 <= ratio.min() and ratio.max() <= 1.2, ratio
+    assert 0.95 <= np.median(ratio) <= 1.05, ratio
+
+
+@pytest.mark.slow
+def test_monte_carlo_small_workspace_is_nonlinear_and_the_prior_fixes_it():
+    """A small workspace (±10 mm, ±4 deg) leaves directions (each joint moved along its leg
+    with the leg's zero length) barely identifiable, with std of millimetres: the
+    estimate's second-order error then dominates the best-determined combinations and the
+    NEES is far above its band. The tolerance prior bounds those directions, and the
+    linear covariance holds again."""
+    small = from_config(
+        dict(
+            DEFAULT,
+            workspace=[[-10, 10], [-10, 10], [-8, 8], [-4, 4], [-4, 4], [-6, 6]],
+            name="hexapod_small",
+        ),
+        "small workspace",
+    )
+    nees, (lo, hi), _ = _monte_carlo(small, K=60, trials=200, seed=5)
+    assert nees > 3 * hi
+    nees, (lo, hi), ratio = _monte_carlo(small, K=60, trials=400, seed=6, prior="tolerances")
+    assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
+    nees, (lo, hi), ratio = _monte_carlo(load_model("hexapod"), K=120, trials=500, seed=7)
+    assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
