@@ -33,25 +33,33 @@ from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.models import check_keys
 
-
-def _ring(radius: float, angles_deg) -> list[list[float]]:
-    a = np.radians(angles_deg)
-    return np.round(np.column_stack([radius * np.cos(a), radius * np.sin(a), 0 * a]), 6).tolist()
-
-
 # The default hexapod: base joints in three pairs on a 150 mm circle (120 k ± 12 deg),
 # platform joints in three pairs on a 100 mm circle (120 k ± 48 deg), leg i from base
 # joint i to platform joint i (each base pair feeds two platform pairs: the usual crossed
 # legs), platform 250 mm above the base at home, one tracked reflector 60 mm above the
 # platform centre. Workspace (about home): ±25 mm in x and y, ±20 mm in z, ±12 deg about x
 # and y, ±15 deg about z; leg travel ±75 mm about the home leg lengths (the zero lengths).
-BASE_ANGLES = (-12.0, 12.0, 108.0, 132.0, 228.0, 252.0)
-PLATFORM_ANGLES = (-48.0, 48.0, 72.0, 168.0, 192.0, 288.0)
+# Coordinates rounded to the micrometre (mm): base at -12, 12, 108, 132, 228, 252 deg,
+# platform at -48, 48, 72, 168, 192, 288 deg.
 DEFAULT = {
     "kind": "hexapod",
     "name": "hexapod",
-    "base": _ring(150.0, BASE_ANGLES),
-    "platform": _ring(100.0, PLATFORM_ANGLES),
+    "base": [
+        [146.722, -31.187, 0.0],
+        [146.722, 31.187, 0.0],
+        [-46.353, 142.658, 0.0],
+        [-100.369, 111.472, 0.0],
+        [-100.369, -111.472, 0.0],
+        [-46.353, -142.658, 0.0],
+    ],
+    "platform": [
+        [66.913, -74.314, 0.0],
+        [66.913, 74.314, 0.0],
+        [30.902, 95.106, 0.0],
+        [-97.815, 20.791, 0.0],
+        [-97.815, -20.791, 0.0],
+        [30.902, -95.106, 0.0],
+    ],
     "home": [0.0, 0.0, 250.0, 0.0, 0.0, 0.0],
     "points": [[0.0, 0.0, 60.0]],
     "measure": "points",

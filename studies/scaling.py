@@ -3,6 +3,10 @@ and the full joint problem, on tetra2dof (l_post fixed, the spec's noise, random
 settings).
 
     python -m redcal.studies.scaling [--out DIR] [--quick] [--quiet] [--seed N] [--repeats R]
+                                     [--hexapod]
+
+``--hexapod`` adds the built-in hexapod (random workspace poses, gauge fixed): Delta_q + H
+cold and warm, and batch calibration, at K = 1,000 and 10,000 (``run_hexapod``).
 
 Measured, as wall-clock medians of up to R repeats in one process (fewer when a case's repeats
 pass a time budget), after a warm-up that compiles the model:
@@ -228,6 +232,78 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=No
     )
 
 
+# the hexapod (issue 8: Delta_q + H at most 40 us/pose, a batch of 1e4 poses at most 3 s)
+HEXAPOD_SIZES = dict(H=[1_000, 10_000], H_warm=[1_000, 10_000], batch=[1_000, 10_000])
+
+
+class HexapodData(Data):
+    """Readings of the built-in hexapod at K random workspace poses (closed-form legs at the
+    true geometry), the reference scenario's noise, the platform-frame gauge fixed by its
+    minimal set (redcal.estimation.hexapod.GAUGE_FIX)."""
+
+    def __init__(self, K: int, seed: int):
+        from redcal.estimation.hexapod import GAUGE_FIX, workspace_settings
+
+        self.model = get("hexapod")
+        sc, g = self.model.scenario, self.model.true_geometry()
+        self.Sigma = reading_covariance(self.model, sc["sigma_a"], sc["sigma_s"])
+        self.q = simulate(
+            self.model, workspace_settings(self.model, K, seed, g), g, self.Sigma, seed=seed + 1
+        )
+        self.fix = list(GAUGE_FIX)
+        self.free = [n for n in self.model.default_names if n not in self.fix]
+        self.idx = self.model.index(self.free)
+
+
+def run_hexapod(seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
+    """The hexapod case: Delta_q + H (cold from home at the nominal geometry, and warm) and
+    batch calibration (GTSAM, gauge fixed) at the sizes of ``HEXAPOD_SIZES``."""
+    sizes = HEXAPOD_SIZES if sizes is None else sizes
+    t0 = time.perf_counter()
+    data = HexapodData(max(max(v) for v in sizes.values()), seed)
+    Calibrator(data.model, fix=data.fix, Sigma_as=data.Sigma).fit(data.q[:100])  # compile
+    log(f"hexapod: data simulated and the model compiled in {time.perf_counter() - t0:.1f} s")
+    rows: list[dict] = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for method, bench in (("H", bench_H), ("H_warm", bench_H_warm)):
+            for K in sizes.get(method, []):
+                rows.append(dict(method=method, K=K, **bench(data, K, repeats)))
+        for K in sizes.get("batch", []):
+            cal = Calibrator(data.model, fix=data.fix, Sigma_as=data.Sigma)
+            med, best, n, res = _time(lambda K=K, cal=cal: cal.fit(data.q[:K]), repeats)
+            rows.append(
+                dict(
+                    method="batch",
+                    K=K,
+                    median_s=med,
+                    min_s=best,
+                    repeats=n,
+                    iterations=int(res.iterations),
+                    converged=bool(res.converged),
+                    us_per_pose=1e6 * med / K,
+                )
+            )
+    for r in rows:
+        log(
+            f"  hexapod {r['method']:<7} K={r['K']:>6}: {r['median_s']:.4g} s, "
+            f"{r['us_per_pose']:.1f} us/pose ({r['repeats']} runs)"
+        )
+    return dict(
+        model="hexapod",
+        fixed=data.fix,
+        seed=seed,
+        total_s=time.perf_counter() - t0,
+        load_average=list(os.getloadavg()),
+        rows=rows,
+        headline=dict(
+            H_us_per_pose_K10000=_value(rows, "H", 10_000, "us_per_pose"),
+            H_warm_us_per_pose_K10000=_value(rows, "H_warm", 10_000, "us_per_pose"),
+            batch_s_K10000=_value(rows, "batch", 10_000),
+        ),
+    )
+
+
 def _value(rows: list[dict], method: str, K: int, key: str = "median_s"):
     for r in rows:
         if r["method"] == method and r["K"] == K:
@@ -279,6 +355,11 @@ def table(summary: dict) -> str:
         lines.append(
             f"{r['method']:<12} {int(r['K']):>7} {r['median_s']:>10.4g} "
             f"{per_pose} {int(r['repeats']):>4}  {'; '.join(notes)}"
+        )
+    for r in summary.get("hexapod", {}).get("rows", []):
+        lines.append(
+            f"{'hexapod ' + r['method']:<12} {int(r['K']):>7} {r['median_s']:>10.4g} "
+            f"{r['us_per_pose']:>9.3g} {int(r['repeats']):>4}"
         )
     h = summary["headline"]
     ratio = h.get("joint_scipy_over_batch_K1000")
@@ -347,11 +428,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quiet", action="store_true", help="print nothing")
     ap.add_argument("--seed", type=int, default=0, help="seed of the settings and the noise")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per case (median)")
+    ap.add_argument(
+        "--hexapod", action="store_true", help="also the hexapod case (Delta_q + H, batch)"
+    )
     args = ap.parse_args(argv)
     if args.repeats < 1:
         ap.error("--repeats must be at least 1")
     log = (lambda *a, **k: None) if args.quiet else print
     summary = run("quick" if args.quick else "full", args.seed, args.repeats, log)
+    if args.hexapod:
+        summary["hexapod"] = run_hexapod(args.seed, args.repeats, log)
     log(table(summary))
     if args.out is not None:
         write_outputs(summary, args.out)

@@ -203,37 +203,6 @@ def test_bad_model_files_through_the_cli(tmp_path, monkeypatch, capsys, text, ex
         load_model(str(path))
 
 
-def test_cli_calibrates_the_hexapod(tmp_path, hexa, monkeypatch, capsys):
-    """simulate at workspace poses, calibrate with the gauge fixed and with the tolerance
-    prior (the two ways of making the problem solvable); without either the CLI says why."""
-    import warnings
-
-    import pandas as pd
-    from redcal.estimation.io import read_result, write_table
-
-    from redcal.cli import main
-
-    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
-
-    def run(*args):
-        code = main([str(a) for a in args])
-        out = capsys.readouterr()
-        return code, out.out, out.err
-
-    poses, meas, out = tmp_path / "poses.csv", tmp_path / "m.csv", tmp_path / "r.json"
-    write_table(pd.DataFrame(workspace_settings(hexa, 60, 11), columns=hexa.actuator_names), poses)
-    code, _, err = run("simulate", "--model", "hexapod", "--poses", poses, "--out", meas)
-    assert code == 0, err
-    code, _, err = run("calibrate", meas, "--model", "hexapod", "--fix", *GAUGE_FIX, "--json", out)
-    assert code == 0, err
-    res = read_result(out)
-    assert res.model is hexa and len(res.free) == 39 and res.converged
-    code, text, err = run("calibrate", meas, "--model", "hexapod", "--prior", "tolerances")
-    assert code == 0 and "prior tolerances" in text, err
-    code, _, err = run("calibrate", meas, "--model", "hexapod")
-    assert code == 1 and "not identifiable" in err, err
-
-
 def _monte_carlo(model, K, trials, seed, prior=None):
     """NEES and std ratios of the 39 gauge-free parameters (gauge fix held at the truth)."""
     from redcal.estimation.montecarlo import monte_carlo

@@ -94,7 +94,7 @@ def test_tetra2dof_matches_the_spec(tetra):
 
 def _readme_mechanism():
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    block = re.search(r"## Adding a mechanism.*?```python\n(.*?)```", text, re.S).group(1)
+    block = re.search(r"### A Python file.*?```python\n(.*?)```", text, re.S).group(1)
     namespace: dict = {}
     exec(compile(block, "README.md", "exec"), namespace)  # the project's own README, not data
     return namespace["build"]()

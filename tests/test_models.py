@@ -22,7 +22,7 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 def slide_code() -> str:
     """The README's worked mechanism, as the user would save it in slide.py."""
-    return re.search(r"### Adding a mechanism.*?```python\n(.*?)```", README.read_text(), re.S)[1]
+    return re.search(r"### A Python file.*?```python\n(.*?)```", README.read_text(), re.S)[1]
 
 
 @pytest.fixture
@@ -78,8 +78,6 @@ def test_python_file_through_the_cli_and_back(slide, tmp_path):
     assert res.model is model and res.names == ["scale", "yaw", "x_0", "y_0"]
     truth = model.true_geometry()
     assert np.all(np.abs((res.g - truth)[res.free] / res.bse.to_numpy()) < 4.5)
-    r = run("report", out, "--out", tmp_path / "rep")
-    assert r.returncode == 0, r.stderr
 
 
 def test_a_file_is_built_once_and_again_when_it_changes(slide):
@@ -255,3 +253,80 @@ def test_check_keys_names_the_file_and_the_key():
         check_keys({"a": 1, "c": 2}, ["a"], ["b"], "m.toml")
     with pytest.raises(InputError, match=r"m\.toml: \[measure\] unknown key 'kind'"):
         check_keys({"kind": 1}, [], [], "m.toml", section="measure")
+
+
+# the README's "Your machine" section, executed -------------------------------------------
+def readme_blocks(heading: str) -> dict[str, list[str]]:
+    """The fenced code blocks of one README subsection, by language."""
+    text = README.read_text()
+    body = re.search(rf"### {re.escape(heading)}\n(.*?)(?=\n##)", text, re.S)[1]
+    out: dict[str, list[str]] = {}
+    for lang, code in re.findall(r"```(\w+)\n(.*?)```", body, re.S):
+        out.setdefault(lang, []).append(code)
+    return out
+
+
+def commands(block: str) -> list[list[str]]:
+    import shlex
+
+    lines = [shlex.split(line) for line in block.splitlines() if line.strip()]
+    assert all(line[0] == "redcal" for line in lines)
+    return [line[1:] for line in lines]
+
+
+def test_readme_python_file_example(tmp_path, monkeypatch, capsys):
+    blocks = readme_blocks("A Python file")
+    (tmp_path / "slide.py").write_text(blocks["python"][0])
+    monkeypatch.chdir(tmp_path)
+    for args in commands(blocks["sh"][0]):
+        code, _, err = cli(monkeypatch, capsys, *args)
+        assert code == 0, (args, err)
+    assert (tmp_path / "slide-report" / "report.html").exists()
+    assert json.loads((tmp_path / "slide.json").read_text())["model"] == "slide"
+
+
+def test_readme_hexapod_model_file_example(tmp_path, monkeypatch, capsys):
+    blocks = readme_blocks("A model file: the hexapod")
+    (tmp_path / "hexapod.toml").write_text(blocks["toml"][0])
+    monkeypatch.chdir(tmp_path)
+    model = load_model("hexapod.toml")
+    assert model.fingerprint == get("hexapod").fingerprint  # "the built-in is this file"
+    exec(compile(blocks["python"][0], "README.md", "exec"), {})  # the project's own README
+    for args in commands(blocks["sh"][0]):
+        code, out, err = cli(monkeypatch, capsys, *args)
+        assert code == 0, (args, err)
+    res = json.loads((tmp_path / "hexapod.json").read_text())
+    assert len(res["free"]) == 39 and res["provenance"]["model_spec"] == str(
+        (tmp_path / "hexapod.toml").resolve()
+    )
+    from redcal.estimation.io import read_result
+
+    assert read_result(tmp_path / "hexapod.json").model is model
+    # neither the gauge fixed nor a prior: refused, naming the platform frame's parameters
+    code, _, err = cli(monkeypatch, capsys, "calibrate", "hexapod.csv", "--model", "hexapod.toml")
+    assert code == 1 and "not identifiable" in err, err
+
+
+def test_readme_plugin_example(tmp_path):
+    """The README's pyproject entry point, installed as pip would (a dist-info folder with
+    entry_points.txt), the slide as mymachines/slide.py, the README's command run."""
+    import tomllib
+
+    blocks = readme_blocks("A plugin")
+    points = tomllib.loads(blocks["toml"][0])["project"]["entry-points"]["redcal.mechanisms"]
+    package = tmp_path / "mymachines"
+    package.mkdir()
+    (package / "__init__.py").write_text("")
+    (package / "slide.py").write_text(slide_code())
+    info = tmp_path / "mymachines-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: mymachines\nVersion: 0.1\n")
+    lines = "".join(f"{k} = {v}\n" for k, v in points.items())
+    (info / "entry_points.txt").write_text("[redcal.mechanisms]\n" + lines)
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])
+    )
+    for args in commands(blocks["sh"][0]):
+        r = run(*args, env=env, cwd=tmp_path)
+        assert r.returncode == 0, (args, r.stderr)
+        assert "scale" in r.stdout

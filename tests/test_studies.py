@@ -276,3 +276,11 @@ def test_consistency_at_reference_noise_200_trials():
     assert np.all(np.abs(ml["bias_std"]) < 4 * ml["bias_spread"])
     assert abs(ml["efficiency_det"] - 1) < 0.15
     assert not paper["nees_ok"] and not paper["chi2_ok"]
+
+
+def test_scaling_hexapod_case_runs():
+    from redcal.studies.scaling import run_hexapod
+
+    out = run_hexapod(sizes=dict(H=[40], H_warm=[40], batch=[80]), repeats=1, log=lambda *a: None)
+    assert [r["method"] for r in out["rows"]] == ["H", "H_warm", "batch"]
+    assert out["rows"][-1]["converged"] and all(r["us_per_pose"] > 0 for r in out["rows"])
