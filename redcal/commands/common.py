@@ -77,7 +77,8 @@ def add_parameters(p: argparse.ArgumentParser, prior: bool = True) -> None:
         action="extend",
         default=[],
         metavar="NAME",
-        help="parameters held at their nominal (or --geometry) values",
+        help="parameters held at their nominal (or --geometry) values; 'auto' (calibrate) "
+        "also fixes those the poses cannot identify (identify's dependent parameters)",
     )
     p.add_argument(
         "--extra-params",
@@ -216,7 +217,12 @@ def calibrator_options(args, model: Mechanism) -> dict:
     from redcal.estimation.calibrate import Prior
     from redcal.estimation.io import read_geometry, read_prior
 
-    check_names(model, args.fix, "--fix")
+    if "auto" in args.fix and not (args.command == "calibrate" and args.method == "batch"):
+        raise _input_error(
+            "--fix auto: only batch calibration (redcal calibrate) fixes parameters "
+            "automatically; run redcal identify to see which, and name them"
+        )
+    check_names(model, [n for n in args.fix if n != "auto"], "--fix")
     check_names(model, args.extra_params, "--extra-params")
     sigma_a, sigma_s = sigmas(args, model)
     g0 = None if args.geometry is None else read_geometry(args.geometry, model)
@@ -260,9 +266,10 @@ def provenance(args, model: Mechanism, data_path: Path | None) -> dict:
     )
 
 
-def emit_result(args, model: Mechanism, result) -> dict:
-    """A calibration result with its provenance: to --json and --report when asked."""
-    data = dict(result.to_dict(), provenance=provenance(args, model, args.file))
+def emit_result(args, model: Mechanism, result, extra: dict | None = None) -> dict:
+    """A calibration result with its provenance (and ``extra`` keys, e.g. ``cv``): to --json
+    and --report when asked."""
+    data = dict(result.to_dict(), **(extra or {}), provenance=provenance(args, model, args.file))
     emit_json(data, args.json)
     if args.report is not None:
         from redcal.reports.html import write_report
