@@ -433,7 +433,7 @@ def test_cli_identify_fix_and_poses_file(tmp_path):
         (["--fix", "l_pots"], "unknown parameter"),
         (["--grid", "0"], "--grid must be at least 1"),
         (["--poses", "missing.csv"], "no such file"),
-        (["--model", "hexapod"], "unknown model"),
+        (["--model", "delta3"], "unknown model"),
     ],
 )
 def test_cli_identify_bad_input(tmp_path, capsys, argv, message):
