@@ -15,6 +15,7 @@ STUDIES = {
     "design": "optimised versus grid versus random pose sets at equal N",
     "online": "a stream of poses with and without thermal drift",
     "scaling": "cost versus K of H evaluation, batch, online and the full joint problem",
+    "realdata": "a simulated campaign: unknown noise, outliers, model selection, held-out check",
 }
 
 
