@@ -276,13 +276,15 @@ def validate(
     pose_ids: Sequence | None = None,
     Sigma_as: np.ndarray | None = None,
     units: Sequence[str] | None = None,
+    weights: np.ndarray | None = None,
 ) -> Validation:
     """Validate a calibration on held-out readings q (K, n_q) of the result's model.
 
     ``Sigma_as`` is the reading covariance of the held-out poses (default: the one the
-    calibration used, ``result.options["Sigma_as"]``). Settings outside the travel, or poses
-    whose kinematics do not converge at the calibrated or the nominal geometry, raise
-    InputError naming the poses (none is dropped)."""
+    calibration used, ``result.options["Sigma_as"]``); ``weights`` (K,) known per-pose
+    weights, pose k's reading covariance being Sigma_as / weights[k]. Settings outside the
+    travel, or poses whose kinematics do not converge at the calibrated or the nominal
+    geometry, raise InputError naming the poses (none is dropped)."""
     model = result.model
     q = np.asarray(q, float)
     if q.ndim != 2 or q.shape[1] != model.n_q or len(q) == 0:
@@ -316,6 +318,11 @@ def validate(
             )
     D = cal.D[:, :, result.free]
     B = reading_terms(cal.S, Sigma_as)
+    if weights is not None:
+        weights = np.asarray(weights, float)
+        if weights.shape != (len(q),) or not np.all(np.isfinite(weights) & (weights > 0)):
+            raise InputError(f"pose weights must be {len(q)} positive finite numbers")
+        B = B / weights[:, None, None]
     C = B + D @ result.covariance @ D.mT
     e = q_s - cal.s
     return Validation(

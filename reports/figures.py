@@ -506,6 +506,7 @@ def candidates(names: Sequence[str], d_bic: np.ndarray, d_aic: np.ndarray, cv_rm
     left.legend(fontsize=8)
     left.grid(axis="x", alpha=0.3)
     right.barh(y, cv_rmse, color=ML)
+    right.ticklabel_format(axis="x", style="sci", scilimits=(-3, 3))
     right.set_xlabel(f"cross-validated RMSE [{unit}]")
     right.grid(axis="x", alpha=0.3)
     fig.suptitle("Candidate parameter sets")

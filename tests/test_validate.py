@@ -146,3 +146,19 @@ def test_bad_held_out_input_is_named(tetra, monkeypatch):
     monkeypatch.setattr(V, "kinematics", failing)
     with pytest.raises(InputError, match=r"2 held-out pose\(s\): 'b' \(row 2\), 'd' \(row 4\)"):
         V.validate(res, q[:4], ["a", "b", "c", "d"])
+
+
+def test_pose_weights_scale_the_reading_terms(tetra):
+    """A pose of weight w has reading covariance Sigma_as / w: its C_k loses exactly the
+    reading part's factor (the parameter part stays)."""
+    g, S, _, q = scenario(tetra)
+    res = _fit(tetra, q, ["l_post"], S=S)
+    held = true_readings(tetra, random_settings(tetra, 4, seed=2), g)
+    a = V.validate(res, held)
+    b = V.validate(res, held, weights=np.array([1.0, 4.0, 1.0, 0.25]))
+    pr = V.predict(tetra, held[:, :2], res.g)
+    B = V.reading_terms(pr.S, S)
+    assert np.allclose(b.C[1], a.C[1] - B[1] + B[1] / 4, rtol=1e-10)
+    assert np.allclose(b.C[3], a.C[3] - B[3] + 4 * B[3], rtol=1e-10)
+    with pytest.raises(InputError, match="pose weights must be 4 positive"):
+        V.validate(res, held, weights=np.array([1.0, 0.0, 1.0, 1.0]))
