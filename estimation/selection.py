@@ -270,6 +270,7 @@ class Comparison:
     candidates: list[Candidate]
     cv_folds: int | None
     cv_seed: int
+    noise: dict | None = None  # the noise estimate all candidates were compared at
 
     def table(self) -> pd.DataFrame:
         frame = pd.DataFrame([c.row() for c in self.candidates])
@@ -372,6 +373,12 @@ class Comparison:
             f"AIC = chi2 + 2k, BIC = chi2 + k ln K (K poses); cond: condition number of the "
             f"identification matrix in tolerance units; {cv}"
         )
+        if self.noise is not None:
+            groups = self.noise.get("groups", {})
+            lines.append(
+                f"compared at the noise estimated with '{self.noise['candidate']}': "
+                + ", ".join(f"{g} sigma {d['sigma']:.4g}" for g, d in groups.items())
+            )
         lines.append(self.verdict())
         return "\n".join(lines)
 
@@ -404,6 +411,7 @@ class Comparison:
             candidates=rows,
             choice=None if choice is None else choice.name,
             verdict=self.verdict(),
+            noise=self.noise,
         )
 
 
@@ -414,23 +422,46 @@ def compare(
     cv: int | None = 5,
     seed: int = 0,
     pose_ids: Sequence | None = None,
+    estimate_noise: bool = False,
     **options,
 ) -> Comparison:
     """Fit every candidate free set to readings q (K, n_q) with the Calibrator ``options``
     (noise, form, robust loss, start geometry; not ``free``/``fix``/``extra``) and compare
     them (module docstring). Candidates the poses cannot identify are reported as rank
-    deficient (with their null combinations), not fitted."""
-    for key in ("free", "fix", "extra", "prior"):
+    deficient (with their null combinations), not fitted.
+
+    ``estimate_noise``: the reading noise is first estimated (variance components) with the
+    largest identifiable candidate, and every candidate is then compared at that noise: the
+    convention of Mallows' C_p, whose sigma comes from the largest model, which is unbiased
+    when that model contains the true one (Mallows 1973, Technometrics 15, 661)."""
+    for key in ("free", "fix", "extra", "prior", "estimate_noise"):
         if key in options:
-            raise ValueError(f"compare sets the free parameters itself; do not pass {key!r}")
+            raise ValueError(f"compare sets {key!r} itself; do not pass it")
     q = np.asarray(q, float)
     probe = Calibrator(model, free=list(next(iter(candidates.values()))), **options)
     red = redundancy(model, q, probe.g0, probe.Sigma_as, probe.form)
     H = red.H[red.converged]
+    idents = {
+        name: analyse(model, H, probe.Sigma_as, list(free)) for name, free in candidates.items()
+    }
+    noise = None
+    if estimate_noise:
+        full = [n for n, i in idents.items() if i.full_rank]
+        if full:
+            widest = max(full, key=lambda n: len(candidates[n]))
+            opts = {k: v for k, v in options.items() if k not in ("sigma_a", "sigma_s")}
+            opts["Sigma_as"] = probe.Sigma_as
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                res = Calibrator(
+                    model, free=list(candidates[widest]), estimate_noise=True, **opts
+                ).fit(q, pose_ids)
+            options = dict(opts, Sigma_as=np.asarray(res.options["Sigma_as"], float))
+            noise = dict(candidate=widest, **res.noise.to_dict())
     out = []
     for name, free in candidates.items():
         free = list(free)
-        ident = analyse(model, H, probe.Sigma_as, free)
+        ident = idents[name]
         cond = ident.condition_number
         base = dict(
             name=name,
@@ -461,4 +492,4 @@ def compare(
             continue
         base["n_poses"] = len(res.residuals)
         out.append(Candidate(status="ok", result=res, cv=cvr, **base))
-    return Comparison(model, out, cv, seed)
+    return Comparison(model, out, cv, seed, noise)

@@ -1051,6 +1051,17 @@ def _comparison(rep: Report, cmp: dict) -> None:
             "BIC and AIC of each identifiable candidate above the best one, and its "
             "cross-validated RMSE.",
         )
+    noise = cmp.get("noise")
+    if isinstance(noise, dict) and isinstance(noise.get("groups"), dict):
+        rep.text(
+            f"Compared at the reading noise estimated with '{noise.get('candidate')}' (the "
+            "largest identifiable candidate): "
+            + ", ".join(
+                f"{g} sigma {_fmt(d.get('sigma'))} (configured {_fmt(d.get('configured'))})"
+                for g, d in noise["groups"].items()
+            )
+            + "."
+        )
     verdict = str(cmp.get("verdict", ""))
     rep.markup('<p class="note">' + "<br>".join(_esc(v) for v in verdict.splitlines()) + "</p>")
     free = pd.DataFrame(

@@ -133,3 +133,26 @@ def test_set_syntax(tetra):
             parse_set(tetra, spec)
     with pytest.raises(InputError, match="given twice"):
         candidate_sets(tetra, ["base", "base"])
+
+
+def test_compare_at_the_estimated_noise(tetra, S):
+    """True noise 2x (actuators) and 0.5x (probes) the configured one: compared at the
+    configured noise the right set's chi2/dof is far from 1; with estimate_noise the noise
+    comes out near the truth and the right set's chi2/dof near 1."""
+    g = tetra.true_geometry()
+    g[tetra.index(OFFSETS)] = [0.002, -0.002, 0.001]
+    true = reading_covariance(tetra, 1e-4, 1e-5)
+    q = simulate(tetra, random_settings(tetra, 60, seed=31), g, true, seed=32)
+    cands = candidate_sets(tetra, ["base", "base+sensor_offsets"])
+    plain = compare(tetra, q, cands, cv=None, Sigma_as=S)
+    est = compare(tetra, q, cands, cv=None, Sigma_as=S, estimate_noise=True)
+    assert est.choice.name == plain.choice.name == "base+sensor_offsets"
+    rich = [c for c in est.candidates if c.name == "base+sensor_offsets"][0].result
+    assert abs(rich.chi2 / rich.dof - 1) < 0.1
+    rich0 = [c for c in plain.candidates if c.name == "base+sensor_offsets"][0].result
+    assert rich0.chi2 / rich0.dof > 1.5
+    groups = est.noise["groups"]
+    assert est.noise["candidate"] == "base+sensor_offsets"
+    assert groups["actuators"]["sigma"] == pytest.approx(1e-4, rel=0.25)
+    assert groups["probes"]["sigma"] == pytest.approx(1e-5, rel=0.25)
+    assert "compared at the noise estimated with" in est.summary()

@@ -66,6 +66,12 @@ def register(sub) -> None:
     p.add_argument("--robust", choices=ROBUST, default=None, help="robust loss per pose")
     add_noise(p)
     p.add_argument(
+        "--estimate-noise",
+        action="store_true",
+        help="estimate the reading noise (variance components) with the largest identifiable "
+        "candidate and compare all at it; --sigma-a/--sigma-s are then starting values",
+    )
+    p.add_argument(
         "--cv", type=int, default=5, metavar="K", help="folds of the cross-validation (0: none)"
     )
     p.add_argument("--cv-seed", type=int, default=0, help="seed of the fold assignment")
@@ -98,6 +104,7 @@ def run(args) -> int:
         cv=args.cv or None,
         seed=args.cv_seed,
         pose_ids=meas.pose,
+        estimate_noise=args.estimate_noise,
         Sigma_as=S,
         form=args.form,
         robust=args.robust,
