@@ -3,6 +3,7 @@ gross outlier is calibrated robustly with noise estimation, the right parameter 
 chosen, and the chosen fit is validated on held-out poses; its outputs are written."""
 
 import json
+import math
 
 from redcal.studies import realdata
 
@@ -21,7 +22,7 @@ def test_realdata_study_smoke(tmp_path):
     assert first["comparison"]["correct"] and first["comparison"]["d_bic_small"] > 10
     for group, d in first["noise"].items():  # true noise 2x / 0.5x the configured one
         assert 0.6 < d["ratio"] < 1.6, (group, d)
-        assert abs(d["configured"] / d["true"] - 1) > 0.9  # the configured one is far off
+        assert abs(math.log2(d["configured"] / d["true"])) > 0.9  # configured 2x off
     assert first["naive"]["chi2_per_dof"] > 10
     v = first["validation"]
     assert v["rmse"] < v["nominal_rmse"] / 100 and v["coverage_95"] > 0.5
