@@ -154,6 +154,7 @@ class Calibrator:
         )
         self.M_c, self.max_iter, self.check_rank = M_c, max_iter, check_rank
         self.g0 = model.nominal.copy() if g0 is None else np.asarray(g0, float).copy()
+        self.g0_given = g0 is not None
         self.prior = Prior.tolerances(model) if prior == "tolerances" else prior
         self.robust = robust
         self.robust_k = (
@@ -278,6 +279,14 @@ class Calibrator:
                     break
         return x, total, ok
 
+    def start_geometry(self, q: np.ndarray) -> np.ndarray:
+        """The geometry a fit starts from (and holds the fixed parameters at): ``g0`` when
+        given, else the model's data-driven start (``Mechanism.start``, e.g. a URDF robot's
+        base frame by rigid registration of the readings), else the nominal geometry."""
+        if self.g0_given or self.model.start is None:
+            return self.g0
+        return np.asarray(self.model.start(np.asarray(q, float)), float)
+
     def fit(self, q: np.ndarray, pose_ids: Sequence | None = None) -> CalibrationResult:
         """Calibrate from readings q (K, n_q); returns a CalibrationResult."""
         q = np.asarray(q, float)
@@ -286,10 +295,9 @@ class Calibrator:
         if not np.all(np.isfinite(q)):
             raise ValueError("readings contain NaN or inf")
         ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
-        ev = factors.PoseEvaluator(
-            self.model, q, self.Sigma_as, self.free, self.g0, self.form, self.M_c
-        )
-        x0 = self.g0[self.free]
+        g0 = self.start_geometry(q)
+        ev = factors.PoseEvaluator(self.model, q, self.Sigma_as, self.free, g0, self.form, self.M_c)
+        x0 = g0[self.free]
         red0 = ev(x0)
         rows = np.flatnonzero(red0.converged)
         excluded = [ids[i] for i in np.flatnonzero(~red0.converged)]

@@ -109,6 +109,9 @@ class Mechanism:
     parameter_sets: named candidate free-parameter sets (model selection), name -> names.
     start: readings (K, n_q) -> a starting geometry (e.g. a base frame found by rigid
         registration), used where no start is given.
+    pose_start: actuator readings q_a (K, n_a) -> the forward transform's starting poses
+        (K, n_p) (default: p0 for every pose), e.g. the joints themselves for a serial chain
+        whose pose is its joint configuration.
     """
 
     name: str
@@ -134,6 +137,7 @@ class Mechanism:
     gauges: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None
     parameter_sets: dict[str, tuple[str, ...]] | None = None
     start: Callable[[np.ndarray], np.ndarray] | None = None
+    pose_start: Callable[[np.ndarray], np.ndarray] | None = None
     _compiled: Compiled | None = field(default=None, repr=False)
     _tool: Callable | None = field(default=None, repr=False)
     _fingerprint: str | None = field(default=None, repr=False)

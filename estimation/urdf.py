@@ -449,19 +449,6 @@ class SerialChain(Mechanism):
 
 
 # model files ----------------------------------------------------------------------------------
-def _check_keys(config: dict, required, optional, source) -> None:
-    """InputError naming the file and the key (stand-in for models.check_keys)."""
-    missing = [k for k in required if k not in config]
-    if missing:
-        raise InputError(f"{source}: missing key {missing[0]!r}")
-    allowed = {"kind", *required, *optional}
-    unknown = [k for k in config if k not in allowed]
-    if unknown:
-        raise InputError(
-            f"{source}: unknown key {unknown[0]!r}; allowed keys: {', '.join(sorted(allowed))}"
-        )
-
-
 def _number(value, what: str, source, positive: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
         raise InputError(f"{source}: {what} must be a number, got {value!r}")
@@ -493,10 +480,8 @@ def from_config(config: dict, source: Path) -> SerialChain:
     """The SerialChain a ``kind = "urdf"`` model file describes (keys in the module
     docstring and the README); relative paths are relative to the file's folder."""
     source = Path(source)
-    try:
-        from redcal.estimation.models import check_keys
-    except ImportError:  # models.py not yet there: the same check, locally
-        check_keys = _check_keys
+    from redcal.estimation.models import check_keys, relative_path
+
     check_keys(config, KEYS_REQUIRED, KEYS_OPTIONAL, source)
     for key in ("urdf", "base_link", "tip_link"):
         if not isinstance(config[key], str) or not config[key]:
@@ -518,8 +503,7 @@ def from_config(config: dict, source: Path) -> SerialChain:
     tool = _points(config.get("tool", [0.0, 0.0, 0.0]), source)
     if measure == "pose" and len(tool) != 1:
         raise InputError(f'{source}: measure = "pose" takes one tool point, got {len(tool)}')
-    urdf = Path(config["urdf"]).expanduser()
-    urdf = urdf if urdf.is_absolute() else source.parent / urdf
+    urdf = relative_path(config["urdf"], source, "urdf")
     joints = read_chain(urdf, config["base_link"], config["tip_link"])
     moving = [j for j in joints if j.type in MOVING]
     if not moving:
@@ -706,6 +690,7 @@ def build_chain(
         length_unit="m",
         groups={"joints": tuple(j.name for j in moving), "tool": tuple(sensors)},
         parameter_sets=sets,
+        pose_start=_joints_as_pose,
         kinematics=kin,
         measure=measure,
         urdf=urdf,
@@ -718,6 +703,11 @@ def build_chain(
     if base and base_guess is None:
         model.start = lambda q: registration(model, q)
     return model
+
+
+def _joints_as_pose(q_a: np.ndarray) -> np.ndarray:
+    """The forward transform starts each pose at its read joints."""
+    return q_a
 
 
 def _deviation(parameters: list[Parameter]) -> dict[str, float]:
