@@ -788,3 +788,85 @@ def registration(model: SerialChain, q: np.ndarray) -> np.ndarray:
         R, _ = Rotation.align_vectors(a - ca, b - cb)
     g[idx] = np.concatenate([ca - R.apply(cb), R.as_euler("xyz")])
     return g
+
+
+# export -------------------------------------------------------------------------------------
+MEASUREMENT_LINK = "redcal_measurement"  # the measurement frame W, added below base_link
+TOOL_LINK = "redcal_tool"  # a measured point, added below tip_link (redcal_tool1, ... for several)
+
+
+def calibrated_origins(model: SerialChain, g: np.ndarray) -> dict[str, tuple[np.ndarray, ...]]:
+    """Joint name -> (xyz, rpy) of the calibrated URDF: the origin of geometry g with the
+    zero offset folded in (a revolute offset o becomes ``R_o Rot(axis, o)``, a prismatic
+    one the shift ``R_o axis o``), so that the joint variable is the reading."""
+    g = np.asarray(g, float)
+    out = {}
+    for e in model.kinematics.elements:
+        if e.type not in MOVING:
+            continue
+        xyz = Kinematics._values(g[None], e.xyz, e.xyz0)[0].copy()
+        rpy = Kinematics._values(g[None], e.rpy, e.rpy0)[0].copy()
+        off = g[e.offset]
+        R_o = rpy_matrix(rpy)
+        if e.type == "prismatic":
+            xyz = xyz + R_o @ e.axis * off
+        else:
+            rpy = rpy_of(R_o @ axis_rotation(e.axis, np.array([off]))[0])
+        out[e.name] = (xyz, rpy)
+    return out
+
+
+def export_urdf(model: SerialChain, g: np.ndarray, out: str | Path) -> Path:
+    """Write the calibrated URDF of ``model`` at geometry g to ``out`` (atomically).
+
+    The chain's joint origins get the calibrated values, with the zero offsets folded in
+    (``calibrated_origins``); everything else in the file stays as it was (lxml edits the
+    parsed tree in place). With an estimated base, a fixed joint ``redcal_measurement_joint``
+    hangs a link ``redcal_measurement`` (the measurement frame) below ``base_link``, at the
+    inverse of the base pose, so the tree keeps its root; each measured point becomes a link
+    ``redcal_tool`` (``redcal_tool1``, ...) on a fixed joint below ``tip_link``. Joint limits
+    stay: they apply to the joint variable, which is the reading."""
+    from lxml import etree
+    from redcal.estimation.io import atomic_write
+
+    g = np.asarray(g, float)
+    tree = etree.parse(str(model.urdf))
+    root = tree.getroot()
+    origins = calibrated_origins(model, g)
+    for joint in root.iter("joint"):
+        if joint.get("name") not in origins:
+            continue
+        xyz, rpy = origins[joint.get("name")]
+        origin = joint.find("origin")
+        if origin is None:
+            origin = etree.SubElement(joint, "origin")
+        origin.set("xyz", " ".join(repr(float(v)) for v in xyz))
+        origin.set("rpy", " ".join(repr(float(v)) for v in rpy))
+    names = {el.get("name") for el in root if el.tag in ("link", "joint")}
+    added = []
+    if "base.x" in model.parameter_names:
+        b = g[model.index([f"base.{a}" for a in ORIGIN])]
+        R = rpy_matrix(b[3:])
+        added.append((MEASUREMENT_LINK, model.base_link, -R.T @ b[:3], rpy_of(R.T)))
+    labels = sorted({n.split(".")[0] for n in model.parameter_names if n.startswith("tool")})
+    for label in labels:
+        link = TOOL_LINK + label.removeprefix("tool")
+        point = g[model.index([f"{label}.{a}" for a in "xyz"])]
+        added.append((link, model.tip_link, point, np.zeros(3)))
+    for link, parent, xyz, rpy in added:
+        for name in (link, f"{link}_joint"):
+            if name in names:
+                raise InputError(f"{model.urdf}: already has a link or joint named {name!r}")
+        etree.SubElement(root, "link", name=link)
+        joint = etree.SubElement(root, "joint", name=f"{link}_joint", type="fixed")
+        etree.SubElement(joint, "parent", link=parent)
+        etree.SubElement(joint, "child", link=link)
+        etree.SubElement(
+            joint,
+            "origin",
+            xyz=" ".join(repr(float(v)) for v in xyz),
+            rpy=" ".join(repr(float(v)) for v in rpy),
+        )
+    with atomic_write(out) as tmp:
+        tree.write(str(tmp), xml_declaration=True, encoding="utf-8")
+    return Path(out)
