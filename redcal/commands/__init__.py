@@ -9,5 +9,7 @@ NAMES = (
     "study",
     "identify",
     "design",
+    "validate",
+    "compare",
     "export",
 )
