@@ -94,11 +94,23 @@ class Joint:
     upper: float | None = None
 
 
-def rpy_of(R: np.ndarray) -> np.ndarray:
-    """URDF roll, pitch, yaw of a rotation matrix (fixed axes x, y, z: R = Rz Ry Rx)."""
+def rpy_of(R: np.ndarray, near: np.ndarray | None = None) -> np.ndarray:
+    """URDF roll, pitch, yaw of a rotation matrix (fixed axes x, y, z: R = Rz Ry Rx). Of the
+    two solutions, (r, p, y) and (r + pi, pi - p, y + pi), the one nearer ``near`` (e.g. the
+    URDF's own angles, so that a calibrated origin reads as a small change of them)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # gimbal lock: any one solution
-        return Rotation.from_matrix(R).as_euler("xyz")
+        rpy = Rotation.from_matrix(R).as_euler("xyz")
+    if near is None:
+        return rpy
+    other = rpy + np.array([np.pi, 0.0, np.pi])
+    other[..., 1] = np.pi - rpy[..., 1]
+
+    def wrap(a):
+        return (a + np.pi) % (2 * np.pi) - np.pi
+
+    options = [wrap(rpy - near) + near, wrap(other - near) + near]
+    return min(options, key=lambda a: float(np.sum((a - near) ** 2)))
 
 
 def read_chain(path: str | Path, base_link: str, tip_link: str) -> tuple[Joint, ...]:
@@ -811,7 +823,7 @@ def calibrated_origins(model: SerialChain, g: np.ndarray) -> dict[str, tuple[np.
         if e.type == "prismatic":
             xyz = xyz + R_o @ e.axis * off
         else:
-            rpy = rpy_of(R_o @ axis_rotation(e.axis, np.array([off]))[0])
+            rpy = rpy_of(R_o @ axis_rotation(e.axis, np.array([off]))[0], near=rpy)
         out[e.name] = (xyz, rpy)
     return out
 
@@ -830,10 +842,12 @@ def export_urdf(model: SerialChain, g: np.ndarray, out: str | Path) -> Path:
     from redcal.estimation.io import atomic_write
 
     g = np.asarray(g, float)
+    if model.urdf is None or not Path(model.urdf).is_file():
+        raise InputError(f"{model.urdf}: URDF file not found (the model's source, to edit)")
     tree = etree.parse(str(model.urdf))
     root = tree.getroot()
     origins = calibrated_origins(model, g)
-    for joint in root.iter("joint"):
+    for joint in root.findall("joint"):  # the robot's joints (not a transmission's)
         if joint.get("name") not in origins:
             continue
         xyz, rpy = origins[joint.get("name")]
@@ -853,20 +867,24 @@ def export_urdf(model: SerialChain, g: np.ndarray, out: str | Path) -> Path:
         link = TOOL_LINK + label.removeprefix("tool")
         point = g[model.index([f"{label}.{a}" for a in "xyz"])]
         added.append((link, model.tip_link, point, np.zeros(3)))
-    for link, parent, xyz, rpy in added:
+    if added and len(root):
+        root[-1].tail = "\n  "
+    for n, (link, parent, xyz, rpy) in enumerate(added):
         for name in (link, f"{link}_joint"):
             if name in names:
                 raise InputError(f"{model.urdf}: already has a link or joint named {name!r}")
-        etree.SubElement(root, "link", name=link)
+        etree.SubElement(root, "link", name=link).tail = "\n  "
         joint = etree.SubElement(root, "joint", name=f"{link}_joint", type="fixed")
-        etree.SubElement(joint, "parent", link=parent)
-        etree.SubElement(joint, "child", link=link)
+        joint.text = "\n    "
+        etree.SubElement(joint, "parent", link=parent).tail = "\n    "
+        etree.SubElement(joint, "child", link=link).tail = "\n    "
         etree.SubElement(
             joint,
             "origin",
             xyz=" ".join(repr(float(v)) for v in xyz),
             rpy=" ".join(repr(float(v)) for v in rpy),
-        )
+        ).tail = "\n  "
+        joint.tail = "\n" if n == len(added) - 1 else "\n  "
     with atomic_write(out) as tmp:
         tree.write(str(tmp), xml_declaration=True, encoding="utf-8")
     return Path(out)
