@@ -69,6 +69,9 @@ def run(args) -> int:
     else:
         result = Calibrator(model, **opts).fit(meas.q, meas.pose)
     print(result.summary(truth))
+    auto = (result.options or {}).get("auto_fixed")
+    if auto:
+        print(f"fixed automatically (not identifiable from these poses): {', '.join(auto)}")
     extra = {}
     if args.cv:
         from redcal.estimation.selection import cross_validate
