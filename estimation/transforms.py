@@ -81,7 +81,14 @@ def _lstsq_lapack(A, b, ok, rcond):
 
 
 def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched square solve (LU); singular or non-finite poses get x = 0 and ok = False."""
+    """Batched square solve (LU); singular or non-finite poses get x = 0 and ok = False.
+    With more right-hand sides than unknowns, LU solves for A^-1 once and b is multiplied
+    (LAPACK's per-matrix cost grows with the right-hand sides: measured 5x at K = 4000,
+    7 unknowns, 65 right-hand sides)."""
+    n = A.shape[-1]
+    if b.shape[-1] > n:
+        inv, ok = _solve(A, np.broadcast_to(np.eye(n), A.shape))
+        return inv @ b, ok
     ok = np.all(np.isfinite(A), axis=(1, 2))
     if ok.all():
         try:
@@ -89,7 +96,7 @@ def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         except np.linalg.LinAlgError:
             pass
     ok &= np.abs(np.linalg.det(np.where(ok[:, None, None], A, 0.0))) > 0
-    A = np.where(ok[:, None, None], A, np.eye(A.shape[-1]))
+    A = np.where(ok[:, None, None], A, np.eye(n))
     x = np.linalg.solve(A, np.where(ok[:, None, None], b, 0.0))
     x[~ok] = 0.0
     return x, ok

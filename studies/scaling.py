@@ -17,6 +17,13 @@ pass a time budget), after a warm-up that compiles the model:
 - ``online``: one single-pose OnlineCalibrator.update after K poses, ms (median over the
   updates; the occasional re-linearisation of the summary is included in the mean).
 
+The URDF case (``bench_urdf``): the Panda of example-robot-data (``pip install -e '.[test]'``;
+skipped without it), base_link to panda_hand_tcp, level ``full`` with the base and one tool
+point (58 parameters), a point measured: ``urdf_build`` (URDF read and model built, with its
+first evaluation: what a process pays once), ``urdf_H`` / ``urdf_H_warm`` as above at the
+scenario's true geometry, and ``urdf_batch``, Calibrator.fit from the registration start with
+the parameters that identify names as dependent fixed.
+
 BLAS runs single-threaded (OPENBLAS_NUM_THREADS=1 etc., set before numpy loads when this
 module is the entry point): on the shared 2-core machine multi-threaded BLAS made vector
 norms 100x slower under load (measured: the scipy joint solver at K = 1,000 took 17 s with
@@ -60,6 +67,8 @@ SIZES = {
         online=[100, 1_000, 10_000, 100_000],
         joint_gtsam=[100, 300, 1_000, 2_000],
         joint_scipy=[100, 300, 1_000, 2_000],
+        urdf_H=[1_000, 10_000],
+        urdf_batch=[1_000, 10_000],
     ),
     "quick": dict(
         H=[100, 1_000, 10_000],
@@ -68,8 +77,11 @@ SIZES = {
         online=[100, 1_000, 10_000],
         joint_gtsam=[100, 1_000],
         joint_scipy=[100, 1_000],
+        urdf_H=[1_000, 10_000],
+        urdf_batch=[1_000, 10_000],
     ),
 }
+URDF_ROBOT = ("panda_description/urdf/panda.urdf", "panda_link0", "panda_hand_tcp")
 BUDGET = 15.0  # seconds of repeats per case before the median is taken
 ONLINE_UPDATES = 200  # single-pose updates timed after the first K (median)
 
@@ -173,6 +185,66 @@ def bench_online(data: Data, K: int) -> dict | None:
     )
 
 
+def bench_urdf(sizes: dict, seed: int, repeats: int) -> list[dict]:
+    """The URDF case (module docstring): rows of method urdf_build, urdf_H, urdf_H_warm and
+    urdf_batch; none when example-robot-data is not installed."""
+    import importlib.metadata
+
+    from redcal.estimation.identifiability import practical
+    from redcal.estimation.urdf import build_chain, read_chain
+
+    try:
+        files = importlib.metadata.files("example-robot-data") or []
+    except importlib.metadata.PackageNotFoundError:
+        return []
+    path = next((Path(f.locate()) for f in files if str(f).endswith(URDF_ROBOT[0])), None)
+    if path is None:
+        return []
+    K_max = max([*sizes.get("urdf_H", []), *sizes.get("urdf_batch", []), 100])
+    t0 = time.perf_counter()
+    model = build_chain(
+        read_chain(path, *URDF_ROBOT[1:]),
+        level="full",
+        base=True,
+        tool=np.array([[0.0, 0.0, 0.05]]),
+        urdf=path,
+        base_link=URDF_ROBOT[1],
+        tip_link=URDF_ROBOT[2],
+    )
+    S = reading_covariance(model, 1e-4, 1e-4)
+    g = model.true_geometry()
+    q = simulate(model, random_settings(model, K_max, seed), g, S, seed=seed + 1)
+    redundancy(model, q[:10], g, S)  # the first evaluation
+    rows = [dict(method="urdf_build", K=0, median_s=time.perf_counter() - t0, repeats=1)]
+    dependent = practical(model, q[:200, : model.n_a], model.nominal, S).dependent
+    for K in sizes.get("urdf_H", []):
+        med, best, n, red = _time(lambda K=K: redundancy(model, q[:K], g, S), repeats)
+        assert red.converged.all()
+        rows.append(dict(method="urdf_H", K=K, median_s=med, min_s=best, repeats=n))
+        prev = redundancy(model, q[:K], g + 1e-6, S)
+        med, best, n, _ = _time(lambda K=K, p=prev: redundancy(model, q[:K], g, S, warm=p), repeats)
+        rows.append(dict(method="urdf_H_warm", K=K, median_s=med, min_s=best, repeats=n))
+    cal = Calibrator(model, fix=dependent, Sigma_as=S)
+    for K in sizes.get("urdf_batch", []):
+        med, best, n, res = _time(lambda K=K: cal.fit(q[:K]), repeats)
+        rows.append(
+            dict(
+                method="urdf_batch",
+                K=K,
+                median_s=med,
+                min_s=best,
+                repeats=n,
+                iterations=int(res.iterations),
+                converged=bool(res.converged),
+                n_free=len(cal.free),
+            )
+        )
+    for r in rows:
+        if r["K"]:
+            r["us_per_pose"] = 1e6 * r["median_s"] / r["K"]
+    return rows
+
+
 def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
     """Every measurement of ``sizes`` (default: those of ``mode``, "full" or "quick")."""
     sizes = SIZES[mode] if sizes is None else sizes
@@ -209,6 +281,10 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=No
             add("joint_scipy", K, bench_joint(data, K, repeats, solve_joint_scipy, batch))
         for K in sizes.get("online", []):
             add("online", K, bench_online(data, K))
+        if sizes.get("urdf_H") or sizes.get("urdf_batch"):
+            for row in bench_urdf(sizes, seed, repeats):
+                row = dict(row)
+                add(row.pop("method"), row.pop("K"), row)
     return dict(
         model=MODEL,
         fixed=FIX,
@@ -249,6 +325,11 @@ def headline(rows: list[dict]) -> dict:
         out[f"{method}_s_K1000"] = j
         out[f"{method}_over_batch_K1000"] = None if (j is None or not b) else j / b
         out[f"{method}_vs_batch_std_K1000"] = _value(rows, method, 1_000, "vs_batch_std")
+    out["urdf_build_s"] = _value(rows, "urdf_build", 0)
+    for K in (1_000, 10_000):
+        out[f"urdf_H_us_per_pose_K{K}"] = _value(rows, "urdf_H", K, "us_per_pose")
+        out[f"urdf_H_warm_us_per_pose_K{K}"] = _value(rows, "urdf_H_warm", K, "us_per_pose")
+        out[f"urdf_batch_s_K{K}"] = _value(rows, "urdf_batch", K)
     out.update(
         {
             f"online_ms_K{K}": _value(rows, "online", K, "ms_per_update")
@@ -304,6 +385,8 @@ def plot(summary: dict, path: Path) -> None:
         batch="batch calibration",
         joint_gtsam="joint (GTSAM)",
         joint_scipy="joint (scipy)",
+        urdf_H="URDF Panda full: Delta_q + H",
+        urdf_batch="URDF Panda full: batch",
     )
     for method, label in labels.items():
         f = frame[frame.method == method]
