@@ -587,7 +587,8 @@ def compare(structural_: Identifiability, practical_: Identifiability) -> dict:
     if structural_.names != practical_.names:
         raise ValueError("compare needs the same parameters in both analyses")
     Ns, Np = structural_.null_space, practical_.null_space
-    lost = Np - Ns @ (Ns.T @ Np) if Ns.shape[1] else Np
+    Q = np.linalg.qr(Ns)[0]  # the null spaces are in parameter units, not orthonormal
+    lost = Np - Q @ (Q.T @ Np) if Ns.shape[1] else Np
     lost_dirs = []
     if lost.shape[1]:
         U, s, _ = np.linalg.svd(lost, full_matrices=False)

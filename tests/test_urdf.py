@@ -244,3 +244,19 @@ def test_monte_carlo_panda_full(panda_full, tmp_path):
     nees, band, ratio = monte_carlo(model, g_true, S, q0, dependent, 300, 2027)
     assert band[0] <= nees <= band[1], (nees, band)
     assert 0.85 <= ratio.min() and ratio.max() <= 1.15, ratio
+
+
+def test_identify_structural_and_practical_agree_on_the_gauges():
+    """Both analyses find the two gauges; comparing them loses nothing (the null spaces are
+    in parameter units, whose tolerances here span 1e-3 to 1: the projection must not assume
+    an orthonormal basis)."""
+    from redcal.estimation.identifiability import compare, structural
+    from redcal.estimation.simulate import grid
+
+    model = chain("ur5", level="joint_offset")
+    S = reading_covariance(model, 1e-4, 2e-4)
+    p = practical(model, grid(model, 3), model.nominal, S)
+    s = structural(model, None, 200, 0, model.nominal, S)
+    out = compare(s, p)
+    assert out["structural_rank"] == out["practical_rank"] == len(model.g) - 2
+    assert out["lost_directions"] == [] and out["lost_parameters"] == []
