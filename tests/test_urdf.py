@@ -260,3 +260,13 @@ def test_identify_structural_and_practical_agree_on_the_gauges():
     out = compare(s, p)
     assert out["structural_rank"] == out["practical_rank"] == len(model.g) - 2
     assert out["lost_directions"] == [] and out["lost_parameters"] == []
+
+
+def test_scaling_study_urdf_case_runs():
+    """The scaling study's URDF case on tiny K (no speed asserted here)."""
+    from redcal.studies.scaling import bench_urdf
+
+    rows = {r["method"]: r for r in bench_urdf(dict(urdf_H=[30], urdf_batch=[30]), 0, 1)}
+    assert set(rows) == {"urdf_build", "urdf_H", "urdf_H_warm", "urdf_batch"}
+    assert rows["urdf_batch"]["converged"] and rows["urdf_batch"]["n_free"] < 58
+    assert all(r["median_s"] > 0 for r in rows.values())
