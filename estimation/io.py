@@ -305,6 +305,14 @@ def read_prior(path: str | Path, model: Mechanism) -> tuple[np.ndarray, np.ndarr
         )
     if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(cov))):
         raise InputError(f"{path}: prior mean and covariance must be finite")
+    if not np.allclose(cov, cov.T, rtol=1e-12, atol=0):
+        raise InputError(f"{path}: prior covariance is not symmetric")
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        raise InputError(
+            f"{path}: prior covariance is not positive definite (singular or negative)"
+        ) from None
     return np.asarray(pnames), mean, cov
 
 

@@ -40,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
-        parser.print_help()
+        parser.print_usage(sys.stderr)
+        print("redcal: error: give a command (redcal --help lists them)", file=sys.stderr)
         return 2
     warnings.showwarning = _warning
     try:

@@ -87,6 +87,8 @@ def run(args) -> int:
     guard_outputs(args, inputs, [args.out, args.json], [args.report])
     if args.restarts < 0:
         raise ValueError(f"--restarts must not be negative, got {args.restarts}")
+    if args.n < 1:
+        raise ValueError(f"--n: the number of poses must be a positive integer, got {args.n}")
     cal = Calibrator(model, **calibrator_options(args, model))
     candidates = None if args.candidates is None else read_settings(args.candidates, model)
     measured = None if args.measured is None else load_readings(args.measured, model).q
