@@ -18,6 +18,7 @@ import sys
 from pathlib import Path
 
 import pytest
+
 from redcal.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
