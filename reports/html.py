@@ -461,7 +461,14 @@ def _identifiability(rep: Report, ident: dict) -> None:
 
     rep.heading("Unidentifiable and weak directions")
     null, weak = ident.get("null_combinations") or [], ident.get("weak_combinations") or []
-    if null:
+    statements = ident.get("null_statements") or []
+    if statements:
+        rep.text(
+            "Not identifiable (no reading can tell these apart; frame gauges named, then each "
+            "dependent parameter with what it cannot be told apart from):"
+        )
+        rep.items(statements)
+    elif null:
         rep.text(
             "Not identifiable (no information in the data along these parameter combinations):"
         )
