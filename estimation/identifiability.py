@@ -202,7 +202,12 @@ class Identifiability:
         N = self.V[:, self.singular_values <= self.rank_threshold]  # scaled, orthonormal
         out: list[dict] = []
         for name, Q in self.gauge_parts():
-            fix = [self.names[i] for i in select_dependent(Q * self.scale[:, None])]
+            whole = Q.shape[1] == N.shape[1]  # the gauge is all of it: the same fix as dependent
+            fix = (
+                self.dependent
+                if whole
+                else [self.names[i] for i in select_dependent(Q * self.scale[:, None])]
+            )
             out.append(dict(kind="gauge", name=name, directions=Q.shape[1], fix=fix))
             N = N - Q @ (Q.T @ N)
             U, sv, _ = np.linalg.svd(N, full_matrices=False)

@@ -161,3 +161,24 @@ def test_analyse_uses_the_geometry_for_gauges():
     q = true_readings(m, grid(m, 5), g)
     analyse(m, redundancy(m, q, g, S).H, S, list(NAMES), g=g)
     np.testing.assert_allclose(seen[-1], g)
+
+
+def test_hexapod_null_space_is_named_as_the_platform_frame_and_fix_auto_solves_it():
+    from redcal.estimation.errors import RankDeficientError
+    from redcal.estimation.hexapod import workspace_settings
+
+    m = get("hexapod")
+    g = m.true_geometry()
+    S = reading_covariance(m, m.scenario["sigma_a"], m.scenario["sigma_s"])
+    q_a = workspace_settings(m, 60, 11, g)
+    ident = practical(m, q_a, g, S)
+    (part,) = ident.reduced_null()
+    assert part["kind"] == "gauge" and part["directions"] == 6
+    assert part["fix"] == ident.dependent and len(ident.dependent) == 6
+    assert ident.null_statements()[0].startswith("platform frame (6 directions)")
+    q = simulate(m, q_a, g, S, seed=12)
+    with pytest.raises(RankDeficientError, match=r"platform frame \(6 directions\)"):
+        Calibrator(m, Sigma_as=S).fit(q)
+    res = Calibrator(m, fix="auto", Sigma_as=S).fit(q)
+    assert len(res.options["auto_fixed"]) == 6 and len(res.free) == 39 and res.converged
+    assert res.dof == 60 * m.redundancy - 39
