@@ -3,6 +3,7 @@ main() as the console script): good runs write the documented JSON keys; bad inp
 with status 2 and one message naming the culprit, no traceback, no file overwritten."""
 
 import json
+import re
 
 import numpy as np
 import pandas as pd
@@ -167,3 +168,15 @@ def test_readme_python_example_runs(capsys):
     v, cmp = namespace["v"], namespace["cmp"]
     assert cmp.choice.name == "base" and v.rmse < v.nominal_rmse / 100
     assert "coverage of the predicted 95% regions" in capsys.readouterr().out
+
+
+def test_compare_estimate_noise(files, capsys):
+    code, text, err = run(
+        capsys, "compare", files / "cal.csv", "--sets", "base", "base+sensor_offsets",
+        "--estimate-noise", "--cv", "0", "--sigma-a", "1e-4", "--sigma-s", "1e-4",
+    )  # fmt: skip
+    assert code == 0, err
+    assert "compared at the noise estimated with 'base+sensor_offsets'" in text
+    sig = dict(re.findall(r"(actuators|probes) sigma ([0-9.e-]+)", text))
+    # the demo noise (50 nm, 20 nm) is found from starting values of 100 nm
+    assert 2.5e-5 < float(sig["actuators"]) < 1e-4 and 1e-5 < float(sig["probes"]) < 4e-5
