@@ -370,8 +370,8 @@ class Comparison:
             else "no cross-validation"
         )
         lines.append(
-            f"AIC = chi2 + 2k, BIC = chi2 + k ln K (K poses); cond: condition number of the "
-            f"identification matrix in tolerance units; {cv}"
+            f"AIC = chi2 + 2k, BIC = chi2 + k ln K (K poses); rank and cond: of the "
+            f"identification matrix at the start geometry (tolerance units); {cv}"
         )
         if self.noise is not None:
             groups = self.noise.get("groups", {})
