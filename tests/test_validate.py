@@ -162,3 +162,14 @@ def test_pose_weights_scale_the_reading_terms(tetra):
     assert np.allclose(b.C[3], a.C[3] - B[3] + 4 * B[3], rtol=1e-10)
     with pytest.raises(InputError, match="pose weights must be 4 positive"):
         V.validate(res, held, weights=np.array([1.0, 0.0, 1.0, 1.0]))
+
+
+@pytest.mark.slow
+def test_monte_carlo_coverage_and_chi2_long(model):
+    """200 trials of 30 held-out poses (6000 indicators, binomial std 0.003): coverage
+    within 0.01 of 0.95; pooled chi-square inside the 99.9% band of chi2(sum of dof)."""
+    g, S, _, _ = scenario(model)
+    cover, chi2, dof, _, _ = _campaign(model, g, S, 200, 77, FIX[model.name])
+    lo, hi = stats.chi2.ppf([0.0005, 0.9995], dof.sum())
+    assert lo < chi2.sum() < hi, chi2.sum() / dof.sum()
+    assert abs(cover.mean() - 0.95) < 0.01, cover.mean()
