@@ -173,3 +173,18 @@ def test_monte_carlo_coverage_and_chi2_long(model):
     lo, hi = stats.chi2.ppf([0.0005, 0.9995], dof.sum())
     assert lo < chi2.sum() < hi, chi2.sum() / dof.sum()
     assert abs(cover.mean() - 0.95) < 0.01, cover.mean()
+
+
+def test_hexapod_derivatives_match_finite_differences():
+    """The prediction and its derivatives on a mechanism of another kind (six legs, the
+    platform pose from six actuators, a tracked platform point)."""
+    from redcal.estimation.mechanisms import get
+
+    hexa = get("hexapod")
+    g = hexa.true_geometry()
+    q_a = random_settings(hexa, 4, seed=1)
+    pr = V.predict(hexa, q_a, g)
+    S, D = _fd(hexa, q_a, g)
+    assert pr.converged.all()
+    assert np.abs(pr.S - S).max() < 1e-6 * max(1.0, np.abs(pr.S).max())
+    assert np.abs(pr.D - D).max() < 1e-6 * max(1.0, np.abs(pr.D).max())
