@@ -202,7 +202,12 @@ class Identifiability:
         N = self.V[:, self.singular_values <= self.rank_threshold]  # scaled, orthonormal
         out: list[dict] = []
         for name, Q in self.gauge_parts():
-            fix = [self.names[i] for i in select_dependent(Q * self.scale[:, None])]
+            whole = Q.shape[1] == N.shape[1]  # the gauge is all of it: the same fix as dependent
+            fix = (
+                self.dependent
+                if whole
+                else [self.names[i] for i in select_dependent(Q * self.scale[:, None])]
+            )
             out.append(dict(kind="gauge", name=name, directions=Q.shape[1], fix=fix))
             N = N - Q @ (Q.T @ N)
             U, sv, _ = np.linalg.svd(N, full_matrices=False)
@@ -587,7 +592,8 @@ def compare(structural_: Identifiability, practical_: Identifiability) -> dict:
     if structural_.names != practical_.names:
         raise ValueError("compare needs the same parameters in both analyses")
     Ns, Np = structural_.null_space, practical_.null_space
-    lost = Np - Ns @ (Ns.T @ Np) if Ns.shape[1] else Np
+    Q = np.linalg.qr(Ns)[0]  # the null spaces are in parameter units, not orthonormal
+    lost = Np - Q @ (Q.T @ Np) if Ns.shape[1] else Np
     lost_dirs = []
     if lost.shape[1]:
         U, s, _ = np.linalg.svd(lost, full_matrices=False)
