@@ -66,3 +66,25 @@ def test_bad_uncertainty_requests(fitted, tetra):
     robust = Calibrator(tetra, fix=["l_post"], Sigma_as=cal.Sigma_as, robust="huber")
     with pytest.raises(ValueError, match="least-squares fit"):
         profile(robust, robust.fit(q), q)
+
+
+def test_uncertainty_round_trips_in_the_result(fitted):
+    from redcal.estimation.results import CalibrationResult
+
+    cal, r, q = fitted
+    b = bootstrap(cal, r, n_boot=3, seed=1)
+    r.uncertainty = b.to_dict()
+    back = CalibrationResult.from_dict(r.to_dict())
+    assert back.uncertainty["parameters"][0]["std"] == pytest.approx(b.std[0])
+    r.uncertainty = None
+
+
+@pytest.mark.slow
+def test_hexapod_uncertainty_study_smoke(tmp_path):
+    from redcal.studies import uncertainty
+
+    out = tmp_path / "u"
+    assert uncertainty.main(["--trials", "3", "--boot", "45", "--workers", "1", "--quiet",
+                             "--out", str(out)]) == 0  # fmt: skip
+    s = __import__("json").loads((out / "summary.json").read_text())
+    assert s["n_free"] == 39 and s["converged"] == 3

@@ -16,6 +16,7 @@ STUDIES = {
     "online": "a stream of poses with and without thermal drift",
     "scaling": "cost versus K of H evaluation, batch, online and the full joint problem",
     "realdata": "a simulated campaign: unknown noise, outliers, model selection, held-out check",
+    "uncertainty": "hexapod at 1 um: NEES of the linear and the bootstrap covariance",
 }
 
 
