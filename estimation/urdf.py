@@ -330,15 +330,20 @@ class Kinematics:
                 ey, ex = Rz[:, :, 1], Rzy[:, :, 0]
                 for col, w in zip(e.rpy, (ex, ey, ez), strict=True):
                     local.append(("g", col, w, -np.cross(w, xyz)))
-            for target, col, w, v in local:
-                wW = np.einsum("kij,kj->ki", R_pre, np.broadcast_to(w, (K, 3)))
-                vW = np.einsum("kij,kj->ki", R_pre, np.broadcast_to(v, (K, 3))) - np.cross(
-                    wW, t_pre
-                )
+            if not local:
+                continue
+            # all of the element's twists to W at once: omega_W = R_pre omega,
+            # v_W = R_pre v - omega_W x t_pre
+            G = max(np.shape(w)[0] for _, _, w, _ in local)
+            Wl = np.stack([np.broadcast_to(w, (G, 3)) for _, _, w, _ in local], axis=2)
+            Vl = np.stack([np.broadcast_to(v, (G, 3)) for _, _, _, v in local], axis=2)
+            wW = (R_pre @ Wl).transpose(0, 2, 1)  # (K, n_i, 3)
+            vW = (R_pre @ Vl).transpose(0, 2, 1) - np.cross(wW, t_pre[:, None, :])
+            for i, (target, col, _, _) in enumerate(local):
                 if target == "q":
-                    w_q[:, col], v_q[:, col] = wW, vW
+                    w_q[:, col], v_q[:, col] = wW[:, i], vW[:, i]
                 else:
-                    w_g[:, col], v_g[:, col] = wW, vW
+                    w_g[:, col], v_g[:, col] = wW[:, i], vW[:, i]
         return w_q, v_q, w_g, v_g
 
 
