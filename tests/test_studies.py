@@ -33,9 +33,11 @@ def _fails_on_second(task):
 
 
 def _same(a, b) -> None:
-    """Equal results, numbers to 1e-12 relative: each trial draws from its own seed, so the
+    """Equal results, numbers to 1e-9 relative: each trial draws from its own seed, so the
     worker count does not matter, but a worker's BLAS may run other kernels or threads than
-    the main process and round the last bits differently."""
+    the main process and round the last bits differently, and an iterative fit that stops on
+    a tolerance amplifies that (3.6e-11 measured once under load). Another seed moves the
+    results by the noise, about 1e-2 relative."""
     if isinstance(a, dict):
         assert isinstance(b, dict) and a.keys() == b.keys()
         for k in a:
@@ -45,7 +47,7 @@ def _same(a, b) -> None:
         for x, y in zip(a, b, strict=True):
             _same(x, y)
     elif isinstance(a, float | np.floating | np.ndarray):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, equal_nan=True)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-300, equal_nan=True)
     else:
         assert a == b
 
