@@ -102,57 +102,142 @@ def _columns(path: Path, frame: pd.DataFrame, required: tuple[str, ...]) -> None
 
 
 def _numeric(path: Path, frame: pd.DataFrame, column: str) -> np.ndarray:
-    raw = frame[column]
-    values = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=float)
-    bad = ~np.isfinite(values)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        text = str(raw.iloc[i]).strip()
-        what = "is empty" if text in ("", "nan", "None") else (f"'{text}' is not a finite number")
-        more = int(bad.sum()) - 1
+    """One column as finite floats; InputError naming the first bad row otherwise."""
+    values, reason = _numbers(frame[column].to_numpy(), column)
+    bad = np.flatnonzero(reason != None)  # noqa: E711 (element-wise)
+    if len(bad):
+        i = int(bad[0])
+        more = len(bad) - 1
         raise InputError(
-            f"{path}: row {i + 1} (line {i + 2}), column '{column}': value {what}"
+            f"{path}: row {i + 1} (line {i + 2}), {reason[i]}"
             + (f" ({more} more such values in this column)" if more else "")
         )
     return values
 
 
-def read_measurements(path: str | Path, model: Mechanism) -> Measurements:
-    """Load and validate a measurement table for ``model`` (CSV, or Parquet by suffix)."""
+def _numbers(raw: np.ndarray, column: str) -> tuple[np.ndarray, np.ndarray]:
+    """Cells (strings or numbers) as floats, and per cell None or why it is not a finite
+    number. Clean cells convert in one numpy call; pandas finds the bad ones otherwise."""
+    try:
+        values = np.asarray(raw, dtype=float)
+    except (ValueError, TypeError):
+        values = pd.to_numeric(pd.Series(raw), errors="coerce").to_numpy(dtype=float)
+    reason = np.full(len(values), None, dtype=object)
+    bad = np.flatnonzero(~np.isfinite(values))
+    for i in bad:  # only the bad cells: messages
+        text = str(raw[i]).strip()
+        what = "is empty" if text in ("", "nan", "None") else f"'{text}' is not a finite number"
+        reason[i] = f"column '{column}': value {what}"
+    return values, reason
+
+
+@dataclass
+class Rows:
+    """A validated set of measurement rows: readings, pose ids, timestamps, and per row None
+    (valid) or the reason it is not (the first problem, in column order)."""
+
+    q: np.ndarray  # (n, n_q); rows with a reason are not to be used
+    pose: np.ndarray  # (n,) pose ids (strings)
+    t: np.ndarray | None  # (n,) timestamps [s]
+    reason: np.ndarray  # (n,) object: None or a message naming the column
+
+    @property
+    def ok(self) -> np.ndarray:
+        return np.array([r is None for r in self.reason], bool)
+
+
+def check_rows(
+    model: Mechanism,
+    columns: list[str],
+    cells: np.ndarray,
+    pose: np.ndarray | None = None,
+    seen: dict[str, str] | None = None,
+    t_last: float = -np.inf,
+    reachable: bool = False,
+) -> Rows:
+    """Validate rows of a measurement table whose header ``columns`` passed ``_columns``:
+    every reading column a finite number, pose ids present and unique (also against
+    ``seen``: id -> where it was first), timestamps non-decreasing (also after ``t_last``)
+    and, with ``reachable``, actuator readings within the travel (simulate.unreachable).
+
+    ``cells`` (n, len(columns)) holds the cells as strings (or numbers); ``pose`` gives the
+    ids when the table has no pose column. Vectorised over rows: files validate all their
+    rows in one call, streams one line at a time with the same rules."""
+    from redcal.estimation.simulate import unreachable, unreachable_reason
+
+    cells = np.asarray(cells, dtype=object).reshape(-1, len(columns))
+    n = len(cells)
+    reason = np.full(n, None, dtype=object)
+
+    def note(mask: np.ndarray, text) -> None:  # first problem of a row wins
+        for i in np.flatnonzero(mask & (reason == None)):  # noqa: E711
+            reason[i] = text(i)
+
+    q = np.empty((n, model.n_q))
+    for j, name in enumerate(model.reading_names):
+        q[:, j], why = _numbers(cells[:, columns.index(name)], name)
+        note(why != None, why.__getitem__)  # noqa: E711
+    t = None
+    if "t" in columns:
+        t, why = _numbers(cells[:, columns.index("t")], "t")
+        note(why != None, why.__getitem__)  # noqa: E711
+    if "pose" in columns:
+        pose = np.array([str(p).strip() for p in cells[:, columns.index("pose")]], dtype=object)
+        note(pose == "", lambda i: "column 'pose': empty")
+        dup = pd.Series(pose).duplicated().to_numpy() & (pose != "")
+        note(
+            dup,
+            lambda i: (
+                f"column 'pose': duplicate pose id '{pose[i]}' "
+                f"(first at row {int(np.flatnonzero(pose == pose[i])[0]) + 1})"
+            ),
+        )
+    else:
+        pose = np.asarray(pose if pose is not None else np.arange(n).astype(str), dtype=object)
+    if seen:
+        note(
+            np.array([p in seen for p in pose], bool),
+            lambda i: f"column 'pose': duplicate pose id '{pose[i]}' (first at {seen[pose[i]]})",
+        )
+    if t is not None:
+        finite = np.where(np.isfinite(t), t, -np.inf)
+        previous = np.maximum.accumulate(np.concatenate([[t_last], finite[:-1]]))
+        note(
+            t < previous,
+            lambda i: (
+                f"column 't': timestamp {t[i]:g} is earlier than the previous row's "
+                f"{previous[i]:g} (timestamps must not decrease)"
+            ),
+        )
+    if reachable:
+        q_a = q[:, : model.n_a]
+        out = unreachable(model, q_a) & np.isfinite(q_a)
+        note(
+            out.any(axis=1),
+            lambda i: unreachable_reason(model, q_a, i, int(np.flatnonzero(out[i])[0])),
+        )
+    return Rows(q, pose.astype(str), t, reason)
+
+
+def read_measurements(path: str | Path, model: Mechanism, reachable: bool = False) -> Measurements:
+    """Load and validate a measurement table for ``model`` (CSV, or Parquet by suffix); with
+    ``reachable``, actuator readings outside the travel are refused too (check_rows)."""
     path = Path(path)
     frame = _read_table(path)
     if frame.shape[0] == 0:
         raise InputError(f"{path}: the file has a header but no data rows")
     _columns(path, frame, model.reading_names)
-    q = np.column_stack([_numeric(path, frame, c) for c in model.reading_names])
-    if "pose" in frame.columns:
-        pose = frame["pose"].astype(str).str.strip().to_numpy()
-        empty = np.flatnonzero(pose == "")
-        if len(empty):
-            raise InputError(
-                f"{path}: row {empty[0] + 1} (line {empty[0] + 2}), column 'pose': empty"
-            )
-        dup = np.flatnonzero(pd.Series(pose).duplicated().to_numpy())
-        if len(dup):
-            i = int(dup[0])
-            first = int(np.flatnonzero(pose == pose[i])[0])
-            raise InputError(
-                f"{path}: row {i + 1} (line {i + 2}), column 'pose': duplicate pose id "
-                f"'{pose[i]}' (first at row {first + 1})"
-            )
-    else:
-        pose = np.arange(len(frame)).astype(str)
-    t = None
-    if "t" in frame.columns:
-        t = _numeric(path, frame, "t")
-        back = np.flatnonzero(np.diff(t) < 0)
-        if len(back):
-            i = int(back[0]) + 1
-            raise InputError(
-                f"{path}: row {i + 1} (line {i + 2}), column 't': timestamp {t[i]:g} is earlier "
-                f"than the previous row's {t[i - 1]:g} (timestamps must not decrease)"
-            )
-    return Measurements(q, pose, t, str(path))
+    columns = list(frame.columns)
+    rows = check_rows(model, columns, frame.to_numpy(dtype=object), reachable=reachable)
+    bad = np.flatnonzero(~rows.ok)
+    if len(bad):
+        i = int(bad[0])
+        more = len(bad) - 1
+        raise InputError(
+            f"{path}: row {i + 1} (line {i + 2}), {rows.reason[i]}"
+            + (f" ({more} more bad rows)" if more else "")
+        )
+    return Measurements(rows.q, rows.pose, rows.t, str(path))
 
 
 def measurement_frame(

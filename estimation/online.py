@@ -18,20 +18,44 @@ previous one by a random walk g_{j+1} - g_j ~ N(0, diag(drift^2)).
 Until the first poses (plus prior) determine every free direction at least as well as
 the tolerances do (identifiability's WEAK threshold), updates only collect
 poses: the estimate stays at g0 and its std is reported as unknown (None).
+
+State that survives a restart (``save`` / ``load``, see real-machines.md, "Live streams
+and state"): one ``.npz`` file (numpy arrays and a JSON header; never pickle) with the
+estimate of every segment, each segment's summary (Lambda, eta, f at g_lin), the stored
+readings (needed to re-linearise) with their pose ids and times, the options, the model's
+name, spec and fingerprint, the redcal version and a format version. It is written
+atomically (``io.atomic_write``: temporary file in the same folder, fsync, rename, fsync of
+the folder). ``load`` rebuilds iSAM2 from the summaries; pose ids already folded in are
+recognised (``has``) and refused by ``update``.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import gtsam
 import numpy as np
 from redcal.estimation import factors
-from redcal.estimation.calibrate import CalibrationError, Calibrator
+from redcal.estimation.calibrate import CalibrationError, Calibrator, Prior
+from redcal.estimation.errors import InputError
 from redcal.estimation.identifiability import WEAK
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.results import CalibrationResult
+
+STATE_FORMAT = "redcal-online-state"
+STATE_VERSION = 1  # bump when the layout changes; newer states are refused
+
+
+class StateError(InputError):
+    """A state file that cannot be resumed here: not a state, a newer format, another
+    model or other options."""
+
+
+class DuplicatePoseError(ValueError):
+    """A pose id that is already folded into the estimate."""
 
 
 @dataclass
@@ -66,6 +90,7 @@ class OnlineCalibrator:
     ):
         if options.get("robust"):
             raise ValueError("robust losses are available in batch calibration only")
+        self._options = dict(options)
         self.config = Calibrator(model, **options)
         self.model = model
         self.free = self.config.free
@@ -86,10 +111,11 @@ class OnlineCalibrator:
         self._q = np.empty((64, model.n_q))  # grows by doubling: appending is O(1) per pose
         self._n = 0
         self.ids: list[str] = []
+        self._seen: set[str] = set()
         self.t: list[float] = []
-        self.state = np.empty((0, 0))  # per-pose forward states, to warm-start
         self.segments: list[_Segment] = []
         self.isam: gtsam.ISAM2 | None = None
+        self._est: dict[int, np.ndarray] = {}  # iSAM2's estimate after its last update
         self.history: list[dict] = []
         self.relinearizations = 0
         self._x0 = self.config.g0[self.free]
@@ -219,7 +245,7 @@ class OnlineCalibrator:
                         self.segments[j - 1].key, seg.key, np.diag(self.drift**2)
                     )
                 )
-        new = self.isam.update(graph, values).getNewFactorsIndices()
+        new = self._isam_update(graph, values).getNewFactorsIndices()
         for seg, index in zip(self.segments, new, strict=False):
             seg.factor_index = index
         self._settle(max_passes=50, tol=1e-3)
@@ -229,12 +255,18 @@ class OnlineCalibrator:
         graph = gtsam.NonlinearFactorGraph()
         graph.add(self._summary_factor(seg))
         remove = [] if seg.factor_index is None else [seg.factor_index]
-        res = self.isam.update(graph, gtsam.Values(), remove)
+        res = self._isam_update(graph, gtsam.Values(), remove)
         seg.factor_index = res.getNewFactorsIndices()[0]
 
-    def _current(self) -> dict[int, np.ndarray]:
+    def _isam_update(self, graph, values, remove=()) -> gtsam.ISAM2Result:
+        """One iSAM2 update, then its estimate read once (the only estimate crossing)."""
+        res = self.isam.update(graph, values, list(remove))
         est = self.isam.calculateEstimate()
-        return {s.key: est.atVector(s.key) for s in self.segments}
+        self._est = {s.key: est.atVector(s.key) for s in self.segments}
+        return res
+
+    def _current(self) -> dict[int, np.ndarray]:
+        return self._est
 
     def _moved(self, seg: _Segment, x: np.ndarray) -> float:
         """Distance of x from the summary's linearisation point, in predicted std per free
@@ -243,13 +275,18 @@ class OnlineCalibrator:
         d = x - seg.g_lin
         return float(np.sqrt(max(d @ seg.Lam @ d, 0.0) / len(d)))
 
-    def _settle(self, max_passes: int = 1, tol: float | None = None) -> None:
+    def _settle(self, max_passes: int = 1, tol: float | None = None, force: bool = False) -> None:
         """Re-linearise the segments that moved more than ``tol`` (default: the threshold)
-        predicted std from their summaries' linearisation points."""
+        predicted std from their summaries' linearisation points (``force``: every segment
+        in the first pass, so that the result no longer depends on the path taken)."""
         tol = self.relinearize if tol is None else tol
-        for _ in range(max_passes):
+        for k in range(max_passes):
             est = self._current()
-            moved = [s for s in self.segments if self._moved(s, est[s.key]) > tol]
+            moved = [
+                s
+                for s in self.segments
+                if s.Lam is not None and ((force and k == 0) or self._moved(s, est[s.key]) > tol)
+            ]
             if not moved:
                 break
             for seg in moved:
@@ -270,10 +307,18 @@ class OnlineCalibrator:
             if pose_ids is None
             else [str(p) for p in pose_ids]
         )
+        if len(ids) != len(q):
+            raise ValueError(f"{len(ids)} pose ids for {len(q)} poses")
+        known = [p for p in ids if p in self._seen]
+        if known or len(set(ids)) < len(ids):
+            raise DuplicatePoseError(
+                f"pose id(s) {', '.join(known or ids)} already folded in (or repeated)"
+            )
         tt = np.full(len(q), np.nan) if t is None else np.atleast_1d(np.asarray(t, float))
         self.t.extend(tt.tolist())
         self._append(q)
         self.ids += ids
+        relins = self.relinearizations
         groups = self._assign(start, len(q))
         current = self._current() if self.isam is not None else {}
         try:
@@ -289,6 +334,7 @@ class OnlineCalibrator:
             raise CalibrationError(f"pose(s) {', '.join(ids)} not added: {exc}") from None
         for j, (x, e, J) in lin.items():
             self._add_to_summary(self.segments[j], e, J, x)
+        self._seen.update(ids)
         if self.isam is None:
             if self._identifiable():
                 self._start()
@@ -296,7 +342,24 @@ class OnlineCalibrator:
             for j in groups:
                 self._swap(self.segments[j])
             self._settle()
-        return self._record(ids[-1], None if np.isnan(tt[-1]) else tt[-1])
+        return self._record(
+            ids[-1], None if np.isnan(tt[-1]) else tt[-1], len(ids), self.relinearizations > relins
+        )
+
+    def has(self, pose_id) -> bool:
+        """Whether the pose ``pose_id`` is already folded into the estimate."""
+        return str(pose_id) in self._seen
+
+    def chi2(self) -> float:
+        """Sum of squared whitened residuals of all poses at the current estimate, from the
+        summaries (their quadratic model: f - 2 eta.d + d.Lambda.d, d = x - g_lin)."""
+        est, total = self._current(), 0.0
+        for seg in self.segments:
+            if seg.Lam is None:
+                continue
+            d = est.get(seg.key, self._x0) - seg.g_lin
+            total += seg.f - 2.0 * float(seg.eta @ d) + float(d @ seg.Lam @ d)
+        return total
 
     def _new_segment(self) -> None:
         j = len(self.segments)
@@ -309,9 +372,9 @@ class OnlineCalibrator:
             graph.add(
                 factors.random_walk_factor(prev.key, self.segments[j].key, np.diag(self.drift**2))
             )
-            self.isam.update(graph, values)
+            self._isam_update(graph, values)
 
-    def _record(self, pose: str, t) -> dict:
+    def _record(self, pose: str, t, poses: int = 1, relinearised: bool = False) -> dict:
         est, std = self.estimate_free, None
         if self.isam is not None:
             std = np.sqrt(np.diag(self.covariance()))
@@ -322,6 +385,9 @@ class OnlineCalibrator:
             segment=len(self.segments) - 1,
             estimate=est.tolist(),
             std=None if std is None else std.tolist(),
+            poses=poses,
+            chi2=self.chi2(),
+            relinearised=bool(relinearised),
         )
         self.history.append(row)
         return row
@@ -363,7 +429,7 @@ class OnlineCalibrator:
             raise CalibrationError(
                 f"{len(self.q)} poses do not identify the free parameters; fix some or give a prior"
             )
-        self._settle(max_passes=max_passes, tol=1e-9)
+        self._settle(max_passes=max_passes, tol=1e-9, force=True)
         est = self._current()
         x = est[self.segments[-1].key]
         # residuals of every pose at its own segment's estimate; the random-walk links add
@@ -407,3 +473,190 @@ class OnlineCalibrator:
             history=self.history,
             q=self.q.copy(),
         )
+
+    # ----------------------------------------------------------------------------
+    def options(self) -> dict:
+        """Everything that shapes the estimate, as JSON: a state is resumed only under the
+        same options (free parameters, noise, form, start, prior, drift model)."""
+        cfg, prior = self.config, self.config.prior
+        return dict(
+            free=self.names,
+            Sigma_as=cfg.Sigma_as.tolist(),
+            form=cfg.form,
+            M_c=None if cfg.M_c is None else np.asarray(cfg.M_c, float).tolist(),
+            g0=cfg.g0.tolist(),
+            prior=None
+            if prior is None
+            else dict(
+                names=list(prior.names),
+                mean=np.asarray(prior.mean, float).tolist(),
+                cov=np.asarray(prior.cov, float).tolist(),
+                label=prior.label,
+            ),
+            relinearize=self.relinearize,
+            drift=None if self.drift is None else self.drift.tolist(),
+            segment_poses=self.segment_poses,
+            segment_seconds=self.segment_seconds,
+        )
+
+    def save(self, path: str | Path, extra: dict | None = None) -> None:
+        """Write the state to ``path`` (.npz: arrays plus a JSON header, no pickle),
+        atomically. ``extra`` (JSON) is kept in the header for the caller (the command line
+        records how far its output file was written)."""
+        from redcal.estimation.io import atomic_write
+
+        from redcal import __version__
+
+        n = len(self.free)
+        S = len(self.segments)
+        has = np.array([s.Lam is not None for s in self.segments], bool)
+        seg_of = np.empty(len(self.q), int)
+        for j, seg in enumerate(self.segments):
+            seg_of[seg.rows] = j
+        est = self._current()
+        header = dict(
+            format=STATE_FORMAT,
+            format_version=STATE_VERSION,
+            redcal_version=__version__,
+            model=dict(
+                name=self.model.name, spec=self.model.spec, fingerprint=self.model.fingerprint
+            ),
+            options=self.options(),
+            started=self.isam is not None,
+            poses=len(self.q),
+            segments=S,
+            relinearizations=self.relinearizations,
+            extra=extra or {},
+        )
+
+        def stack(attr, shape):
+            return np.array(
+                [getattr(s, attr) if s.Lam is not None else np.zeros(shape) for s in self.segments]
+            ).reshape(S, *shape)
+
+        arrays = dict(
+            header=np.array(json.dumps(header)),
+            q=self.q,
+            ids=np.array(self.ids, dtype=str),
+            t=np.array(self.t, float),
+            segment=seg_of,
+            has=has,
+            g_lin=stack("g_lin", (n,)),
+            Lam=stack("Lam", (n, n)),
+            eta=stack("eta", (n,)),
+            f=np.array([s.f for s in self.segments], float),
+            estimate=np.array([est.get(s.key, self._x0) for s in self.segments]).reshape(S, n),
+        )
+        with atomic_write(path) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+
+    @staticmethod
+    def read_header(path: str | Path) -> dict:
+        """The JSON header of a state file (checked to be one, of a format this reads)."""
+        return _read_state(Path(path))[0]
+
+    @classmethod
+    def load(cls, path: str | Path, model, expect: OnlineCalibrator | None = None):
+        """The calibrator saved in ``path``, for ``model`` (its fingerprint must match).
+        With ``expect`` (a calibrator built from the current options), other options are
+        refused too, naming the ones that differ. Raises StateError."""
+        path = Path(path)
+        header, arrays = _read_state(path)
+        saved = header["model"]
+        if saved["fingerprint"] != model.fingerprint:
+            raise StateError(
+                f"{path}: state of model '{saved['name']}' (spec {saved.get('spec')}, "
+                f"fingerprint {saved['fingerprint'][:12]}), not of '{model.name}' (spec "
+                f"{model.spec}, fingerprint {model.fingerprint[:12]}); "
+                "use another --state file for another model"
+            )
+        opts = header["options"]
+        if expect is not None:
+            now = json.loads(json.dumps(expect.options()))
+            differ = [k for k in sorted(set(opts) | set(now)) if opts.get(k) != now.get(k)]
+            if differ:
+                raise StateError(
+                    f"{path}: state written with other options ({', '.join(differ)} differ: "
+                    + "; ".join(f"{k} was {opts.get(k)!r}, now {now.get(k)!r}" for k in differ)
+                    + "); resume with the same options or use another --state file"
+                )
+        prior = opts["prior"]
+        oc = cls(
+            model,
+            relinearize=opts["relinearize"],
+            drift=opts["drift"],
+            segment_poses=opts["segment_poses"],
+            segment_seconds=opts["segment_seconds"],
+            free=opts["free"],
+            Sigma_as=np.array(opts["Sigma_as"], float),
+            form=opts["form"],
+            M_c=None if opts["M_c"] is None else np.array(opts["M_c"], float),
+            g0=np.array(opts["g0"], float),
+            prior=None
+            if prior is None
+            else Prior(
+                prior["names"], np.array(prior["mean"]), np.array(prior["cov"]), prior["label"]
+            ),
+        )
+        oc._restore(header, arrays)
+        return oc
+
+    def _restore(self, header: dict, a: dict) -> None:
+        q = a["q"].reshape(-1, self.model.n_q)
+        self._n = 0
+        self._append(q)
+        self.ids = [str(i) for i in a["ids"]]
+        self._seen = set(self.ids)
+        self.t = a["t"].tolist()
+        self.relinearizations = int(header["relinearizations"])
+        for j in range(int(header["segments"])):
+            seg = _Segment(self._key(j))
+            seg.rows = np.flatnonzero(a["segment"] == j).tolist()
+            if a["has"][j]:
+                seg.g_lin, seg.Lam = a["g_lin"][j].copy(), a["Lam"][j].copy()
+                seg.eta, seg.f = a["eta"][j].copy(), float(a["f"][j])
+            self.segments.append(seg)
+        if not header["started"]:
+            return
+        # iSAM2 from the summaries, the prior and the drift links, at the saved estimates
+        self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        summarised = [s for s in self.segments if s.Lam is not None]
+        for seg in summarised:
+            graph.add(self._summary_factor(seg))
+        parts = self.config._prior_parts()
+        for j, seg in enumerate(self.segments):
+            values.insert(seg.key, a["estimate"][j].copy())
+            if j == 0 and parts is not None:
+                graph.add(factors.prior_factor(seg.key, *parts))
+            if j > 0:
+                graph.add(
+                    factors.random_walk_factor(
+                        self.segments[j - 1].key, seg.key, np.diag(self.drift**2)
+                    )
+                )
+        new = self._isam_update(graph, values).getNewFactorsIndices()
+        for seg, index in zip(summarised, new, strict=False):
+            seg.factor_index = index
+
+
+def _read_state(path: Path) -> tuple[dict, dict]:
+    if not path.exists():
+        raise StateError(f"{path}: no such state file")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        header = json.loads(str(arrays.pop("header")))
+        if not isinstance(header, dict):
+            raise ValueError("header is not an object")
+    except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
+        raise StateError(f"{path}: not a redcal online state file ({exc})") from None
+    if header.get("format") != STATE_FORMAT:
+        raise StateError(f"{path}: not a redcal online state file")
+    version = header.get("format_version")
+    if not isinstance(version, int) or version > STATE_VERSION:
+        raise StateError(
+            f"{path}: state format {version} was written by a newer redcal "
+            f"({header.get('redcal_version')}); this one reads up to format {STATE_VERSION}"
+        )
+    return header, arrays

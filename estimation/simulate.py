@@ -30,19 +30,32 @@ def random_settings(model: Mechanism, K: int, seed: int | None = 0) -> np.ndarra
     return lo + (hi - lo) * rng.random((K, model.n_a))
 
 
-def check_reachable(model: Mechanism, q_a: np.ndarray) -> None:
-    """Raise UnreachableError naming the first offending row and actuator."""
+def unreachable(model: Mechanism, q_a: np.ndarray) -> np.ndarray:
+    """(K, n_a) mask of actuator readings outside the travel limits (or not finite)."""
     q_a = np.asarray(q_a, float).reshape(-1, model.n_a)
     lo, hi = model.actuator_limits.T
-    bad = (q_a < lo) | (q_a > hi) | ~np.isfinite(q_a)
+    return (q_a < lo) | (q_a > hi) | ~np.isfinite(q_a)
+
+
+def unreachable_reason(model: Mechanism, q_a: np.ndarray, row: int, col: int) -> str:
+    """Why one actuator reading is unreachable, naming its column."""
+    lo, hi = model.actuator_limits.T
+    value = np.asarray(q_a, float).reshape(-1, model.n_a)[row, col]
+    return (
+        f"column '{model.actuator_names[col]}': {value:g} is outside the reachable "
+        f"range [{lo[col]:g}, {hi[col]:g}] of model {model.name}"
+    )
+
+
+def check_reachable(model: Mechanism, q_a: np.ndarray) -> None:
+    """Raise UnreachableError naming the first offending row and actuator."""
+    bad = unreachable(model, q_a)
     if bad.any():
         rows, cols = np.nonzero(bad)
-        name = model.actuator_names[cols[0]]
+        n = len(np.unique(rows))
         raise UnreachableError(
-            f"row {rows[0] + 1}, column '{name}': {q_a[rows[0], cols[0]]:g} "
-            "is outside the reachable "
-            f"range [{lo[cols[0]]:g}, {hi[cols[0]]:g}] of model {model.name}"
-            + (f" ({len(np.unique(rows))} rows in all)" if len(np.unique(rows)) > 1 else ""),
+            f"row {rows[0] + 1}, {unreachable_reason(model, q_a, rows[0], cols[0])}"
+            + (f" ({n} rows in all)" if n > 1 else ""),
             np.unique(rows),
         )
 

@@ -88,12 +88,17 @@ def add_parameters(p: argparse.ArgumentParser, prior: bool = True) -> None:
         )
 
 
-def add_measurements(p: argparse.ArgumentParser, what: str) -> None:
-    """The inputs of a calibration: a measurement file, the model, the form, the parameter
-    flags and the noise flags (calibrate and online)."""
+def add_measurements(p: argparse.ArgumentParser, what: str, optional: bool = False) -> None:
+    """The inputs of a calibration: a measurement file (``optional``: it may be left out),
+    the model, the form, the parameter flags and the noise flags (calibrate and online)."""
     from redcal.estimation import FORMS
 
-    p.add_argument("file", type=Path, help=f"measurement file (.csv or .parquet){what}")
+    p.add_argument(
+        "file",
+        type=Path,
+        nargs="?" if optional else None,
+        help=f"measurement file (.csv or .parquet){what}",
+    )
     add_model(p)
     p.add_argument("--form", choices=FORMS, default="ml", help="forward-transform form")
     add_parameters(p)
@@ -195,14 +200,8 @@ def emit_json(data: dict, path: Path | None) -> None:
 def load_readings(path: Path, model: Mechanism):
     """Measurements of ``model`` from ``path``, with actuator readings checked reachable."""
     from redcal.estimation.io import read_measurements
-    from redcal.estimation.simulate import UnreachableError, check_reachable
 
-    meas = read_measurements(path, model)
-    try:
-        check_reachable(model, meas.q[:, : model.n_a])
-    except UnreachableError as exc:
-        raise _input_error(f"{path}: {exc}") from None
-    return meas
+    return read_measurements(path, model, reachable=True)
 
 
 def calibrator_options(args, model: Mechanism) -> dict:
