@@ -1,0 +1,332 @@
+"""Live online calibration through the command line: a stream on a pipe that survives
+SIGKILL (state file, resume by pose id, output appended exactly once), garbled lines skipped
+and named, --follow on a file written in bursts and stopped by SIGTERM, the first estimate
+out before the input ends; and the state file's checks (model, options, format)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from redcal.estimation.io import measurement_frame
+from redcal.estimation.mechanisms import get
+from redcal.estimation.online import OnlineCalibrator, StateError
+from redcal.estimation.simulate import random_settings, simulate
+from redcal.estimation.transforms import reading_covariance
+
+K = 90
+FIX = ["--fix", "l_post"]
+
+
+@pytest.fixture(scope="module")
+def stream():
+    m = get("tetra2dof")
+    sc = m.scenario
+    S = reading_covariance(m, sc["sigma_a"], sc["sigma_s"])
+    q = simulate(m, random_settings(m, K, seed=11), m.true_geometry(), S, seed=12)
+    frame = measurement_frame(m, q, [f"p{i}" for i in range(K)])
+    lines = frame.to_csv(index=False, float_format="%.17g").splitlines(keepends=True)
+    return m, S, q, lines  # lines[0] is the header
+
+
+def start(*args, cwd=None):
+    return subprocess.Popen(
+        [sys.executable, "-m", "redcal.cli", "online", *map(str, args)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        cwd=cwd,
+    )
+
+
+def reference(m, S, q, ids):
+    oc = OnlineCalibrator(m, fix=["l_post"], Sigma_as=S)
+    for i in range(len(q)):
+        oc.update(q[i], [ids[i]])
+    return oc.finalize()
+
+
+def rel(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+def result_of(path):
+    data = json.loads(Path(path).read_text())
+    est = np.array([p["estimate"] for p in data["parameters"]])
+    return data, est, np.array(data["covariance"])
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(stream):
+    m, S, q, lines = stream
+    return reference(m, S, q, [f"p{i}" for i in range(K)])
+
+
+@pytest.mark.parametrize(
+    "seed", [1, 2, *(pytest.param(s, marks=pytest.mark.slow) for s in (3, 4, 5))]
+)
+def test_killed_stream_resumes_to_the_uninterrupted_result(stream, uninterrupted, tmp_path, seed):
+    """SIGKILL at a random point (seeded), restart with the same state and the stream from
+    its start: every pose counted once, final estimate and covariance as uninterrupted."""
+    m, S, q, lines = stream
+    ref = uninterrupted
+    rng = np.random.default_rng(seed)
+    state, out, js = (
+        tmp_path / f"s{seed}.npz",
+        tmp_path / f"u{seed}.jsonl",
+        tmp_path / f"r{seed}.json",
+    )
+    kill_after = int(rng.integers(5, K - 20))  # poses seen folded in on the output
+    p = start("-", *FIX, "--state", state, "--jsonl", "--out", out)
+
+    def records():  # poses folded in, by the last complete output line
+        done = out.read_text().splitlines(keepends=True) if out.exists() else []
+        done = [x for x in done if x.endswith("\n")]
+        return json.loads(done[-1])["n"] if done else 0
+
+    p.stdin.write("".join(lines[:3]).encode())  # header and two poses: wait for start-up
+    p.stdin.flush()
+    deadline = time.monotonic() + 60
+    while records() == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    for line in lines[3:]:
+        p.stdin.write(line.encode())
+        p.stdin.flush()
+        time.sleep(0.002 + 0.006 * rng.random())
+        if records() >= kill_after:
+            break
+    while records() < kill_after and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert records() >= kill_after
+    p.kill()  # SIGKILL: no handler runs
+    p.wait(timeout=60)
+    assert p.returncode == -signal.SIGKILL
+    assert state.exists()
+    before = OnlineCalibrator.read_header(state)["poses"]
+    assert 0 < before <= K
+    # restart with the whole stream again: the poses in the state are recognised by id
+    r = subprocess.run(
+        [sys.executable, "-m", "redcal.cli", "online", "-", *FIX]
+        + ["--state", str(state), "--jsonl", "--out", str(out), "--json", str(js)],
+        input="".join(lines).encode(),
+        capture_output=True,
+        timeout=300,
+    )
+    err = r.stderr.decode()
+    assert r.returncode == 0, err
+    assert f"{before} already in the state" in err and f"{K - before} poses folded in" in err
+    data, est, cov = result_of(js)
+    assert sorted(data["residuals"]["pose"]) == sorted(f"p{i}" for i in range(K))
+    assert rel(est, ref.g) < 1e-9
+    assert rel(cov, ref.cov_params().to_numpy()) < 1e-9
+    # the output holds every pose once: cut back to the state's promise, then appended
+    recs = [json.loads(x) for x in out.read_text().splitlines()]
+    assert sum(x["poses"] for x in recs) == K and recs[-1]["n"] == K
+    assert all(b["n"] - a["n"] == b["poses"] for a, b in zip(recs, recs[1:], strict=False))
+
+
+def test_first_estimate_before_the_input_ends(stream):
+    """A slow feeder: an update with a std is on stdout while the feeder still has lines."""
+    m, S, q, lines = stream
+    p = start("-", *FIX, "--jsonl")
+    os.set_blocking(p.stdout.fileno(), False)
+    got, buf = None, b""
+    for i, line in enumerate(lines):
+        p.stdin.write(line.encode())
+        p.stdin.flush()
+        wait = time.monotonic() + (60 if i == 1 else 0.03)  # the first pose: start-up
+        while time.monotonic() < wait:
+            time.sleep(0.01)
+            buf += p.stdout.read() or b""
+            if buf:
+                break
+        recs = [json.loads(x) for x in buf.decode().splitlines()]
+        if any(r["std"] is not None for r in recs):
+            got = i
+            break
+    p.stdin.close()
+    os.set_blocking(p.stdout.fileno(), True)
+    p.stdout.read()
+    p.stderr.read()
+    p.wait(timeout=120)
+    assert got is not None and got < K - 10, got  # identified after ~15 poses, well before the end
+    assert p.returncode == 0
+
+
+def _garble(lines, rng):
+    """5% of the data lines garbled, each kind at least once; returns (text, bad line numbers)."""
+    kinds = ["bytes", "nan", "columns", "unreachable", "inf", "text"]
+    data = lines[1:]
+    bad_idx = sorted(rng.choice(len(data), size=max(len(kinds), len(data) // 20), replace=False))
+    out, bad = [lines[0].encode()], {}
+    j = 0
+    for i, line in enumerate(data):
+        if j < len(bad_idx) and bad_idx[j] == i:
+            kind = kinds[j % len(kinds)]
+            cells = line.strip().split(",")
+            cells[0] = f"x{i}"  # garbled lines carry their own ids
+            if kind == "bytes":
+                raw = bytes(rng.integers(0, 256, 30, dtype=np.uint8)).replace(b"\n", b"?")
+                out.append(raw + b"\n")
+            else:
+                if kind == "nan":
+                    cells[3] = "nan"
+                elif kind == "inf":
+                    cells[4] = "-inf"
+                elif kind == "columns":
+                    cells = cells[:-2]
+                elif kind == "unreachable":
+                    cells[1] = "25.0"  # qx beyond its travel
+                elif kind == "text":
+                    cells[2] = "12.3.4"
+                out.append((",".join(cells) + "\n").encode())
+            bad[len(out)] = kind  # line number (header is line 1)
+            j += 1
+        out.append(line.encode())
+    return b"".join(out), bad
+
+
+def test_garbled_lines_are_skipped_named_and_counted(stream, uninterrupted, tmp_path):
+    m, S, q, lines = stream
+    text, bad = _garble(lines, np.random.default_rng(5))
+    assert len(bad) >= 0.05 * (K + len(bad)) - 1
+    js = tmp_path / "r.json"
+    r = subprocess.run(
+        [sys.executable, "-m", "redcal.cli", "online", "-", *FIX, "--json", str(js)],
+        input=text,
+        capture_output=True,
+        timeout=300,
+    )
+    err = r.stderr.decode(errors="replace")
+    assert r.returncode == 0, err
+    for line in bad:  # every garbled line named with its number, and nothing else skipped
+        assert f"line {line}: skipped:" in err, (line, bad[line], err)
+    assert err.count("skipped:") == len(bad)
+    assert f"{K} poses folded in, {len(bad)} lines skipped" in err
+    assert "unreachable" in err and "not a finite number" in err and "fields" in err
+    ref = uninterrupted
+    data, est, cov = result_of(js)
+    assert len(data["residuals"]["pose"]) == K
+    assert rel(est, ref.g) < 1e-9 and rel(cov, ref.cov_params().to_numpy()) < 1e-9
+    # --strict stops at the first bad line, exit 2, naming it
+    r = subprocess.run(
+        [sys.executable, "-m", "redcal.cli", "online", "-", *FIX, "--strict"],
+        input=text,
+        capture_output=True,
+        timeout=300,
+    )
+    first = min(bad)
+    assert r.returncode == 2 and f"line {first}:" in r.stderr.decode(errors="replace")
+    assert "Traceback" not in r.stderr.decode(errors="replace")
+
+
+def test_follow_a_file_written_in_bursts_until_sigterm(stream, tmp_path):
+    m, S, q, lines = stream
+    data, state, out = tmp_path / "live.csv", tmp_path / "live.npz", tmp_path / "u.jsonl"
+    data.write_text(lines[0])
+    writer = subprocess.Popen(  # another process appends bursts of lines
+        [
+            sys.executable,
+            "-c",
+            "import sys, time\n"
+            "lines = open(sys.argv[2]).read().splitlines(True)[1:]\n"
+            "for i in range(0, len(lines), 15):\n"
+            "    with open(sys.argv[1], 'a') as f:\n"
+            "        f.write(''.join(lines[i:i + 15]))\n"
+            "    time.sleep(0.3)\n",
+            str(data),
+            str(tmp_path / "all.csv"),
+        ]
+    )
+    (tmp_path / "all.csv").write_text("".join(lines))
+    p = subprocess.Popen(
+        [sys.executable, "-m", "redcal.cli", "online", *FIX]
+        + ["--follow", str(data), "--state", str(state), "--jsonl", "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    deadline = time.monotonic() + 120
+    n = 0
+    while time.monotonic() < deadline and n < K:
+        time.sleep(0.2)
+        recs = out.read_text().splitlines() if out.exists() else []
+        n = json.loads(recs[-1])["n"] if recs else 0
+    assert writer.wait(timeout=60) == 0
+    assert n == K  # every burst folded in while the file grew
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=120)
+    err = err.decode()
+    assert p.returncode == 0, err
+    assert "stopped by SIGTERM" in err and f"{K} poses folded in" in err
+    oc = OnlineCalibrator.load(state, m)
+    assert len(oc.q) == K and oc.has("p0") and oc.has(f"p{K - 1}")
+
+
+def test_state_round_trip_and_refusals(stream, tmp_path):
+    m, S, q, lines = stream
+    a = OnlineCalibrator(m, fix=["l_post"], Sigma_as=S)
+    a.replay(q[:40], [f"p{i}" for i in range(40)])
+    a.save(tmp_path / "s.npz")
+    b = OnlineCalibrator.load(
+        tmp_path / "s.npz", m, expect=OnlineCalibrator(m, fix=["l_post"], Sigma_as=S)
+    )
+    assert np.allclose(b.estimate, a.estimate, rtol=1e-12) and b.has("p39") and not b.has("p40")
+    assert np.allclose(b.covariance(), a.covariance(), rtol=1e-9)
+    with pytest.raises(ValueError, match="already folded in"):
+        b.update(q[0], ["p0"])
+    with pytest.raises(StateError, match="other options.*free"):
+        OnlineCalibrator.load(
+            tmp_path / "s.npz", m, expect=OnlineCalibrator(m, Sigma_as=S, prior="tolerances")
+        )
+    with pytest.raises(StateError, match="not of 'planar2r'"):
+        OnlineCalibrator.load(tmp_path / "s.npz", get("planar2r"))
+    # a newer format, and a file that is not a state at all
+    with np.load(tmp_path / "s.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    header = json.loads(str(arrays["header"]))
+    header["format_version"] += 1
+    arrays["header"] = np.array(json.dumps(header))
+    np.savez(tmp_path / "new.npz", **arrays)
+    with pytest.raises(StateError, match="newer redcal"):
+        OnlineCalibrator.load(tmp_path / "new.npz", m)
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(StateError, match="not a redcal online state"):
+        OnlineCalibrator.load(tmp_path / "junk.npz", m)
+    # the command line: exit 2, one line, no traceback
+    r = subprocess.run(
+        [sys.executable, "-m", "redcal.cli", "online", "-", "--state", str(tmp_path / "s.npz")]
+        + ["--fix", "l_post", "a_base"],
+        input="".join(lines).encode(),
+        capture_output=True,
+        timeout=120,
+    )
+    err = r.stderr.decode()
+    assert r.returncode == 2 and "other options (free differ" in err and "Traceback" not in err
+
+
+def test_readme_connecting_a_machine_runs(tmp_path):
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    block = re.search(r"## Connecting a machine.*?```sh\n(.*?)```", text, re.S).group(1)
+    env = dict(os.environ, PATH=str(Path(sys.executable).parent) + os.pathsep + os.environ["PATH"])
+    r = subprocess.run(
+        ["bash", "-e", "-o", "pipefail", "-c", block],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    recs = [json.loads(x) for x in (tmp_path / "updates.jsonl").read_text().splitlines()]
+    assert recs[-1]["n"] == 25 and recs[-1]["std"] is not None
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert result["n_poses"] == 25
+    assert OnlineCalibrator.read_header(tmp_path / "pipe.npz")["poses"] == 25
