@@ -15,7 +15,11 @@ pass a time budget), after a warm-up that compiles the model:
 - ``joint_gtsam`` / ``joint_scipy``: the full joint problem (redcal.estimation.joint), seconds, and
   the largest difference of its estimate from the batch estimate, in predicted std;
 - ``online``: one single-pose OnlineCalibrator.update after K poses, ms (median over the
-  updates; the occasional re-linearisation of the summary is included in the mean).
+  updates; the occasional re-linearisation of the summary is included in the mean), with
+  the state written at the command line's default rate (``online_nockpt``: without), and
+  the parts of an update timed alone (linearisation of the pose, iSAM2 update, covariance,
+  one state write);
+- ``stream``: K lines end to end through ``redcal online - --jsonl --state``, poses/s.
 
 BLAS runs single-threaded (OPENBLAS_NUM_THREADS=1 etc., set before numpy loads when this
 module is the entry point): on the shared 2-core machine multi-threaded BLAS made vector
@@ -58,6 +62,7 @@ SIZES = {
         H_warm=[100, 1_000, 10_000, 100_000],
         batch=[100, 300, 1_000, 2_000, 10_000, 100_000],
         online=[100, 1_000, 10_000, 100_000],
+        stream=[10_000],
         joint_gtsam=[100, 300, 1_000, 2_000],
         joint_scipy=[100, 300, 1_000, 2_000],
     ),
@@ -66,6 +71,7 @@ SIZES = {
         H_warm=[100, 1_000, 10_000],
         batch=[100, 1_000, 10_000],
         online=[100, 1_000, 10_000],
+        stream=[2_000],
         joint_gtsam=[100, 1_000],
         joint_scipy=[100, 1_000],
     ),
@@ -148,20 +154,55 @@ def bench_joint(data: Data, K: int, repeats: int, solver, batch: dict) -> dict:
     return row
 
 
-def bench_online(data: Data, K: int) -> dict | None:
+def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
+    """Single-pose updates after the first K poses (folded in as one batch); with
+    ``checkpoint``, the state is written as ``redcal online --state`` does by default on a
+    fast stream (Checkpoints: at most every ~1 s and at most 1/20 of the time), and that
+    write is part of the update's time. Also the parts of an update, timed on their own:
+    the pose's linearisation (forward transform, Delta_q, H), one iSAM2 update (summary
+    swap plus the estimate read), the marginal covariance, and one state write."""
+    import tempfile
+
     try:
-        from redcal.estimation.online import OnlineCalibrator
+        from redcal.estimation.online import Checkpoints, OnlineCalibrator
     except ImportError:
         return None
     oc = OnlineCalibrator(data.model, fix=FIX, Sigma_as=data.Sigma)
     oc.update(data.q[:K])  # the first K poses in one batch
     before = oc.relinearizations
-    times = []
-    for i in range(ONLINE_UPDATES):
-        t = time.perf_counter()
-        oc.update(data.q[K + i])
-        times.append(time.perf_counter() - t)
+    policy = Checkpoints()
+    with tempfile.TemporaryDirectory() as tmp:
+        state = Path(tmp) / "state.npz"
+        times, writes = [], 0
+        for i in range(ONLINE_UPDATES):
+            t = time.perf_counter()
+            oc.update(data.q[K + i])
+            policy.pending += 1
+            if checkpoint and policy.due(idle=False):
+                policy.write(oc, state)
+                writes += 1
+            times.append(time.perf_counter() - t)
+        save_s = []
+        for _ in range(3):
+            t = time.perf_counter()
+            oc.save(state)
+            save_s.append(time.perf_counter() - t)
     times = np.array(times)
+    seg = oc.segments[-1]
+    x = oc.estimate
+    parts = dict(
+        linearise=lambda i: redundancy(data.model, data.q[K + i : K + i + 1], x, data.Sigma),
+        isam2=lambda i: oc._swap(seg),
+        covariance=lambda i: oc.covariance(),
+    )
+    breakdown = {}
+    for name, fn in parts.items():
+        ts = []
+        for i in range(50):
+            t = time.perf_counter()
+            fn(i)
+            ts.append(time.perf_counter() - t)
+        breakdown[f"{name}_ms"] = 1e3 * float(np.median(ts))
     return dict(
         median_s=float(np.median(times)),
         min_s=float(times.min()),
@@ -170,6 +211,53 @@ def bench_online(data: Data, K: int) -> dict | None:
         repeats=len(times),
         ms_per_update=1e3 * float(np.median(times)),
         relinearizations=int(oc.relinearizations - before),
+        checkpoint=checkpoint,
+        checkpoints=writes,
+        save_ms=1e3 * float(np.median(save_s)),
+        **breakdown,
+    )
+
+
+def bench_stream(data: Data, K: int) -> dict:
+    """End to end through ``redcal online - --jsonl --state``: K CSV lines on a pipe, as
+    fast as the command takes them. Poses/s over the whole run (start-up, model compile and
+    the final re-linearisation included) and over the stream itself (first to last update)."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+
+    from redcal.estimation.io import measurement_frame
+
+    text = measurement_frame(data.model, data.q[:K], [f"p{i}" for i in range(K)]).to_csv(
+        index=False, float_format="%.17g"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        r = subprocess.run(
+            [sys.executable, "-m", "redcal.cli", "online", "-", "--fix", *FIX, "--jsonl"]
+            + ["--state", str(Path(tmp) / "s.npz")],
+            input=text.encode(),
+            capture_output=True,
+            timeout=3600,
+        )
+        wall = time.perf_counter() - t
+    if r.returncode != 0:
+        raise RuntimeError(r.stderr.decode())
+    recs = [json.loads(x) for x in r.stdout.decode().splitlines()]
+    import datetime
+
+    when = [datetime.datetime.fromisoformat(x["time"]).timestamp() for x in recs]
+    span = when[-1] - when[0]
+    streamed = recs[-1]["n"] - recs[0]["n"]
+    return dict(
+        median_s=wall,
+        min_s=wall,
+        repeats=1,
+        poses_per_s=K / wall,
+        stream_poses_per_s=streamed / span if span > 0 else None,
+        updates=len(recs),
+        us_per_pose=1e6 * wall / K,
     )
 
 
@@ -209,6 +297,9 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=No
             add("joint_scipy", K, bench_joint(data, K, repeats, solve_joint_scipy, batch))
         for K in sizes.get("online", []):
             add("online", K, bench_online(data, K))
+            add("online_nockpt", K, bench_online(data, K, checkpoint=False))
+        for K in sizes.get("stream", []):
+            add("stream", K, bench_stream(data, K))
     return dict(
         model=MODEL,
         fixed=FIX,
@@ -249,12 +340,13 @@ def headline(rows: list[dict]) -> dict:
         out[f"{method}_s_K1000"] = j
         out[f"{method}_over_batch_K1000"] = None if (j is None or not b) else j / b
         out[f"{method}_vs_batch_std_K1000"] = _value(rows, method, 1_000, "vs_batch_std")
-    out.update(
-        {
-            f"online_ms_K{K}": _value(rows, "online", K, "ms_per_update")
-            for K in (100, 1_000, 10_000, 100_000)
-        }
-    )
+    for K in (100, 1_000, 10_000, 100_000):
+        out[f"online_ms_K{K}"] = _value(rows, "online", K, "ms_per_update")
+        out[f"online_nockpt_ms_K{K}"] = _value(rows, "online_nockpt", K, "ms_per_update")
+        out[f"online_linearise_ms_K{K}"] = _value(rows, "online", K, "linearise_ms")
+        out[f"online_isam2_ms_K{K}"] = _value(rows, "online", K, "isam2_ms")
+    for K in (2_000, 10_000):
+        out[f"stream_poses_per_s_K{K}"] = _value(rows, "stream", K, "poses_per_s")
     return out
 
 
@@ -266,10 +358,18 @@ def table(summary: dict) -> str:
     ]
     for _, r in frame.iterrows():
         notes = []
-        if r["method"] == "online":
+        if r["method"] in ("online", "online_nockpt"):
             notes.append(
                 f"{r['ms_per_update']:.2f} ms/update, mean {1e3 * r['mean_s']:.2f}, "
-                f"{int(r['relinearizations'])} relinearisations"
+                f"{int(r['relinearizations'])} relinearisations, {int(r['checkpoints'])} "
+                f"checkpoints ({r['save_ms']:.1f} ms each); parts: linearise "
+                f"{r['linearise_ms']:.2f}, iSAM2 {r['isam2_ms']:.2f}, "
+                f"covariance {r['covariance_ms']:.2f} ms"
+            )
+        if r["method"] == "stream":
+            notes.append(
+                f"redcal online -: {r['poses_per_s']:.0f} poses/s overall, "
+                f"{r['stream_poses_per_s']:.0f} while streaming, {int(r['updates'])} updates"
             )
         if "vs_batch_std" in r and pd.notna(r.get("vs_batch_std")):
             notes.append(f"{r['vs_batch_std']:.1e} std from batch")
@@ -316,8 +416,10 @@ def plot(summary: dict, path: Path) -> None:
     ax1.legend()
     f = frame[frame.method == "online"]
     if len(f):
-        ax2.semilogx(f.K, 1e3 * f.median_s, "o-", label="median")
-        ax2.semilogx(f.K, 1e3 * f.mean_s, "s--", label="mean (with re-linearisations)")
+        ax2.semilogx(f.K, 1e3 * f.median_s, "o-", label="median (with checkpoints)")
+        ax2.semilogx(f.K, 1e3 * f.mean_s, "s--", label="mean (re-linearisations, checkpoints)")
+        ax2.semilogx(f.K, f.linearise_ms, "^:", label="of which: linearising the pose")
+        ax2.semilogx(f.K, f.isam2_ms, "v:", label="of which: iSAM2 update")
         ax2.set_ylim(bottom=0)
         ax2.legend()
     ax2.set_xlabel("poses already in the estimate K")

@@ -29,8 +29,6 @@ from redcal.commands.common import (
 )
 
 MAX_BATCH = 256  # lines already waiting are folded in together (a fast stream keeps up)
-MIN_CHECKPOINT_S = 1.0  # default checkpointing: when idle, else at most every this often...
-CHECKPOINT_SHARE = 20  # ...and never more than 1/20 of the time spent writing the state
 
 
 def register(sub) -> None:
@@ -260,14 +258,14 @@ class Run:
     and writes the state when it is due."""
 
     def __init__(self, args, model, oc, updates: Updates, source: str, human, every: int):
+        from redcal.estimation.online import Checkpoints
+
         self.args, self.model, self.oc, self.updates = args, model, oc, updates
         self.source, self.human, self.every = source, human, every
         self.skipped: Counter = Counter()
         self.already = 0
         self.folded = 0
-        self.pending = 0  # poses folded in since the last checkpoint
-        self.last_checkpoint = time.monotonic()
-        self.checkpoint_s = 0.0
+        self.checkpoints = Checkpoints(args.checkpoint_every)
         self.updates_done = 0
 
     # poses ------------------------------------------------------------------------
@@ -298,7 +296,7 @@ class Run:
                 self.fold([b])
             return
         self.folded += len(batch)
-        self.pending += len(batch)
+        self.checkpoints.pending += len(batch)
         self.updates_done += 1
         self.updates.write(h)
         if self.updates_done % self.every == 0:
@@ -315,22 +313,15 @@ class Run:
 
     # state ------------------------------------------------------------------------
     def checkpoint_due(self, idle: bool) -> bool:
-        if self.args.state is None or self.pending == 0:
-            return False
-        if self.args.checkpoint_every is not None:
-            return self.pending >= self.args.checkpoint_every
-        waited = time.monotonic() - self.last_checkpoint
-        return idle or waited >= max(MIN_CHECKPOINT_S, CHECKPOINT_SHARE * self.checkpoint_s)
+        return self.args.state is not None and self.checkpoints.due(idle)
 
     def checkpoint(self) -> None:
         if self.args.state is None:
             return
-        t0 = time.monotonic()
-        size = self.updates.sync()
-        self.oc.save(self.args.state, extra=dict(out=str(self.args.out), out_bytes=size))
-        self.last_checkpoint = time.monotonic()
-        self.checkpoint_s = self.last_checkpoint - t0
-        self.pending = 0
+        size = self.updates.sync()  # the output on disk first: the state promises it
+        self.checkpoints.write(
+            self.oc, self.args.state, dict(out=str(self.args.out), out_bytes=size)
+        )
 
     def summary(self, lines: int | None) -> str:
         read = "" if lines is None else f"{lines} lines read, "
