@@ -44,13 +44,13 @@ def file_hash(path: str | Path) -> str:
 def _parquet_engine(path: Path) -> None:
     """Parquet needs pyarrow, an optional extra: say how to get it (pandas' own message names
     fastparquet, which redcal does not use)."""
-    import importlib.util
-
-    if importlib.util.find_spec("pyarrow") is None:
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
         raise InputError(
             f"{path}: Parquet files need pyarrow, which is not installed: "
             "pip install 'redcal[parquet]'"
-        )
+        ) from None
 
 
 def _read_table(path: Path) -> pd.DataFrame:
@@ -329,6 +329,14 @@ def read_geometry(path: str | Path, model: Mechanism) -> np.ndarray:
     data = load_json(path)
     if data.get("model", model.name) != model.name:
         raise InputError(f"{path}: geometry of model '{data['model']}', not '{model.name}'")
+    prov = data.get("provenance")
+    if isinstance(prov, dict) and prov.get("model_hash") is not None:
+        if prov["model_hash"] != model.fingerprint:
+            raise InputError(
+                f"{path}: made with another model {prov.get('model_spec') or data.get('model')} "
+                f"(model hash {str(prov['model_hash'])[:12]}) than --model "
+                f"{model.spec or model.name} (hash {model.fingerprint[:12]})"
+            )
     params = data.get("parameters")
     if isinstance(params, list):  # a calibration result
         params = {p.get("name"): p.get("estimate") for p in params if isinstance(p, dict)}
@@ -392,7 +400,9 @@ def read_result(path: str | Path):
     path = Path(path)
     data = load_json(path)
     try:
-        return CalibrationResult.from_dict(data)
+        return CalibrationResult.from_dict(data, str(path))
+    except InputError:
+        raise
     except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:
         raise InputError(
             f"{path}: not a calibration result ({type(exc).__name__}: {exc})"

@@ -44,7 +44,14 @@ def command(sub, name: str, help: str, example: str) -> argparse.ArgumentParser:
 
 
 def add_model(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default="tetra2dof", help=f"mechanism ({', '.join(BUILTIN)})")
+    p.add_argument(
+        "--model",
+        default="tetra2dof",
+        metavar="MODEL",
+        help=f"mechanism: a built-in name ({', '.join(BUILTIN)}), a Python file defining "
+        "build() (mech.py), package.module:function, an installed plugin's name, or a model "
+        "file (model.toml)",
+    )
 
 
 def add_noise(p: argparse.ArgumentParser) -> None:
@@ -69,7 +76,8 @@ def add_parameters(p: argparse.ArgumentParser, prior: bool = True) -> None:
         action="extend",
         default=[],
         metavar="NAME",
-        help="parameters held at their nominal (or --geometry) values",
+        help="parameters held at their nominal (or --geometry) values; 'auto' (calibrate) "
+        "also fixes those the poses cannot identify (identify's dependent parameters)",
     )
     p.add_argument(
         "--extra-params",
@@ -113,12 +121,10 @@ def add_outputs(p: argparse.ArgumentParser, report: bool = True) -> None:
 
 
 def model_of(args) -> Mechanism:
-    from redcal.estimation.mechanisms import get
+    """The model that ``--model`` names (``redcal.estimation.models.load_model``)."""
+    from redcal.estimation.models import load_model
 
-    try:
-        return get(args.model)
-    except KeyError as exc:
-        raise _input_error(exc.args[0]) from None
+    return load_model(args.model)
 
 
 def sigmas(args, model: Mechanism) -> tuple[float, float]:
@@ -209,7 +215,12 @@ def calibrator_options(args, model: Mechanism) -> dict:
     from redcal.estimation.calibrate import Prior
     from redcal.estimation.io import read_geometry, read_prior
 
-    check_names(model, args.fix, "--fix")
+    if "auto" in args.fix and not (args.command == "calibrate" and args.method == "batch"):
+        raise _input_error(
+            "--fix auto: only batch calibration (redcal calibrate) fixes parameters "
+            "automatically; run redcal identify to see which, and name them"
+        )
+    check_names(model, [n for n in args.fix if n != "auto"], "--fix")
     check_names(model, args.extra_params, "--extra-params")
     sigma_a, sigma_s = sigmas(args, model)
     g0 = None if args.geometry is None else read_geometry(args.geometry, model)
@@ -244,6 +255,8 @@ def provenance(args, model: Mechanism, data_path: Path | None) -> dict:
         redcal_version=__version__,
         command=args.command,
         mechanism=model.name,
+        model_spec=model.spec,
+        model_hash=model.fingerprint,
         data_file=None if data_path is None else str(data_path),
         data_hash=None if data_path is None else file_hash(data_path),
         options=options,
@@ -251,9 +264,10 @@ def provenance(args, model: Mechanism, data_path: Path | None) -> dict:
     )
 
 
-def emit_result(args, model: Mechanism, result) -> dict:
-    """A calibration result with its provenance: to --json and --report when asked."""
-    data = dict(result.to_dict(), provenance=provenance(args, model, args.file))
+def emit_result(args, model: Mechanism, result, extra: dict | None = None) -> dict:
+    """A calibration result with its provenance (and ``extra`` keys, e.g. ``cv``): to --json
+    and --report when asked."""
+    data = dict(result.to_dict(), **(extra or {}), provenance=provenance(args, model, args.file))
     emit_json(data, args.json)
     if args.report is not None:
         from redcal.reports.html import write_report
