@@ -460,6 +460,9 @@ class OnlineCalibrator:
                 f"{len(self.q)} poses do not identify the free parameters; fix some or give a prior"
             )
         self._settle(max_passes=max_passes, tol=1e-9, force=True)
+        # once more at the converged estimate: the summaries (hence the covariance) are then
+        # those of that estimate alone, whatever way the stream took (restarts included)
+        self._settle(max_passes=1, force=True)
         est = self._current()
         x = est[self.segments[-1].key]
         # residuals of every pose at its own segment's estimate; the random-walk links add

@@ -5,6 +5,10 @@ Stream 1: constant geometry; the online (iSAM2) estimate after each pose, its st
 error against the truth, and its final value against the batch estimate on all poses.
 Stream 2: the pusher mounts and actuator zeros drift (a random walk, one step per segment);
 the online calibrator with a drift model tracks them, one without cannot.
+Stream 1 is run with its state written as ``redcal online --state`` does by default on a fast
+stream (``Checkpoints``; the writes are in the update times), and once more stopped half-way,
+saved, loaded into a new calibrator and continued: its final estimate and covariance against
+the uninterrupted run's.
 
     python -m redcal.studies.online [--out DIR] [--seed N] [--poses N] [--segment N] [--quiet]
 """
@@ -19,7 +23,7 @@ import numpy as np
 from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.io import write_json
 from redcal.estimation.mechanisms import get
-from redcal.estimation.online import OnlineCalibrator
+from redcal.estimation.online import Checkpoints, OnlineCalibrator
 from redcal.estimation.simulate import random_settings, true_readings
 from redcal.estimation.transforms import reading_covariance
 from redcal.studies.runner import study_parser
@@ -27,14 +31,22 @@ from redcal.studies.runner import study_parser
 DRIFTING = ("z_push_x", "z_push_y", "off_qx", "off_qy")  # thermal expansion of the pushers
 
 
-def _stream(oc: OnlineCalibrator, q: np.ndarray, quiet: bool, desc: str) -> np.ndarray:
-    """Feed the poses one at a time; returns the update times [s]."""
+def _stream(
+    oc: OnlineCalibrator, q: np.ndarray, quiet: bool, desc: str, state: Path | None = None
+) -> np.ndarray:
+    """Feed the poses one at a time (with ``state``: checkpointed at the default rate);
+    returns the update times [s]."""
     from tqdm import tqdm
 
+    policy = Checkpoints()
     times = np.empty(len(q))
+    start = len(oc.q)
     for i in tqdm(range(len(q)), desc=desc, disable=quiet or not sys.stderr.isatty(), leave=False):
         t0 = time.perf_counter()
-        oc.update(q[i])
+        oc.update(q[i], [str(start + i)])
+        policy.pending += 1
+        if state is not None and policy.due(idle=False):
+            policy.write(oc, state)
         times[i] = time.perf_counter() - t0
     return times
 
@@ -61,10 +73,21 @@ def run(
     # stream 1: constant geometry
     q0 = true_readings(m, random_settings(m, poses, seed), g0)
     q = q0 + rng.standard_normal(q0.shape) @ L.T
-    oc = OnlineCalibrator(m, **opts)
-    times = _stream(oc, q, quiet, "stream without drift")
-    online = oc.finalize()
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        state = Path(tmp) / "state.npz"
+        oc = OnlineCalibrator(m, **opts)
+        times = _stream(oc, q, quiet, "stream without drift", state)
+        online = oc.finalize()
+        half = OnlineCalibrator(m, **opts)
+        _stream(half, q[: poses // 2], True, "")
+        half.save(state)
+        resumed = OnlineCalibrator.load(state, m, expect=OnlineCalibrator(m, **opts))
+        _stream(resumed, q[poses // 2 :], True, "")
+        again = resumed.finalize()
     batch = Calibrator(m, **opts).fit(q)
+    cov = online.cov_params().to_numpy()
     z1 = _z(oc.history, np.broadcast_to(g0, (poses, len(g0))), oc.free)
     constant = dict(
         poses=poses,
@@ -80,6 +103,12 @@ def run(
         ),
         z_within_3=float(np.mean(np.abs(z1) < 3)),
         z_rms=float(np.sqrt(np.mean(z1**2))),
+        resumed_vs_uninterrupted_rel=float(
+            np.max(np.abs(again.g - online.g)) / np.abs(online.g).max()
+        ),
+        resumed_cov_vs_uninterrupted_rel=float(
+            np.max(np.abs(again.cov_params().to_numpy() - cov)) / np.abs(cov).max()
+        ),
     )
 
     # stream 2: drift, one random-walk step per segment
@@ -165,9 +194,12 @@ def main(argv: list[str] | None = None) -> int:
         c, d = summary["constant"], summary["drift"]
         print(
             f"stream of {c['poses']} poses, constant geometry: update "
-            f"{c['update_ms_median']:.2f} ms median ({c['update_ms_mean']:.2f} mean, "
-            f"{c['relinearizations']} re-linearisations); final vs batch "
-            f"{c['final_vs_batch_max_std']:.1e} std; |z| < 3 in {100 * c['z_within_3']:.1f}%"
+            f"{c['update_ms_median']:.2f} ms median with the state written "
+            f"({c['update_ms_mean']:.2f} mean, {c['relinearizations']} re-linearisations); "
+            f"final vs batch {c['final_vs_batch_max_std']:.1e} std; |z| < 3 in "
+            f"{100 * c['z_within_3']:.1f}%; stopped, saved, loaded and continued: "
+            f"{c['resumed_vs_uninterrupted_rel']:.1e} (estimate), "
+            f"{c['resumed_cov_vs_uninterrupted_rel']:.1e} (covariance) from uninterrupted"
         )
         for key in ("with_drift_model", "without_drift_model"):
             r = d[key]

@@ -151,7 +151,10 @@ ROW = "9.5,9.5,0.0,0.0,140.0\n"
         ),
         (HEADER + "9.5,9.5,nan,0,140\n", "row 1 (line 2), column 'sx'"),
         (HEADER + "9.5,9.5,0,inf,140\n", "row 1 (line 2), column 'sy'"),
-        (HEADER + "25.0,9.5,0,0,140\n", "row 1 (line 2), column 'qx': 25 is outside the reachable range"),
+        (
+            HEADER + "25.0,9.5,0,0,140\n",
+            "row 1 (line 2), column 'qx': 25 is outside the reachable range",
+        ),
         ("pose," + HEADER.strip() + "\na," + ROW + "a," + ROW, "duplicate pose id 'a'"),
         (
             HEADER.strip() + ",t\n" + ROW.strip() + ",2\n" + ROW.strip() + ",1\n",

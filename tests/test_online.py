@@ -102,6 +102,8 @@ def test_online_study_end_to_end(tmp_path):
     assert online.main(["--poses", "60", "--segment", "20", "--out", str(tmp_path), "--quiet"]) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["constant"]["final_vs_batch_max_std"] < 1e-3
+    assert summary["constant"]["resumed_vs_uninterrupted_rel"] < 1e-9
+    assert summary["constant"]["resumed_cov_vs_uninterrupted_rel"] < 1e-9
     assert (tmp_path / "drift_tracking.png").stat().st_size > 10_000
     assert (tmp_path / "report" / "report.html").exists()
 
