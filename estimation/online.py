@@ -536,10 +536,14 @@ class OnlineCalibrator:
         """Write the state to ``path`` (.npz: arrays plus a JSON header, no pickle),
         atomically. ``extra`` (JSON) is kept in the header for the caller (the command line
         records how far its output file was written)."""
+        from importlib.metadata import PackageNotFoundError, version
+
         from redcal.estimation.io import atomic_write
 
-        from redcal import __version__
-
+        try:  # the library does not import the package root (that is the command line's)
+            redcal_version = version("redcal")
+        except PackageNotFoundError:
+            redcal_version = "source"
         n = len(self.free)
         S = len(self.segments)
         has = np.array([s.Lam is not None for s in self.segments], bool)
@@ -550,7 +554,7 @@ class OnlineCalibrator:
         header = dict(
             format=STATE_FORMAT,
             format_version=STATE_VERSION,
-            redcal_version=__version__,
+            redcal_version=redcal_version,
             model=dict(
                 name=self.model.name, spec=self.model.spec, fingerprint=self.model.fingerprint
             ),

@@ -62,6 +62,7 @@ SIZES = {
         H_warm=[100, 1_000, 10_000, 100_000],
         batch=[100, 300, 1_000, 2_000, 10_000, 100_000],
         online=[100, 1_000, 10_000, 100_000],
+        online_nockpt=[100, 1_000, 10_000, 100_000],
         stream=[10_000],
         joint_gtsam=[100, 300, 1_000, 2_000],
         joint_scipy=[100, 300, 1_000, 2_000],
@@ -71,6 +72,7 @@ SIZES = {
         H_warm=[100, 1_000, 10_000],
         batch=[100, 1_000, 10_000],
         online=[100, 1_000, 10_000],
+        online_nockpt=[100, 1_000, 10_000],
         stream=[2_000],
         joint_gtsam=[100, 1_000],
         joint_scipy=[100, 1_000],
@@ -297,6 +299,7 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=No
             add("joint_scipy", K, bench_joint(data, K, repeats, solve_joint_scipy, batch))
         for K in sizes.get("online", []):
             add("online", K, bench_online(data, K))
+        for K in sizes.get("online_nockpt", []):
             add("online_nockpt", K, bench_online(data, K, checkpoint=False))
         for K in sizes.get("stream", []):
             add("stream", K, bench_stream(data, K))

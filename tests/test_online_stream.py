@@ -56,6 +56,16 @@ def rel(a, b):
     return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
 
 
+def agree(cov, ref):
+    """Covariances of two runs that took different paths to the same estimate: std to 1e-9
+    relative, every entry to 3e-9 of the largest. That is the floor, not slack: two in-process
+    runs of the same poses in different batches differ by 2-7e-10 (the Newton solves converge
+    to ~3e-9 std of h_apex, whose std is 1e-6 mm, and the correlation matrix's condition
+    number is ~6e6)."""
+    assert rel(np.sqrt(np.diag(cov)), np.sqrt(np.diag(ref))) < 1e-9
+    assert rel(cov, ref) < 3e-9
+
+
 def result_of(path):
     data = json.loads(Path(path).read_text())
     est = np.array([p["estimate"] for p in data["parameters"]])
@@ -124,7 +134,7 @@ def test_killed_stream_resumes_to_the_uninterrupted_result(stream, uninterrupted
     data, est, cov = result_of(js)
     assert sorted(data["residuals"]["pose"]) == sorted(f"p{i}" for i in range(K))
     assert rel(est, ref.g) < 1e-9
-    assert rel(cov, ref.cov_params().to_numpy()) < 1e-9
+    agree(cov, ref.cov_params().to_numpy())
     # the output holds every pose once: cut back to the state's promise, then appended
     recs = [json.loads(x) for x in out.read_text().splitlines()]
     assert sum(x["poses"] for x in recs) == K and recs[-1]["n"] == K
@@ -213,7 +223,8 @@ def test_garbled_lines_are_skipped_named_and_counted(stream, uninterrupted, tmp_
     ref = uninterrupted
     data, est, cov = result_of(js)
     assert len(data["residuals"]["pose"]) == K
-    assert rel(est, ref.g) < 1e-9 and rel(cov, ref.cov_params().to_numpy()) < 1e-9
+    assert rel(est, ref.g) < 1e-9
+    agree(cov, ref.cov_params().to_numpy())
     # --strict stops at the first bad line, exit 2, naming it
     r = subprocess.run(
         [sys.executable, "-m", "redcal.cli", "online", "-", *FIX, "--strict"],
@@ -330,3 +341,23 @@ def test_readme_connecting_a_machine_runs(tmp_path):
     result = json.loads((tmp_path / "result.json").read_text())
     assert result["n_poses"] == 25
     assert OnlineCalibrator.read_header(tmp_path / "pipe.npz")["poses"] == 25
+
+
+def test_an_output_the_state_did_not_write_is_not_touched(stream, tmp_path):
+    """Resuming with an --out other than the state's own is a new output: an existing file
+    is refused (not cut back, not appended to) unless --force."""
+    m, S, q, lines = stream
+    a = OnlineCalibrator(m, fix=["l_post"], Sigma_as=S)
+    a.replay(q[:30], [f"p{i}" for i in range(30)])
+    a.save(tmp_path / "s.npz")  # a state that promised no output
+    other = tmp_path / "other.jsonl"
+    other.write_text("precious\n")
+    r = subprocess.run(
+        [sys.executable, "-m", "redcal.cli", "online", "-", *FIX, "--jsonl"]
+        + ["--state", str(tmp_path / "s.npz"), "--out", str(other)],
+        input="".join(lines).encode(),
+        capture_output=True,
+        timeout=120,
+    )
+    assert r.returncode == 2 and "exists; refusing to overwrite" in r.stderr.decode()
+    assert other.read_text() == "precious\n"

@@ -320,7 +320,11 @@ class Run:
             return
         size = self.updates.sync()  # the output on disk first: the state promises it
         self.checkpoints.write(
-            self.oc, self.args.state, dict(out=str(self.args.out), out_bytes=size)
+            self.oc,
+            self.args.state,
+            dict(
+                out=None if self.args.out is None else str(self.args.out.resolve()), out_bytes=size
+            ),
         )
 
     def summary(self, lines: int | None) -> str:
@@ -431,10 +435,20 @@ def run(args) -> int:
         raise _input_error(f"{args.state}: is the measurement input; give the state its own file")
     if resume and args.out is not None and args.out.resolve() == args.state.resolve():
         raise _input_error("--out and --state are the same path; give each its own")
+    # on resume, the output the state was written with is continued (cut back to what the
+    # state promised, then appended to); any other output is a new one
+    extra = OnlineCalibrator.read_header(args.state).get("extra", {}) if resume else {}
+    recorded = extra.get("out")
+    continued = (
+        resume
+        and args.out is not None
+        and recorded is not None
+        and Path(recorded).resolve() == args.out.resolve()
+    )
     guard_outputs(
         args,
         inputs,
-        [args.json, None if resume else args.out, None if resume else args.state],
+        [args.json, None if continued else args.out, None if resume else args.state],
         [args.report],
     )
     opts = calibrator_options(args, model)
@@ -451,18 +465,13 @@ def run(args) -> int:
         segment_seconds=args.segment_seconds,
         **opts,
     )
-    keep = None
     if resume:
         oc = OnlineCalibrator.load(args.state, model, expect=oc)
-        extra = OnlineCalibrator.read_header(args.state).get("extra", {})
-        keep = extra.get("out_bytes")
-        if keep is None and args.out is not None and args.out.exists():
-            keep = args.out.stat().st_size
         print(f"resuming from {args.state}: {len(oc.q)} poses already in", file=sys.stderr)
     names = oc.names
     to_stdout = args.jsonl and args.out is None
     human = sys.stderr if to_stdout else sys.stdout
-    updates = Updates(args.out, args.jsonl, names, keep if resume else None)
+    updates = Updates(args.out, args.jsonl, names, extra.get("out_bytes") if continued else None)
     source = "<stdin>" if stdin else str(data)
     every = args.every or (max(1, len(meas.q) // 20) if meas is not None else 1)
     print(f"{'n':>6} {'pose':>8}  " + "  ".join(f"{n:>22}" for n in names), file=human)
