@@ -308,17 +308,23 @@ class OnlineCalibrator:
     def _settle(self, max_passes: int = 1, tol: float | None = None, force: bool = False) -> None:
         """Re-linearise the segments that moved more than ``tol`` (default: the threshold)
         predicted std from their summaries' linearisation points (``force``: every segment
-        in the first pass, so that the result no longer depends on the path taken)."""
+        in the first pass, so that the result no longer depends on the path taken). Stops
+        early when a pass no longer halves the largest move: that is the numerical floor
+        of the transforms (measured: ~1e-8 std at K = 1e4, where a 1e-9 tolerance took 40
+        passes and 35 s instead of a few)."""
         tol = self.relinearize if tol is None else tol
+        previous = np.inf
         for k in range(max_passes):
             est = self._current()
-            moved = [
-                s
-                for s in self.segments
-                if s.Lam is not None and ((force and k == 0) or self._moved(s, est[s.key]) > tol)
-            ]
+            dist = {s.key: self._moved(s, est[s.key]) for s in self.segments if s.Lam is not None}
+            forced = force and k == 0
+            moved = [s for s in self.segments if s.key in dist and (forced or dist[s.key] > tol)]
             if not moved:
                 break
+            worst = max(dist[s.key] for s in moved)
+            if not forced and worst > 0.5 * previous:
+                break
+            previous = worst
             for seg in moved:
                 self._summarise(seg, est[seg.key])
                 self._swap(seg)
