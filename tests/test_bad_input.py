@@ -206,6 +206,11 @@ CASES = [
         "r.json",
     ),
     ("demo-json-exists", {"d.json": "{}"}, ["demo", "--json", "d.json"], "d.json"),
+    # export
+    ("export-not-urdf", {}, ["export", "r.json", "--urdf", "o.urdf"], "not of a URDF model"),
+    ("export-missing-result", {}, ["export", "gone.json", "--urdf", "o.urdf"], "gone.json"),
+    ("export-no-target", {}, ["export", "r.json"], "--urdf"),
+    ("export-onto-input", {}, ["export", "r.json", "--urdf", "r.json", "--force"], "r.json"),
 ]
 
 
@@ -247,7 +252,7 @@ def test_the_table_is_large_and_distinct():
     assert len(ids) == len(set(ids)) and len(ids) >= 40
     commands = {c[2][0] for c in CASES if c[2]}
     assert commands >= {"calibrate", "online", "identify", "design", "simulate", "report"}
-    assert commands >= {"validate", "compare", "study", "demo"}
+    assert commands >= {"validate", "compare", "study", "demo", "export"}
 
 
 @pytest.mark.parametrize("name, files, argv, culprit", CASES, ids=[c[0] for c in CASES])
