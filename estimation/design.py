@@ -65,6 +65,9 @@ SINGULAR = 1e-5  # relative smallest singular value of the column-equilibrated J
 RIDGE = 1e-10  # relative ridge that keeps the information invertible while it is singular
 
 
+MAX_GRID = 200_000  # candidates of a default grid: 17^6 settings of a hexapod would be 24 million
+
+
 class DesignError(ValueError):
     """The design problem cannot be set up or solved; the message says why."""
 
@@ -721,6 +724,12 @@ def design(
         k = DEFAULT_GRID if grid is None else grid
         if k < 1:
             raise DesignError(f"the candidate grid size must be at least 1, got {k}")
+        if k**model.n_a > MAX_GRID:
+            raise DesignError(
+                f"a {k}-point grid over the {model.n_a} actuators of model {model.name} has "
+                f"{k**model.n_a:,} candidates (at most {MAX_GRID:,}); give candidate settings "
+                "(--candidates) or a smaller --grid"
+            )
         candidates, source = settings_grid(model, k), source or f"{k} x {k} grid"
     cands = candidate_set(
         model, candidates, names, g, Sigma_as, scaling, singular_tol, source=source or "candidates"

@@ -236,11 +236,12 @@ def test_monte_carlo_in_the_reference_workspace(hexa):
 
 @pytest.mark.slow
 def test_monte_carlo_small_workspace_is_nonlinear_and_the_prior_fixes_it():
-    """A small workspace (±10 mm, ±4 deg) leaves directions (each joint moved along its leg
-    with the leg's zero length) barely identifiable, with std of millimetres: the
-    estimate's second-order error then dominates the best-determined combinations and the
-    NEES is far above its band. The tolerance prior bounds those directions, and the
-    linear covariance holds again."""
+    """A small workspace (±10 mm, ±4 deg) leaves directions barely identifiable (std up to
+    2 mm at 1 um noise with 60 poses: joint coordinates along the nearly vertical legs with
+    the zero lengths, platform joint heights with the tracked point): the estimate's
+    second-order error then dominates the best-determined combinations (std 0.09 um) and
+    the NEES is far above its band. The tolerance prior bounds those directions, and the
+    linear covariance holds again; so does the default workspace with 120 poses."""
     small = from_config(
         dict(
             DEFAULT,
@@ -255,3 +256,14 @@ def test_monte_carlo_small_workspace_is_nonlinear_and_the_prior_fixes_it():
     assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
     nees, (lo, hi), ratio = _monte_carlo(load_model("hexapod"), K=120, trials=500, seed=7)
     assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
+
+
+def test_design_refuses_a_six_dimensional_default_grid(hexa, monkeypatch, capsys, tmp_path):
+    import warnings
+
+    from redcal.cli import main
+
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
+    code = main(["design", "--model", "hexapod", "--n", "60", "--out", str(tmp_path / "d.csv")])
+    err = capsys.readouterr().err
+    assert code == 2 and "24,137,569 candidates" in err and "--candidates" in err, err
