@@ -162,3 +162,29 @@ def test_pose_weights_scale_the_reading_terms(tetra):
     assert np.allclose(b.C[3], a.C[3] - B[3] + 4 * B[3], rtol=1e-10)
     with pytest.raises(InputError, match="pose weights must be 4 positive"):
         V.validate(res, held, weights=np.array([1.0, 0.0, 1.0, 1.0]))
+
+
+@pytest.mark.slow
+def test_monte_carlo_coverage_and_chi2_long(model):
+    """200 trials of 30 held-out poses (6000 indicators, binomial std 0.003): coverage
+    within 0.01 of 0.95; pooled chi-square inside the 99.9% band of chi2(sum of dof)."""
+    g, S, _, _ = scenario(model)
+    cover, chi2, dof, _, _ = _campaign(model, g, S, 200, 77, FIX[model.name])
+    lo, hi = stats.chi2.ppf([0.0005, 0.9995], dof.sum())
+    assert lo < chi2.sum() < hi, chi2.sum() / dof.sum()
+    assert abs(cover.mean() - 0.95) < 0.01, cover.mean()
+
+
+def test_hexapod_derivatives_match_finite_differences():
+    """The prediction and its derivatives on a mechanism of another kind (six legs, the
+    platform pose from six actuators, a tracked platform point)."""
+    from redcal.estimation.mechanisms import get
+
+    hexa = get("hexapod")
+    g = hexa.true_geometry()
+    q_a = random_settings(hexa, 4, seed=1)
+    pr = V.predict(hexa, q_a, g)
+    S, D = _fd(hexa, q_a, g)
+    assert pr.converged.all()
+    assert np.abs(pr.S - S).max() < 1e-6 * max(1.0, np.abs(pr.S).max())
+    assert np.abs(pr.D - D).max() < 1e-6 * max(1.0, np.abs(pr.D).max())

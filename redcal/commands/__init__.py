@@ -11,4 +11,5 @@ NAMES = (
     "design",
     "validate",
     "compare",
+    "export",
 )
