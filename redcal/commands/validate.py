@@ -35,7 +35,7 @@ def run(args) -> int:
     model = result.model
     meas = read_measurements(args.file, model)
     try:
-        val = validate(result, meas.q, meas.pose, weights=getattr(meas, "weights", None))
+        val = validate(result, meas.q, meas.pose, weights=getattr(meas, "w", None))
     except InputError as exc:
         raise InputError(f"{args.file}: {exc}") from None
     print(val.summary())
