@@ -176,6 +176,7 @@ class Calibrator:
         )
         self.M_c, self.max_iter, self.check_rank = M_c, max_iter, check_rank
         self.g0 = model.nominal.copy() if g0 is None else np.asarray(g0, float).copy()
+        self.g0_given = g0 is not None
         self.prior = Prior.tolerances(model) if prior == "tolerances" else prior
         self.robust = robust
         self.estimate_noise, self.noise_tol, self.noise_max_iter = (
@@ -319,6 +320,14 @@ class Calibrator:
                     break
         return x, total, ok
 
+    def start_geometry(self, q: np.ndarray) -> np.ndarray:
+        """The geometry a fit starts from (and holds the fixed parameters at): ``g0`` when
+        given, else the model's data-driven start (``Mechanism.start``, e.g. a URDF robot's
+        base frame by rigid registration of the readings), else the nominal geometry."""
+        if self.g0_given or self.model.start is None:
+            return self.g0
+        return np.asarray(self.model.start(np.asarray(q, float)), float)
+
     def fit(
         self,
         q: np.ndarray,
@@ -339,16 +348,17 @@ class Calibrator:
             if weights.shape != (len(q),) or not np.all(np.isfinite(weights) & (weights > 0)):
                 raise ValueError(f"pose weights must be {len(q)} positive finite numbers")
         ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
+        g0 = self.start_geometry(q)
         if self.estimate_noise:
-            return self._fit_noise(q, ids, weights)
-        fit = self._solve(q, ids, self.Sigma_as, weights, self.g0[self.free], check=True)
+            return self._fit_noise(q, ids, weights, g0)
+        fit = self._solve(q, ids, self.Sigma_as, weights, g0[self.free], g0, check=True)
         return self._result(*fit, ids)
 
-    def _solve(self, q, ids, Sigma_as, weights, x0, check: bool = False, quiet: bool = False):
-        """One fit at the reading covariance Sigma_as: (ev, x, rows, excluded, iterations,
-        converged)."""
+    def _solve(self, q, ids, Sigma_as, weights, x0, g0, check: bool = False, quiet: bool = False):
+        """One fit at the reading covariance Sigma_as from x0, the fixed parameters held
+        at g0: (ev, x, rows, excluded, iterations, converged)."""
         ev = factors.PoseEvaluator(
-            self.model, q, Sigma_as, self.free, self.g0, self.form, self.M_c, weights
+            self.model, q, Sigma_as, self.free, g0, self.form, self.M_c, weights
         )
         red0 = ev(x0)
         rows = np.flatnonzero(red0.converged)
@@ -371,7 +381,7 @@ class Calibrator:
                 if len(self.free) == 0:
                     raise CalibrationError("--fix auto leaves no free parameter")
                 ev.set_free(self.free)
-                x0 = self.g0[self.free]
+                x0 = g0[self.free]
         if check and self.check_rank:
             self.check_identifiable(red0.H[rows])
         if self.robust:
@@ -380,7 +390,7 @@ class Calibrator:
             x, iterations, ok = self._optimize(self._graph(ev, rows, None, None), x0)
         return ev, x, rows, excluded, iterations, ok
 
-    def _fit_noise(self, q, ids, weights) -> CalibrationResult:
+    def _fit_noise(self, q, ids, weights, g0) -> CalibrationResult:
         """Iterative variance-component estimation (redcal.estimation.noise): fit, estimate
         each group's variance factor from its residuals, rescale Sigma_as, refit from the
         last estimate until the factors settle. The step is Helmert's (S^-1 q, REML's
@@ -390,10 +400,10 @@ class Calibrator:
         comes from a least-squares fit of the inliers."""
         groups, E = group_masks(self.model, self.Sigma_as)
         Sigma, total = self.Sigma_as.copy(), np.ones(len(groups))
-        x, iterations, settled = self.g0[self.free], 0, False
+        x, iterations, settled = g0[self.free], 0, False
         for it in range(1, self.noise_max_iter + 1):
             ev, x, rows, excluded, its, ok = self._solve(
-                q, ids, Sigma, weights, x, check=it == 1, quiet=it > 1
+                q, ids, Sigma, weights, x, g0, check=it == 1, quiet=it > 1
             )
             iterations += its
             used, x_in = rows, x
@@ -431,7 +441,7 @@ class Calibrator:
         )
         noise.warn()
         if not settled:  # refit at the last estimate, so that the result matches it
-            ev, x, rows, excluded, its, ok = self._solve(q, ids, Sigma, weights, x, quiet=True)
+            ev, x, rows, excluded, its, ok = self._solve(q, ids, Sigma, weights, x, g0, quiet=True)
             iterations += its
         return self._result(ev, x, rows, excluded, iterations, ok, ids, noise=noise)
 
