@@ -258,15 +258,17 @@ class OnlineCalibrator:
         return bool(ev[0] >= WEAK**2 - 1e-10 * ev[-1])  # eigvalsh is exact to ~eps * ev[-1]
 
     # ----------------------------------------------------------------------------
-    def _start(self) -> None:
-        """Initialise iSAM2 once the collected poses identify g: Gauss-Newton on them."""
+    def _build(self, summarised: list[_Segment], x0: list[np.ndarray]) -> None:
+        """A fresh iSAM2 holding the summary factors of ``summarised`` (first, so that their
+        factor indices are the first ones), every segment's variable at its ``x0``, the
+        prior on the first segment and the drift links between segments."""
         self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        for seg in self.segments:  # summaries first: their factor indices are the first ones
+        for seg in summarised:
             graph.add(self._summary_factor(seg))
         parts = self.config._prior_parts()
         for j, seg in enumerate(self.segments):
-            values.insert(seg.key, self._x0)
+            values.insert(seg.key, x0[j])
             if j == 0 and parts is not None:
                 graph.add(factors.prior_factor(seg.key, *parts))
             if j > 0:
@@ -276,8 +278,12 @@ class OnlineCalibrator:
                     )
                 )
         new = self._isam_update(graph, values).getNewFactorsIndices()
-        for seg, index in zip(self.segments, new, strict=False):
+        for seg, index in zip(summarised, new, strict=False):
             seg.factor_index = index
+
+    def _start(self) -> None:
+        """Initialise iSAM2 once the collected poses identify g: Gauss-Newton on them."""
+        self._build(self.segments, [self._x0] * len(self.segments))
         self._settle(max_passes=50, tol=1e-3)
 
     def _swap(self, seg: _Segment) -> None:
@@ -662,25 +668,8 @@ class OnlineCalibrator:
         if not header["started"]:
             return
         # iSAM2 from the summaries, the prior and the drift links, at the saved estimates
-        self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         summarised = [s for s in self.segments if s.Lam is not None]
-        for seg in summarised:
-            graph.add(self._summary_factor(seg))
-        parts = self.config._prior_parts()
-        for j, seg in enumerate(self.segments):
-            values.insert(seg.key, a["estimate"][j].copy())
-            if j == 0 and parts is not None:
-                graph.add(factors.prior_factor(seg.key, *parts))
-            if j > 0:
-                graph.add(
-                    factors.random_walk_factor(
-                        self.segments[j - 1].key, seg.key, np.diag(self.drift**2)
-                    )
-                )
-        new = self._isam_update(graph, values).getNewFactorsIndices()
-        for seg, index in zip(summarised, new, strict=False):
-            seg.factor_index = index
+        self._build(summarised, [a["estimate"][j].copy() for j in range(len(self.segments))])
 
 
 def _read_state(path: Path) -> tuple[dict, dict]:

@@ -38,3 +38,13 @@ def model(request):
 def rel(a, b):
     a, b = np.asarray(a, float), np.asarray(b, float)
     return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1.0))
+
+
+def central_differences(fun, x, h):
+    """Central differences of fun along each entry of x's last axis, stacked last."""
+    cols = []
+    for j in range(x.shape[-1]):
+        e = np.zeros(x.shape[-1])
+        e[j] = h
+        cols.append((fun(x + e) - fun(x - e)) / (2 * h))
+    return np.stack(cols, axis=-1)

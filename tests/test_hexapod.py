@@ -22,7 +22,7 @@ from redcal.estimation.transforms import inverse, kinematics, left, reading_cova
 from scipy import stats
 from scipy.linalg import subspace_angles
 
-from .conftest import rel
+from .conftest import central_differences, rel
 
 
 @pytest.fixture(scope="module")
@@ -59,15 +59,6 @@ def _state(model, K=8, seed=4):
     return p + 1e-3 * rng.standard_normal(p.shape), q_a, np.zeros((K, 0)), model.true_geometry()
 
 
-def _fd(fun, x, h):
-    cols = []
-    for j in range(x.shape[-1]):
-        e = np.zeros(x.shape[-1])
-        e[j] = h
-        cols.append((fun(x + e) - fun(x - e)) / (2 * h))
-    return np.stack(cols, axis=-1)
-
-
 @pytest.mark.parametrize(
     "block,value,arg",
     [("A_c", "f_c", 0), ("B_a", "f_c", 1), ("L_c", "f_c", 3), ("A_s", "f_s", 0), ("L_s", "f_s", 3)],
@@ -83,7 +74,7 @@ def test_jacobians_against_finite_differences(hexa, block, value, arg):
         return hexa.evaluate(*a)[value]
 
     h = 1e-5 if arg == 3 else 1e-6 * max(1.0, float(np.abs(args[arg]).max()))
-    assert rel(b[block], _fd(fun, np.asarray(args[arg], float), h)) < 1e-6
+    assert rel(b[block], central_differences(fun, np.asarray(args[arg], float), h)) < 1e-6
 
 
 def test_H_against_finite_differences_of_delta_q(hexa, Sigma):
@@ -97,7 +88,7 @@ def test_H_against_finite_differences_of_delta_q(hexa, Sigma):
     def dq(gv):
         return redundancy(hexa, q, gv, Sigma, jacobians=False).delta_q
 
-    fd = _fd(dq, g, h)
+    fd = central_differences(dq, g, h)
     assert rel(H, fd) < 1e-6
 
 

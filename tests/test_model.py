@@ -10,7 +10,7 @@ from redcal.estimation.mechanisms import get
 from redcal.estimation.simulate import random_settings
 from redcal.estimation.transforms import kinematics
 
-from .conftest import rel
+from .conftest import central_differences, rel
 
 
 def _state(model, K=6, seed=3):
@@ -19,15 +19,6 @@ def _state(model, K=6, seed=3):
     fk = kinematics(model, q_a, model.true_geometry())
     rng = np.random.default_rng(seed)
     return (fk.p + 1e-3 * rng.standard_normal(fk.p.shape), q_a, fk.q_c, model.true_geometry())
-
-
-def _fd(fun, x, h):
-    cols = []
-    for j in range(x.shape[-1]):
-        e = np.zeros(x.shape[-1])
-        e[j] = h
-        cols.append((fun(x + e) - fun(x - e)) / (2 * h))
-    return np.stack(cols, axis=-1)
 
 
 @pytest.mark.parametrize(
@@ -55,7 +46,11 @@ def test_jacobians_against_finite_differences(model, block, value, arg):
         return model.evaluate(*a)[value]
 
     h = 1e-6 * max(1.0, float(np.abs(args[arg]).max()))
-    fd = _fd(fun, np.asarray(args[arg], float), h) if arg != 3 else _fd(fun, args[3], 1e-5)
+    fd = (
+        central_differences(fun, np.asarray(args[arg], float), h)
+        if arg != 3
+        else central_differences(fun, args[3], 1e-5)
+    )
     assert rel(b[block], fd) < 1e-6
 
 
