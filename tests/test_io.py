@@ -132,7 +132,9 @@ def test_result_round_trip(tmp_path):
     assert np.allclose(back.covariance, fit.covariance, rtol=1e-6, atol=0)  # inverted twice
     assert back.chi2 == pytest.approx(fit.chi2, rel=1e-12) and back.dof == fit.dof
     assert back.summary() == fit.summary()
-    assert np.allclose(read_geometry(tmp_path / "r.json", m), fit.g, rtol=0, atol=0)
+    assert np.allclose(
+        read_geometry(tmp_path / "r.json", m), fit.g, rtol=1e-15, atol=0
+    )  # JSON round trip
     (tmp_path / "x.json").write_text(json.dumps({"model": "tetra2dof", "parameters": []}))
     with pytest.raises(InputError, match="not a calibration result"):
         read_result(tmp_path / "x.json")
