@@ -138,18 +138,27 @@ def bench_H_warm(data: Data, K: int, repeats: int) -> dict:
     return dict(median_s=med, min_s=best, repeats=n, us_per_pose=1e6 * med / K)
 
 
-def bench_batch(data: Data, K: int, repeats: int, cache: dict) -> dict:
-    cal = Calibrator(data.model, fix=FIX, Sigma_as=data.Sigma)
-    med, best, n, res = _time(lambda: cal.fit(data.q[:K]), repeats)
-    cache[K] = res
-    return dict(
+def time_fit(cal: Calibrator, q: np.ndarray, repeats: int) -> tuple[dict, object]:
+    """A batch calibration of readings q timed (the row every batch case reports), and its
+    result."""
+    med, best, n, res = _time(lambda: cal.fit(q), repeats)
+    row = dict(
         median_s=med,
         min_s=best,
         repeats=n,
         iterations=int(res.iterations),
         converged=bool(res.converged),
-        us_per_pose=1e6 * med / K,
+        n_free=len(res.free),
+        us_per_pose=1e6 * med / len(q),
     )
+    return row, res
+
+
+def bench_batch(data: Data, K: int, repeats: int, cache: dict) -> dict:
+    row, cache[K] = time_fit(
+        Calibrator(data.model, fix=FIX, Sigma_as=data.Sigma), data.q[:K], repeats
+    )
+    return row
 
 
 def bench_joint(data: Data, K: int, repeats: int, solver, batch: dict) -> dict:
@@ -320,19 +329,7 @@ def bench_urdf(sizes: dict, seed: int, repeats: int) -> list[dict]:
         rows.append(dict(method="urdf_H_warm", K=K, median_s=med, min_s=best, repeats=n))
     cal = Calibrator(model, fix=dependent, Sigma_as=S)
     for K in sizes.get("urdf_batch", []):
-        med, best, n, res = _time(lambda K=K: cal.fit(q[:K]), repeats)
-        rows.append(
-            dict(
-                method="urdf_batch",
-                K=K,
-                median_s=med,
-                min_s=best,
-                repeats=n,
-                iterations=int(res.iterations),
-                converged=bool(res.converged),
-                n_free=len(cal.free),
-            )
-        )
+        rows.append(dict(method="urdf_batch", K=K, **time_fit(cal, q[:K], repeats)[0]))
     for r in rows:
         if r["K"]:
             r["us_per_pose"] = 1e6 * r["median_s"] / r["K"]
@@ -441,19 +438,7 @@ def run_hexapod(seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
                 rows.append(dict(method=method, K=K, **bench(data, K, repeats)))
         for K in sizes.get("batch", []):
             cal = Calibrator(data.model, fix=data.fix, Sigma_as=data.Sigma)
-            med, best, n, res = _time(lambda K=K, cal=cal: cal.fit(data.q[:K]), repeats)
-            rows.append(
-                dict(
-                    method="batch",
-                    K=K,
-                    median_s=med,
-                    min_s=best,
-                    repeats=n,
-                    iterations=int(res.iterations),
-                    converged=bool(res.converged),
-                    us_per_pose=1e6 * med / K,
-                )
-            )
+            rows.append(dict(method="batch", K=K, **time_fit(cal, data.q[:K], repeats)[0]))
     for r in rows:
         log(
             f"  hexapod {r['method']:<7} K={r['K']:>6}: {r['median_s']:.4g} s, "
