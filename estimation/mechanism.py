@@ -36,6 +36,10 @@ class Parameter:
     extra: bool = False  # optional parameter, not in the default set
 
 
+CORE = ("f_c", "f_s", "A_c", "B_a", "B_c", "A_s")  # the blocks of Compiled.core, in order
+PARAM = ("L_c", "L_s")
+
+
 @dataclass
 class Compiled:
     """Vectorised evaluators of the model and its Jacobians."""
@@ -62,7 +66,7 @@ def _compile(
                 scalar.append(sp.lambdify(list(args), exprs, modules="math", cse=True))
             stacked = template.copy()[None, :]
             try:
-                stacked[0, varying] = scalar[0](*np.hstack(columns).tolist())
+                stacked[0, varying] = scalar[0](*(c.item() for c in columns))
             except (
                 ValueError,
                 OverflowError,
@@ -307,17 +311,26 @@ class Mechanism:
         cols = [*p.T, *q_a.reshape(K, -1).T, *q_c.reshape(K, -1).T, *gcols]
         return cols, K
 
+    @staticmethod
+    def _named(blocks: list[np.ndarray], names: tuple[str, ...]) -> dict[str, np.ndarray]:
+        out = dict(zip(names, blocks, strict=True))
+        for f in ("f_c", "f_s"):  # column blocks -> (K, rows)
+            if f in out:
+                out[f] = out[f][..., 0]
+        return out
+
     def evaluate(self, p, q_a, q_c, g) -> dict[str, np.ndarray]:
         """f_c (K, n_fc), f_s (K, n_s), A_c, B_a, B_c, A_s (K, rows, cols) of eq. 1-2."""
-        cols, K = self._columns(p, q_a, q_c, g)
-        f_c, f_s, A_c, B_a, B_c, A_s = self.compiled.core(cols, K)
-        return dict(f_c=f_c[..., 0], f_s=f_s[..., 0], A_c=A_c, B_a=B_a, B_c=B_c, A_s=A_s)
+        return self._named(self.compiled.core(*self._columns(p, q_a, q_c, g)), CORE)
 
     def evaluate_param(self, p, q_a, q_c, g) -> dict[str, np.ndarray]:
         """L_c (K, n_fc, n_g) and L_s (K, n_s, n_g) of eq. 2."""
-        cols, K = self._columns(p, q_a, q_c, g)
-        L_c, L_s = self.compiled.param(cols, K)
-        return dict(L_c=L_c, L_s=L_s)
+        return self._named(self.compiled.param(*self._columns(p, q_a, q_c, g)), PARAM)
+
+    def evaluate_all(self, p, q_a, q_c, g) -> dict[str, np.ndarray]:
+        """``evaluate`` and ``evaluate_param`` at one point (a model whose blocks share work
+        overrides this: a URDF chain is walked once)."""
+        return dict(self.evaluate(p, q_a, q_c, g), **self.evaluate_param(p, q_a, q_c, g))
 
     def evaluate_tool(self, p, g) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tool point t(p, g) (K, n_t) and its Jacobians dt/dp, dt/dg (K, n_t, .)."""

@@ -144,12 +144,11 @@ def redundancy(
         # loop closure held exactly: the fitted pose is reached with (q_a', q_c), which is
         # then the inverse transform of p (the least squares of eq. 4 have zero residual
         # there); one evaluation at the solution gives f_s and the blocks of eq. 9
-        b = model.evaluate(fwd.p, fwd.q_a, fwd.q_c, g)
+        b = fwd.blocks if jacobians else model.evaluate(fwd.p, fwd.q_a, fwd.q_c, g)
         q_a_h = fwd.q_a
         scale = 1.0 + np.abs(fwd.x).max(axis=1)
         converged = fwd.converged & np.all(np.abs(b["f_c"]) <= 1e-8 * scale[:, None], axis=1)
         if jacobians:
-            b.update(fwd.param_blocks)  # at the same point
             A_c_minus, L_c_minus, ok = inverse_jacobians(model, b)
             converged &= ok
     else:

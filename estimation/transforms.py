@@ -16,85 +16,204 @@ Forward-transform forms:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 from redcal.estimation import FORMS
 from redcal.estimation.mechanism import Mechanism
+from scipy.linalg import lapack
 
 
 # batched linear algebra ------------------------------------------------------------
-def lstsq(A: np.ndarray, b: np.ndarray, rcond: float = 1e-13) -> tuple[np.ndarray, np.ndarray]:
-    """Batched min ||A x - b|| by Householder QR (LAPACK, one call for all poses), then
-    Q^T b and a back substitution vectorised over the pose axis.
+def _finite(*arrays: np.ndarray | None) -> np.ndarray:
+    """(K,) mask of the poses whose entries are all finite in every (K, ...) array given."""
+    arrays = [a for a in arrays if a is not None]
+    if len(arrays[0]) == 1:  # one pose: a scalar test per array is ~3x cheaper
+        ok = True
+        for a in arrays:
+            ok = ok and bool(np.isfinite(a).all())
+        return np.array([ok])
+    ok = np.isfinite(arrays[0]).reshape(len(arrays[0]), -1).all(axis=1)
+    for a in arrays[1:]:
+        ok &= np.isfinite(a).reshape(len(a), -1).all(axis=1)
+    return ok
 
-    A (K, m, n) with m >= n, b (K, m, k) -> x (K, n, k) and a mask of the poses whose A
-    has full column rank (the others get x = 0). The loop runs over columns, not poses.
-    """
-    K, m, n = A.shape
-    ok = np.all(np.isfinite(A), axis=(1, 2)) & np.all(np.isfinite(b), axis=(1, 2))
+
+@functools.cache
+def _upper(n: int) -> np.ndarray:
+    return np.triu(np.ones((n, n)))
+
+
+# One pose (an online update) calls LAPACK directly: numpy's stacked qr costs ~12 us of
+# call overhead where dgeqrf + dorgqr take ~2, and a Python loop over the columns of a
+# back substitution ~20 us where dtrtrs takes ~1 (measured at 5 x 4 and 7 x 7).
+def _qr(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Reduced Householder QR of every pose's A (K, m, n), m >= n: Q (K, m, n), R (K, n, n)."""
+    if len(A) > 1:
+        return np.linalg.qr(A)
+    qr, tau, _, _ = lapack.dgeqrf(A[0])
+    Q, _, _ = lapack.dorgqr(qr, tau)
+    return Q[None], (qr[: A.shape[2]] * _upper(A.shape[2]))[None]
+
+
+def _back(R: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """x = R^-1 y for upper triangular R (K, n, n) with a non-zero diagonal, y (K, n, k)."""
+    n = R.shape[1]
     if n == 0:
-        return np.zeros((K, 0, b.shape[-1])), ok
-    Q, R = np.linalg.qr(np.where(ok[:, None, None], A, 0.0))
-    diag = np.diagonal(R, axis1=1, axis2=2)
-    scale = np.abs(diag).max(axis=1, initial=0.0)
-    ok &= np.all(np.abs(diag) > rcond * np.maximum(scale, 1e-300)[:, None], axis=1)
-    y = Q.mT @ np.where(ok[:, None, None], b, 0.0)
-    d = np.where(ok[:, None], diag, 1.0)
-    x = np.empty((K, n, b.shape[-1]))
-    for j in range(n - 1, -1, -1):
+        return np.zeros((len(R), 0, y.shape[2]))
+    if len(R) == 1:
+        return lapack.dtrtrs(R[0], y[0])[0][None]
+    x = np.empty(y.shape)
+    d = np.diagonal(R, axis1=1, axis2=2)
+    for j in range(n - 1, -1, -1):  # over columns, vectorised over poses
         acc = y[:, j] - np.einsum("ki,kij->kj", R[:, j, j + 1 : n], x[:, j + 1 : n])
         x[:, j] = acc / d[:, j, None]
-    x[~ok] = 0.0
-    return x, ok
+    return x
+
+
+def _inverse(A: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of every pose's square A (LU); singular poses and those not ``ok`` get the
+    identity and ok = False."""
+    if len(A) == 1 and ok[0]:
+        lu, piv, info = lapack.dgetrf(A[0])
+        if info == 0:
+            A_inv, info = lapack.dgetri(lu, piv)
+            if info == 0:
+                return A_inv[None], ok
+    if ok.all():
+        try:
+            return np.linalg.inv(A), ok
+        except np.linalg.LinAlgError:
+            pass
+    ok = ok & (np.abs(np.linalg.det(np.where(ok[:, None, None], A, 0.0))) > 0)
+    return np.linalg.inv(np.where(ok[:, None, None], A, np.eye(A.shape[-1]))), ok
+
+
+@dataclass
+class Factor:
+    """Every pose's factorisation of  min ||r + J dx||  subject to  c + C dx = 0: the
+    elimination dx_d = a + B dx_i of the leading m_c unknowns (a = -C_d^-1 c,
+    B = -C_d^-1 C_i) and the QR of the reduced Jacobian J_d B + J_i. Built once by
+    ``factor``, solved for any right-hand sides at the same C and J: eq. 14's sensitivity
+    uses the last Newton step's."""
+
+    m_c: int
+    ok: np.ndarray  # (K,) C_d regular and the reduced Jacobian of full column rank
+    C_inv: np.ndarray | None = None  # (K, m_c, m_c)
+    B: np.ndarray | None = None  # (K, m_c, n - m_c)
+    J_d: np.ndarray | None = None  # (K, m_r, m_c)
+    Q: np.ndarray | None = None  # (K, m_r, n - m_c)
+    R: np.ndarray | None = None  # (K, n - m_c, n - m_c), identity at poses not ok
+    P: np.ndarray | None = None  # (K, n - m_c, m_r) = R^-1 Q^T, made for many right-hand sides
+
+    def _reduced(self, rhs: np.ndarray) -> np.ndarray:
+        """argmin ||rhs + A dx_i|| for the reduced Jacobian A = Q R: -R^-1 Q^T rhs. With more
+        right-hand sides than residuals (eq. 14's sensitivity: one per parameter) through
+        the operator R^-1 Q^T, made once: a back substitution per parameter costs ~5x more
+        (measured on the hexapod, 45 parameters)."""
+        if rhs.shape[2] <= rhs.shape[1]:
+            return -_back(self.R, self.Q.mT @ rhs)
+        if self.P is None:
+            self.P = _back(self.R, self.Q.mT)
+        return -(self.P @ rhs)
+
+    def solve(self, c: np.ndarray | None, r: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """dx (K, n, k) for c (K, m_c, k) and r (K, m_r, k), and the mask of poses whose
+        systems were regular and right-hand sides finite (the others get dx = 0)."""
+        ok = self.ok & _finite(c, r)
+        if self.m_c:
+            a = -(self.C_inv @ c)
+            if self.Q is None:
+                dx = a
+            else:
+                dx_i = self._reduced(r + self.J_d @ a)
+                dx = np.concatenate([a + self.B @ dx_i, dx_i], axis=1)
+        else:
+            dx = self._reduced(r)
+        if not ok.all():
+            dx[~ok] = 0.0
+        return dx, ok
+
+    def put(self, rows: np.ndarray, other: Factor) -> None:
+        """Take the factorisation of the poses ``rows`` from ``other`` (a Newton iteration
+        on the poses still moving)."""
+        for f in ("ok", "C_inv", "B", "J_d", "Q", "R"):
+            mine = getattr(self, f)
+            if mine is not None:
+                mine[rows] = getattr(other, f)
+        self.P = None
+
+
+def factor(C: np.ndarray | None, J: np.ndarray | None, rcond: float = 1e-13) -> Factor:
+    """Factorise  min ||r + J dx||  subject to  c + C dx = 0  for every pose.
+
+    C (K, m_c, n), J (K, m_r, n); either may be None. The constraints are eliminated, not
+    weighted: the leading m_c unknowns depend on the others through C = [C_d | C_i] (C_d
+    square, regular at a non-singular pose), and the least-squares problem left in the
+    independent unknowns is solved by Householder QR (LAPACK, one call for all poses). A
+    pose is not ``ok`` when C_d is singular or the reduced Jacobian's column rank is below
+    full (|R_jj| <= rcond max |R_ii|)."""
+    m_c = 0 if C is None else C.shape[1]
+    out = Factor(m_c, None)
+    if m_c:
+        n = C.shape[2]
+        if m_c > n:
+            raise ValueError(f"{m_c} constraints on {n} unknowns")
+        out.C_inv, ok = _inverse(C[:, :, :m_c], _finite(C))
+        out.B = -(out.C_inv @ C[:, :, m_c:])
+        if J is None or n == m_c:
+            out.ok = ok
+            return out
+        out.J_d = J[:, :, :m_c]
+        A = out.J_d @ out.B + J[:, :, m_c:]
+        ok = ok & _finite(A)
+    else:
+        A = J
+        ok = _finite(A)
+    if not ok.all():
+        A = np.where(ok[:, None, None], A, 0.0)
+    K, m_r, n_i = A.shape
+    if n_i == 0:
+        out.Q, out.R = np.zeros((K, m_r, 0)), np.zeros((K, 0, 0))
+        out.ok = ok
+        return out
+    out.Q, out.R = _qr(A)
+    diag = np.abs(np.diagonal(out.R, axis1=1, axis2=2))
+    ok &= diag.min(axis=1) > rcond * diag.max(axis=1)
+    if not ok.all():
+        out.R[~ok] = np.eye(n_i)
+    out.ok = ok
+    return out
+
+
+def lstsq(A: np.ndarray, b: np.ndarray, rcond: float = 1e-13) -> tuple[np.ndarray, np.ndarray]:
+    """Batched min ||A x - b|| (A (K, m, n), m >= n; b (K, m, k)) -> x (K, n, k) and a mask
+    of the poses whose A has full column rank (the others get x = 0); see ``factor``."""
+    return factor(None, A, rcond).solve(None, -b)
 
 
 def _solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Batched square solve (LU); singular or non-finite poses get x = 0 and ok = False.
-
-    With more right-hand sides than unknowns the LU inverse times b is used: numpy's
-    stacked solve costs about 8x more there (measured: 6 x 6 with 51 right-hand sides on
-    4096 poses, 49 ms against 6 ms), for the same accuracy at regular poses."""
-    ok = np.all(np.isfinite(A), axis=(1, 2))
-    many = b.shape[-1] > A.shape[-1]
-    if ok.all():
-        try:
-            return (np.linalg.inv(A) @ b if many else np.linalg.solve(A, b)), ok
-        except np.linalg.LinAlgError:
-            pass
-    ok &= np.abs(np.linalg.det(np.where(ok[:, None, None], A, 0.0))) > 0
-    A = np.where(ok[:, None, None], A, np.eye(A.shape[-1]))
-    b = np.where(ok[:, None, None], b, 0.0)
-    x = np.linalg.inv(A) @ b if many else np.linalg.solve(A, b)
-    x[~ok] = 0.0
+    """Batched square solve A x = b by the LU inverse times b (numpy's stacked solve costs
+    about 8x more with more right-hand sides than unknowns, measured: 6 x 6 with 51 of them
+    on 4096 poses, 49 ms against 6 ms); singular or non-finite poses get x = 0, ok = False."""
+    A_inv, ok = _inverse(A, _finite(A))
+    x = A_inv @ b
+    ok = ok & _finite(x)
+    if not ok.all():
+        x[~ok] = 0.0
     return x, ok
 
 
 def constrained_lstsq(
     c: np.ndarray | None, C: np.ndarray | None, r: np.ndarray | None, J: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Batched  min ||r + J dx||  subject to  c + C dx = 0.
+    """Batched  min ||r + J dx||  subject to  c + C dx = 0  (see ``factor``).
 
     c (K, m_c, k), C (K, m_c, n), r (K, m_r, k), J (K, m_r, n); either pair may be None.
-    The constraints are eliminated, not weighted: the leading m_c unknowns depend on the
-    others through C = [C_d | C_i] (C_d square, regular at a non-singular pose), and the
-    remaining least-squares problem in the independent unknowns is solved by QR.
     Returns dx (K, n, k) and a mask of poses whose linear systems were regular.
     """
-    if C is None or C.shape[1] == 0:
-        return lstsq(J, -r)
-    K, m_c, n = C.shape
-    if m_c > n:
-        raise ValueError(f"{m_c} constraints on {n} unknowns")
-    k = c.shape[-1]
-    # dx_d = a + B dx_i  with  a = -C_d^-1 c,  B = -C_d^-1 C_i   (one LU for both)
-    ab, ok = _solve(C[:, :, :m_c], -np.concatenate([c, C[:, :, m_c:]], axis=2))
-    a, B = ab[:, :, :k], ab[:, :, k:]
-    if n == m_c or J is None:
-        return a, ok
-    J_d, J_i = J[:, :, :m_c], J[:, :, m_c:]
-    dx_i, ok_i = lstsq(J_d @ B + J_i, -(r + J_d @ a))
-    return np.concatenate([a + B @ dx_i, dx_i], axis=1), ok & ok_i
+    return factor(C, J).solve(c, r)
 
 
 def left(W: np.ndarray, A: np.ndarray) -> np.ndarray:
@@ -142,53 +261,76 @@ def reading_covariance(model: Mechanism, sigma_a: float, sigma_s: float) -> np.n
 @dataclass
 class Solution:
     """One batched Newton solve: the state x (K, n), per-pose convergence and iterations,
-    and the model blocks at the last linearisation point."""
+    and the model blocks and the step's factorisation at each pose's last linearisation."""
 
     x: np.ndarray
     converged: np.ndarray
     iterations: np.ndarray
     blocks: dict
-    C: np.ndarray | None = None
-    J: np.ndarray | None = None
+    factor: Factor
 
 
 ETOL = 1e-12  # relative error left after the last step, estimated from the convergence rate
 
 
+def _take(a: np.ndarray | None, rows: np.ndarray | None) -> np.ndarray | None:
+    """The poses ``rows`` of a per-pose array (all of them for None); a shared g stays."""
+    return a if rows is None or a is None or a.ndim < 2 else a[rows]
+
+
+def _put(store: dict, rows: np.ndarray, new: dict) -> None:
+    for k, v in new.items():
+        if not store[k].flags.writeable:  # a broadcast constant block
+            store[k] = store[k].copy()
+        store[k][rows] = v
+
+
 def _newton(linearise, x0: np.ndarray, max_iter: int, xtol: float) -> Solution:
-    """Gauss-Newton on all poses at once. ``linearise(x)`` returns (c, C, r, J, blocks).
+    """Gauss-Newton on all poses at once. ``linearise(x, rows)`` returns (c, C, r, J, blocks)
+    at the states x of the poses ``rows`` (None: all poses).
 
     A pose has converged when its step is below ``xtol`` (relative), or when the error left
     after it, estimated as step * (step / previous step), is below ETOL: with the fast
-    convergence of these small-residual problems that saves the last, confirming step."""
+    convergence of these small-residual problems that saves the last, confirming step.
+    Each iteration works on the poses still moving only; a pose whose system is singular
+    or whose step is not finite stops there, not converged."""
     x = np.array(x0, float)
     K = x.shape[0]
     iterations = np.zeros(K, int)
     done = np.zeros(K, bool)
-    ok = np.ones(K, bool)
-    previous = np.full(K, np.inf)
-    for _ in range(max_iter):
-        c, C, r, J, blocks = linearise(x)
-        dx, regular = constrained_lstsq(
-            None if c is None else c[..., None], C, None if r is None else r[..., None], J
-        )
+    previous = np.zeros(K)  # each pose's last step (> 0 for every pose still moving)
+    rows = np.arange(K)  # the poses still moving
+    blocks = fac = None
+    for it in range(max_iter):
+        sel = None if len(rows) == K else rows
+        xs = x if sel is None else x[rows]
+        c, C, r, J, b = linearise(xs, sel)
+        f = factor(C, J)
+        dx, ok = f.solve(None if c is None else c[..., None], None if r is None else r[..., None])
         dx = dx[..., 0]
-        ok = regular & np.all(np.isfinite(dx), axis=1)
-        dx[~ok] = 0.0
-        step = np.max(np.abs(dx) / (1.0 + np.abs(x)), axis=1, initial=0.0)
-        known = np.isfinite(previous) & (previous > 0)
-        rate = np.divide(step, previous, out=np.ones_like(step), where=known)
-        small = (step <= xtol) | (step * np.minimum(1.0, rate) <= ETOL)
-        previous = np.where(done, previous, step)
-        iterations += ~done
-        x = x + np.where(done[:, None], 0.0, dx)
-        done |= small & ok
-        if done.all():
+        ok &= np.isfinite(dx).all(axis=1)
+        if not ok.all():
+            dx[~ok] = 0.0
+        step = (np.abs(dx) / (1.0 + np.abs(xs))).max(axis=1, initial=0.0)
+        left_after = step if it == 0 else step * np.minimum(1.0, step / previous[rows])
+        small = (step <= xtol) | (left_after <= ETOL)
+        if sel is None:
+            blocks, fac = b, f
+            x += dx
+        else:
+            _put(blocks, rows, b)
+            fac.put(rows, f)
+            x[rows] += dx
+        previous[rows] = step
+        iterations[rows] += 1
+        done[rows[small & ok]] = True
+        rows = rows[~small & ok]
+        if not len(rows):
             break
-    # blocks are those of the last linearisation, one converged step away from x; whether
-    # the loop closure holds at x is checked by the callers that evaluate the model there
-    converged = done & np.all(np.isfinite(x), axis=1)
-    return Solution(x, converged, iterations, blocks, C, J)
+    # blocks are those of each pose's last linearisation, one converged step away from x;
+    # whether the loop closure holds at x is checked by the callers that evaluate there
+    converged = done & np.isfinite(x).all(axis=1)
+    return Solution(x, converged, iterations, blocks, fac)
 
 
 def _as2d(v: np.ndarray, n: int, K: int | None = None) -> np.ndarray:
@@ -233,14 +375,15 @@ def inverse(
     """
     p = _as2d(p, model.n_p)
     K = p.shape[0]
+    g = np.asarray(g, float)
     q_a0 = model.actuator_ranges.mean(axis=1) if q_a0 is None else q_a0
     q_c0 = model.q_c0 if q_c0 is None else q_c0
     x0 = np.hstack([_as2d(q_a0, model.n_a, K), _as2d(q_c0, model.n_c, K)])
     W_c = np.eye(model.n_fc) if M_c is None else np.linalg.cholesky(M_c).T
     n_a = model.n_a
 
-    def linearise(x):
-        b = model.evaluate(p, x[:, :n_a], x[:, n_a:], g)
+    def linearise(x, rows):
+        b = model.evaluate(_take(p, rows), x[:, :n_a], x[:, n_a:], _take(g, rows))
         B = np.concatenate([b["B_a"], b["B_c"]], axis=2)
         return None, None, b["f_c"] @ W_c.T, left(W_c, B), b
 
@@ -261,9 +404,10 @@ def inverse_jacobians(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A_c^- = dq_a/dp and L_c^- = dq_a/dg of the inverse transform (eq. 7-9), solved as the
     least-squares problem behind eq. 9 (no normal equations), from the blocks at a solution."""
-    W_c = np.eye(model.n_fc) if W_c is None else W_c
-    WB = left(W_c, np.concatenate([b["B_a"], b["B_c"]], axis=2))
-    rhs = -left(W_c, np.concatenate([b["A_c"], b["L_c"]], axis=2))
+    WB = np.concatenate([b["B_a"], b["B_c"]], axis=2)
+    rhs = -np.concatenate([b["A_c"], b["L_c"]], axis=2)
+    if W_c is not None:
+        WB, rhs = left(W_c, WB), left(W_c, rhs)
     # a square system (as many loop closures as joints) has the exact solution
     d, ok = (_solve if WB.shape[1] == WB.shape[2] else lstsq)(WB, rhs)
     return d[:, : model.n_a, : model.n_p], d[:, : model.n_a, model.n_p :], ok
@@ -283,6 +427,7 @@ class Forward:
     x: np.ndarray
     L_plus: np.ndarray | None = None
     param_blocks: dict | None = None  # L_c, L_s at the solution (with jacobians)
+    blocks: dict | None = None  # every block of eq. 1-2 at the solution (with jacobians)
     dx_dg: np.ndarray | None = None  # (K, n_x, n_g) sensitivity of the whole state
     g: np.ndarray | None = None  # the geometry it was solved at
 
@@ -290,41 +435,41 @@ class Forward:
 def _forward_parts(model, form, q_a, q_s, W, W_s, W_c):
     """State layout, linearisation and parameter sensitivity of one forward form."""
     n_p, n_c, n_a = model.n_p, model.n_c, model.n_a
-    K = q_a.shape[0]
     use_s = q_s is not None
 
     if form == "ml":
+        W_a_part, W_s_part = W[:, :n_a], W[:, n_a:]
 
-        def split(x):
+        def split(x, rows=None):
             return x[:, :n_p], x[:, n_p + n_c :], x[:, n_p : n_p + n_c]
 
-        def linearise(x, g):
+        def linearise(x, g, rows):
             p, qa, qc = split(x)
-            b = model.evaluate(p, qa, qc, g)
+            b = model.evaluate(p, qa, qc, _take(g, rows))
             C = np.concatenate([b["A_c"], b["B_c"], b["B_a"]], axis=2)
-            e = np.hstack([qa - q_a, b["f_s"] - q_s])
-            Jx = np.zeros((K, model.n_q, n_p + n_c + n_a))
-            Jx[:, :n_a, n_p + n_c :] = np.eye(n_a)
-            Jx[:, n_a:, :n_p] = b["A_s"]
-            return b["f_c"], C, e @ W.T, left(W, Jx), b
+            e = np.concatenate([qa - _take(q_a, rows), b["f_s"] - _take(q_s, rows)], axis=1)
+            # W times the residual Jacobian [[0, 0, I], [A_s, 0, 0]] by state (p, q_c, q_a')
+            WJ = np.zeros((len(x), model.n_q, n_p + n_c + n_a))
+            WJ[:, :, :n_p] = W_s_part @ b["A_s"]
+            WJ[:, :, n_p + n_c :] = W_a_part
+            return b["f_c"], C, e @ W.T, WJ, b
 
-        def sensitivity(bp):
-            r_g = np.concatenate([np.zeros((K, n_a, bp["L_s"].shape[2])), bp["L_s"]], axis=1)
-            return bp["L_c"], left(W, r_g)
+        def sensitivity(bp):  # W times the residuals' g-Jacobian [0; L_s]
+            return bp["L_c"], W_s_part @ bp["L_s"]
 
         return split, linearise, sensitivity
 
-    def split(x):
-        return x[:, :n_p], q_a, x[:, n_p:]
+    def split(x, rows=None):
+        return x[:, :n_p], _take(q_a, rows), x[:, n_p:]
 
-    def linearise(x, g):
-        p, qa, qc = split(x)
-        b = model.evaluate(p, qa, qc, g)
+    def linearise(x, g, rows):
+        p, qa, qc = split(x, rows)
+        b = model.evaluate(p, qa, qc, _take(g, rows))
         C = np.concatenate([b["A_c"], b["B_c"]], axis=2)
         r = J = None
         if use_s:
-            r = (b["f_s"] - q_s) @ W_s.T
-            J = np.concatenate([left(W_s, b["A_s"]), np.zeros((K, model.n_s, n_c))], axis=2)
+            r = (b["f_s"] - _take(q_s, rows)) @ W_s.T
+            J = np.concatenate([left(W_s, b["A_s"]), np.zeros((len(x), model.n_s, n_c))], axis=2)
         if W_c is None:
             return b["f_c"], C, r, J, b
         rc, Jc = b["f_c"] @ W_c.T, left(W_c, C)
@@ -364,6 +509,7 @@ def forward(
         raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
     q_a = _as2d(q_a, model.n_a)
     K = q_a.shape[0]
+    g = np.asarray(g, float)
     if q_s is not None:
         q_s = _as2d(q_s, model.n_s)
     if form == "ml" and q_s is None:
@@ -384,16 +530,15 @@ def forward(
             np.broadcast_to(model.q_c0, (K, model.n_c)),
         ]
         x0 = np.hstack(parts + ([q_a] if form == "ml" else []))
-    sol = _newton(lambda x: linearise(x, g), x0, max_iter, xtol)
+    sol = _newton(lambda x, rows: linearise(x, g, rows), x0, max_iter, xtol)
     p, qa, qc = split(sol.x)
-    out = Forward(p, qc, np.array(qa), sol.converged, sol.iterations, sol.x, g=np.asarray(g, float))
+    out = Forward(p, qc, np.array(qa), sol.converged, sol.iterations, sol.x, g=g)
     if jacobians:
         # eq. 14: differentiate the (constrained) fit by g, with the Jacobians of the last
         # Newton step (the step taken after them is below xtol)
-        C, J = sol.C, sol.J
-        bp = model.evaluate_param(p, qa, qc, g)
-        c_g, r_g = sensitivity(bp)
-        dx, ok = constrained_lstsq(c_g, C if c_g is not None else None, r_g, J)
+        out.blocks = model.evaluate_all(p, qa, qc, g)
+        bp = {k: out.blocks[k] for k in ("L_c", "L_s")}
+        dx, ok = sol.factor.solve(*sensitivity(bp))
         out.L_plus = dx[:, : model.n_p, :]
         out.param_blocks = bp
         out.dx_dg = dx

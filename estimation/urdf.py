@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 import sympy as sp
 from redcal.estimation.errors import InputError
-from redcal.estimation.mechanism import Compiled, Mechanism, Parameter
+from redcal.estimation.mechanism import CORE, PARAM, Compiled, Mechanism, Parameter
 from scipy.linalg import null_space
 from scipy.spatial.transform import Rotation
 
@@ -427,24 +427,32 @@ class SerialChain(Mechanism):
                 L = np.concatenate([L, Jinv @ w_g.transpose(0, 2, 1)], axis=1)
         return f, A, L
 
-    def _core(self, columns: list, K: int) -> list[np.ndarray]:
+    def _blocks(self, columns: list, K: int, core: bool, params: bool) -> list[np.ndarray]:
+        """The blocks of Compiled.core (``core``) and Compiled.param (``params``), from one
+        walk along the chain."""
         theta, g = self._unpack(columns, K)
-        q_a = np.column_stack([np.broadcast_to(c, (K,)) for c in columns[self.n_a : 2 * self.n_a]])
-        f_s, A_s, _ = self._measurements(theta, g, params=False)
-        eye = np.broadcast_to(np.eye(self.n_a), (K, self.n_a, self.n_a))
-        return [
-            (theta - q_a)[..., None],
-            f_s[..., None],
-            eye,
-            -eye,
-            np.zeros((K, self.n_a, 0)),
-            A_s,
-        ]
+        f_s, A_s, L_s = self._measurements(theta, g, params=params)
+        out = []
+        if core:
+            q_a = np.column_stack(
+                [np.broadcast_to(c, (K,)) for c in columns[self.n_a : 2 * self.n_a]]
+            )
+            eye = np.broadcast_to(np.eye(self.n_a), (K, self.n_a, self.n_a))
+            out += [(theta - q_a)[..., None], f_s[..., None], eye, -eye]
+            out += [np.zeros((K, self.n_a, 0)), A_s]
+        if params:
+            out += [np.zeros((K, self.n_a, len(self.g))), L_s]
+        return out
+
+    def _core(self, columns: list, K: int) -> list[np.ndarray]:
+        return self._blocks(columns, K, core=True, params=False)
 
     def _param(self, columns: list, K: int) -> list[np.ndarray]:
-        theta, g = self._unpack(columns, K)
-        _, _, L_s = self._measurements(theta, g, params=True)
-        return [np.zeros((K, self.n_a, len(self.g))), L_s]
+        return self._blocks(columns, K, core=False, params=True)
+
+    def evaluate_all(self, p, q_a, q_c, g) -> dict[str, np.ndarray]:
+        blocks = self._blocks(*self._columns(p, q_a, q_c, g), core=True, params=True)
+        return self._named(blocks, CORE + PARAM)
 
     def evaluate_tool(self, p, g) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The measured points (K, 3 n_pts) (the tool point for ``measure = "pose"``) and

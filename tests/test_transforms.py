@@ -163,6 +163,53 @@ def test_constrained_lstsq_against_the_kkt_system():
     assert not ok[2] and ok[[0, 1, 3]].all()
 
 
+def test_one_pose_path_and_many_right_hand_sides_give_the_batched_solution():
+    """One pose calls LAPACK directly (online updates); more right-hand sides than residuals
+    go through the operator R^-1 Q^T (eq. 14's sensitivity). Both give the batched answer
+    and flag a singular or non-finite pose alike; column by column is the reference."""
+    rng = np.random.default_rng(7)
+    K, n, m_c, m_r = 6, 9, 4, 7
+    C = rng.standard_normal((K, m_c, n))
+    J = rng.standard_normal((K, m_r, n)) * np.logspace(-3, 3, n)
+    C[2, :, :m_c] = 0.0  # eliminated block singular
+    J[4, 0, 0] = np.nan
+    expect = [True, True, False, True, False, True]
+    for k in (1, 3 * m_r):
+        c, r = rng.standard_normal((K, m_c, k)), rng.standard_normal((K, m_r, k))
+        dx, ok = constrained_lstsq(c, C, r, J)
+        assert ok.tolist() == expect and not dx[~ok].any()
+        by_column = np.concatenate(
+            [constrained_lstsq(c[..., j : j + 1], C, r[..., j : j + 1], J)[0] for j in range(k)],
+            axis=2,
+        )
+        assert rel(dx, by_column) < 1e-12
+        for i in range(K):
+            one, ok1 = constrained_lstsq(c[i : i + 1], C[i : i + 1], r[i : i + 1], J[i : i + 1])
+            assert ok1.tolist() == [expect[i]] and rel(one[0], dx[i]) < 1e-12
+    A, b = J[:, :, :5].copy(), rng.standard_normal((K, m_r, 2))
+    A[1, :, 3] = A[1, :, 0]  # rank deficient
+    x, ok = lstsq(A, b)
+    assert ok.tolist() == [True, False, True, True, False, True]
+    for i in range(K):
+        one, ok1 = lstsq(A[i : i + 1], b[i : i + 1])
+        assert ok1[0] == ok[i] and rel(one[0], x[i]) < 1e-12
+
+
+def test_a_pose_solves_the_same_alone_or_in_a_batch(model):
+    """Newton iterations work on the poses still moving, and one pose takes the LAPACK path:
+    neither may change a pose's Delta_q or H (cold start at the nominal geometry)."""
+    g, S, _, q0 = scenario(model)
+    q = q0 + np.random.default_rng(3).standard_normal(q0.shape) * np.sqrt(np.diag(S))
+    batch = redundancy(model, q, model.nominal, S)
+    assert batch.converged.all()
+    its = batch.fwd.iterations
+    for i in (0, int(np.argmin(its)), int(np.argmax(its))):
+        one = redundancy(model, q[i : i + 1], model.nominal, S)
+        assert one.converged[0]
+        assert rel(one.delta_q[0], batch.delta_q[i]) < 1e-9
+        assert rel(one.H[0], batch.H[i]) < 1e-9
+
+
 def test_newton_converges_from_nominal_over_the_whole_workspace(model):
     from redcal.estimation.simulate import grid
 
