@@ -60,13 +60,14 @@ def _compile(
     scalar: list = []  # the same code on floats (math module): one pose costs ~10x less
     shapes = [b.shape for b in blocks]
 
-    def evaluate(columns: list[np.ndarray], K: int) -> list[np.ndarray]:
+    def evaluate(columns: list, K: int) -> list[np.ndarray]:
+        """``columns``: one array (K,) or scalar per argument; plain floats for K = 1."""
         if K == 1:
             if not scalar:
                 scalar.append(sp.lambdify(list(args), exprs, modules="math", cse=True))
             stacked = template.copy()[None, :]
             try:
-                stacked[0, varying] = scalar[0](*(c.item() for c in columns))
+                stacked[0, varying] = scalar[0](*columns)
             except (
                 ValueError,
                 OverflowError,
@@ -307,6 +308,10 @@ class Mechanism:
         g = np.asarray(g, float)
         if g.shape[-1] != len(self.g):
             raise ValueError(f"g has {g.shape[-1]} entries, model {self.name} has {len(self.g)}")
+        if K == 1 and g.size == len(self.g):  # one pose: plain floats, as the scalar code takes
+            return [*p.ravel().tolist(), *q_a.ravel().tolist(), *q_c.ravel().tolist()] + (
+                g.ravel().tolist()
+            ), 1
         gcols = list(g.T) if g.ndim == 2 else list(g)
         cols = [*p.T, *q_a.reshape(K, -1).T, *q_c.reshape(K, -1).T, *gcols]
         return cols, K
