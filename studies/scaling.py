@@ -95,7 +95,8 @@ SIZES = {
 }
 URDF_ROBOT = ("panda_description/urdf/panda.urdf", "panda_link0", "panda_hand_tcp")
 BUDGET = 15.0  # seconds of repeats per case before the median is taken
-ONLINE_UPDATES = 200  # single-pose updates timed after the first K (median)
+ONLINE_UPDATES = 2000  # single-pose updates timed after the first K: > 1 s, so the default
+# checkpoint policy (at most every ~1 s) writes the state during them
 
 
 def _time(fn: Callable[[], object], repeats: int, budget: float = BUDGET):
