@@ -102,7 +102,8 @@ class Mechanism:
     actuator_names, sensor_names: reading (CSV column) names, q_a then q_s.
     actuator_ranges: (n_a, 2) reference range of each actuator (grids, designs).
     actuator_limits: (n_a, 2) travel limits: readings outside are not reachable.
-    p0, q_c0: nominal start of the Newton iterations.
+    p0, q_c0: nominal pose and non-actuated joints, where the Newton iterations start from
+        (the forward transform from a first-order prediction about them).
     length_unit: the unit of lengths in readings and parameters (``mm``, or ``m`` for URDF
         models); readings files are in this unit.
     reading_units: the unit of each reading (``length_unit`` or ``rad``), in reading order;
@@ -117,8 +118,9 @@ class Mechanism:
     start: readings (K, n_q) -> a starting geometry (e.g. a base frame found by rigid
         registration), used where no start is given.
     pose_start: actuator readings q_a (K, n_a) -> the forward transform's starting poses
-        (K, n_p) (default: p0 for every pose), e.g. the joints themselves for a serial chain
-        whose pose is its joint configuration.
+        (K, n_p), e.g. the joints themselves for a serial chain whose pose is its joint
+        configuration (default: the first-order prediction from p0, see
+        ``transforms.start``).
     """
 
     name: str
@@ -149,6 +151,7 @@ class Mechanism:
     _compiled: Compiled | None = field(default=None, repr=False)
     _tool: Callable | None = field(default=None, repr=False)
     _fingerprint: str | None = field(default=None, repr=False)
+    _start: tuple | None = field(default=None, repr=False)  # transforms.start's map
 
     def __post_init__(self) -> None:
         self.actuator_ranges = np.asarray(self.actuator_ranges, float).reshape(-1, 2)

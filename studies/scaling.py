@@ -11,8 +11,9 @@ cold and warm, and batch calibration, at K = 1,000 and 10,000 (``run_hexapod``).
 Measured, as wall-clock medians of up to R repeats in one process (fewer when a case's repeats
 pass a time budget), after a warm-up that compiles the model:
 
-- ``H``: Delta_q and H of all poses at the nominal geometry from the nominal pose (a cold
-  start 0.3 mm of geometry away from the readings: the slowest case), us/pose;
+- ``H``: Delta_q and H of all poses at the nominal geometry from the default start (the
+  first-order prediction from the nominal pose: a cold start 0.3 mm of geometry away from
+  the readings, the slowest case), us/pose;
 - ``H_warm``: the same at the true geometry, warm-started from an evaluation at a geometry
   1e-4 mm away (what every iteration of a calibration does), us/pose;
 - ``batch``: Calibrator(fix=["l_post"]).fit from nominal (GTSAM, block factors), seconds;

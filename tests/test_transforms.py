@@ -3,11 +3,20 @@
 batched linear algebra against independent solvers, and per-pose convergence flags."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from redcal.estimation.mechanisms import get
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import random_settings, true_readings
-from redcal.estimation.transforms import constrained_lstsq, forward, inverse, kinematics, lstsq
+from redcal.estimation.transforms import (
+    constrained_lstsq,
+    forward,
+    inverse,
+    kinematics,
+    lstsq,
+    start,
+)
 
 from .conftest import rel, scenario
 
@@ -210,6 +219,24 @@ def test_a_pose_solves_the_same_alone_or_in_a_batch(model):
         assert rel(one.H[0], batch.H[i]) < 1e-9
 
 
+@pytest.mark.parametrize("name", ["tetra2dof", "hexapod"])
+def test_default_start_is_the_first_order_prediction_from_p0(name):
+    """The forward transform's default start expands the loop closure about p0: at the
+    actuator readings of p0 it is p0, and a move dq_a leaves f_c of second order in dq_a."""
+    model = get(name)
+    inv = inverse(model, model.p0[None], model.nominal)
+    p, _ = start(model, inv.q_a)
+    assert rel(p, model.p0[None]) < 1e-12
+    width = np.ptp(model.actuator_ranges, axis=1)
+    direction = np.random.default_rng(4).standard_normal(model.n_a)
+    left = []
+    for h in (1e-2, 1e-3):
+        q_a = inv.q_a + h * width * direction
+        p, q_c = start(model, q_a)
+        left.append(np.abs(model.evaluate(p, q_a, q_c, model.nominal)["f_c"]).max())
+    assert 50 < left[0] / left[1] < 200, left
+
+
 def test_newton_converges_from_nominal_over_the_whole_workspace(model):
     from redcal.estimation.simulate import grid
 
@@ -217,6 +244,6 @@ def test_newton_converges_from_nominal_over_the_whole_workspace(model):
     q = true_readings(model, grid(model, 21), g)  # 441 settings over the reference ranges
     noisy = q + np.random.default_rng(8).standard_normal(q.shape) * np.sqrt(np.diag(S))
     for form in ("ml", "paper"):
-        red = redundancy(model, noisy, model.nominal, S, form)  # nominal start, nominal g
+        red = redundancy(model, noisy, model.nominal, S, form)  # default start, nominal g
         assert red.converged.all(), (form, red.failed)
         assert red.fwd.iterations.max() <= 10
