@@ -109,9 +109,8 @@ class Factor:
 
     def _reduced(self, rhs: np.ndarray) -> np.ndarray:
         """argmin ||rhs + A dx_i|| for the reduced Jacobian A = Q R: -R^-1 Q^T rhs. With more
-        right-hand sides than residuals (eq. 14's sensitivity: one per parameter) through
-        the operator R^-1 Q^T, made once: a back substitution per parameter costs ~5x more
-        (measured on the hexapod, 45 parameters)."""
+        right-hand sides than residuals through the operator R^-1 Q^T, made once: one back
+        substitution for the m_r columns of Q^T instead of one per right-hand side."""
         if rhs.shape[2] <= rhs.shape[1]:
             return -_back(self.R, self.Q.mT @ rhs)
         if self.P is None:
@@ -433,7 +432,9 @@ class Forward:
 
 
 def _forward_parts(model, form, q_a, q_s, W, W_s, W_c):
-    """State layout, linearisation and parameter sensitivity of one forward form."""
+    """State layout, linearisation and parameter sensitivity of one forward form. The
+    sensitivity is the pair of constant matrices (E_c, E_r) that give the right-hand sides
+    of eq. 14, c_g = E_c [L_c; L_s] and r_g = E_r [L_c; L_s] (None where a side is absent)."""
     n_p, n_c, n_a = model.n_p, model.n_c, model.n_a
     use_s = q_s is not None
 
@@ -454,8 +455,11 @@ def _forward_parts(model, form, q_a, q_s, W, W_s, W_c):
             WJ[:, :, n_p + n_c :] = W_a_part
             return b["f_c"], C, e @ W.T, WJ, b
 
-        def sensitivity(bp):  # W times the residuals' g-Jacobian [0; L_s]
-            return bp["L_c"], W_s_part @ bp["L_s"]
+        # constraints' g-Jacobian L_c; W times the residuals' g-Jacobian [0; L_s]
+        sensitivity = (
+            np.eye(model.n_fc, model.n_fc + model.n_s),
+            np.hstack([np.zeros((model.n_q, model.n_fc)), W_s_part]),
+        )
 
         return split, linearise, sensitivity
 
@@ -477,11 +481,13 @@ def _forward_parts(model, form, q_a, q_s, W, W_s, W_c):
             return None, None, rc, Jc, b
         return None, None, np.hstack([rc, r]), np.concatenate([Jc, J], axis=1), b
 
-    def sensitivity(bp):
-        if W_c is None:
-            return bp["L_c"], left(W_s, bp["L_s"]) if use_s else None
-        r_c = left(W_c, bp["L_c"])
-        return None, np.concatenate([r_c, left(W_s, bp["L_s"])], axis=1) if use_s else r_c
+    n_fc, n_s = model.n_fc, model.n_s
+    s_rows = np.hstack([np.zeros((n_s, n_fc)), W_s]) if use_s else None
+    if W_c is None:
+        sensitivity = (np.eye(n_fc, n_fc + n_s), s_rows)
+    else:
+        c_rows = np.hstack([W_c, np.zeros((n_fc, n_s))])
+        sensitivity = (None, c_rows if s_rows is None else np.vstack([c_rows, s_rows]))
 
     return split, linearise, sensitivity
 
@@ -573,7 +579,11 @@ def forward(
         # Newton step (the step taken after them is below xtol)
         out.blocks = model.evaluate_all(p, qa, qc, g)
         bp = {k: out.blocks[k] for k in ("L_c", "L_s")}
-        dx, ok = sol.factor.solve(*sensitivity(bp))
+        # dx/dg = G [L_c; L_s]: G solved for the few columns of (E_c, E_r) (as many as
+        # constraints plus sensors), not for one right-hand side per parameter
+        E = [None if e is None else np.broadcast_to(e, (len(p), *e.shape)) for e in sensitivity]
+        G, ok = sol.factor.solve(*E)
+        dx = G @ np.concatenate([bp["L_c"], bp["L_s"]], axis=1)
         out.L_plus = dx[:, : model.n_p, :]
         out.param_blocks = bp
         out.dx_dg = dx
