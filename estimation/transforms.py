@@ -29,11 +29,6 @@ from scipy.linalg import lapack
 def _finite(*arrays: np.ndarray | None) -> np.ndarray:
     """(K,) mask of the poses whose entries are all finite in every (K, ...) array given."""
     arrays = [a for a in arrays if a is not None]
-    if len(arrays[0]) == 1:  # one pose: a scalar test per array is ~3x cheaper
-        ok = True
-        for a in arrays:
-            ok = ok and bool(np.isfinite(a).all())
-        return np.array([ok])
     ok = np.isfinite(arrays[0]).reshape(len(arrays[0]), -1).all(axis=1)
     for a in arrays[1:]:
         ok &= np.isfinite(a).reshape(len(a), -1).all(axis=1)
@@ -45,9 +40,9 @@ def _upper(n: int) -> np.ndarray:
     return np.triu(np.ones((n, n)))
 
 
-# One pose (an online update) calls LAPACK directly: numpy's stacked qr costs ~12 us of
-# call overhead where dgeqrf + dorgqr take ~2, and a Python loop over the columns of a
-# back substitution ~20 us where dtrtrs takes ~1 (measured at 5 x 4 and 7 x 7).
+# One pose (an online update) calls LAPACK directly: numpy's stacked qr takes 13-15 us
+# where dgeqrf + dorgqr take 2-3 (5 x 4, 10 x 7), and a Python loop over the columns of a
+# back substitution ~28 us where dtrtrs takes ~1 (7 x 7; measured).
 def _qr(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Reduced Householder QR of every pose's A (K, m, n), m >= n: Q (K, m, n), R (K, n, n)."""
     if len(A) > 1:
@@ -498,9 +493,9 @@ def start(model: Mechanism, q_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     The model's ``pose_start`` gives p where it has one. Otherwise the loop closure is
     differentiated at the nominal pose p0 (eq. 5 at q_a0 = f_c^-(p0), nominal geometry):
     d(p, q_c) = -[A_c B_c]^-1 B_a dq_a, a first-order prediction that saves a cold start
-    about one Newton iteration (measured at K = 1e4: tetra2dof 3-4 -> 3 iterations, the
-    hexapod 5 -> 4 and 38 -> 33 us/pose for Delta_q + H). Where p0 is not reachable or
-    [A_c B_c] is not square and regular, p0 and q_c0 for every pose."""
+    about one Newton iteration (measured: tetra2dof 3-4 -> 3 iterations at 2000 poses;
+    the hexapod 5 -> 4, and 38 -> 33 us/pose for Delta_q + H, at K = 1e4). Where p0 is
+    not reachable or [A_c B_c] is not square and regular, p0 and q_c0 for every pose."""
     K = len(q_a)
     q_c0 = np.broadcast_to(model.q_c0, (K, model.n_c))
     if model.pose_start is not None:
