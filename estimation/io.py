@@ -107,17 +107,22 @@ def _columns(path: Path, frame: pd.DataFrame, required: tuple[str, ...]) -> None
         )
 
 
+def _refuse_rows(path: Path, bad: np.ndarray, why, more: str | None = None) -> None:
+    """InputError naming the first of the data rows ``bad`` (indices) by row and file line,
+    with ``why(i)`` and, given ``more``, how many more there are; nothing when none."""
+    if len(bad):
+        i, n = int(bad[0]), len(bad) - 1
+        raise InputError(
+            f"{path}: row {i + 1} (line {i + 2}), {why(i)}"
+            + (f" ({n} {more})" if more and n else "")
+        )
+
+
 def _numeric(path: Path, frame: pd.DataFrame, column: str) -> np.ndarray:
     """One column as finite floats; InputError naming the first bad row otherwise."""
     values, reason = _numbers(frame[column].to_numpy(), column)
     bad = np.flatnonzero(reason != None)  # noqa: E711 (element-wise)
-    if len(bad):
-        i = int(bad[0])
-        more = len(bad) - 1
-        raise InputError(
-            f"{path}: row {i + 1} (line {i + 2}), {reason[i]}"
-            + (f" ({more} more such values in this column)" if more else "")
-        )
+    _refuse_rows(path, bad, lambda i: reason[i], "more such values in this column")
     return values
 
 
@@ -264,24 +269,18 @@ def read_measurements(
     rows = check_rows(
         model, columns, frame.to_numpy(dtype=object), reachable=reachable, factor=factor
     )
-    bad = np.flatnonzero(~rows.ok)
-    if len(bad):
-        i = int(bad[0])
-        more = len(bad) - 1
-        raise InputError(
-            f"{path}: row {i + 1} (line {i + 2}), {rows.reason[i]}"
-            + (f" ({more} more bad rows)" if more else "")
-        )
+    _refuse_rows(path, np.flatnonzero(~rows.ok), lambda i: rows.reason[i], "more bad rows")
     w = None
     if "w" in frame.columns:
         w = _numeric(path, frame, "w")
-        bad = np.flatnonzero(w <= 0)
-        if len(bad):
-            i = int(bad[0])
-            raise InputError(
-                f"{path}: row {i + 1} (line {i + 2}), column 'w': weight {w[i]:g} is not "
-                "positive (a pose weight scales its inverse covariance)"
-            )
+        _refuse_rows(
+            path,
+            np.flatnonzero(w <= 0),
+            lambda i: (
+                f"column 'w': weight {w[i]:g} is not positive (a pose weight scales "
+                "its inverse covariance)"
+            ),
+        )
     return Measurements(rows.q, rows.pose, rows.t, str(path), w)
 
 
