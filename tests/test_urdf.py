@@ -221,29 +221,27 @@ def monte_carlo(model, g_true, S, q0, dependent, trials, seed):
     return nees, band, ratio
 
 
-def test_monte_carlo_ur5(tmp_path):
-    """UR5, joint offsets + base + tool, 40 poses, 300 seeded noise draws (seed 2026)."""
-    model = chain("ur5", level="joint_offset")
+def _check_monte_carlo(model, n_poses: int, trials: int, seed: int, tmp_path) -> None:
+    """NEES inside its 95% band and every std ratio within [0.85, 1.15], the dependent
+    parameters of the pose set fixed."""
     g_true = truth(model)
     S = reading_covariance(model, 1e-4, 1e-4)
-    q0 = readings(model, g_true, 40, tmp_path)
+    q0 = readings(model, g_true, n_poses, tmp_path)
     dependent = practical(model, q0[:, : model.n_a], model.nominal, S).dependent
-    nees, band, ratio = monte_carlo(model, g_true, S, q0, dependent, 300, 2026)
+    nees, band, ratio = monte_carlo(model, g_true, S, q0, dependent, trials, seed)
     assert band[0] <= nees <= band[1], (nees, band)
     assert 0.85 <= ratio.min() and ratio.max() <= 1.15, ratio
+
+
+def test_monte_carlo_ur5(tmp_path):
+    """UR5, joint offsets + base + tool, 40 poses, 300 seeded noise draws (seed 2026)."""
+    _check_monte_carlo(chain("ur5", level="joint_offset"), 40, 300, 2026, tmp_path)
 
 
 @pytest.mark.slow
 def test_monte_carlo_panda_full(panda_full, tmp_path):
     """Panda at the full level (point measured), 60 poses, 300 seeded noise draws."""
-    model = panda_full
-    g_true = truth(model)
-    S = reading_covariance(model, 1e-4, 1e-4)
-    q0 = readings(model, g_true, 60, tmp_path)
-    dependent = practical(model, q0[:, : model.n_a], model.nominal, S).dependent
-    nees, band, ratio = monte_carlo(model, g_true, S, q0, dependent, 300, 2027)
-    assert band[0] <= nees <= band[1], (nees, band)
-    assert 0.85 <= ratio.min() and ratio.max() <= 1.15, ratio
+    _check_monte_carlo(panda_full, 60, 300, 2027, tmp_path)
 
 
 def test_identify_structural_and_practical_agree_on_the_gauges():
