@@ -445,14 +445,15 @@ def read_prior(path: str | Path, model: Mechanism) -> tuple[np.ndarray, np.ndarr
     return np.asarray(pnames), mean, cov
 
 
-def read_result(path: str | Path):
-    """A calibration result file (``calibrate --json``) as a CalibrationResult."""
+def read_result(path: str | Path, model=None):
+    """A calibration result file (``calibrate --json``) as a CalibrationResult (``model``: the
+    user's own model, needed when the recorded one is Python code)."""
     from redcal.estimation.results import CalibrationResult
 
     path = Path(path)
     data = load_json(path)
     try:
-        return CalibrationResult.from_dict(data, str(path))
+        return CalibrationResult.from_dict(data, str(path), model)
     except InputError:
         raise
     except (KeyError, TypeError, ValueError, np.linalg.LinAlgError) as exc:

@@ -80,22 +80,61 @@ def known_models() -> tuple[str, ...]:
     return (*BUILTIN, *sorted(set(_plugins()) - set(BUILTIN)))
 
 
-def model_of_record(data: dict, source: str | Path = "result") -> Mechanism:
+def model_of_record(
+    data: dict, source: str | Path = "result", model: Mechanism | None = None
+) -> Mechanism:
     """The model a result (or geometry, design, state) file came from: re-opened from the
     spec it records (``provenance.model_spec``, or a top-level ``model_spec``), else from
     its built-in ``model`` name (older files), and refused when the model's hash differs
-    from the recorded ``model_hash``."""
+    from the recorded ``model_hash``.
+
+    A file is data: it re-opens built-in names, TOML model files and installed plugins, never
+    Python code (a ``.py`` file or ``module:function``) on its own. Such a model is used only
+    when the caller names the same spec itself (``model``, the user's ``--model``) and its hash
+    matches the recorded one."""
     prov = data.get("provenance") if isinstance(data.get("provenance"), dict) else {}
     spec = prov.get("model_spec") or data.get("model_spec") or data.get("model")
     digest = prov.get("model_hash") or data.get("model_hash")
     if not isinstance(spec, str):
         raise InputError(f"{source}: records no model")
-    try:
-        model = load_model(spec)
-    except InputError as exc:
-        raise InputError(f"{source}: cannot re-open its model: {exc}") from None
+    if runs_code(spec):
+        if model is None or not _same_spec(model.spec, spec):
+            raise InputError(
+                f"{source}: its model {spec} is Python code, which redcal never runs because a "
+                f"data file names it; name the model yourself to re-open it (--model {spec})"
+            )
+    elif model is None or not _same_spec(model.spec, spec):
+        try:
+            model = load_model(spec)
+        except InputError as exc:
+            raise InputError(f"{source}: cannot re-open its model: {exc}") from None
     check_hash(model, digest, source)
     return model
+
+
+def runs_code(spec: str) -> bool:
+    """Whether loading ``spec`` runs Python code that is not installed: a Python file or
+    ``module:function`` (built-in names, TOML model files and installed plugins do not)."""
+    from redcal.estimation.mechanisms import BUILTIN
+
+    spec = str(spec).strip()
+    if spec in BUILTIN or spec.startswith("entry-point:"):
+        return False
+    suffix = Path(spec).suffix
+    if suffix == ".toml":
+        return False
+    if suffix == ".py" or ":" in spec:
+        return True
+    return spec not in _plugins()
+
+
+def _same_spec(a: str | None, b: str) -> bool:
+    """Two specs name the same model (files compared by resolved path)."""
+    if a is None:
+        return False
+    if a == b:
+        return True
+    return Path(a).suffix in (".py", ".toml") and Path(a).resolve() == Path(b).resolve()
 
 
 def check_hash(model: Mechanism, digest: object, source: str | Path) -> None:

@@ -182,13 +182,16 @@ class CalibrationResult:
         return "\n".join(lines)
 
     @classmethod
-    def from_dict(cls, data: dict, source: str = "result") -> CalibrationResult:
+    def from_dict(
+        cls, data: dict, source: str = "result", model: Mechanism | None = None
+    ) -> CalibrationResult:
         """A result back from its JSON form (``to_dict``, e.g. ``calibrate --json``), with the
         model it came from re-opened from its recorded spec and checked against its hash
-        (``redcal.estimation.models.model_of_record``)."""
+        (``redcal.estimation.models.model_of_record``; a model that is Python code only when
+        given here as ``model``)."""
         from redcal.estimation.models import model_of_record
 
-        model = model_of_record(data, source)
+        model = model_of_record(data, source, model)
         by_name = {p["name"]: p for p in data["parameters"]}
         g = np.array(
             [

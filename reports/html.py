@@ -257,9 +257,10 @@ def check_design(data: object, source: str = "design") -> None:
         )
 
 
-def _model(doc: dict | None) -> Mechanism | None:
+def _model(doc: dict | None, model: Mechanism | None = None) -> Mechanism | None:
     """The model a document came from, re-opened from its recorded spec and checked against
-    its hash (InputError when that fails); None for an older file naming no built-in model."""
+    its hash (InputError when that fails; a model that is Python code only when the caller
+    gives it as ``model``); None for an older file naming no built-in model."""
     from redcal.estimation.mechanisms import BUILTIN
     from redcal.estimation.models import model_of_record
 
@@ -268,7 +269,25 @@ def _model(doc: dict | None) -> Mechanism | None:
     prov = doc.get("provenance") if isinstance(doc.get("provenance"), dict) else {}
     if prov.get("model_spec") is None and doc.get("model") not in BUILTIN:
         return None
-    return model_of_record(doc, "report input")
+    return model_of_record(doc, "report input", model)
+
+
+def check_same_model(docs: dict[str, dict | None]) -> None:
+    """InputError when the documents of one report (``{label: document}``) were made with
+    different models: their recorded specs or model hashes differ."""
+    seen: list[tuple[str, object, object]] = []
+    for label, doc in docs.items():
+        if not isinstance(doc, dict):
+            continue
+        prov = doc.get("provenance") if isinstance(doc.get("provenance"), dict) else {}
+        spec, digest = prov.get("model_spec") or doc.get("model"), prov.get("model_hash")
+        for other, o_spec, o_digest in seen:
+            if (spec and o_spec and spec != o_spec) or (digest and o_digest and digest != o_digest):
+                raise InputError(
+                    f"{label}: made with model {spec} ({str(digest)[:12]}), but {other} with "
+                    f"model {o_spec} ({str(o_digest)[:12]}); a report is of one model"
+                )
+        seen.append((label, spec, digest))
 
 
 def reading_units(model: Mechanism) -> list[str]:
@@ -861,9 +880,9 @@ def _scalar(v: object) -> bool:
     return v is None or isinstance(v, str | int | float | bool)
 
 
-def _design(rep: Report, design: dict) -> None:
+def _design(rep: Report, design: dict, model: Mechanism | None = None) -> None:
     rep.section("Pose design")
-    model = _model(design)
+    model = _model(design, model)
     scalars = [(k, v) for k, v in design.items() if _scalar(v)]
     if scalars:
         rep.table(
@@ -1144,12 +1163,15 @@ def write_report(
     map_grid: int = 41,
     validation: dict | None = None,
     comparison: dict | None = None,
+    model: Mechanism | None = None,
 ) -> Path:
     """Write the report of a calibration result, an identifiability analysis and/or a pose
     design into ``out_dir``; returns the path of the HTML file (``report.html``).
 
     Each input is the JSON document (as a dict) that ``redcal calibrate|identify|design
-    --json`` writes. ``map_grid`` is the size of the workspace grid of the std map."""
+    --json`` writes. ``map_grid`` is the size of the workspace grid of the std map. The inputs
+    must be of one model; ``model`` is the user's own, needed when the recorded one is Python
+    code (a document never runs code by itself)."""
     if all(d is None for d in (result, identify, design, validation, comparison)):
         raise ValueError(
             "write_report needs a result, an identifiability analysis, a design, a validation "
@@ -1165,6 +1187,14 @@ def write_report(
         check_identify(identify)
     if design is not None:
         check_design(design)
+    check_same_model(
+        {
+            "the result": result,
+            "the identifiability analysis": identify,
+            "the design": design,
+            "the validation": validation,
+        }
+    )
     inputs = (result, identify, design, validation, comparison)
     name = next((d.get("model") for d in inputs if d and d.get("model")), None)
     what = [
@@ -1179,7 +1209,8 @@ def write_report(
         if d
     ]
     rep = Report(out_dir, f"redcal report{f': {name}' if name else ''}", " · ".join(what))
-    model = _model(result)
+    given = model
+    model = _model(result, given)
 
     if result is not None:
         _calibration(rep, result, model)
@@ -1200,7 +1231,7 @@ def write_report(
         _std_map(rep, result, model, q_a, map_grid)
         _history(rep, result, model)
     if design is not None:
-        _design(rep, design)
+        _design(rep, design, given)
     else:
         rep.omit("Pose design", "no design given (--design)")
     if validation is not None:

@@ -74,7 +74,9 @@ def test_python_file_through_the_cli_and_back(slide, tmp_path):
     assert data["provenance"]["model_hash"] == model.fingerprint
     from redcal.estimation.io import read_result
 
-    res = read_result(out)
+    with pytest.raises(InputError, match=r"r\.json: its model .*slide\.py is Python code.*--model"):
+        read_result(out)  # a data file never runs the code it names
+    res = read_result(out, model)
     assert res.model is model and res.names == ["scale", "yaw", "x_0", "y_0"]
     truth = model.true_geometry()
     assert np.all(np.abs((res.g - truth)[res.free] / res.bse.to_numpy()) < 4.5)
@@ -107,16 +109,16 @@ def test_changed_model_file_is_refused(slide, tmp_path, monkeypatch, capsys):
     with pytest.raises(
         InputError, match=r"r\.json: made with another version of model .*slide\.py"
     ):
-        read_result(out)
-    code, _, err = cli(monkeypatch, capsys, "report", out, "--out", tmp_path / "rep")
+        read_result(out, load_model(str(slide)))
+    code, _, err = cli(
+        monkeypatch, capsys, "report", out, "--model", slide, "--out", tmp_path / "rep"
+    )
     assert code == 2 and "r.json" in err and "model hash" in err
     code, _, err = cli(monkeypatch, capsys, "calibrate", meas, "--model", slide, "--geometry", out)
     assert code == 2 and "r.json: made with another model" in err
     slide.unlink()  # the model is gone: the result cannot be re-opened
-    with pytest.raises(
-        InputError, match=r"r\.json: cannot re-open its model: .*no such model file"
-    ):
-        read_result(out)
+    with pytest.raises(InputError, match=r"slide\.py: no such model file"):
+        read_result(out, load_model(str(slide)))
 
 
 def test_result_without_spec_falls_back_to_the_builtin_name(tmp_path, monkeypatch, capsys):

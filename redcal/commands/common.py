@@ -55,6 +55,29 @@ def add_model(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_model_of_record(p: argparse.ArgumentParser) -> None:
+    """--model for commands that re-open the model a file records: needed (and checked
+    against the recorded spec and hash) only when that model is Python code, which a data file
+    never runs by itself."""
+    p.add_argument(
+        "--model",
+        default=None,
+        metavar="MODEL",
+        help="the model the input file records, when it is a Python file or module:function "
+        "(a file never runs code by itself); built-ins, model files and plugins are re-opened "
+        "from the file",
+    )
+
+
+def model_arg(args) -> Mechanism | None:
+    """The model the user named with --model (None when not given)."""
+    if getattr(args, "model", None) is None:
+        return None
+    from redcal.estimation.models import load_model
+
+    return load_model(args.model)
+
+
 def add_noise(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--sigma-a",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from redcal.commands.common import add_force, command, guard_outputs
+from redcal.commands.common import add_force, add_model_of_record, command, guard_outputs, model_arg
 
 
 def register(sub) -> None:
@@ -28,6 +28,7 @@ def register(sub) -> None:
     p.add_argument(
         "--urdf", type=Path, required=True, metavar="OUT.urdf", help="the calibrated URDF to write"
     )
+    add_model_of_record(p)
     add_force(p)
     p.set_defaults(run=run)
 
@@ -40,7 +41,7 @@ def run(args) -> int:
 
     guard_outputs(args, [args.result], [args.urdf])
     data = load_json(args.result)
-    model = model_of_record(data, args.result)
+    model = model_of_record(data, args.result, model_arg(args))
     if not isinstance(model, SerialChain):
         raise InputError(
             f"{args.result}: a result of model {model.spec or model.name}, not of a URDF "

@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from redcal.commands.common import add_force, command, guard_outputs
+from redcal.commands.common import add_force, add_model_of_record, command, guard_outputs, model_arg
 
 
 def register(sub) -> None:
@@ -39,6 +39,7 @@ def register(sub) -> None:
         metavar="DIR",
         help="folder for report.html, the figures (PNG) and the tables (CSV)",
     )
+    add_model_of_record(p)
     add_force(p)
     p.set_defaults(run=run)
 
@@ -46,23 +47,30 @@ def register(sub) -> None:
 def run(args) -> int:
     from redcal.estimation.io import load_json
     from redcal.estimation.models import model_of_record
-    from redcal.reports.html import check_design, check_identify, check_result, write_report
+    from redcal.reports.html import (
+        check_design,
+        check_identify,
+        check_result,
+        check_same_model,
+        write_report,
+    )
 
     inputs = [args.result, args.identify, args.design]
     if all(i is None for i in inputs):
         raise ValueError("give a RESULT.json, --identify IDENT.json or --design DESIGN.json")
     guard_outputs(args, inputs, folders=[args.out])
-    docs = {}
+    docs, paths, given = {}, {}, model_arg(args)
     for key, path, check in (
         ("result", args.result, check_result),
         ("identify", args.identify, check_identify),
         ("design", args.design, check_design),
     ):
         if path is not None:
-            docs[key] = load_json(path)
+            docs[key], paths[key] = load_json(path), str(path)
             check(docs[key], str(path))
-            if key != "identify" and "model_spec" in (docs[key].get("provenance") or {}):
-                model_of_record(docs[key], path)  # refused here, naming the file
-    html = write_report(args.out, **docs)
+            if "model_spec" in (docs[key].get("provenance") or {}):
+                model_of_record(docs[key], path, given)  # refused here, naming the file
+    check_same_model({paths[key]: doc for key, doc in docs.items()})
+    html = write_report(args.out, **docs, model=given)
     print(f"wrote {html}", file=sys.stderr)
     return 0

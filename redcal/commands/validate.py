@@ -6,7 +6,15 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from redcal.commands.common import add_outputs, command, emit_json, guard_outputs, provenance
+from redcal.commands.common import (
+    add_model_of_record,
+    add_outputs,
+    command,
+    emit_json,
+    guard_outputs,
+    model_arg,
+    provenance,
+)
 
 
 def register(sub) -> None:
@@ -22,6 +30,7 @@ def register(sub) -> None:
     p.add_argument(
         "file", type=Path, help="held-out measurement file of the same model (.csv or .parquet)"
     )
+    add_model_of_record(p)
     add_outputs(p)
     p.set_defaults(run=run)
 
@@ -31,7 +40,7 @@ def run(args) -> int:
     from redcal.estimation.validate import validate
 
     guard_outputs(args, [args.result, args.file], [args.json], [args.report])
-    result = read_result(args.result)
+    result = read_result(args.result, model_arg(args))
     model = result.model
     meas = read_measurements(args.file, model)
     try:
@@ -45,6 +54,8 @@ def run(args) -> int:
     if args.report is not None:
         from redcal.reports.html import write_report
 
-        html = write_report(args.report, result=load_json(args.result), validation=data)
+        html = write_report(
+            args.report, result=load_json(args.result), validation=data, model=result.model
+        )
         print(f"wrote {html}", file=sys.stderr)
     return 0
