@@ -70,7 +70,11 @@ def _read_table(path: Path) -> pd.DataFrame:
         if path.suffix.lower() in PARQUET:
             _parquet_engine(path)
             return pd.read_parquet(path, engine="pyarrow")
-        return pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+        frame = pd.read_csv(path, dtype=str, keep_default_na=False, skipinitialspace=True)
+        # pandas renames a repeated column ('qx' -> 'qx.1'): the header as written instead
+        header = pd.read_csv(path, header=None, nrows=1, dtype=str, keep_default_na=False)
+        frame.columns = [str(c).strip() for c in header.iloc[0]]
+        return frame
     except (
         pd.errors.ParserError,
         pd.errors.EmptyDataError,
@@ -87,7 +91,10 @@ def _columns(path: Path, frame: pd.DataFrame, required: tuple[str, ...]) -> None
     frame.columns = cols
     dup = sorted({c for c in cols if cols.count(c) > 1})
     if dup:
-        raise InputError(f"{path}: column(s) {', '.join(dup)} appear more than once")
+        raise InputError(
+            f"{path}: "
+            + "; ".join(f"column '{c}' appears {_times(cols.count(c))}" for c in dup)
+        )
     missing = [c for c in required if c not in cols]
     extra = [c for c in cols if c not in required and c not in OPTIONAL]
     if missing or extra:
@@ -105,6 +112,35 @@ def _columns(path: Path, frame: pd.DataFrame, required: tuple[str, ...]) -> None
             f"{path}: {'; '.join(parts)}; expected columns {', '.join(required)}"
             f" (optional: {', '.join(OPTIONAL)})"
         )
+
+
+MAX_WEIGHT = 1e12  # a pose weight scales its inverse covariance: 1e12 is 1e-6 of the std
+
+
+def weight_ok(w: np.ndarray) -> np.ndarray:
+    """Per pose: is the weight a usable one, finite, positive and at most MAX_WEIGHT (larger
+    ones overflow the information matrix; 1e308 gave every std nan)."""
+    w = np.asarray(w, float)
+    return np.isfinite(w) & (w > 0) & (w <= MAX_WEIGHT)
+
+
+def weight_reason(w: float) -> str:
+    """Why a weight that ``weight_ok`` refuses is refused."""
+    if not np.isfinite(w):
+        return f"column 'w': weight {w:g} is not a finite number"
+    if w <= 0:
+        return (
+            f"column 'w': weight {w:g} is not positive (a pose weight scales its inverse "
+            "covariance)"
+        )
+    return (
+        f"column 'w': weight {w:g} is above {MAX_WEIGHT:g} (a pose weight scales its inverse "
+        f"covariance; use relative weights)"
+    )
+
+
+def _times(n: int) -> str:
+    return "twice" if n == 2 else f"{n} times"
 
 
 def _refuse_rows(path: Path, bad: np.ndarray, why, more: str | None = None) -> None:
@@ -155,7 +191,7 @@ def _numbers(raw: np.ndarray, column: str) -> tuple[np.ndarray, np.ndarray]:
     bad = np.flatnonzero(~np.isfinite(values))
     for i in bad:  # only the bad cells: messages
         text = str(raw[i]).strip()
-        what = "is empty" if text in ("", "nan", "None") else f"'{text}' is not a finite number"
+        what = "is empty" if text in ("", "None") else f"'{text}' is not a finite number"
         reason[i] = f"column '{column}': value {what}"
     return values, reason
 
@@ -273,14 +309,7 @@ def read_measurements(
     w = None
     if "w" in frame.columns:
         w = _numeric(path, frame, "w")
-        _refuse_rows(
-            path,
-            np.flatnonzero(w <= 0),
-            lambda i: (
-                f"column 'w': weight {w[i]:g} is not positive (a pose weight scales "
-                "its inverse covariance)"
-            ),
-        )
+        _refuse_rows(path, np.flatnonzero(~weight_ok(w)), lambda i: weight_reason(w[i]))
     return Measurements(rows.q, rows.pose, rows.t, str(path), w)
 
 
@@ -304,6 +333,7 @@ def atomic_write(path: str | Path) -> Iterator[Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, 0o666 & ~_umask())  # mkstemp's 0600 would hide results from the user's group
     os.close(fd)
     tmp = Path(name)
     try:
@@ -320,6 +350,13 @@ def atomic_write(path: str | Path) -> Iterator[Path]:
             os.fsync(dir_fd)
         finally:
             os.close(dir_fd)
+
+
+def _umask() -> int:
+    """The process's umask (read by setting it, so set back at once)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 def write_bytes(data: bytes, path: str | Path) -> None:

@@ -183,6 +183,13 @@ class Mechanism:
                 raise ValueError(
                     f"mechanism {self.name}: groups must name every reading once, got {named}"
                 )
+        if self.n_fc < self.n_p + self.n_c:
+            raise ValueError(
+                f"mechanism {self.name}: f_c has {self.n_fc} loop-closure equation(s) for "
+                f"{self.n_p + self.n_c} unknowns ({self.n_p} of the pose p, {self.n_c} of the "
+                "passive joints q_c): the pose of a given actuator setting is not determined; "
+                "f_c needs at least one equation per unknown"
+            )
         if self.dof < 1:
             raise ValueError(f"mechanism {self.name}: loop closure leaves {self.dof} DoF")
 

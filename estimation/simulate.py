@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.transforms import kinematics
 
@@ -15,10 +16,21 @@ class UnreachableError(ValueError):
         self.rows = rows
 
 
+MAX_GRID = 10**6  # settings in one grid: 1e6 poses of readings is already ~100 MB of CSV
+
+
 def grid(model: Mechanism, n: int) -> np.ndarray:
-    """An n x ... x n grid of actuator settings over the reference ranges, (n^n_a, n_a)."""
+    """An n x ... x n grid of actuator settings over the reference ranges, (n^n_a, n_a); at
+    most MAX_GRID settings (the size is checked before anything is allocated)."""
     if n < 1:
         raise ValueError(f"grid size must be at least 1, got {n}")
+    if n**model.n_a > MAX_GRID:
+        largest = int(MAX_GRID ** (1 / model.n_a) + 1e-9)
+        raise InputError(
+            f"a grid of {n} per actuator is {n}^{model.n_a} = {n**model.n_a:,} settings of "
+            f"{model.name}'s {model.n_a} actuators; at most {MAX_GRID:,} (grid size {largest} "
+            "or less)"
+        )
     axes = [np.linspace(lo, hi, n) for lo, hi in model.actuator_ranges]
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, model.n_a)
 

@@ -47,6 +47,51 @@ def _drop(column: str, rename: str | None = None) -> str:
 
 PRIOR_OK = {"names": ["a_base"], "mean": [30.0], "covariance": [[0.01]]}
 
+
+def _weighted(row: int, value: str) -> str:
+    """The demo file with a weight column, all 1 but ``value`` in data row ``row``."""
+    body = [f"{r},{value if i == row else 1}" for i, r in enumerate(ROWS)]
+    return "\n".join([HEADER + ",w", *body]) + "\n"
+
+
+# a model whose loop closure leaves its pose undetermined: one f_c row, two pose unknowns
+UNDERDETERMINED = """import sympy as sp
+from redcal.estimation.mechanism import Mechanism, Parameter
+
+def build():
+    x, y, q, s = sp.symbols("x y q s")
+    return Mechanism(
+        name="under", p=(x, y), q_a=(q,), q_c=(), parameters=(Parameter("s", 1.0, "1", 1e-3),),
+        g=(s,), f_c=sp.Matrix([x - s * q]), f_s=sp.Matrix([x, y]), actuator_names=("q",),
+        sensor_names=("ux", "uy"), actuator_ranges=[[0.0, 1.0]], actuator_limits=[[0.0, 1.0]],
+        p0=[0.0, 0.0], q_c0=[],
+    )
+"""
+
+
+def _other_model_identify() -> str:
+    """An identifiability analysis of planar2r (the table's result is of tetra2dof)."""
+    from redcal.estimation.mechanisms import get
+
+    m = get("planar2r")
+    prov = {"model_spec": "planar2r", "model_hash": m.fingerprint}
+    names = list(m.parameter_names)
+    doc = dict(
+        model="planar2r",
+        parameters=names,
+        singular_values=[1.0] * len(names),
+        rank_threshold=1e-9,
+        provenance=prov,
+    )
+    return json.dumps(doc)
+
+
+def _result_naming_code(good: dict) -> str:
+    good = json.loads(json.dumps(good))
+    good["provenance"]["model_spec"] = "planted.py"
+    return json.dumps(good)
+
+
 # (id, files to create {name: text}, argv, what the message must name)
 CASES = [
     # measurement files
@@ -56,7 +101,32 @@ CASES = [
     ("missing-column", {"m.csv": _drop("sz")}, ["calibrate", "m.csv"], "sz"),
     ("misspelt-column", {"m.csv": _drop("sz", "s_z")}, ["calibrate", "m.csv"], "s_z"),
     ("non-numeric", {"m.csv": _csv(3, "sx", "abc")}, ["calibrate", "m.csv"], "sx"),
-    ("nan-value", {"m.csv": _csv(4, "qy", "nan")}, ["calibrate", "m.csv"], "qy"),
+    (
+        "nan-value",
+        {"m.csv": _csv(4, "qy", "nan")},
+        ["calibrate", "m.csv"],
+        "column 'qy': value 'nan' is not a finite number",
+    ),
+    (
+        "duplicate-column",
+        {"m.csv": GOOD.replace("qy", "qx", 1)},
+        ["calibrate", "m.csv"],
+        "column 'qx' appears twice",
+    ),
+    ("weight-huge", {"w.csv": _weighted(3, "1e308")}, ["calibrate", "w.csv"], "above 1e+12"),
+    ("weight-nan", {"w.csv": _weighted(2, "nan")}, ["calibrate", "w.csv"], "row 3"),
+    (
+        "simulate-grid-huge",
+        {},
+        ["simulate", "--model", "hexapod", "--grid", "40", "--out", "s.csv"],
+        "4,096,000,000 settings",
+    ),
+    (
+        "model-py-underdetermined",
+        {"under.py": UNDERDETERMINED},
+        ["identify", "--model", "under.py"],
+        "1 loop-closure equation(s) for 2 unknowns",
+    ),
     ("inf-value", {"m.csv": _csv(5, "sz", "inf")}, ["online", "m.csv"], "sz"),
     ("duplicate-pose", {"m.csv": _csv(1, "pose", "0")}, ["calibrate", "m.csv"], "pose"),
     ("unreachable", {"m.csv": _csv(2, "qx", "500")}, ["calibrate", "m.csv"], "m.csv"),
@@ -206,6 +276,18 @@ CASES = [
         "r.json",
     ),
     ("demo-json-exists", {"d.json": "{}"}, ["demo", "--json", "d.json"], "d.json"),
+    (
+        "report-identify-other-model",
+        {"oi.json": "IDENTIFY_OTHER"},
+        ["report", "r.json", "--identify", "oi.json", "--out", "rep"],
+        "a report is of one model",
+    ),
+    (
+        "result-names-python-code",
+        {"planted.py": "raise SystemExit('ran')\n", "x.json": "RESULT_NAMING_CODE"},
+        ["report", "x.json", "--out", "rep"],
+        "--model planted.py",
+    ),
     # export
     ("export-not-urdf", {}, ["export", "r.json", "--urdf", "o.urdf"], "not of a URDF model"),
     ("export-missing-result", {}, ["export", "gone.json", "--urdf", "o.urdf"], "gone.json"),
@@ -234,6 +316,10 @@ def _setup(folder: Path, files: dict[str, str], good_result: Path) -> None:
     shutil.copy(DEMO, folder / "demo.csv")
     shutil.copy(good_result, folder / "r.json")
     for name, text in files.items():
+        if text == "IDENTIFY_OTHER":
+            text = _other_model_identify()
+        elif text == "RESULT_NAMING_CODE":
+            text = _result_naming_code(json.loads(good_result.read_text()))
         path = folder / name
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(text.encode("latin-1") if "\x00" in text else text.encode())

@@ -2,6 +2,7 @@
 files (fuzzed with hypothesis); Parquet and geometry files round-trip."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -138,3 +139,16 @@ def test_result_round_trip(tmp_path):
     (tmp_path / "x.json").write_text(json.dumps({"model": "tetra2dof", "parameters": []}))
     with pytest.raises(InputError, match="not a calibration result"):
         read_result(tmp_path / "x.json")
+
+
+@pytest.mark.parametrize("mask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_written_files_honour_the_umask(tmp_path, mask, mode):
+    """Results are written as any file the user writes: the umask decides who can read them."""
+    from redcal.estimation.io import write_json
+
+    old = os.umask(mask)
+    try:
+        write_json({"a": 1}, tmp_path / "r.json")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "r.json").stat().st_mode & 0o777 == mode
