@@ -20,6 +20,7 @@ import numpy as np
 from redcal.estimation import OPTIMIZERS, ROBUST, factors
 from redcal.estimation.errors import CalibrationError, RankDeficientError
 from redcal.estimation.identifiability import analyse
+from redcal.estimation.linalg import whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import (
     NoiseEstimate,
@@ -30,7 +31,7 @@ from redcal.estimation.noise import (
     scaled,
 )
 from redcal.estimation.results import CalibrationResult
-from redcal.estimation.transforms import FORMS, reading_covariance, whitener
+from redcal.estimation.transforms import FORMS, reading_covariance
 from scipy import stats
 
 G = gtsam.symbol("g", 0)

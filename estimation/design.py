@@ -56,10 +56,11 @@ from redcal.estimation.identifiability import (
     column_scale,
     redundancy_at_settings,
 )
+from redcal.estimation.linalg import left, whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid as settings_grid
-from redcal.estimation.transforms import Forward, kinematics, left, reading_covariance, whitener
+from redcal.estimation.transforms import Forward, kinematics, reading_covariance
 
 SINGULAR = 1e-5  # relative smallest singular value of the column-equilibrated Jacobians
 RIDGE = 1e-10  # relative ridge that keeps the information invertible while it is singular

@@ -16,9 +16,9 @@ from functools import partial
 
 import gtsam
 import numpy as np
+from redcal.estimation.linalg import left, whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.redundancy import Redundancy, redundancy
-from redcal.estimation.transforms import left, whitener
 
 
 class PoseEvaluator:

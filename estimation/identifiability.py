@@ -32,10 +32,11 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 import scipy.linalg
+from redcal.estimation.linalg import left, whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import check_reachable, random_settings
-from redcal.estimation.transforms import Forward, kinematics, left, reading_covariance, whitener
+from redcal.estimation.transforms import Forward, kinematics, reading_covariance
 
 H_PRECISION = 1e-8  # relative; H matches finite differences to ~3e-10 (tests)
 WEAK = 1.0  # singular value in tolerance units below which a direction is weak

@@ -77,8 +77,9 @@ from functools import partial
 import gtsam
 import numpy as np
 from redcal.estimation.factors import gaussian
+from redcal.estimation.linalg import left, whitener
 from redcal.estimation.mechanism import Mechanism
-from redcal.estimation.transforms import FORMS, forward, left, whitener
+from redcal.estimation.transforms import FORMS, forward
 from scipy import sparse
 from scipy.optimize import least_squares
 

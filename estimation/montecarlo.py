@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 from redcal.estimation.calibrate import CalibrationError, Calibrator, Prior
 from redcal.estimation.identifiability import noise_covariance, practical
+from redcal.estimation.linalg import left, whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import true_readings
-from redcal.estimation.transforms import left, whitener
 
 
 def datasets(

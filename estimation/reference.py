@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from redcal.estimation.errors import CalibrationError
+from redcal.estimation.linalg import left, whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.redundancy import Redundancy, redundancy
-from redcal.estimation.transforms import left, whitener
 
 
 @dataclass

@@ -37,10 +37,11 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 from redcal.estimation.errors import InputError
+from redcal.estimation.linalg import lstsq, whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.results import CalibrationResult
 from redcal.estimation.simulate import UnreachableError, check_reachable
-from redcal.estimation.transforms import kinematics, lstsq, whitener
+from redcal.estimation.transforms import kinematics
 from scipy import stats
 
 COVERAGE_LEVEL = 0.95

@@ -33,10 +33,11 @@ import numpy as np
 import pandas as pd
 from redcal.estimation.calibrate import CalibrationError, Calibrator
 from redcal.estimation.io import write_json
+from redcal.estimation.linalg import left, whitener
 from redcal.estimation.mechanisms import get
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, simulate, true_readings
-from redcal.estimation.transforms import FORMS, left, reading_covariance, whitener
+from redcal.estimation.transforms import FORMS, reading_covariance
 from redcal.studies.runner import Runner, study_parser, trial_seeds
 from scipy import special, stats
 

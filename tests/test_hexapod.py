@@ -15,10 +15,11 @@ from redcal.estimation.hexapod import (
     workspace_settings,
 )
 from redcal.estimation.identifiability import practical
+from redcal.estimation.linalg import left, whitener
 from redcal.estimation.models import load_model
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, true_readings
-from redcal.estimation.transforms import inverse, kinematics, left, reading_covariance, whitener
+from redcal.estimation.transforms import inverse, kinematics, reading_covariance
 from scipy import stats
 from scipy.linalg import subspace_angles
 

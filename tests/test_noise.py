@@ -7,12 +7,13 @@ import warnings
 import numpy as np
 import pytest
 from redcal.estimation.calibrate import Calibrator
+from redcal.estimation.linalg import whitener
 from redcal.estimation.montecarlo import datasets
 from redcal.estimation.noise import component_statistics, group_masks, pose_projectors
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.results import CalibrationResult
 from redcal.estimation.simulate import grid, simulate
-from redcal.estimation.transforms import reading_covariance, whitener
+from redcal.estimation.transforms import reading_covariance
 from scipy import stats
 
 from .conftest import FREE_TETRA, scenario

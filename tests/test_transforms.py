@@ -6,17 +6,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from redcal.estimation.linalg import constrained_lstsq, lstsq
 from redcal.estimation.mechanisms import get
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import random_settings, true_readings
-from redcal.estimation.transforms import (
-    constrained_lstsq,
-    forward,
-    inverse,
-    kinematics,
-    lstsq,
-    start,
-)
+from redcal.estimation.transforms import forward, inverse, kinematics, start
 
 from .conftest import rel, scenario
 

@@ -9,9 +9,10 @@ import pytest
 from redcal.estimation import urdf
 from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.identifiability import practical
+from redcal.estimation.linalg import whitener
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import random_settings
-from redcal.estimation.transforms import reading_covariance, whitener
+from redcal.estimation.transforms import reading_covariance
 from scipy import stats
 
 from tests.robots import ROBOTS, pin_points, pin_readings, robot_urdf, write_truth
