@@ -29,9 +29,9 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
+from redcal.estimation.config import check_keys
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism, Parameter
-from redcal.estimation.models import check_keys
 
 # The default hexapod: base joints in three pairs on a 150 mm circle (120 k ± 12 deg),
 # platform joints in three pairs on a 100 mm circle (120 k ± 48 deg), leg i from base

@@ -27,12 +27,13 @@ import importlib.util
 import sys
 import tomllib
 import traceback
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.mechanisms import BUILTIN, get
 
 GROUP = "redcal.mechanisms"  # the entry-point group of plugins
 FAMILIES = {
@@ -46,8 +47,6 @@ def load_model(spec: str) -> Mechanism:
     """The Mechanism that ``spec`` names (see the module docstring), built once per process.
 
     Bad specs raise InputError naming the file, module or key and the reason."""
-    from redcal.estimation.mechanisms import BUILTIN, get
-
     spec = str(spec).strip()
     if not spec:
         raise InputError("--model: empty model name")
@@ -75,8 +74,6 @@ def load_model(spec: str) -> Mechanism:
 
 def known_models() -> tuple[str, ...]:
     """Built-in names and installed plugins' names (for help texts and messages)."""
-    from redcal.estimation.mechanisms import BUILTIN
-
     return (*BUILTIN, *sorted(set(_plugins()) - set(BUILTIN)))
 
 
@@ -106,40 +103,6 @@ def check_hash(model: Mechanism, digest: object, source: str | Path) -> None:
             f"(model hash {str(digest)[:12]}, the model now has {model.fingerprint[:12]}); "
             "the model file changed since"
         )
-
-
-def check_keys(
-    config: dict,
-    required: Iterable[str],
-    optional: Iterable[str],
-    source: str | Path,
-    section: str = "",
-) -> None:
-    """InputError naming the file and the key when ``config`` lacks a required key or has
-    one that is neither required nor optional (``kind`` is always allowed: it chose the
-    family). ``section`` names a sub-table in the message, e.g. ``measure``."""
-    where = f"{source}: " + (f"[{section}] " if section else "")
-    if not isinstance(config, dict):
-        raise InputError(f"{where}expected a table of keys")
-    required, optional = list(required), list(optional)
-    missing = [k for k in required if k not in config]
-    if missing:
-        raise InputError(f"{where}missing key {', '.join(map(repr, missing))}")
-    known = {*required, *optional} | (set() if section else {"kind"})
-    unknown = [k for k in config if k not in known]
-    if unknown:
-        raise InputError(
-            f"{where}unknown key {', '.join(map(repr, unknown))} "
-            f"(known keys: {', '.join(sorted(known))})"
-        )
-
-
-def relative_path(value: object, source: str | Path, key: str) -> Path:
-    """A path given in a model file, relative to that file (absolute paths stay)."""
-    if not isinstance(value, str) or not value:
-        raise InputError(f"{source}: key {key!r} must be a file path (a string)")
-    path = Path(value).expanduser()
-    return path if path.is_absolute() else Path(source).resolve().parent / path
 
 
 # ways of loading ----------------------------------------------------------------------

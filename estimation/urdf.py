@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
+from redcal.estimation.config import check_keys, relative_path
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import CORE, PARAM, Compiled, Mechanism, Parameter
 from scipy.linalg import null_space
@@ -505,8 +506,6 @@ def from_config(config: dict, source: Path) -> SerialChain:
     """The SerialChain a ``kind = "urdf"`` model file describes (keys in the module
     docstring and the README); relative paths are relative to the file's folder."""
     source = Path(source)
-    from redcal.estimation.models import check_keys, relative_path
-
     check_keys(config, KEYS_REQUIRED, KEYS_OPTIONAL, source)
     for key in ("urdf", "base_link", "tip_link"):
         if not isinstance(config[key], str) or not config[key]:

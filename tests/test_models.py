@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from redcal.estimation.config import check_keys
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanisms import get
-from redcal.estimation.models import check_keys, load_model
+from redcal.estimation.models import load_model
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
