@@ -32,6 +32,7 @@ import sympy as sp
 from redcal.estimation.config import check_keys
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism, Parameter
+from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
 
 # The default hexapod: base joints in three pairs on a 150 mm circle (120 k ± 12 deg),
 # platform joints in three pairs on a 100 mm circle (120 k ± 48 deg), leg i from base
@@ -103,29 +104,6 @@ def _corners(box: np.ndarray) -> np.ndarray:
     return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, 6)
 
 
-def rotation(angles: np.ndarray) -> np.ndarray:
-    """R = Rz(rz) Ry(ry) Rx(rx) for angles (K, 3) = (rx, ry, rz) in rad: (K, 3, 3)."""
-    angles = np.atleast_2d(np.asarray(angles, float))
-    cx, cy, cz = np.cos(angles).T
-    sx, sy, sz = np.sin(angles).T
-    return np.stack(
-        [
-            np.stack([cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx], -1),
-            np.stack([sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx], -1),
-            np.stack([-sy, cy * sx, cy * cx], -1),
-        ],
-        axis=1,
-    )
-
-
-def _rot_sym(rx, ry, rz) -> sp.Matrix:
-    c, s = sp.cos, sp.sin
-    Rx = sp.Matrix([[1, 0, 0], [0, c(rx), -s(rx)], [0, s(rx), c(rx)]])
-    Ry = sp.Matrix([[c(ry), 0, s(ry)], [0, 1, 0], [-s(ry), 0, c(ry)]])
-    Rz = sp.Matrix([[c(rz), -s(rz), 0], [s(rz), c(rz), 0], [0, 0, 1]])
-    return Rz * Ry * Rx
-
-
 def _array(config: dict, key: str, shape: tuple, source) -> np.ndarray:
     try:
         a = np.asarray(config[key], float)
@@ -148,7 +126,7 @@ def _number(config: dict, key: str, source) -> float:
 
 def _leg_lengths(base, platform, poses) -> np.ndarray:
     """|t + R a_i - b_i| for poses (K, 6) with angles in rad: (K, 6)."""
-    R = rotation(poses[:, 3:])
+    R = rpy_matrix(poses[:, 3:])
     legs = poses[:, None, :3] + np.einsum("kij,nj->kni", R, platform) - base[None]
     return np.linalg.norm(legs, axis=2)
 
@@ -217,7 +195,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     q = sp.symbols("q1:7")
     g = sp.symbols([p.name for p in pars])
     t = sp.Matrix(pose[:3])
-    R = _rot_sym(*pose[3:])
+    R = rpy_matrix_symbolic(*pose[3:])
     b = [sp.Matrix(g[3 * i : 3 * i + 3]) for i in range(6)]
     a = [sp.Matrix(g[18 + 3 * i : 18 + 3 * i + 3]) for i in range(6)]
     l0s = g[36:42]

@@ -47,6 +47,7 @@ import sympy as sp
 from redcal.estimation.config import check_keys, relative_path
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import CORE, PARAM, Compiled, Mechanism, Parameter
+from redcal.estimation.rotations import axis_rotation, rotvec_inverse_jacobian, rpy_matrix, rpy_of
 from scipy.linalg import null_space
 from scipy.spatial.transform import Rotation
 
@@ -93,25 +94,6 @@ class Joint:
     axis: tuple[float, float, float]
     lower: float | None = None
     upper: float | None = None
-
-
-def rpy_of(R: np.ndarray, near: np.ndarray | None = None) -> np.ndarray:
-    """URDF roll, pitch, yaw of a rotation matrix (fixed axes x, y, z: R = Rz Ry Rx). Of the
-    two solutions, (r, p, y) and (r + pi, pi - p, y + pi), the one nearer ``near`` (e.g. the
-    URDF's own angles, so that a calibrated origin reads as a small change of them)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # gimbal lock: any one solution
-        rpy = Rotation.from_matrix(R).as_euler("xyz")
-    if near is None:
-        return rpy
-    other = rpy + np.array([np.pi, 0.0, np.pi])
-    other[..., 1] = np.pi - rpy[..., 1]
-
-    def wrap(a):
-        return (a + np.pi) % (2 * np.pi) - np.pi
-
-    options = [wrap(rpy - near) + near, wrap(other - near) + near]
-    return min(options, key=lambda a: float(np.sum((a - near) ** 2)))
 
 
 def read_chain(path: str | Path, base_link: str, tip_link: str) -> tuple[Joint, ...]:
@@ -188,43 +170,6 @@ def read_chain(path: str | Path, base_link: str, tip_link: str) -> tuple[Joint, 
             )
         )
     return tuple(out)
-
-
-# batched rotations -----------------------------------------------------------------------
-def rpy_matrix(rpy: np.ndarray) -> np.ndarray:
-    """Rz(yaw) Ry(pitch) Rx(roll) for rpy (..., 3) -> (..., 3, 3)."""
-    r, p, y = np.moveaxis(np.asarray(rpy, float), -1, 0)
-    cr, sr, cp, sp_, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.stack(
-        [
-            np.stack([cy * cp, cy * sp_ * sr - sy * cr, cy * sp_ * cr + sy * sr], -1),
-            np.stack([sy * cp, sy * sp_ * sr + cy * cr, sy * sp_ * cr - cy * sr], -1),
-            np.stack([-sp_, cp * sr, cp * cr], -1),
-        ],
-        -2,
-    )
-
-
-def axis_rotation(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotation about the unit ``axis`` (3,) by ``angle`` (K,) -> (K, 3, 3)."""
-    a = np.asarray(axis, float)
-    S = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3) + s * S + (1.0 - c) * (S @ S)
-
-
-def _rotvec_inverse_jacobian(phi: np.ndarray) -> np.ndarray:
-    """J_l^-1(phi) (K, 3, 3): d phi = J_l^-1 d omega for R = exp([phi]x) perturbed by
-    [d omega]x R (the left Jacobian of SO(3), e.g. Barfoot, State Estimation for Robotics,
-    eq. 7.77b)."""
-    t = np.linalg.norm(phi, axis=1)
-    S = np.zeros((len(phi), 3, 3))
-    S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -phi[:, 2], phi[:, 1], -phi[:, 0]
-    S = S - S.transpose(0, 2, 1)
-    small = t < 1e-6
-    ts = np.where(small, 1.0, t)
-    coef = np.where(small, 1.0 / 12.0, (1.0 / ts**2) - (1.0 + np.cos(ts)) / (2.0 * ts * np.sin(ts)))
-    return np.eye(3) - 0.5 * S + coef[:, None, None] * (S @ S)
 
 
 # the chain's parameters and kinematics ----------------------------------------------------
@@ -421,7 +366,7 @@ class SerialChain(Mechanism):
         f = points.reshape(K, -1)
         if self.measure == "pose":
             phi = Rotation.from_matrix(ch["R"]).as_rotvec()
-            Jinv = _rotvec_inverse_jacobian(phi)
+            Jinv = rotvec_inverse_jacobian(phi)
             f = np.hstack([f, phi])
             A = np.concatenate([A, Jinv @ w_q.transpose(0, 2, 1)], axis=1)
             if params:
