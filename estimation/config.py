@@ -2,7 +2,7 @@
 machine family's ``from_config`` shares.
 
 A model file is the TOML description of a machine from which a family builds its Mechanism,
-the loop closure f_c and sensor model f_s of eq. 1-2 with the geometry g. These helpers
+the loop closure f_c and sensor model f_s of eq. 1 with the geometry g. These helpers
 name the file and the key in every error, and resolve the paths a file gives relative to
 itself. They live apart from ``models`` (which loads the files and dispatches on ``kind``)
 so that no family imports its own loader back.

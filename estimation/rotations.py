@@ -2,9 +2,9 @@
 convention and the hexapod's pose angles), rotation about a joint axis, and the rotation
 vector's Jacobian.
 
-They enter the loop closure f_c and the sensor model f_s of eq. 1-2 (the hexapod's leg
-lengths, the serial chain's forward kinematics), and so A_c, B_c, A_s and L_s of eq. 5-9,
-the rotation vector's Jacobian in the tip-pose readings of a chain. Where scipy's
+They enter the loop closure f_c and the sensor model f_s of eq. 1 (the hexapod's leg
+lengths, the serial chain's forward kinematics) and so their Jacobians A_c, A_s and L_s of
+eq. 2 (the rotation vector's Jacobian in the tip-pose readings of a chain). Where scipy's
 ``Rotation`` is as fast it is used; the batched roll-pitch-yaw matrix is by hand (measured).
 """
 
