@@ -14,10 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 from redcal.estimation.calibrate import CalibrationError, Calibrator, Prior
+from redcal.estimation.checks.batched import batched_gauss_newton
 from redcal.estimation.identifiability import noise_covariance, practical
-from redcal.estimation.linalg import left, whitener
 from redcal.estimation.mechanism import Mechanism
-from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import true_readings
 
 
@@ -34,38 +33,6 @@ def datasets(
     L = np.linalg.cholesky(np.asarray(Sigma_as, float))
     rng = np.random.default_rng(seed)
     return q[None] + rng.standard_normal((trials, *q.shape)) @ L.T
-
-
-def _batched_gauss_newton(model, data, Sigma_as, idx, g0, prior, max_iter=20, tol=1e-8):
-    """Gauss-Newton (eq. 19) on every trial at once: all trials' poses in one vectorised
-    redundancy evaluation with per-pose g. Returns estimates (T, n) and a converged mask."""
-    T, K, n_q = data.shape
-    W = whitener(Sigma_as, "Sigma_as")
-    X = np.repeat(np.asarray(g0, float)[None], T, axis=0)
-    R_p = mean = None
-    if prior is not None:
-        info, mean = prior
-        R_p = np.linalg.cholesky(info).T  # R_p^T R_p = prior information
-    red = None
-    done = np.zeros(T, bool)
-    ok = np.ones(T, bool)
-    for _ in range(max_iter):
-        red = redundancy(model, data.reshape(-1, n_q), np.repeat(X, K, axis=0), Sigma_as, warm=red)
-        ok &= red.converged.reshape(T, K).all(axis=1)
-        J = left(W, red.H[:, :, idx]).reshape(T, K * n_q, len(idx))
-        e = (red.delta_q @ W.T).reshape(T, K * n_q)
-        if R_p is not None:
-            J = np.concatenate([J, np.broadcast_to(R_p, (T, *R_p.shape))], axis=1)
-            e = np.concatenate([e, (X[:, idx] - mean) @ R_p.T], axis=1)
-        Q, R = np.linalg.qr(np.where(ok[:, None, None], J, np.eye(*J.shape[1:])))
-        Qe = np.einsum("tij,ti->tj", Q, np.where(ok[:, None], e, 0.0))
-        step = -np.linalg.solve(R, Qe[..., None])[..., 0]
-        step[done | ~ok] = 0.0
-        X[:, idx] += step
-        done |= np.max(np.abs(Qe), axis=1) < tol  # gradient in units of predicted std
-        if (done | ~ok).all():
-            break
-    return X[:, idx], ok & done
 
 
 def monte_carlo(
@@ -106,7 +73,7 @@ def monte_carlo(
         raise ValueError(f"unknown prior {prior!r} for the Monte Carlo; use None or 'tolerances'")
     if method == "batched":
         p = None if means is None else (np.diag(model.tolerances[idx] ** -2.0), means)
-        return _batched_gauss_newton(model, data, Sigma_as, idx, g0, p)
+        return batched_gauss_newton(model, data, Sigma_as, idx, g0, p)
     if method != "calibrator":
         raise ValueError(f"unknown Monte Carlo method {method!r}; choose batched or calibrator")
     est = np.full((trials, len(idx)), np.nan)

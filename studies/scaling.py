@@ -17,8 +17,8 @@ pass a time budget), after a warm-up that compiles the model:
 - ``H_warm``: the same at the true geometry, warm-started from an evaluation at a geometry
   1e-4 mm away (what every iteration of a calibration does), us/pose;
 - ``batch``: Calibrator(fix=["l_post"]).fit from nominal (GTSAM, block factors), seconds;
-- ``joint_gtsam`` / ``joint_scipy``: the full joint problem (redcal.estimation.joint), seconds, and
-  the largest difference of its estimate from the batch estimate, in predicted std;
+- ``joint_gtsam`` / ``joint_scipy``: the full joint problem (redcal.estimation.checks.joint),
+  seconds, and the largest difference of its estimate from the batch estimate, in predicted std;
 - ``online``: one single-pose OnlineCalibrator.update after K poses, ms (median over the
   updates; the occasional re-linearisation of the summary is included in the mean), with
   the state written at the command line's default rate (``online_nockpt``: without), and
@@ -59,8 +59,8 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 from redcal.estimation.calibrate import Calibrator  # noqa: E402
+from redcal.estimation.checks.joint import solve_joint_gtsam, solve_joint_scipy  # noqa: E402
 from redcal.estimation.io import write_json, write_table  # noqa: E402
-from redcal.estimation.joint import solve_joint_gtsam, solve_joint_scipy  # noqa: E402
 from redcal.estimation.mechanisms import get  # noqa: E402
 from redcal.estimation.redundancy import redundancy  # noqa: E402
 from redcal.estimation.simulate import random_settings, simulate  # noqa: E402

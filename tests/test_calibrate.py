@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from redcal.estimation import factors
 from redcal.estimation.calibrate import Calibrator, Prior, RankDeficientError, robust_weight
-from redcal.estimation.reference import gauss_newton
+from redcal.estimation.checks.reference import gauss_newton
 from redcal.estimation.simulate import random_settings, simulate
 
 from .conftest import FIX, rel, scenario

@@ -12,7 +12,7 @@ from functools import cache
 import numpy as np
 import pytest
 from redcal.estimation.calibrate import Calibrator
-from redcal.estimation.joint import (
+from redcal.estimation.checks.joint import (
     JointProblem,
     _MultiplierMethod,
     solve_joint_gtsam,
