@@ -19,7 +19,7 @@ tolerances. Hence two thresholds:
 Every index except D-optimality depends on the column scaling, which is reported.
 
 Beyond one pose set (``analyse``): structural (generic) against practical identifiability
-(``structural``, ``practical``, ``compare``), the sensor-set study (``sensor_subset``,
+(``structural``, ``practical``, ``pose_set_losses``), the sensor-set study (``sensor_subset``,
 ``sensor_study``), and the Monte Carlo check of the linearised covariance
 (``monte_carlo``, ``nonlinearity_check``). Arrays over poses have the pose axis first.
 """
@@ -584,14 +584,14 @@ def structural(
     return out
 
 
-def compare(structural_: Identifiability, practical_: Identifiability) -> dict:
+def pose_set_losses(structural_: Identifiability, practical_: Identifiability) -> dict:
     """Structural against practical: what the pose set loses against a generic one.
 
     ``lost_parameters``: identifiable structurally, not by the pose set. ``lost_directions``:
     the pose set's null directions outside the structural null space, in names.
     """
     if structural_.names != practical_.names:
-        raise ValueError("compare needs the same parameters in both analyses")
+        raise ValueError("pose_set_losses needs the same parameters in both analyses")
     Ns, Np = structural_.null_space, practical_.null_space
     Q = np.linalg.qr(Ns)[0]  # the null spaces are in parameter units, not orthonormal
     lost = Np - Q @ (Q.T @ Np) if Ns.shape[1] else Np

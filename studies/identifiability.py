@@ -52,7 +52,9 @@ def model_part(name: str, K: int, seed: int) -> dict:
             null_combinations=truth.null_combinations(),
             weak_combinations=truth.weak_combinations(),
         ),
-        structural=dict(ident.compare(gen, prac), singular_values=gen.singular_values.tolist()),
+        structural=dict(
+            ident.pose_set_losses(gen, prac), singular_values=gen.singular_values.tolist()
+        ),
     )
     if prac.null_space.shape[1]:
         members = [

@@ -209,11 +209,11 @@ def test_structural_versus_practical(tetra):
     J, _ = independent_J(tetra, H1, prac_noise(tetra), list(tetra.default_names))
     s = np.linalg.svd(J, compute_uv=False)
     assert prac.rank == np.linalg.matrix_rank(J, tol=1e-8 * s[0]) == tetra.redundancy == 3
-    cmp = ident.compare(gen, prac)
+    cmp = ident.pose_set_losses(gen, prac)
     assert cmp["structural_rank"] == 10 and cmp["practical_rank"] == 3
     assert len(cmp["lost_directions"]) == 7
     assert "x_apex" in cmp["lost_parameters"] and "l_post" not in cmp["lost_parameters"]
-    grid_cmp = ident.compare(gen, ident.practical(tetra, grid(tetra, 5)))
+    grid_cmp = ident.pose_set_losses(gen, ident.practical(tetra, grid(tetra, 5)))
     assert grid_cmp["lost_directions"] == [] and grid_cmp["lost_parameters"] == []
 
 

@@ -249,14 +249,14 @@ def test_identify_structural_and_practical_agree_on_the_gauges():
     """Both analyses find the two gauges; comparing them loses nothing (the null spaces are
     in parameter units, whose tolerances here span 1e-3 to 1: the projection must not assume
     an orthonormal basis)."""
-    from redcal.estimation.identifiability import compare, structural
+    from redcal.estimation.identifiability import pose_set_losses, structural
     from redcal.estimation.simulate import grid
 
     model = chain("ur5", level="joint_offset")
     S = reading_covariance(model, 1e-4, 2e-4)
     p = practical(model, grid(model, 3), model.nominal, S)
     s = structural(model, None, 200, 0, model.nominal, S)
-    out = compare(s, p)
+    out = pose_set_losses(s, p)
     assert out["structural_rank"] == out["practical_rank"] == len(model.g) - 2
     assert out["lost_directions"] == [] and out["lost_parameters"] == []
 

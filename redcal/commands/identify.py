@@ -106,7 +106,7 @@ def run(args) -> int:
     data = dict(model=model.name, poses=source, **result.to_dict())
     if args.structural:
         gen = ident.structural(model, names, args.structural, args.seed, g, Sigma, args.scaling)
-        cmp = ident.compare(gen, result)
+        cmp = ident.pose_set_losses(gen, result)
         data["structural"] = dict(
             cmp,
             random_poses=gen.extras["random_poses"],
