@@ -87,7 +87,21 @@ def test_library_layering_is_one_way():
                     todo.append(nxt)
         return seen
 
-    # the package root and the registry are allowed to be imported by their members
-    roots = {"redcal.estimation", "redcal.estimation.mechanisms"}
+    # the package root is allowed to be imported by its members (the registry of built-in
+    # mechanisms no longer: the model-file helpers live in config, not in models)
+    roots = {"redcal.estimation"}
     circles = [m for m in graph if m not in roots and m in reach(m) - roots]
     assert not circles, f"import circles through {circles}"
+
+
+def test_every_package_folder_is_listed_for_the_wheel():
+    """pyproject's explicit ``packages`` list names every folder with an ``__init__.py``
+    (a sub-package left out would be missing from the wheel, not from an editable install)."""
+    import tomllib
+
+    tool = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(tool["packages"])
+    for name, folder in tool["package-dir"].items():
+        for init in (ROOT / folder).rglob("__init__.py"):
+            parts = init.parent.relative_to(ROOT / folder).parts
+            assert ".".join((name, *parts)) in listed, f"{init.parent} is not in packages"
