@@ -1,7 +1,7 @@
 """Batch calibration on a GTSAM factor graph: maximum likelihood (or MAP with a prior) of the
 free geometry parameters, with marginal covariance, robust losses and rank checks.
 
-    cal = Calibrator(model, fix=["l_post"], sigma_a=5e-5, sigma_s=2e-5)
+    cal = Calibrator(model, fix=["l_post"], sigma_a=5e-5, sigma_s=2e-5)  # Problem.build's keywords
     result = cal.fit(q)          # q: (K, n_q) readings, q_a then q_s
     print(result.summary())
 
@@ -13,13 +13,11 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 from redcal.estimation import OPTIMIZERS, ROBUST, factors
 from redcal.estimation.errors import CalibrationError, RankDeficientError
-from redcal.estimation.identifiability import analyse
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import (
     NoiseEstimate,
@@ -29,33 +27,12 @@ from redcal.estimation.noise import (
     pose_projectors,
     scaled,
 )
+from redcal.estimation.problem import Prior, Problem
 from redcal.estimation.results import CalibrationResult
-from redcal.estimation.transforms import FORMS, reading_covariance, whitener
 from scipy import stats
 
 G = gtsam.symbol("g", 0)
 NOISE_FLOOR = 1e-6  # smallest variance factor on the configured noise (sigma >= 1e-3 x)
-
-
-@dataclass
-class Prior:
-    """Gaussian prior on some parameters: names, mean and covariance (parameter units)."""
-
-    names: Sequence[str]
-    mean: np.ndarray
-    cov: np.ndarray
-    label: str = "user"
-
-    @classmethod
-    def tolerances(cls, model: Mechanism, names: Sequence[str] | None = None) -> Prior:
-        """Independent priors N(nominal, tolerance^2) from the mechanism's tolerances."""
-        idx = model.index(model.parameter_names if names is None else list(names))
-        return cls(
-            [model.parameter_names[i] for i in idx],
-            model.nominal[idx],
-            np.diag(model.tolerances[idx] ** 2),
-            "tolerances",
-        )
 
 
 def robust_threshold(loss: str, redundancy_per_pose: int) -> float:
@@ -90,54 +67,48 @@ def m_estimator(loss: str, k: float) -> gtsam.noiseModel.mEstimator.Base:
 class Calibrator:
     """Maximum-likelihood (or MAP) calibration of a mechanism's geometry from readings.
 
-    Parameters
-    ----------
-    model: the mechanism.
-    fix: parameters held at their values in ``g0`` (default: nominal); ``"auto"`` (alone or
-        among names) also fixes, at each fit, the parameters the identifiability analysis of
-        the fit's own poses names as dependent (null space, pivoted: ``dependent``).
-    extra: optional extra parameters to estimate too (e.g. sensor offsets).
-    free: the free parameters explicitly (overrides ``fix``/``extra``).
-    sigma_a, sigma_s / Sigma_as: reading noise (mm, or rad for revolute joints); a full
-        (n_q, n_q) Sigma_as may be given instead.
-    form: forward transform, ``ml`` (default) or ``paper``.
-    prior: None, ``"tolerances"`` or a Prior.
+    ``problem``: the calibration problem (redcal.estimation.problem.Problem: free
+    parameters, start geometry, Sigma_as, form, M_c, prior). The keyword form
+    ``Calibrator(model, fix=[...], sigma_a=..., prior="tolerances")`` builds it with
+    ``Problem.build(model, ...)``. The constructor only keeps its arguments; ``fit`` leaves
+    the calibrator as it was (what ``fix="auto"`` fixed is the result's ``auto_fixed``).
+
+    Solver settings:
     robust: None or ``huber``, ``cauchy``, ``tukey`` (threshold ``robust_k``).
     optimizer: ``lm`` (Levenberg-Marquardt) or ``gn`` (Gauss-Newton).
     factors: ``block`` (vectorised, ``block_size`` poses each) or ``pose`` (one per pose).
+    max_iter: optimizer iterations; check_rank: refuse unidentifiable free sets.
     estimate_noise: estimate the reading noise per reading group (``model.reading_groups``)
         by iterative variance-component estimation (redcal.estimation.noise, Förstner 1979)
-        and report the covariance under the estimated noise; ``sigma_a``/``sigma_s`` are then
-        the starting values (and the configured noise the result compares with). With a
+        and report the covariance under the estimated noise; the problem's Sigma_as is then
+        the starting value (and the configured noise the result compares with). With a
         robust loss the noise comes from the inliers (poses of robust weight >= 0.5).
     """
 
     def __init__(
         self,
-        model: Mechanism,
-        fix: Sequence[str] | str = (),
-        extra: Sequence[str] = (),
-        free: Sequence[str] | None = None,
-        sigma_a: float = 5e-5,
-        sigma_s: float = 2e-5,
-        Sigma_as: np.ndarray | None = None,
-        form: str = "ml",
-        prior: str | Prior | None = None,
+        problem: Problem | Mechanism,
+        *,
         robust: str | None = None,
         robust_k: float | None = None,
         optimizer: str = "lm",
         factors: str = "block",
         block_size: int = 256,
-        M_c: np.ndarray | None = None,
-        g0: np.ndarray | None = None,
         max_iter: int = 100,
         check_rank: bool = True,
         estimate_noise: bool = False,
         noise_tol: float = 1e-4,
         noise_max_iter: int = 50,
+        **problem_options,
     ):
-        if form not in FORMS:
-            raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
+        if isinstance(problem, Problem):
+            if problem_options:
+                raise TypeError(
+                    f"Calibrator(problem, ...) takes solver settings only, not "
+                    f"{', '.join(problem_options)} (those are the Problem's)"
+                )
+        else:
+            problem = Problem.build(problem, **problem_options)
         if optimizer not in OPTIMIZERS:
             raise ValueError(
                 f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}"
@@ -146,114 +117,64 @@ class Calibrator:
             raise ValueError(f"unknown factor layout {factors!r}; choose block or pose")
         if robust is not None and robust not in ROBUST:
             raise ValueError(f"unknown robust loss {robust!r}; choose one of {', '.join(ROBUST)}")
-        self.model = model
-        fix = [fix] if isinstance(fix, str) else list(fix)
-        self.fix_auto = "auto" in fix
-        fix = [n for n in fix if n != "auto"]
-        model.index(list(fix) + list(extra))  # unknown names raise here, by name
-        if free is None:
-            free = [n for n in model.default_names if n not in set(fix)] + [
-                n for n in extra if n not in model.default_names
-            ]
-        self.free = self.candidates = model.index(list(free))
-        if len(self.free) == 0:
-            raise ValueError("no free parameters left to calibrate")
-        self.Sigma_as = (
-            reading_covariance(model, sigma_a, sigma_s)
-            if Sigma_as is None
-            else np.asarray(Sigma_as, float)
-        )
-        whitener(self.Sigma_as, "Sigma_as")  # singular or ill-formed: clear error now
-        if self.Sigma_as.shape != (model.n_q, model.n_q):
-            raise ValueError(
-                f"Sigma_as must be {model.n_q} x {model.n_q}, got {self.Sigma_as.shape}"
-            )
-        self.form, self.optimizer, self.factors, self.block_size = (
-            form,
-            optimizer,
-            factors,
-            block_size,
-        )
-        self.M_c, self.max_iter, self.check_rank = M_c, max_iter, check_rank
-        self.g0 = model.nominal.copy() if g0 is None else np.asarray(g0, float).copy()
-        self.g0_given = g0 is not None
-        self.prior = Prior.tolerances(model) if prior == "tolerances" else prior
+        if estimate_noise:
+            if problem.form != "ml":
+                raise ValueError(
+                    "noise estimation needs the ml form (the paper form treats the actuator "
+                    "readings as exact, so their residuals carry no information on their noise)"
+                )
+            group_masks(problem.model, problem.Sigma_as)  # correlated groups: clear error now
+        self.problem = problem
+        self.optimizer, self.factors, self.block_size = optimizer, factors, block_size
+        self.max_iter, self.check_rank = max_iter, check_rank
         self.robust = robust
+        self.robust_k = (
+            robust_threshold(robust, problem.model.redundancy)
+            if robust and robust_k is None
+            else robust_k
+        )
         self.estimate_noise, self.noise_tol, self.noise_max_iter = (
             estimate_noise,
             noise_tol,
             noise_max_iter,
         )
-        if estimate_noise:
-            if form != "ml":
-                raise ValueError(
-                    "noise estimation needs the ml form (the paper form treats the actuator "
-                    "readings as exact, so their residuals carry no information on their noise)"
-                )
-            group_masks(model, self.Sigma_as)  # correlated groups: clear error now
-        self.robust_k = (
-            robust_threshold(robust, model.redundancy) if robust and robust_k is None else robust_k
-        )
 
-    # ------------------------------------------------------------------------------
+    @property
+    def model(self) -> Mechanism:
+        return self.problem.model
+
     @property
     def names(self) -> list[str]:
-        return [self.model.parameter_names[i] for i in self.free]
+        """The free parameters' names (before ``fix="auto"``)."""
+        return list(self.problem.names)
 
-    def _prior_parts(self):
-        """(positions in the free vector, mean, covariance) of the prior on free parameters."""
-        if self.prior is None:
-            return None
-        names = list(self.prior.names)
-        self.model.index(names)
-        keep = [i for i, n in enumerate(names) if n in self.names]
-        if not keep:
-            return None
-        pos = [self.names.index(names[i]) for i in keep]
-        mean = np.asarray(self.prior.mean, float)[keep]
-        cov = np.asarray(self.prior.cov, float)[np.ix_(keep, keep)]
-        whitener(cov, "prior covariance")
-        return np.array(pos), mean, cov
+    @property
+    def free(self) -> np.ndarray:
+        """The free parameters' indices in ``model.parameters`` (before ``fix="auto"``)."""
+        return self.problem.free
 
-    def prior_information(self) -> np.ndarray | None:
-        parts = self._prior_parts()
-        if parts is None:
-            return None
-        pos, _, cov = parts
-        info = np.zeros((len(self.free), len(self.free)))
-        info[np.ix_(pos, pos)] = np.linalg.inv(cov)
-        return info
+    @property
+    def Sigma_as(self) -> np.ndarray:
+        return self.problem.Sigma_as
 
-    def auto_fixed(self, H: np.ndarray) -> list[str]:
-        """The candidates' dependent parameters at these poses (``fix="auto"``): fixing them
-        leaves a full-rank problem."""
-        names = [self.model.parameter_names[i] for i in self.candidates]
-        return analyse(self.model, H, self.Sigma_as, names, g=self.g0).dependent
-
-    def check_identifiable(self, H: np.ndarray) -> None:
-        """Raise RankDeficientError naming the unidentifiable combinations, unless a prior
-        covers them."""
-        ident = analyse(self.model, H, self.Sigma_as, self.names, g=self.g0)
-        if ident.full_rank:
-            return
-        info = self.prior_information()
-        if info is not None:
-            N = ident.null_space
-            if np.linalg.matrix_rank(N.T @ info @ N) == N.shape[1]:
-                return
-        combos = "; ".join(ident.null_statements())
-        fix = " ".join(f"--fix {n}" for n in ident.dependent)
-        raise RankDeficientError(
-            f"the free parameters are not identifiable from these {H.shape[0]} poses: "
-            f"rank {ident.rank} of {len(self.names)}; {combos}. "
-            f"Fix {' and '.join(ident.dependent)} ({fix}, or --fix auto) or give a prior "
-            "(--prior tolerances)."
+    @property
+    def settings(self) -> dict:
+        """The solver settings (JSON), as a result records them."""
+        return dict(
+            robust=self.robust,
+            robust_k=self.robust_k,
+            factors=self.factors,
+            block_size=self.block_size,
+            optimizer=self.optimizer,
+            estimate_noise=self.estimate_noise,
         )
 
     # ------------------------------------------------------------------------------
-    def _graph(self, ev: factors.PoseEvaluator, rows: np.ndarray, sqrt_w, loss: str | None):
+    def _graph(
+        self, problem: Problem, ev: factors.PoseEvaluator, rows: np.ndarray, sqrt_w, loss
+    ) -> gtsam.NonlinearFactorGraph:
         """The factor graph: one factor per pose (robust ``loss`` in the noise model) or per
-        block of poses (per-pose weights sqrt_w), plus the prior."""
+        block of poses (per-pose weights sqrt_w), plus the problem's prior."""
         graph = gtsam.NonlinearFactorGraph()
         if self.factors == "pose":
             robust = m_estimator(loss, self.robust_k) if loss else None
@@ -262,7 +183,7 @@ class Calibrator:
         else:
             for block in factors.blocks(len(rows), self.block_size):
                 graph.add(factors.block_factor(ev, rows[block], G, sqrt_w))
-        parts = self._prior_parts()
+        parts = problem.prior_parts()
         if parts is not None:
             graph.add(factors.prior_factor(G, *parts))
         return graph
@@ -299,34 +220,26 @@ class Calibrator:
         r = np.linalg.norm(ev.residuals(x, rows), axis=1)
         return robust_weight(loss, self.robust_k, r)
 
-    def _robust_fit(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray):
+    def _robust_fit(self, problem, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray):
         """Least squares, then Huber, then the chosen loss: redescending losses (Tukey) need a
         good start. Per-pose factors use GTSAM's robust noise model; block factors reweight
         their poses from inside (IRLS) until the weights settle."""
         sqrt_w = np.zeros(len(ev.q))
         sqrt_w[rows] = 1.0
-        x, total, ok = self._optimize(self._graph(ev, rows, sqrt_w, None), x)
+        x, total, ok = self._optimize(self._graph(problem, ev, rows, sqrt_w, None), x)
         for loss in dict.fromkeys(["huber", self.robust]):
             if self.factors == "pose":
-                x, it, ok = self._optimize(self._graph(ev, rows, None, loss), x)
+                x, it, ok = self._optimize(self._graph(problem, ev, rows, None, loss), x)
                 total += it
                 continue
             for _ in range(50):
                 w = self._weights(ev, x, rows, loss)
                 sqrt_w[rows] = np.sqrt(w)
-                x, it, ok = self._optimize(self._graph(ev, rows, sqrt_w, None), x)
+                x, it, ok = self._optimize(self._graph(problem, ev, rows, sqrt_w, None), x)
                 total += it
                 if np.max(np.abs(self._weights(ev, x, rows, loss) - w)) < 1e-6:
                     break
         return x, total, ok
-
-    def start_geometry(self, q: np.ndarray) -> np.ndarray:
-        """The geometry a fit starts from (and holds the fixed parameters at): ``g0`` when
-        given, else the model's data-driven start (``Mechanism.start``, e.g. a URDF robot's
-        base frame by rigid registration of the readings), else the nominal geometry."""
-        if self.g0_given or self.model.start is None:
-            return self.g0
-        return np.asarray(self.model.start(np.asarray(q, float)), float)
 
     def fit(
         self,
@@ -348,17 +261,21 @@ class Calibrator:
             if weights.shape != (len(q),) or not np.all(np.isfinite(weights) & (weights > 0)):
                 raise ValueError(f"pose weights must be {len(q)} positive finite numbers")
         ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
-        g0 = self.start_geometry(q)
+        g0 = self.problem.start_geometry(q)
         if self.estimate_noise:
             return self._fit_noise(q, ids, weights, g0)
-        fit = self._solve(q, ids, self.Sigma_as, weights, g0[self.free], g0, check=True)
+        p = self.problem
+        fit = self._solve(p, q, ids, p.Sigma_as, weights, g0[p.free], g0, check=True)
         return self._result(*fit, ids)
 
-    def _solve(self, q, ids, Sigma_as, weights, x0, g0, check: bool = False, quiet: bool = False):
-        """One fit at the reading covariance Sigma_as from x0, the fixed parameters held
-        at g0: (ev, x, rows, excluded, iterations, converged)."""
+    def _solve(
+        self, problem, q, ids, Sigma_as, weights, x0, g0, check: bool = False, quiet: bool = False
+    ):
+        """One fit of ``problem`` at the reading covariance Sigma_as from x0, the fixed
+        parameters held at g0: (problem fitted, ev, x, rows, excluded, iterations, converged).
+        With ``check``, ``fix="auto"`` chooses the problem fitted and its rank is checked."""
         ev = factors.PoseEvaluator(
-            self.model, q, Sigma_as, self.free, g0, self.form, self.M_c, weights
+            problem.model, q, Sigma_as, problem.free, g0, problem.form, problem.M_c, weights
         )
         red0 = ev(x0)
         rows = np.flatnonzero(red0.converged)
@@ -371,24 +288,21 @@ class Calibrator:
             )
         if len(rows) == 0:
             raise CalibrationError("no pose's transforms converged at the starting geometry")
-        if check:
-            self.free = self.candidates
-            if self.fix_auto:
-                dep = set(self.auto_fixed(red0.H[rows]))
-                self.free = np.array(
-                    [i for i in self.candidates if self.model.parameter_names[i] not in dep], int
-                )
-                if len(self.free) == 0:
-                    raise CalibrationError("--fix auto leaves no free parameter")
-                ev.set_free(self.free)
-                x0 = g0[self.free]
+        if check and problem.auto:
+            dep = set(problem.dependent(red0.H[rows]))
+            kept = [n for n in problem.names if n not in dep]
+            if not kept:
+                raise CalibrationError('fix="auto" leaves no free parameter')
+            problem = problem.with_free(kept)
+            ev.set_free(problem.free)
+            x0 = g0[problem.free]
         if check and self.check_rank:
-            self.check_identifiable(red0.H[rows])
+            problem.check_identifiable(red0.H[rows])
         if self.robust:
-            x, iterations, ok = self._robust_fit(ev, x0, rows)
+            x, iterations, ok = self._robust_fit(problem, ev, x0, rows)
         else:
-            x, iterations, ok = self._optimize(self._graph(ev, rows, None, None), x0)
-        return ev, x, rows, excluded, iterations, ok
+            x, iterations, ok = self._optimize(self._graph(problem, ev, rows, None, None), x0)
+        return problem, ev, x, rows, excluded, iterations, ok
 
     def _fit_noise(self, q, ids, weights, g0) -> CalibrationResult:
         """Iterative variance-component estimation (redcal.estimation.noise): fit, estimate
@@ -398,20 +312,21 @@ class Calibrator:
         factor negative; a factor that falls to NOISE_FLOOR is reported at the bound.
         With a robust loss: the robust fit picks the inliers (weight >= 0.5), and the noise
         comes from a least-squares fit of the inliers."""
-        groups, E = group_masks(self.model, self.Sigma_as)
-        Sigma, total = self.Sigma_as.copy(), np.ones(len(groups))
-        x, iterations, settled = g0[self.free], 0, False
+        problem = self.problem
+        groups, E = group_masks(problem.model, problem.Sigma_as)
+        Sigma, total = problem.Sigma_as.copy(), np.ones(len(groups))
+        x, iterations, settled = g0[problem.free], 0, False
         for it in range(1, self.noise_max_iter + 1):
-            ev, x, rows, excluded, its, ok = self._solve(
-                q, ids, Sigma, weights, x, g0, check=it == 1, quiet=it > 1
+            problem, ev, x, rows, excluded, its, ok = self._solve(
+                problem, q, ids, Sigma, weights, x, g0, check=it == 1, quiet=it > 1
             )
             iterations += its
             used, x_in = rows, x
             if self.robust:
                 used = rows[self._weights(ev, x, rows, self.robust) >= 0.5]
-                x_in, its, _ = self._optimize(self._graph(ev, used, None, None), x)
+                x_in, its, _ = self._optimize(self._graph(problem, ev, used, None, None), x)
                 iterations += its
-            st = self._component_statistics(ev, x_in, used)
+            st = self._component_statistics(problem, ev, x_in, used)
             step = st.scoring
             if np.any(step <= 0):  # Fisher scoring overshoots to <= 0: Förstner's step
                 step = st.factors
@@ -429,7 +344,7 @@ class Calibrator:
         noise = NoiseEstimate(
             groups=groups,
             sigma=group_sigma(Sigma, E),
-            configured=group_sigma(self.Sigma_as, E),
+            configured=group_sigma(problem.Sigma_as, E),
             factor=total,
             redundancy=st.r,
             cov_factor=cov,
@@ -441,27 +356,37 @@ class Calibrator:
         )
         noise.warn()
         if not settled:  # refit at the last estimate, so that the result matches it
-            ev, x, rows, excluded, its, ok = self._solve(q, ids, Sigma, weights, x, g0, quiet=True)
+            problem, ev, x, rows, excluded, its, ok = self._solve(
+                problem, q, ids, Sigma, weights, x, g0, quiet=True
+            )
             iterations += its
-        return self._result(ev, x, rows, excluded, iterations, ok, ids, noise=noise)
+        return self._result(problem, ev, x, rows, excluded, iterations, ok, ids, noise=noise)
 
-    def _component_statistics(self, ev, x, rows):
+    def _component_statistics(self, problem, ev, x, rows):
         """The variance-component statistics of a least-squares fit of ``rows`` at x."""
+        m = problem.model
         red = ev(x)
-        P = pose_projectors(
-            self.model, red.p[rows], red.q_a_fit[rows], red.q_c[rows], ev.g(x), ev.W
-        )
+        P = pose_projectors(m, red.p[rows], red.q_a_fit[rows], red.q_c[rows], ev.g(x), ev.W)
         _, J = ev.whitened(x, rows)
         info = J.T @ J
-        prior = self.prior_information()
+        prior = problem.prior_information()
         if prior is not None:
             info = info + prior
-        J = J.reshape(len(rows), self.model.n_q, len(self.free))
-        E = group_masks(self.model, ev.Sigma_as)[1]
+        J = J.reshape(len(rows), m.n_q, len(problem.names))
+        E = group_masks(m, ev.Sigma_as)[1]
         return component_statistics(P, ev.residuals(x, rows), J, info, E)
 
     def _result(
-        self, ev, x, rows, excluded, iterations, ok, ids, noise: NoiseEstimate | None = None
+        self,
+        problem,
+        ev,
+        x,
+        rows,
+        excluded,
+        iterations,
+        ok,
+        ids,
+        noise: NoiseEstimate | None = None,
     ) -> CalibrationResult:
         failed_late = sorted(ev.failed - set(np.flatnonzero(np.isin(ids, excluded))))
         if failed_late:
@@ -479,51 +404,36 @@ class Calibrator:
         R = np.linalg.qr(J, mode="r")
         info = R.T @ R
         prior_chi2, n_prior = 0.0, 0
-        parts = self._prior_parts()
+        parts = problem.prior_parts()
         if parts is not None:
             pos, mean, cov = parts
             info[np.ix_(pos, pos)] += np.linalg.inv(cov)
             d = x[pos] - mean
             prior_chi2, n_prior = float(d @ np.linalg.solve(cov, d)), len(pos)
-        dof = len(rows) * self.model.redundancy + n_prior - len(self.free)
+        dof = len(rows) * problem.model.redundancy + n_prior - len(problem.names)
         return CalibrationResult(
-            model=self.model,
+            problem=problem,
             g=ev.g(x),
-            free=self.free,
             information=info,
             residuals=e,
             dof=dof,
             iterations=iterations,
             converged=ok,
-            form=self.form,
             method=f"batch ({'Levenberg-Marquardt' if self.optimizer == 'lm' else 'Gauss-Newton'})",
             weights=weights,
             excluded=excluded,
             pose_ids=ids[rows],
-            prior=None if self.prior is None else self.prior.label,
             prior_chi2=prior_chi2,
             q=ev.q[rows],
             noise=noise,
             pose_weights=None if ev.weights is None else ev.weights[rows],
-            options=dict(
-                auto_fixed=[
-                    self.model.parameter_names[i] for i in self.candidates if i not in self.free
-                ]
-                if self.fix_auto
-                else [],
-                robust=self.robust,
-                robust_k=self.robust_k,
-                factors=self.factors,
-                block_size=self.block_size,
-                optimizer=self.optimizer,
-                Sigma_as=ev.Sigma_as.tolist(),
-                configured_Sigma_as=self.Sigma_as.tolist(),
-                estimate_noise=self.estimate_noise,
-            ),
+            auto_fixed=[n for n in self.problem.names if n not in problem.names],
+            Sigma_as=ev.Sigma_as,
+            settings=self.settings,
         )
 
 
-def calibrate(model: Mechanism, q: np.ndarray, **options) -> CalibrationResult:
+def calibrate(model: Mechanism | Problem, q: np.ndarray, **options) -> CalibrationResult:
     """Shortcut: ``Calibrator(model, **options).fit(q)``."""
     return Calibrator(model, **options).fit(q)
 
@@ -533,5 +443,6 @@ __all__ = [
     "CalibrationError",
     "RankDeficientError",
     "Prior",
+    "Problem",
     "calibrate",
 ]

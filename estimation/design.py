@@ -57,6 +57,7 @@ from redcal.estimation.identifiability import (
     redundancy_at_settings,
 )
 from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.problem import Problem
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid as settings_grid
 from redcal.estimation.transforms import Forward, kinematics, left, reading_covariance, whitener
@@ -680,7 +681,7 @@ def _check_identifiable(cands: Candidates, P: np.ndarray | None, n: int) -> None
 
 
 def design(
-    model: Mechanism,
+    model: Mechanism | Problem,
     n: int,
     criterion: str = "D",
     candidates: np.ndarray | None = None,
@@ -702,6 +703,10 @@ def design(
 ) -> Design:
     """An n-pose design for the parameters ``names`` (default: the default set).
 
+    ``model`` may be a calibration Problem (redcal.estimation.problem): its free names,
+    prior (as information), start geometry and Sigma_as are then the design's ``names``,
+    ``prior``, ``g`` and ``Sigma_as``, which are not given separately.
+
     Candidates: the settings ``candidates`` (N, n_a), or a ``grid`` x ``grid`` grid over the
     actuator ranges (default DEFAULT_GRID). ``prior``: None, ``"tolerances"`` or an
     information matrix (m, m) in parameter units. ``workspace``: settings over which the
@@ -714,6 +719,17 @@ def design(
     the prior; the n poses chosen are then the best next ones, and the efficiency bound is
     for those n given the measured ones.
     """
+    if isinstance(model, Problem):
+        given = [
+            k
+            for k, v in dict(names=names, prior=prior, g=g, Sigma_as=Sigma_as).items()
+            if v is not None
+        ]
+        if given:
+            raise ValueError(f"design of a Problem: {', '.join(given)} come from the problem")
+        problem = model
+        model, names, prior = problem.model, list(problem.names), problem.prior_information()
+        g, Sigma_as = problem.geometry, problem.Sigma_as
     if criterion not in CRITERIA:
         raise DesignError(f"unknown criterion {criterion!r}; choose one of {', '.join(CRITERIA)}")
     if algorithm not in ALGORITHMS:

@@ -10,4 +10,9 @@ class CalibrationError(RuntimeError):
 
 
 class RankDeficientError(CalibrationError):
-    """The free parameters are not identifiable from the poses."""
+    """The free parameters are not identifiable from the poses; ``dependent`` names the
+    parameters whose fixing makes them identifiable."""
+
+    def __init__(self, message, *, dependent=()):
+        super().__init__(message)
+        self.dependent = list(dependent)

@@ -13,9 +13,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from redcal.estimation.calibrate import CalibrationError, Calibrator, Prior
+from redcal.estimation.calibrate import CalibrationError, Calibrator
 from redcal.estimation.identifiability import noise_covariance, practical
 from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.problem import Prior, Problem
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import true_readings
 from redcal.estimation.transforms import left, whitener
@@ -111,15 +112,14 @@ def monte_carlo(
         raise ValueError(f"unknown Monte Carlo method {method!r}; choose batched or calibrator")
     est = np.full((trials, len(idx)), np.nan)
     ok = np.zeros(trials, bool)
+    problem = Problem(model, tuple(names), Sigma_as, g0=g0)
     for t in range(trials):
         pr = (
             None
             if means is None
             else Prior(list(names), means[t], np.diag(model.tolerances[idx] ** 2))
         )
-        cal = Calibrator(
-            model, free=list(names), Sigma_as=Sigma_as, g0=g0, prior=pr, check_rank=False
-        )
+        cal = Calibrator(problem.replace(prior=pr), check_rank=False)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")

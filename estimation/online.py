@@ -40,9 +40,10 @@ from pathlib import Path
 import gtsam
 import numpy as np
 from redcal.estimation import factors
-from redcal.estimation.calibrate import CalibrationError, Calibrator, Prior
-from redcal.estimation.errors import InputError
+from redcal.estimation.errors import CalibrationError, InputError
 from redcal.estimation.identifiability import WEAK
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.problem import Problem
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.results import CalibrationResult
 
@@ -102,28 +103,42 @@ class _Segment:
 
 
 class OnlineCalibrator:
-    """Incremental (iSAM2) calibration; the configuration is that of ``Calibrator``.
+    """Incremental (iSAM2) calibration of a ``problem`` (redcal.estimation.problem.Problem;
+    or a model and ``Problem.build``'s keywords, as for ``Calibrator``).
 
-    Parameters beyond Calibrator's: ``relinearize`` (threshold in predicted std),
-    ``drift`` (random-walk std per segment, mm; scalar or per free parameter),
-    ``segment_poses`` / ``segment_seconds`` (segment length when drifting).
+    Settings: ``relinearize`` (threshold in predicted std), ``drift`` (random-walk std per
+    segment, mm; scalar or per free parameter), ``segment_poses`` / ``segment_seconds``
+    (segment length when drifting).
     """
 
     def __init__(
         self,
-        model,
+        problem: Problem | Mechanism,
         relinearize: float = 1.0,
         drift: float | Sequence[float] | None = None,
         segment_poses: int | None = None,
         segment_seconds: float | None = None,
-        **options,
+        **problem_options,
     ):
-        if options.get("robust"):
+        if problem_options.get("robust"):
             raise ValueError("robust losses are available in batch calibration only")
-        self._options = dict(options)
-        self.config = Calibrator(model, **options)
-        self.model = model
-        self.free = self.config.free
+        if isinstance(problem, Problem):
+            if problem_options:
+                raise TypeError(
+                    f"OnlineCalibrator(problem, ...) takes its settings only, not "
+                    f"{', '.join(problem_options)} (those are the Problem's)"
+                )
+        else:
+            problem = Problem.build(problem, **problem_options)
+        if problem.auto:
+            raise ValueError(
+                'fix="auto": only batch calibration fixes parameters automatically; '
+                "name the parameters to fix"
+            )
+        self.problem = problem
+        self.model = model = problem.model
+        self.free = problem.free
+        self._g0 = problem.geometry
         n = len(self.free)
         if relinearize <= 0:
             raise ValueError(f"relinearize must be positive, got {relinearize}")
@@ -137,7 +152,7 @@ class OnlineCalibrator:
                 raise ValueError("with drift, give exactly one of segment_poses or segment_seconds")
             self.drift = d
         self.segment_poses, self.segment_seconds = segment_poses, segment_seconds
-        self.W = factors.whitener(self.config.Sigma_as, "Sigma_as")
+        self.W = factors.whitener(problem.Sigma_as, "Sigma_as")
         self._q = np.empty((64, model.n_q))  # grows by doubling: appending is O(1) per pose
         self._n = 0
         self.ids: list[str] = []
@@ -148,12 +163,12 @@ class OnlineCalibrator:
         self._est: dict[int, np.ndarray] = {}  # iSAM2's estimate after its last update
         self.history: list[dict] = []
         self.relinearizations = 0
-        self._x0 = self.config.g0[self.free]
+        self._x0 = self._g0[self.free]
 
     # ----------------------------------------------------------------------------
     @property
     def names(self) -> list[str]:
-        return self.config.names
+        return list(self.problem.names)
 
     @property
     def q(self) -> np.ndarray:
@@ -173,14 +188,8 @@ class OnlineCalibrator:
 
     def _linearise(self, rows: np.ndarray, x: np.ndarray):
         """Whitened e and J (per pose) of stored poses at free parameters x (vectorised)."""
-        red = redundancy(
-            self.model,
-            self.q[rows],
-            self._g(x),
-            self.config.Sigma_as,
-            self.config.form,
-            self.config.M_c,
-        )
+        p = self.problem
+        red = redundancy(p.model, self.q[rows], self._g(x), p.Sigma_as, p.form, p.M_c)
         if not red.converged.all():
             bad = [self.ids[rows[i]] for i in np.flatnonzero(~red.converged)]
             raise CalibrationError(f"transforms did not converge at poses {', '.join(bad)}")
@@ -189,7 +198,7 @@ class OnlineCalibrator:
         return e, J
 
     def _g(self, x: np.ndarray) -> np.ndarray:
-        g = self.config.g0.copy()
+        g = self._g0.copy()
         g[self.free] = x
         return g
 
@@ -247,7 +256,7 @@ class OnlineCalibrator:
 
     def _identifiable(self) -> bool:
         info = sum(s.Lam for s in self.segments if s.Lam is not None)
-        prior = self.config.prior_information()
+        prior = self.problem.prior_information()
         if prior is not None:
             info = info + prior
         D = self.model.tolerances[self.free]
@@ -266,7 +275,7 @@ class OnlineCalibrator:
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for seg in summarised:
             graph.add(self._summary_factor(seg))
-        parts = self.config._prior_parts()
+        parts = self.problem.prior_parts()
         for j, seg in enumerate(self.segments):
             values.insert(seg.key, x0[j])
             if j == 0 and parts is not None:
@@ -483,7 +492,7 @@ class OnlineCalibrator:
         for seg in self.segments:
             e[seg.rows] = self._linearise(np.array(seg.rows), est[seg.key])[0]
         dof = len(self.q) * self.model.redundancy - len(self.free)
-        parts = self.config._prior_parts()
+        parts = self.problem.prior_parts()
         prior_chi2 = 0.0
         if parts is not None:
             pos, mean, cov = parts
@@ -493,56 +502,39 @@ class OnlineCalibrator:
             step = est[b.key] - est[a.key]
             prior_chi2 += float(np.sum((step / self.drift) ** 2))
         return CalibrationResult(
-            model=self.model,
+            problem=self.problem,
             g=self._g(x),
-            free=self.free,
             information=np.linalg.inv(self.covariance()),
             residuals=e,
             dof=dof,
             iterations=self.relinearizations,
             converged=True,
-            form=self.config.form,
             method="online (iSAM2)"
             + (f", {len(self.segments)} drift segments" if self.drift is not None else ""),
             pose_ids=np.array(self.ids),
-            prior=None if self.config.prior is None else self.config.prior.label,
             prior_chi2=prior_chi2,
-            options=dict(
-                relinearize=self.relinearize,
-                drift=None if self.drift is None else self.drift.tolist(),
-                segment_poses=self.segment_poses,
-                segment_seconds=self.segment_seconds,
-                Sigma_as=self.config.Sigma_as.tolist(),
-                segments=len(self.segments),
-            ),
+            settings=dict(self.settings(), segments=len(self.segments)),
             history=self.history,
             q=self.q.copy(),
         )
 
     # ----------------------------------------------------------------------------
-    def options(self) -> dict:
-        """Everything that shapes the estimate, as JSON: a state is resumed only under the
-        same options (free parameters, noise, form, start, prior, drift model)."""
-        cfg, prior = self.config, self.config.prior
+    def settings(self) -> dict:
+        """The online settings (drift model, re-linearisation threshold), as JSON."""
         return dict(
-            free=self.names,
-            Sigma_as=cfg.Sigma_as.tolist(),
-            form=cfg.form,
-            M_c=None if cfg.M_c is None else np.asarray(cfg.M_c, float).tolist(),
-            g0=cfg.g0.tolist(),
-            prior=None
-            if prior is None
-            else dict(
-                names=list(prior.names),
-                mean=np.asarray(prior.mean, float).tolist(),
-                cov=np.asarray(prior.cov, float).tolist(),
-                label=prior.label,
-            ),
             relinearize=self.relinearize,
             drift=None if self.drift is None else self.drift.tolist(),
             segment_poses=self.segment_poses,
             segment_seconds=self.segment_seconds,
         )
+
+    def options(self) -> dict:
+        """Everything that shapes the estimate, as JSON: a state is resumed only under the
+        same options (the problem: free parameters, noise, form, start, prior; and the
+        drift model). The start geometry is recorded as used (nominal when not given)."""
+        problem = dict(self.problem.to_dict(), g0=self._g0.tolist())
+        problem.pop("auto")
+        return dict(problem, **self.settings())
 
     def save(self, path: str | Path, extra: dict | None = None) -> None:
         """Write the state to ``path`` (.npz: arrays plus a JSON header, no pickle),
@@ -629,23 +621,12 @@ class OnlineCalibrator:
                     + "; ".join(f"{k} was {opts.get(k)!r}, now {now.get(k)!r}" for k in differ)
                     + "); resume with the same options or use another --state file"
                 )
-        prior = opts["prior"]
         oc = cls(
-            model,
+            Problem.from_dict(model, opts),
             relinearize=opts["relinearize"],
             drift=opts["drift"],
             segment_poses=opts["segment_poses"],
             segment_seconds=opts["segment_seconds"],
-            free=opts["free"],
-            Sigma_as=np.array(opts["Sigma_as"], float),
-            form=opts["form"],
-            M_c=None if opts["M_c"] is None else np.array(opts["M_c"], float),
-            g0=np.array(opts["g0"], float),
-            prior=None
-            if prior is None
-            else Prior(
-                prior["names"], np.array(prior["mean"]), np.array(prior["cov"]), prior["label"]
-            ),
         )
         oc._restore(header, arrays)
         return oc

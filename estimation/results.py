@@ -10,8 +10,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
+from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import NoiseEstimate
+from redcal.estimation.problem import Prior, Problem
 from scipy import stats
 
 
@@ -19,39 +21,77 @@ from scipy import stats
 class CalibrationResult:
     """Estimate of g, its marginal covariance, and the fit's statistics.
 
-    ``g`` is the full parameter vector (fixed parameters at their given values);
-    ``free`` indexes the estimated ones; ``information`` is the Fisher information of the
+    ``problem`` is the problem fitted (redcal.estimation.problem.Problem: after
+    ``fix="auto"``, the free set it chose; ``auto_fixed`` names what it fixed); ``g`` is the
+    full parameter vector (fixed parameters at their given values); ``free`` indexes the
+    estimated ones (``names`` names them); ``information`` is the Fisher information of the
     free parameters (sum_k H_k^T M_as H_k, prior included), whose inverse is the marginal
     covariance. ``residuals`` are the whitened per-pose discrepancies W Delta_q_k.
+    ``Sigma_as`` is the reading covariance of the fit (the estimated one after noise
+    estimation, else the problem's); ``settings`` the estimator's (JSON: robust loss,
+    optimizer, drift, ...).
     """
 
-    model: Mechanism
+    problem: Problem
     g: np.ndarray
-    free: np.ndarray
     information: np.ndarray
     residuals: np.ndarray  # (K, n_q), whitened
     dof: int
     iterations: int
     converged: bool
-    form: str
     method: str = "batch"
     weights: np.ndarray | None = None  # robust per-pose weights (1 = full weight)
     excluded: list[str] = field(default_factory=list)  # poses left out, by id
     pose_ids: np.ndarray | None = None
-    prior: str | None = None
     prior_chi2: float = 0.0
-    options: dict = field(default_factory=dict)
+    auto_fixed: list[str] = field(default_factory=list)  # what fix="auto" fixed
+    Sigma_as: np.ndarray | None = None  # reading covariance of the fit (default the problem's)
+    settings: dict = field(default_factory=dict)
     history: list[dict] | None = None  # online: estimate and std after each update
     q: np.ndarray | None = None  # (K, n_q) readings of the poses used (for reports)
     noise: NoiseEstimate | None = None  # variance components (estimate_noise)
     pose_weights: np.ndarray | None = None  # known per-pose weights (covariance Sigma_as / w)
     uncertainty: dict | None = None  # bootstrap / profile intervals (redcal.estimation.uncertainty)
 
-    # statsmodels-like accessors --------------------------------------------------
+    def __post_init__(self):
+        self.Sigma_as = np.asarray(
+            self.problem.Sigma_as if self.Sigma_as is None else self.Sigma_as, float
+        )
+
+    # the problem fitted ----------------------------------------------------------
+    @property
+    def model(self) -> Mechanism:
+        return self.problem.model
+
+    @property
+    def free(self) -> np.ndarray:
+        return self.problem.free
+
     @property
     def names(self) -> list[str]:
-        return [self.model.parameter_names[i] for i in self.free]
+        return list(self.problem.names)
 
+    @property
+    def form(self) -> str:
+        return self.problem.form
+
+    @property
+    def prior(self) -> str | None:
+        """The prior's label (None without a prior)."""
+        return None if self.problem.prior is None else self.problem.prior.label
+
+    @property
+    def options(self) -> dict:
+        """The fit's settings, auto-fixed parameters and reading covariances as JSON (the
+        ``options`` of the result files)."""
+        return dict(
+            auto_fixed=list(self.auto_fixed),
+            **self.settings,
+            Sigma_as=self.Sigma_as.tolist(),
+            configured_Sigma_as=self.problem.Sigma_as.tolist(),
+        )
+
+    # statsmodels-like accessors --------------------------------------------------
     @property
     def params(self) -> pd.Series:
         return pd.Series(self.g[self.free], index=self.names, name="estimate")
@@ -134,7 +174,7 @@ class CalibrationResult:
         head = (
             f"redcal calibration of {self.model.name}  ({self.method}, form {self.form}"
             + (f", prior {self.prior}" if self.prior else "")
-            + (f", robust {self.options.get('robust')}" if self.options.get("robust") else "")
+            + (f", robust {self.settings['robust']}" if self.settings.get("robust") else "")
             + ")"
         )
         lines = [head, "=" * len(head)]
@@ -185,7 +225,9 @@ class CalibrationResult:
     def from_dict(cls, data: dict, source: str = "result") -> CalibrationResult:
         """A result back from its JSON form (``to_dict``, e.g. ``calibrate --json``), with the
         model it came from re-opened from its recorded spec and checked against its hash
-        (``redcal.estimation.models.model_of_record``)."""
+        (``redcal.estimation.models.model_of_record``). Files without a ``problem`` (redcal
+        before it had one) give the problem from their free set, form, reading covariance
+        and prior label (a prior other than the tolerances by label only: on no parameter)."""
         from redcal.estimation.models import model_of_record
 
         model = model_of_record(data, source)
@@ -196,27 +238,30 @@ class CalibrationResult:
                 for n, v in zip(model.parameter_names, model.nominal, strict=True)
             ]
         )
-        free = model.index(data["free"])
+        options = dict(data.get("options") or {})
+        problem = _recorded_problem(model, data, options, source)
         res = data.get("residuals") or {}
         readings = data.get("readings")
         weights = res.get("weights")
+        Sigma_as = options.pop("Sigma_as", None)
+        options.pop("configured_Sigma_as", None)
+        auto_fixed = list(options.pop("auto_fixed", None) or [])
         return cls(
-            model=model,
+            problem=problem,
             g=g,
-            free=free,
             information=np.linalg.inv(np.asarray(data["covariance"], float)),
             residuals=np.asarray(res.get("whitened", np.zeros((0, model.n_q))), float),
             dof=int(data["dof"]),
             iterations=int(data["iterations"]),
             converged=bool(data["converged"]),
-            form=data["form"],
             method=data.get("method", "batch"),
             weights=None if weights is None else np.asarray(weights, float),
             excluded=list(data.get("excluded", [])),
             pose_ids=np.asarray(res.get("pose", []), str) if res.get("pose") else None,
-            prior=data.get("prior"),
             prior_chi2=float(data.get("prior_chi2", 0.0)),
-            options=data.get("options") or {},
+            auto_fixed=auto_fixed,
+            Sigma_as=None if Sigma_as is None else np.asarray(Sigma_as, float),
+            settings=options,
             history=data.get("history"),
             q=None if readings is None else np.asarray(readings["values"], float),
             noise=None if data.get("noise") is None else NoiseEstimate.from_dict(data["noise"]),
@@ -276,5 +321,29 @@ class CalibrationResult:
             if self.q is None
             else dict(columns=list(self.model.reading_names), values=self.q.tolist()),
             options=self.options,
+            problem=self.problem.to_dict(),
             history=self.history,
         )
+
+
+def _recorded_problem(model: Mechanism, data: dict, options: dict, source: str) -> Problem:
+    """The problem of a result file: its ``problem``, or for files written before results
+    had one, the problem rebuilt from the free set, form, reading covariance and prior."""
+    if data.get("problem") is not None:
+        return Problem.from_dict(model, data["problem"])
+    Sigma_as = options.get("configured_Sigma_as", options.get("Sigma_as"))
+    if Sigma_as is None:
+        raise InputError(f"{source}: the result does not record its reading covariance")
+    label = data.get("prior")
+    prior = None
+    if label == "tolerances":
+        prior = Prior.tolerances(model, data["free"])
+    elif label is not None:
+        prior = Prior([], np.zeros(0), np.zeros((0, 0)), label)
+    return Problem(
+        model=model,
+        names=tuple(data["free"]),
+        Sigma_as=np.asarray(Sigma_as, float),
+        form=data["form"],
+        prior=prior,
+    )

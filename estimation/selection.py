@@ -37,8 +37,8 @@ import numpy as np
 import pandas as pd
 from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.errors import CalibrationError, InputError
-from redcal.estimation.identifiability import analyse
 from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.problem import BUILD_KEYWORDS, Problem
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.results import CalibrationResult
 from redcal.estimation.validate import predict
@@ -416,7 +416,7 @@ class Comparison:
 
 
 def compare(
-    model: Mechanism,
+    problem: Problem | Mechanism,
     q: np.ndarray,
     candidates: Mapping[str, Sequence[str]],
     cv: int | None = 5,
@@ -425,10 +425,12 @@ def compare(
     estimate_noise: bool = False,
     **options,
 ) -> Comparison:
-    """Fit every candidate free set to readings q (K, n_q) with the Calibrator ``options``
-    (noise, form, robust loss, start geometry; not ``free``/``fix``/``extra``) and compare
-    them (module docstring). Candidates the poses cannot identify are reported as rank
-    deficient (with their null combinations), not fitted.
+    """Fit every candidate free set to readings q (K, n_q) as ``problem.with_free(set)``
+    (noise, form, start geometry; no prior) with the Calibrator solver settings ``options``
+    (e.g. a robust loss) and compare them (module docstring). ``problem`` may be a model
+    with ``Problem.build``'s keywords among ``options`` (not ``free``/``fix``/``extra``/
+    ``prior``). Candidates the poses cannot identify are reported as rank deficient (with
+    their null combinations), not fitted.
 
     ``estimate_noise``: the reading noise is first estimated (variance components) with the
     largest identifiable candidate, and every candidate is then compared at that noise: the
@@ -437,26 +439,30 @@ def compare(
     for key in ("free", "fix", "extra", "prior", "estimate_noise"):
         if key in options:
             raise ValueError(f"compare sets {key!r} itself; do not pass it")
+    first = list(next(iter(candidates.values())))
+    if isinstance(problem, Problem):
+        problem = problem.with_free(first)
+    else:
+        kw = {k: options.pop(k) for k in BUILD_KEYWORDS if k in options}
+        problem = Problem.build(problem, free=first, **kw)
+    if problem.prior is not None:
+        raise ValueError("compare fits without a prior (its criteria count the poses only)")
+    model = problem.model
     q = np.asarray(q, float)
-    probe = Calibrator(model, free=list(next(iter(candidates.values()))), **options)
-    red = redundancy(model, q, probe.g0, probe.Sigma_as, probe.form)
+    red = redundancy(model, q, problem.geometry, problem.Sigma_as, problem.form)
     H = red.H[red.converged]
-    idents = {
-        name: analyse(model, H, probe.Sigma_as, list(free)) for name, free in candidates.items()
-    }
+    idents = {name: problem.with_free(list(free)).analyse(H) for name, free in candidates.items()}
     noise = None
     if estimate_noise:
         full = [n for n, i in idents.items() if i.full_rank]
         if full:
             widest = max(full, key=lambda n: len(candidates[n]))
-            opts = {k: v for k, v in options.items() if k not in ("sigma_a", "sigma_s")}
-            opts["Sigma_as"] = probe.Sigma_as
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 res = Calibrator(
-                    model, free=list(candidates[widest]), estimate_noise=True, **opts
+                    problem.with_free(list(candidates[widest])), estimate_noise=True, **options
                 ).fit(q, pose_ids)
-            options = dict(opts, Sigma_as=np.asarray(res.options["Sigma_as"], float))
+            problem = problem.replace(Sigma_as=res.Sigma_as)
             noise = dict(candidate=widest, **res.noise.to_dict())
     out = []
     for name, free in candidates.items():
@@ -481,7 +487,7 @@ def compare(
                 )
             )
             continue
-        cal = Calibrator(model, free=free, **options)
+        cal = Calibrator(problem.with_free(free), **options)
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")

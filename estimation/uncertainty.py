@@ -25,9 +25,10 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-from redcal.estimation.calibrate import Calibrator, Prior
+from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.errors import CalibrationError
 from redcal.estimation.parallel import Runner, trial_seeds
+from redcal.estimation.problem import Prior, Problem
 from redcal.estimation.results import CalibrationResult
 from redcal.estimation.simulate import true_readings
 from scipy import optimize, stats
@@ -121,13 +122,13 @@ def _bootstrap_trial(task: dict) -> np.ndarray | None:
     noise = rng.standard_normal(q0.shape) @ L.T
     if w is not None:
         noise = noise / np.sqrt(w)[:, None]
-    opts = dict(task["options"])
-    prior = opts.pop("prior")
+    problem = Problem.from_dict(model, task["problem"])
+    prior = problem.prior
     if prior is not None:  # the prior is a pseudo-measurement: its mean is redrawn too
         z = rng.standard_normal(len(prior.mean))
         mean = task["prior_center"] + np.linalg.cholesky(prior.cov) @ z
-        prior = Prior(list(prior.names), mean, prior.cov, prior.label)
-    cal = Calibrator(model, prior=prior, check_rank=False, **opts)
+        problem = problem.replace(prior=Prior(list(prior.names), mean, prior.cov, prior.label))
+    cal = Calibrator(problem, check_rank=False, **task["settings"])
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -139,23 +140,20 @@ def _bootstrap_trial(task: dict) -> np.ndarray | None:
     return r.g[r.free]
 
 
-def _refit_options(cal: Calibrator, result: CalibrationResult) -> dict:
-    """Calibrator options that refit ``result``'s free parameters at its reading covariance
-    (the estimated one after noise estimation), from its estimate."""
-    return dict(
-        free=result.names,
-        Sigma_as=np.asarray(result.options.get("Sigma_as", cal.Sigma_as), float),
-        form=cal.form,
-        prior=cal.prior,
+def _refit(cal: Calibrator, result: CalibrationResult) -> tuple[Problem, dict]:
+    """The problem that refits ``result``'s free parameters at its reading covariance (the
+    estimated one after noise estimation), from its estimate; and ``cal``'s solver
+    settings for it (no rank check, no noise estimation)."""
+    problem = result.problem.replace(Sigma_as=result.Sigma_as, g0=result.g.copy())
+    settings = dict(
         robust=cal.robust,
         robust_k=cal.robust_k,
         optimizer=cal.optimizer,
         factors=cal.factors,
         block_size=cal.block_size,
-        M_c=cal.M_c,
-        g0=result.g.copy(),
         max_iter=cal.max_iter,
     )
+    return problem, settings
 
 
 def bootstrap(
@@ -176,17 +174,18 @@ def bootstrap(
     if model.spec is None:
         raise ValueError(f"model {model.name} has no spec to rebuild it in worker processes")
     runner = Runner(workers=1) if runner is None else runner
-    opts = _refit_options(cal, result)
+    problem, settings = _refit(cal, result)
     q0 = true_readings(model, result.q[:, : model.n_a], result.g)
     prior_center = None
-    if cal.prior is not None:
-        prior_center = result.g[model.index(list(cal.prior.names))]
+    if problem.prior is not None:
+        prior_center = result.g[model.index(list(problem.prior.names))]
     base = dict(
         model=model.spec,
         q0=q0,
-        L=np.linalg.cholesky(opts["Sigma_as"]),
+        L=np.linalg.cholesky(problem.Sigma_as),
         weights=result.pose_weights,
-        options=opts,
+        problem=problem.to_dict(),
+        settings=settings,
         prior_center=prior_center,
     )
     tasks = [dict(base, seed=s) for s in trial_seeds(seed, n_boot)]
@@ -218,12 +217,12 @@ def bootstrap(
 class _Profile:
     """chi2_p(theta) of one parameter, each fit warm-started from the nearest one done."""
 
-    def __init__(self, cal, result, q, weights, j, opts):
+    def __init__(self, problem, settings, result, q, weights, j):
         self.model, self.q, self.weights = result.model, q, weights
         self.j = int(result.free[j])
-        self.others = [n for i, n in enumerate(result.names) if i != j]
-        self.opts = opts
-        self.prior = cal.prior
+        self.problem = problem.with_free([n for i, n in enumerate(result.names) if i != j])
+        self.settings = settings
+        self.prior = problem.prior
         self.done: dict[float, np.ndarray] = {float(result.g[self.j]): result.g.copy()}
         self.fits = 0
 
@@ -241,10 +240,8 @@ class _Profile:
     def __call__(self, theta: float) -> float:
         start = self.done[min(self.done, key=lambda t: abs(t - theta))].copy()
         start[self.j] = theta
-        opts = dict(self.opts, free=self.others, g0=start)
-        r = Calibrator(self.model, prior=self.prior, check_rank=False, **opts).fit(
-            self.q, weights=self.weights
-        )
+        problem = self.problem.replace(g0=start)
+        r = Calibrator(problem, check_rank=False, **self.settings).fit(self.q, weights=self.weights)
         self.fits += 1
         if not r.converged or r.excluded:
             raise CalibrationError(
@@ -268,12 +265,9 @@ def profile(
         raise ValueError(
             "the profile likelihood needs a least-squares fit; with a robust loss use the bootstrap"
         )
-    opts = _refit_options(cal, result)
-    opts.pop("prior")
+    problem, settings = _refit(cal, result)
     q = np.asarray(q, float)
-    base = Calibrator(result.model, prior=cal.prior, check_rank=False, **opts).fit(
-        q, weights=weights
-    )
+    base = Calibrator(problem, check_rank=False, **settings).fit(q, weights=weights)
     names = result.names
     chi2_min = base.chi2
     crit = stats.chi2.ppf(level, 1)
@@ -281,7 +275,7 @@ def profile(
     lower, upper = np.empty(len(names)), np.empty(len(names))
     fits = 0
     for j in range(len(names)):
-        prof = _Profile(cal, base, q, weights, j, opts)
+        prof = _Profile(problem, settings, base, q, weights, j)
 
         def f(theta, prof=prof):
             return prof(theta) - chi2_min - crit

@@ -281,7 +281,7 @@ def validate(
     """Validate a calibration on held-out readings q (K, n_q) of the result's model.
 
     ``Sigma_as`` is the reading covariance of the held-out poses (default: the one the
-    calibration used, ``result.options["Sigma_as"]``); ``weights`` (K,) known per-pose
+    calibration used, ``result.Sigma_as``); ``weights`` (K,) known per-pose
     weights, pose k's reading covariance being Sigma_as / weights[k]. Settings outside the
     travel, or poses whose kinematics do not converge at the calibrated or the nominal
     geometry, raise InputError naming the poses (none is dropped)."""
@@ -293,11 +293,7 @@ def validate(
             f"({', '.join(model.reading_names)}), got {q.shape}"
         )
     ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
-    if Sigma_as is None:
-        Sigma_as = (result.options or {}).get("Sigma_as")
-        if Sigma_as is None:
-            raise InputError("the result does not record its reading covariance; give Sigma_as")
-    Sigma_as = np.asarray(Sigma_as, float)
+    Sigma_as = result.Sigma_as if Sigma_as is None else np.asarray(Sigma_as, float)
     if Sigma_as.shape != (model.n_q, model.n_q):
         raise InputError(f"Sigma_as must be {model.n_q} x {model.n_q}, got {Sigma_as.shape}")
     whitener(Sigma_as, "Sigma_as")

@@ -47,7 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.run(args) or 0)
     except CalibrationError as exc:
-        print(f"redcal {args.command}: calibration failed: {exc}", file=sys.stderr)
+        from redcal.commands.common import flag_hint
+
+        print(f"redcal {args.command}: calibration failed: {exc}{flag_hint(exc)}", file=sys.stderr)
         return 1
     except (InputError, ValueError, KeyError, OSError) as exc:
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)

@@ -138,7 +138,7 @@ def workflow(c: Campaign, cv: int = 5, cv_seed: int = 0, tukey: bool = False) ->
     )
     t["robust_noise"] = time.perf_counter() - t0
     inliers = np.flatnonzero(robust.weights >= 0.5)
-    Sigma_hat = np.asarray(robust.options["Sigma_as"], float)
+    Sigma_hat = robust.Sigma_as
     t0 = time.perf_counter()
     cmp = compare(
         m,

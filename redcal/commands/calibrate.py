@@ -7,12 +7,12 @@ from pathlib import Path
 from redcal.commands.common import (
     add_measurements,
     add_outputs,
-    calibrator_options,
     command,
     emit_result,
     guard_outputs,
     load_readings,
     model_of,
+    problem_from_args,
 )
 from redcal.estimation import OPTIMIZERS, ROBUST
 
@@ -119,7 +119,8 @@ def _used(result, meas):
     return np.isin(meas.pose, result.pose_ids)
 
 
-def real_data_options(args, meas) -> dict:
+def solver_settings(args, meas) -> dict:
+    """The Calibrator's settings from the flags, checked against the measurements."""
     from redcal.estimation.io import InputError
 
     if args.method == "online" and meas.w is not None:
@@ -141,7 +142,8 @@ def real_data_options(args, meas) -> dict:
         raise InputError(
             "--estimate-noise needs --form ml (the paper form treats actuator readings as exact)"
         )
-    return dict(estimate_noise=True) if args.estimate_noise else {}
+    settings = dict(robust=args.robust, optimizer=args.optimizer)
+    return dict(settings, estimate_noise=True) if args.estimate_noise else settings
 
 
 def run(args) -> int:
@@ -153,7 +155,8 @@ def run(args) -> int:
         args, [args.file, args.geometry, args.truth, args.prior], [args.json], [args.report]
     )
     meas = load_readings(args.file, model, args.units)
-    opts = dict(calibrator_options(args, model), **real_data_options(args, meas))
+    problem = problem_from_args(args, model)
+    settings = solver_settings(args, meas)
     truth = None if args.truth is None else read_geometry(args.truth, model)
     if args.cv and (args.cv < 2 or args.cv > len(meas.q)):
         raise InputError(f"--cv must be between 2 and the {len(meas.q)} poses, got {args.cv}")
@@ -162,21 +165,27 @@ def run(args) -> int:
     if args.method == "online":
         from redcal.estimation.online import OnlineCalibrator
 
-        result = OnlineCalibrator(model, **opts).replay(meas.q, meas.pose, meas.t).finalize()
+        if settings["robust"]:
+            raise ValueError("robust losses are available in batch calibration only")
+        result = OnlineCalibrator(problem).replay(meas.q, meas.pose, meas.t).finalize()
     else:
-        cal = Calibrator(model, **opts)
+        cal = Calibrator(problem, **settings)
         result = cal.fit(meas.q, meas.pose, weights=meas.w)
     print(result.summary(truth))
     if args.uncertainty != "linear":
         uncertainty(args, cal, result, meas)
-    auto = (result.options or {}).get("auto_fixed")
-    if auto:
-        print(f"fixed automatically (not identifiable from these poses): {', '.join(auto)}")
+    if result.auto_fixed:
+        print(
+            "fixed automatically (not identifiable from these poses): "
+            + ", ".join(result.auto_fixed)
+        )
     extra = {}
     if args.cv:
         from redcal.estimation.selection import cross_validate
 
-        cv = cross_validate(Calibrator(model, **opts), meas.q, args.cv, args.cv_seed, meas.pose)
+        cv = cross_validate(
+            Calibrator(problem, **settings), meas.q, args.cv, args.cv_seed, meas.pose
+        )
         print(cv.summary())
         extra["cv"] = cv.to_dict()
     emit_result(args, model, result, extra)

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from redcal.estimation.mechanism import Mechanism
+    from redcal.estimation.problem import Problem
 
 BUILTIN = (
     "tetra2dof",
@@ -212,10 +213,11 @@ def load_readings(path: Path, model: Mechanism, length_unit: str | None = None):
     return read_measurements(path, model, length_unit, reachable=True)
 
 
-def calibrator_options(args, model: Mechanism) -> dict:
-    """Calibrator keyword arguments from the shared flags (names, noise, prior, geometry)."""
-    from redcal.estimation.calibrate import Prior
+def problem_from_args(args, model: Mechanism) -> Problem:
+    """The calibration problem the shared flags describe (free names, noise, form, prior,
+    geometry): one Problem that every command passes on."""
     from redcal.estimation.io import read_geometry, read_prior
+    from redcal.estimation.problem import Prior, Problem
 
     if "auto" in args.fix and not (args.command == "calibrate" and args.method == "batch"):
         raise _input_error(
@@ -233,13 +235,25 @@ def calibrator_options(args, model: Mechanism) -> dict:
         else:
             names, mean, cov = read_prior(Path(args.prior), model)
             prior = Prior(list(names), mean, cov, label=str(args.prior))
-    opts = dict(
-        fix=args.fix, extra=args.extra_params, sigma_a=sigma_a, sigma_s=sigma_s, g0=g0, prior=prior
+    return Problem.build(
+        model,
+        fix=args.fix,
+        extra=args.extra_params,
+        sigma_a=sigma_a,
+        sigma_s=sigma_s,
+        form=getattr(args, "form", None) or "ml",
+        prior=prior,
+        g0=g0,
     )
-    for key in ("form", "robust", "optimizer"):
-        if getattr(args, key, None) is not None:
-            opts[key] = getattr(args, key)
-    return opts
+
+
+def flag_hint(exc: Exception) -> str:
+    """The command-line spelling of a RankDeficientError's remedy (its ``dependent``)."""
+    dependent = getattr(exc, "dependent", None)
+    if not dependent:
+        return ""
+    fix = " ".join(f"--fix {n}" for n in dependent)
+    return f" On the command line: {fix} (or --fix auto), or --prior tolerances."
 
 
 def provenance(args, model: Mechanism, data_path: Path | None) -> dict:

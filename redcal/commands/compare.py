@@ -81,6 +81,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from redcal.estimation.io import InputError, read_geometry
+    from redcal.estimation.problem import Problem
     from redcal.estimation.selection import candidate_sets, compare
     from redcal.estimation.transforms import reading_covariance
 
@@ -97,18 +98,18 @@ def run(args) -> int:
         raise InputError(f"--cv {args.cv}: more folds than the {len(meas.q)} poses of {args.file}")
     S = reading_covariance(model, *sigmas(args, model))
     g0 = None if args.geometry is None else read_geometry(args.geometry, model)
+    problem = Problem.build(
+        model, free=next(iter(cands.values())), Sigma_as=S, form=args.form, g0=g0
+    )
     cmp = compare(
-        model,
+        problem,
         meas.q,
         cands,
         cv=args.cv or None,
         seed=args.cv_seed,
         pose_ids=meas.pose,
         estimate_noise=args.estimate_noise,
-        Sigma_as=S,
-        form=args.form,
         robust=args.robust,
-        g0=g0,
     )
     print(cmp.summary())
     data = dict(cmp.to_dict(), provenance=provenance(args, model, args.file))

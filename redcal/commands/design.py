@@ -11,12 +11,12 @@ from redcal.commands.common import (
     add_noise,
     add_outputs,
     add_parameters,
-    calibrator_options,
     command,
     emit_json,
     guard_outputs,
     load_readings,
     model_of,
+    problem_from_args,
     provenance,
 )
 
@@ -78,7 +78,6 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from redcal.estimation.calibrate import Calibrator
     from redcal.estimation.design import design
     from redcal.estimation.io import read_settings, write_table
 
@@ -89,31 +88,28 @@ def run(args) -> int:
         raise ValueError(f"--restarts must not be negative, got {args.restarts}")
     if args.n < 1:
         raise ValueError(f"--n: the number of poses must be a positive integer, got {args.n}")
-    cal = Calibrator(model, **calibrator_options(args, model))
+    problem = problem_from_args(args, model)
     candidates = None if args.candidates is None else read_settings(args.candidates, model)
     measured = None if args.measured is None else load_readings(args.measured, model).q
     result = design(
-        model,
+        problem,
         args.n,
         args.criterion,
         candidates,
         args.grid,
-        cal.names,
-        cal.prior_information(),
-        cal.g0,
-        cal.Sigma_as,
-        args.algorithm,
-        args.restarts,
-        args.seed,
-        args.replicate,
+        algorithm=args.algorithm,
+        restarts=args.restarts,
+        seed=args.seed,
+        replicate=args.replicate,
         source=None if args.candidates is None else str(args.candidates),
         measured=measured,
     )
     data = dict(result.to_dict(), provenance=provenance(args, model, args.candidates))
     c = data["candidates"]
     print(
-        f"{args.criterion}-optimal design of {result.n} poses for {len(cal.names)} parameters of "
-        f"{model.name} ({args.algorithm}; {c['usable']} usable candidates of {c['total']})"
+        f"{args.criterion}-optimal design of {result.n} poses for {len(problem.names)} "
+        f"parameters of {model.name} ({args.algorithm}; {c['usable']} usable candidates "
+        f"of {c['total']})"
     )
     if measured is not None:
         print(f"  given the {len(measured)} poses measured so far ({args.measured})")
@@ -121,7 +117,7 @@ def run(args) -> int:
         print(f"  dropped {len(rows)} candidates: {reason}")
     print(
         f"criterion {args.criterion}: {result.value:.6g}; log det information {result.log_det:.6g} "
-        f"(tolerance units); rank {data['rank']} of {len(cal.names)}"
+        f"(tolerance units); rank {data['rank']} of {len(problem.names)}"
     )
     print(
         f"D-efficiency >= {result.d_efficiency_lower_bound:.4f} against the best {result.n}-pose "

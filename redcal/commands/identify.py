@@ -10,11 +10,11 @@ from redcal.commands.common import (
     add_noise,
     add_outputs,
     add_parameters,
-    calibrator_options,
     command,
     emit_json,
     guard_outputs,
     model_of,
+    problem_from_args,
     provenance,
 )
 
@@ -89,7 +89,6 @@ def settings(args, model):
 def run(args) -> int:
     from redcal.estimation import identifiability as ident
     from redcal.estimation import montecarlo
-    from redcal.estimation.calibrate import Calibrator
     from redcal.estimation.io import InputError
 
     model = model_of(args)
@@ -97,9 +96,9 @@ def run(args) -> int:
     if args.structural < 0 or args.monte_carlo < 0:
         raise InputError("--structural and --monte-carlo must not be negative")
     q_a, source = settings(args, model)
-    cal = Calibrator(model, **calibrator_options(args, model))
-    g, Sigma, names = cal.g0, cal.Sigma_as, cal.names
-    prior = cal.prior_information()
+    problem = problem_from_args(args, model)
+    g, Sigma, names = problem.geometry, problem.Sigma_as, list(problem.names)
+    prior = problem.prior_information()
     result = ident.practical(model, q_a, g, Sigma, names, args.scaling, prior)
     print(f"poses: {source}")
     print(result.summary())

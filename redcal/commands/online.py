@@ -20,12 +20,12 @@ from redcal.commands.common import (
     _input_error,
     add_measurements,
     add_outputs,
-    calibrator_options,
     command,
     emit_result,
     guard_outputs,
     load_readings,
     model_of,
+    problem_from_args,
 )
 
 MAX_BATCH = 256  # lines already waiting are folded in together (a fast stream keeps up)
@@ -451,19 +451,18 @@ def run(args) -> int:
         [args.json, None if continued else args.out, None if resume else args.state],
         [args.report],
     )
-    opts = calibrator_options(args, model)
+    problem = problem_from_args(args, model)
     if args.drift is not None and args.segment_poses is None and args.segment_seconds is None:
         raise ValueError("--drift needs --segment-poses or --segment-seconds")
     meas = None if data is None or args.follow is not None else load_readings(data, model)
     if args.segment_seconds is not None and meas is not None and meas.t is None:
         raise ValueError(f"{args.file}: --segment-seconds needs a 't' column")
     oc = OnlineCalibrator(
-        model,
+        problem,
         relinearize=args.relinearize,
         drift=args.drift,
         segment_poses=args.segment_poses,
         segment_seconds=args.segment_seconds,
-        **opts,
     )
     if resume:
         oc = OnlineCalibrator.load(args.state, model, expect=oc)
