@@ -101,14 +101,7 @@ class Calibrator:
         noise_max_iter: int = 50,
         **problem_options,
     ):
-        if isinstance(problem, Problem):
-            if problem_options:
-                raise TypeError(
-                    f"Calibrator(problem, ...) takes solver settings only, not "
-                    f"{', '.join(problem_options)} (those are the Problem's)"
-                )
-        else:
-            problem = Problem.build(problem, **problem_options)
+        problem = Problem.of(problem, "Calibrator", **problem_options)
         if optimizer not in OPTIMIZERS:
             raise ValueError(
                 f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}"
@@ -166,6 +159,7 @@ class Calibrator:
             factors=self.factors,
             block_size=self.block_size,
             optimizer=self.optimizer,
+            max_iter=self.max_iter,
             estimate_noise=self.estimate_noise,
         )
 

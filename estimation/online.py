@@ -122,14 +122,7 @@ class OnlineCalibrator:
     ):
         if problem_options.get("robust"):
             raise ValueError("robust losses are available in batch calibration only")
-        if isinstance(problem, Problem):
-            if problem_options:
-                raise TypeError(
-                    f"OnlineCalibrator(problem, ...) takes its settings only, not "
-                    f"{', '.join(problem_options)} (those are the Problem's)"
-                )
-        else:
-            problem = Problem.build(problem, **problem_options)
+        problem = Problem.of(problem, "OnlineCalibrator", **problem_options)
         if problem.auto:
             raise ValueError(
                 'fix="auto": only batch calibration fixes parameters automatically; '

@@ -179,6 +179,19 @@ class Problem:
             auto=auto,
         )
 
+    @classmethod
+    def of(cls, problem: Problem | Mechanism, owner: str, **keywords) -> Problem:
+        """``problem`` itself, or the problem ``build`` makes of a model and ``keywords``
+        (the keyword form of an estimator ``owner``: given a Problem, none is taken)."""
+        if not isinstance(problem, Problem):
+            return cls.build(problem, **keywords)
+        if keywords:
+            raise TypeError(
+                f"{owner}(problem, ...) takes its own settings only, not "
+                f"{', '.join(keywords)} (those are the Problem's)"
+            )
+        return problem
+
     def replace(self, **changes) -> Problem:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)

@@ -145,14 +145,7 @@ def _refit(cal: Calibrator, result: CalibrationResult) -> tuple[Problem, dict]:
     estimated one after noise estimation), from its estimate; and ``cal``'s solver
     settings for it (no rank check, no noise estimation)."""
     problem = result.problem.replace(Sigma_as=result.Sigma_as, g0=result.g.copy())
-    settings = dict(
-        robust=cal.robust,
-        robust_k=cal.robust_k,
-        optimizer=cal.optimizer,
-        factors=cal.factors,
-        block_size=cal.block_size,
-        max_iter=cal.max_iter,
-    )
+    settings = {k: v for k, v in cal.settings.items() if k != "estimate_noise"}
     return problem, settings
 
 
