@@ -1,6 +1,7 @@
 """Rotations shared by the machine families: fixed-axis roll-pitch-yaw (R = Rz Ry Rx, the URDF
 convention and the hexapod's pose angles), rotation about a joint axis, and the rotation
-vector's Jacobian.
+vector's Jacobian; the elementary rotations in sympy for the models derived
+symbolically (tetra2dof, the hexapod).
 
 They enter the loop closure f_c and the sensor model f_s of eq. 1 (the hexapod's leg
 lengths, the serial chain's forward kinematics) and so their Jacobians A_c, A_s and L_s of
@@ -55,13 +56,24 @@ def rotvec_inverse_jacobian(phi: np.ndarray) -> np.ndarray:
     return np.eye(3) - 0.5 * S + coef[:, None, None] * (S @ S)
 
 
+def rot_x(a) -> sp.Matrix:
+    """The rotation about x by the angle ``a`` in sympy (the models derived symbolically)."""
+    return sp.Matrix([[1, 0, 0], [0, sp.cos(a), -sp.sin(a)], [0, sp.sin(a), sp.cos(a)]])
+
+
+def rot_y(a) -> sp.Matrix:
+    """The rotation about y by the angle ``a`` in sympy."""
+    return sp.Matrix([[sp.cos(a), 0, sp.sin(a)], [0, 1, 0], [-sp.sin(a), 0, sp.cos(a)]])
+
+
+def rot_z(a) -> sp.Matrix:
+    """The rotation about z by the angle ``a`` in sympy."""
+    return sp.Matrix([[sp.cos(a), -sp.sin(a), 0], [sp.sin(a), sp.cos(a), 0], [0, 0, 1]])
+
+
 def rpy_matrix_symbolic(rx, ry, rz) -> sp.Matrix:
-    """``rpy_matrix`` in sympy, for the models whose Jacobians are derived symbolically."""
-    c, s = sp.cos, sp.sin
-    Rx = sp.Matrix([[1, 0, 0], [0, c(rx), -s(rx)], [0, s(rx), c(rx)]])
-    Ry = sp.Matrix([[c(ry), 0, s(ry)], [0, 1, 0], [-s(ry), 0, c(ry)]])
-    Rz = sp.Matrix([[c(rz), -s(rz), 0], [s(rz), c(rz), 0], [0, 0, 1]])
-    return Rz * Ry * Rx
+    """``rpy_matrix`` in sympy: Rz(rz) Ry(ry) Rx(rx)."""
+    return rot_z(rz) * rot_y(ry) * rot_x(rx)
 
 
 def rpy_of(R: np.ndarray, near: np.ndarray | None = None) -> np.ndarray:

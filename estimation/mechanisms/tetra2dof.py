@@ -7,6 +7,7 @@ three distance sensors against the planes X=0, Y=0, Z=0. Units: mm and rad.
 
 import sympy as sp
 from redcal.estimation.mechanism import Mechanism, Parameter
+from redcal.estimation.rotations import rot_x, rot_y, rot_z
 
 # name, nominal, tolerance (1 sigma). Tolerances: the tetrahedron is one ground part
 # (+-0.1 mm on its dimensions); the post and pusher mounts are assembled (+-0.3 mm on
@@ -40,18 +41,6 @@ PARAMETER_SETS = {
 DEVIATION = (0.0, -0.10, 0.15, 0.05, -0.08, 0.30, -0.20, 0.10, 0.25, 0.12, -0.07)
 
 
-def _rx(a):
-    return sp.Matrix([[1, 0, 0], [0, sp.cos(a), -sp.sin(a)], [0, sp.sin(a), sp.cos(a)]])
-
-
-def _ry(a):
-    return sp.Matrix([[sp.cos(a), 0, sp.sin(a)], [0, 1, 0], [-sp.sin(a), 0, sp.cos(a)]])
-
-
-def _rz(a):
-    return sp.Matrix([[sp.cos(a), -sp.sin(a), 0], [sp.sin(a), sp.cos(a), 0], [0, 0, 1]])
-
-
 def _unit(v):
     return v / sp.sqrt(v.dot(v))
 
@@ -79,8 +68,8 @@ def build() -> Mechanism:
         off_sz,
     ) = g
 
-    R = _rx(rx) * _ry(ry) * _rz(rz)
-    R_c = _rx(alpha) * _ry(beta)
+    R = rot_x(rx) * rot_y(ry) * rot_z(rz)
+    R_c = rot_x(alpha) * rot_y(beta)
     origin = sp.Matrix([x, y, z])
 
     def vertex(deg):
