@@ -1,13 +1,13 @@
 """Batched linear algebra over poses: QR, LU and whitening for the Newton steps of the
-transforms (eq. 6 and 12) and the sensitivity of eq. 14.
+transforms (eq. 6 and 13) and the sensitivity of eq. 14.
 
 Arrays over poses have the pose axis first, (K, rows, cols). ``factorise`` eliminates the
-loop closure (eq. 2, f_c = 0, the paper's infinite weight M_c) exactly and solves the
+loop closure (f_c = 0 of eq. 1, the paper's infinite weight M_c) exactly and solves the
 least-squares problem left in the other unknowns by Householder QR: the constrained
 Gauss-Newton step, never normal equations with huge weights. ``whitener`` gives the W with
-W^T W = Sigma^-1 that turns the weights M_as = Sigma_as^-1 of eq. 12 and 17-19 into plain
-least squares. One pose (an online update) calls LAPACK directly, where numpy's stacked
-routines cost most of the time.
+W^T W = Sigma^-1 that turns the weights of eq. 12 and 17-19 (M_s, M_as: inverse
+covariances) into plain least squares. One pose (an online update) calls LAPACK directly,
+where numpy's stacked routines cost most of the time.
 """
 
 from __future__ import annotations
