@@ -1,5 +1,5 @@
 """The calibrated URDF: the joint origins of an estimated geometry g (the minimiser of eq.
-19) with the zero offsets folded in, written into the robot description it came from,
+17) with the zero offsets folded in, written into the robot description it came from,
 with links for the measurement frame and the measured points.
 """
 

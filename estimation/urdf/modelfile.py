@@ -1,6 +1,6 @@
 """The model file of ``kind = "urdf"``: its keys checked and turned into a SerialChain
 (``chain.build_chain``), the loop closure and sensor model of eq. 1 for the robot the file
-names, with the reading noise Sigma_as of eq. 12 from ``sigma_a`` and ``sigma_s``.
+names, with the reading noise (M_as = Sigma_as^-1 of eq. 17) from ``sigma_a`` and ``sigma_s``.
 """
 
 from __future__ import annotations
