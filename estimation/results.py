@@ -10,7 +10,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
-from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import NoiseEstimate
 from redcal.estimation.problem import Prior, Problem
@@ -333,7 +332,7 @@ def _recorded_problem(model: Mechanism, data: dict, options: dict, source: str) 
         return Problem.from_dict(model, data["problem"])
     Sigma_as = options.get("configured_Sigma_as", options.get("Sigma_as"))
     if Sigma_as is None:
-        raise InputError(f"{source}: the result does not record its reading covariance")
+        raise ValueError(f"{source}: the result does not record its reading covariance")
     label = data.get("prior")
     prior = None
     if label == "tolerances":
