@@ -27,7 +27,7 @@ from redcal.estimation.noise import (
     pose_projectors,
     scaled,
 )
-from redcal.estimation.problem import Prior, Problem
+from redcal.estimation.problem import Prior, Problem, pose_weights
 from redcal.estimation.results import CalibrationResult
 from scipy import stats
 
@@ -250,10 +250,7 @@ class Calibrator:
             raise ValueError(f"readings must have shape (K, {self.model.n_q}), got {q.shape}")
         if not np.all(np.isfinite(q)):
             raise ValueError("readings contain NaN or inf")
-        if weights is not None:
-            weights = np.asarray(weights, float)
-            if weights.shape != (len(q),) or not np.all(np.isfinite(weights) & (weights > 0)):
-                raise ValueError(f"pose weights must be {len(q)} positive finite numbers")
+        weights = pose_weights(weights, len(q))
         ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
         g0 = self.problem.start_geometry(q)
         if self.estimate_noise:

@@ -43,7 +43,7 @@ from redcal.estimation import factors
 from redcal.estimation.errors import CalibrationError, InputError
 from redcal.estimation.identifiability import WEAK
 from redcal.estimation.mechanism import Mechanism
-from redcal.estimation.problem import Problem
+from redcal.estimation.problem import Problem, pose_weights
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.results import CalibrationResult
 
@@ -147,6 +147,7 @@ class OnlineCalibrator:
         self.segment_poses, self.segment_seconds = segment_poses, segment_seconds
         self.W = factors.whitener(problem.Sigma_as, "Sigma_as")
         self._q = np.empty((64, model.n_q))  # grows by doubling: appending is O(1) per pose
+        self._w = np.empty(64)  # per-pose weights (pose k's covariance Sigma_as / w_k)
         self._n = 0
         self.ids: list[str] = []
         self._seen: set[str] = set()
@@ -157,6 +158,9 @@ class OnlineCalibrator:
         self.history: list[dict] = []
         self.relinearizations = 0
         self._x0 = self._g0[self.free]
+        n = len(self.free)
+        # iSAM2's variable is y with x = c + T y (see _precondition)
+        self._c, self._T, self._Ti, self._K_pre = self._x0.copy(), np.eye(n), np.eye(n), 0
 
     # ----------------------------------------------------------------------------
     @property
@@ -168,12 +172,19 @@ class OnlineCalibrator:
         """The stored readings, (K, n_q)."""
         return self._q[: self._n]
 
-    def _append(self, q: np.ndarray) -> None:
+    @property
+    def weights(self) -> np.ndarray:
+        """The stored poses' weights, (K,) (1 where none was given)."""
+        return self._w[: self._n]
+
+    def _append(self, q: np.ndarray, w: np.ndarray) -> None:
         if self._n + len(q) > len(self._q):
-            grown = np.empty((max(2 * len(self._q), self._n + len(q)), self._q.shape[1]))
-            grown[: self._n] = self._q[: self._n]
-            self._q = grown
+            size = max(2 * len(self._q), self._n + len(q))
+            grown, grown_w = np.empty((size, self._q.shape[1])), np.empty(size)
+            grown[: self._n], grown_w[: self._n] = self._q[: self._n], self._w[: self._n]
+            self._q, self._w = grown, grown_w
         self._q[self._n : self._n + len(q)] = q
+        self._w[self._n : self._n + len(q)] = w
         self._n += len(q)
 
     def _key(self, j: int) -> int:
@@ -186,8 +197,9 @@ class OnlineCalibrator:
         if not red.converged.all():
             bad = [self.ids[rows[i]] for i in np.flatnonzero(~red.converged)]
             raise CalibrationError(f"transforms did not converge at poses {', '.join(bad)}")
-        e = red.delta_q @ self.W.T
-        J = factors.left(self.W, red.H[:, :, self.free])
+        sqrt_w = np.sqrt(self.weights[rows])[:, None]
+        e = (red.delta_q @ self.W.T) * sqrt_w
+        J = factors.left(self.W, red.H[:, :, self.free]) * sqrt_w[:, :, None]
         return e, J
 
     def _g(self, x: np.ndarray) -> np.ndarray:
@@ -241,23 +253,65 @@ class OnlineCalibrator:
         seg.eta -= J2.T @ e2
         seg.f += float(e2 @ e2)
 
-    def _summary_factor(self, seg: _Segment) -> gtsam.LinearContainerFactor:
-        hf = gtsam.HessianFactor(seg.key, seg.Lam, seg.eta, seg.f)
+    # iSAM2's coordinates ----------------------------------------------------------
+    def _precondition(self, centre: np.ndarray) -> None:
+        """Choose iSAM2's variable y, x = c + T y, with T' Lambda T = I for the information
+        Lambda collected so far (prior included). GTSAM's Cholesky refuses a system whose
+        diagonally equilibrated matrix has an estimated reciprocal condition number below
+        sqrt(eps) (IndeterminateSystemException); a g that the poses determine but with
+        strongly correlated parameters reaches 1e-10 in x (a raster scan: one actuator held
+        while the other steps), and ~1 in y. A linear change of variable leaves every
+        estimate and covariance as it is."""
+        lam, V = np.linalg.eigh(self._information())
+        lam = np.maximum(lam, lam[-1] * np.finfo(float).eps)
+        self._c, self._T, self._Ti = centre.copy(), V / np.sqrt(lam), (V * np.sqrt(lam)).T
+        self._K_pre = len(self.q)
+
+    def _y(self, x: np.ndarray) -> np.ndarray:
+        return self._Ti @ (x - self._c)
+
+    def _x(self, y: np.ndarray) -> np.ndarray:
+        return self._c + self._T @ y
+
+    def _linear_factor(self, blocks: dict[int, np.ndarray], b: np.ndarray):
+        """The whitened linear factor sum_j A_j y_j - b (exact: linear in y)."""
+        args = [v for key, A in blocks.items() for v in (key, A)]
+        jf = gtsam.JacobianFactor(*args, b, gtsam.noiseModel.Unit.Create(len(b)))
         lin = gtsam.Values()
-        lin.insert(seg.key, seg.g_lin)
+        for key in blocks:
+            lin.insert(key, np.zeros(len(self.free)))
+        return gtsam.LinearContainerFactor(jf, lin)
+
+    def _prior_factor(self, key: int, pos: np.ndarray, mean: np.ndarray, cov: np.ndarray):
+        """The problem's prior x[pos] ~ N(mean, cov), on y."""
+        W = factors.whitener(cov, "prior covariance")
+        return self._linear_factor({key: W @ self._T[pos]}, W @ (mean - self._c[pos]))
+
+    def _walk_factor(self, key_a: int, key_b: int):
+        """The drift between two segments, x_b - x_a ~ N(0, diag(drift^2)), on y."""
+        A = self._T / self.drift[:, None]
+        return self._linear_factor({key_a: -A, key_b: A}, np.zeros(len(self.free)))
+
+    def _summary_factor(self, seg: _Segment) -> gtsam.LinearContainerFactor:
+        T = self._T
+        hf = gtsam.HessianFactor(seg.key, T.T @ seg.Lam @ T, T.T @ seg.eta, seg.f)
+        lin = gtsam.Values()
+        lin.insert(seg.key, self._y(seg.g_lin))
         return gtsam.LinearContainerFactor(hf, lin)
 
-    def _identifiable(self) -> bool:
-        info = sum(s.Lam for s in self.segments if s.Lam is not None)
+    def _information(self) -> np.ndarray:
+        """The information on the free parameters of all poses so far, and the prior."""
+        n = len(self.free)
+        info = sum((s.Lam for s in self.segments if s.Lam is not None), np.zeros((n, n)))
         prior = self.problem.prior_information()
-        if prior is not None:
-            info = info + prior
+        return info if prior is None else info + prior
+
+    def _identifiable(self) -> bool:
+        """Whether every direction is known at least as well as the tolerances say (the WEAK
+        threshold of identifiability), to eigvalsh's rounding (~eps * the largest)."""
         D = self.model.tolerances[self.free]
-        # start when every direction is known at least as well as the tolerances say (the
-        # WEAK threshold of identifiability): earlier, iSAM2's Cholesky would meet a
-        # nearly indeterminate system
-        ev = np.linalg.eigvalsh(info * np.outer(D, D))
-        return bool(ev[0] >= WEAK**2 - 1e-10 * ev[-1])  # eigvalsh is exact to ~eps * ev[-1]
+        ev = np.linalg.eigvalsh(self._information() * np.outer(D, D))
+        return bool(ev[0] >= WEAK**2 - 64 * np.finfo(float).eps * ev[-1])
 
     # ----------------------------------------------------------------------------
     def _build(self, summarised: list[_Segment], x0: list[np.ndarray]) -> None:
@@ -270,23 +324,43 @@ class OnlineCalibrator:
             graph.add(self._summary_factor(seg))
         parts = self.problem.prior_parts()
         for j, seg in enumerate(self.segments):
-            values.insert(seg.key, x0[j])
+            values.insert(seg.key, self._y(x0[j]))
             if j == 0 and parts is not None:
-                graph.add(factors.prior_factor(seg.key, *parts))
+                graph.add(self._prior_factor(seg.key, *parts))
             if j > 0:
-                graph.add(
-                    factors.random_walk_factor(
-                        self.segments[j - 1].key, seg.key, np.diag(self.drift**2)
-                    )
-                )
+                graph.add(self._walk_factor(self.segments[j - 1].key, seg.key))
         new = self._isam_update(graph, values).getNewFactorsIndices()
         for seg, index in zip(summarised, new, strict=False):
             seg.factor_index = index
 
     def _start(self) -> None:
         """Initialise iSAM2 once the collected poses identify g: Gauss-Newton on them."""
-        self._build(self.segments, [self._x0] * len(self.segments))
-        self._settle(max_passes=50, tol=1e-3)
+        self._precondition(self._x0)
+        self._guarded(
+            lambda: self._build(self.segments, [self._x0] * len(self.segments)),
+            lambda: self._settle(max_passes=50, tol=1e-3),
+        )
+
+    def _rebuild(self) -> None:
+        """iSAM2 anew from the summaries at the current estimates, in coordinates chosen for
+        the information collected by now."""
+        est = self._current()
+        x0 = [est.get(s.key, self._x0) for s in self.segments]
+        self._precondition(x0[-1])
+        self._guarded(
+            lambda: self._build([s for s in self.segments if s.Lam is not None], x0),
+            self._settle,
+        )
+
+    def _guarded(self, *steps) -> None:
+        """Run iSAM2 steps; where GTSAM still meets an indeterminate system, drop iSAM2 and
+        go on collecting poses (it starts again when the information allows), rather than
+        fail the stream. The summaries, hence every pose, are kept."""
+        try:
+            for step in steps:
+                step()
+        except RuntimeError:
+            self.isam, self._est = None, {}
 
     def _swap(self, seg: _Segment) -> None:
         """Replace the segment's summary factor in iSAM2."""
@@ -300,7 +374,7 @@ class OnlineCalibrator:
         """One iSAM2 update, then its estimate read once (the only estimate crossing)."""
         res = self.isam.update(graph, values, list(remove))
         est = self.isam.calculateEstimate()
-        self._est = {s.key: est.atVector(s.key) for s in self.segments}
+        self._est = {s.key: self._x(est.atVector(s.key)) for s in self.segments}
         return res
 
     def _current(self) -> dict[int, np.ndarray]:
@@ -339,12 +413,19 @@ class OnlineCalibrator:
                 self.relinearizations += 1
 
     def update(
-        self, q: np.ndarray, pose_ids: Sequence | None = None, t: Sequence | None = None
+        self,
+        q: np.ndarray,
+        pose_ids: Sequence | None = None,
+        t: Sequence | None = None,
+        weights: Sequence | None = None,
     ) -> dict:
-        """Add one pose (q of shape (n_q,)) or a few (k, n_q); returns the new state."""
+        """Add one pose (q of shape (n_q,)) or a few (k, n_q); returns the new state.
+        ``weights``: known per-pose weights, as for ``Calibrator.fit`` (a measurement's ``w``
+        column: pose k's reading covariance is Sigma_as / w_k)."""
         q = np.atleast_2d(np.asarray(q, float))
         if q.shape[1] != self.model.n_q or not np.all(np.isfinite(q)):
             raise ValueError(f"readings must be finite, of shape (k, {self.model.n_q})")
+        w = pose_weights(weights, len(q))
         start = len(self.q)
         ids = (
             [str(start + i) for i in range(len(q))]
@@ -360,7 +441,7 @@ class OnlineCalibrator:
             )
         tt = np.full(len(q), np.nan) if t is None else np.atleast_1d(np.asarray(t, float))
         self.t.extend(tt.tolist())
-        self._append(q)
+        self._append(q, np.ones(len(q)) if w is None else w)
         self.ids += ids
         relins = self.relinearizations
         groups = self._assign(start, len(q))
@@ -382,10 +463,12 @@ class OnlineCalibrator:
         if self.isam is None:
             if self._identifiable():
                 self._start()
+        elif len(self.q) >= 4 * self._K_pre:  # coordinates for what is known by now
+            self._rebuild()
         else:
-            for j in groups:
-                self._swap(self.segments[j])
-            self._settle()
+            self._guarded(lambda: [self._swap(self.segments[j]) for j in groups], self._settle)
+            if self.isam is None:
+                self._rebuild()
         return self._record(
             ids[-1], None if np.isnan(tt[-1]) else tt[-1], len(ids), self.relinearizations > relins
         )
@@ -412,10 +495,8 @@ class OnlineCalibrator:
         if self.isam is not None:  # a new variable, linked to the previous one by the random walk
             prev = self.segments[j - 1]
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-            values.insert(self.segments[j].key, start)
-            graph.add(
-                factors.random_walk_factor(prev.key, self.segments[j].key, np.diag(self.drift**2))
-            )
+            values.insert(self.segments[j].key, self._y(start))
+            graph.add(self._walk_factor(prev.key, self.segments[j].key))
             self._isam_update(graph, values)
 
     def _record(self, pose: str, t, poses: int = 1, relinearised: bool = False) -> dict:
@@ -437,13 +518,20 @@ class OnlineCalibrator:
         return row
 
     def replay(
-        self, q: np.ndarray, pose_ids: Sequence | None = None, t: Sequence | None = None
+        self,
+        q: np.ndarray,
+        pose_ids: Sequence | None = None,
+        t: Sequence | None = None,
+        weights: Sequence | None = None,
     ) -> OnlineCalibrator:
         """One update per pose, in order (a recorded stream)."""
         q = np.asarray(q, float)
         for i in range(len(q)):
             self.update(
-                q[i], None if pose_ids is None else [pose_ids[i]], None if t is None else [t[i]]
+                q[i],
+                None if pose_ids is None else [pose_ids[i]],
+                None if t is None else [t[i]],
+                None if weights is None else [weights[i]],
             )
         return self
 
@@ -463,7 +551,8 @@ class OnlineCalibrator:
         """Marginal covariance of a segment's free parameters (iSAM2)."""
         if self.isam is None:
             raise CalibrationError("not identifiable yet: more poses (or a prior) are needed")
-        return self.isam.marginalCovariance(self.segments[segment].key)
+        T = self._T
+        return T @ self.isam.marginalCovariance(self.segments[segment].key) @ T.T
 
     def finalize(self, max_passes: int = 50) -> CalibrationResult:
         """Re-linearise every segment until converged and return the estimate of the latest
@@ -571,6 +660,7 @@ class OnlineCalibrator:
         arrays = dict(
             header=np.array(json.dumps(header)),
             q=self.q,
+            w=self.weights,
             ids=np.array(self.ids, dtype=str),
             t=np.array(self.t, float),
             segment=seg_of,
@@ -627,7 +717,7 @@ class OnlineCalibrator:
     def _restore(self, header: dict, a: dict) -> None:
         q = a["q"].reshape(-1, self.model.n_q)
         self._n = 0
-        self._append(q)
+        self._append(q, a["w"] if "w" in a else np.ones(len(q)))  # states before weights: 1
         self.ids = [str(i) for i in a["ids"]]
         self._seen = set(self.ids)
         self.t = a["t"].tolist()
@@ -642,8 +732,9 @@ class OnlineCalibrator:
         if not header["started"]:
             return
         # iSAM2 from the summaries, the prior and the drift links, at the saved estimates
-        summarised = [s for s in self.segments if s.Lam is not None]
-        self._build(summarised, [a["estimate"][j].copy() for j in range(len(self.segments))])
+        x0 = [a["estimate"][j].copy() for j in range(len(self.segments))]
+        self._precondition(x0[-1])
+        self._guarded(lambda: self._build([s for s in self.segments if s.Lam is not None], x0))
 
 
 def _read_state(path: Path) -> tuple[dict, dict]:

@@ -26,6 +26,33 @@ from redcal.estimation.linalg import whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.transforms import reading_covariance
 
+MAX_WEIGHT = 1e12  # a pose weight scales its inverse covariance: 1e12 is 1e-6 of the std
+
+
+def weight_ok(w: np.ndarray) -> np.ndarray:
+    """Per pose: is the weight usable, finite, positive and at most MAX_WEIGHT (larger ones
+    overflow the information matrix: 1e308 gave every std nan)."""
+    w = np.asarray(w, float)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(w) & (w > 0) & (w <= MAX_WEIGHT)
+
+
+def pose_weights(weights: np.ndarray | None, K: int) -> np.ndarray | None:
+    """Known per-pose weights (pose k's reading covariance Sigma_as / w_k), checked: K of
+    them, each as ``weight_ok`` says; None stays None (all 1). ValueError otherwise."""
+    if weights is None:
+        return None
+    w = np.asarray(weights, float).reshape(-1)
+    if w.shape != (K,):
+        raise ValueError(f"{len(w)} pose weights for {K} poses")
+    bad = np.flatnonzero(~weight_ok(w))
+    if len(bad):
+        raise ValueError(
+            f"pose weight {w[bad[0]]:g} (pose {bad[0]}) is not a positive finite number of "
+            f"at most {MAX_WEIGHT:g}"
+        )
+    return w
+
 
 @dataclass
 class Prior:
