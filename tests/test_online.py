@@ -111,3 +111,56 @@ def test_online_study_end_to_end(tmp_path):
 def test_robust_loss_is_refused_not_ignored(tetra):
     with pytest.raises(ValueError, match="batch calibration only"):
         OnlineCalibrator(tetra, fix=["l_post"], robust="huber")
+
+
+def _raster(tetra, n: int = 80, K: int = 400):
+    """The first K poses of an n x n grid in file order: a machine's raster scan, one
+    actuator held while the other steps (here 5 of qx's 80 steps)."""
+    from redcal.estimation.simulate import grid
+    from redcal.estimation.transforms import reading_covariance
+
+    S = reading_covariance(tetra, 5e-5, 2e-5)
+    return simulate(tetra, grid(tetra, n)[:K], tetra.true_geometry(), S, seed=1)
+
+
+def test_a_raster_scan_starts_and_ends_at_the_batch_estimate(tetra, tmp_path):
+    """A raster scan identifies g with strongly correlated parameters (GTSAM's equilibrated
+    reciprocal condition ~1e-10, under its sqrt(eps) limit: it raised
+    IndeterminateSystemException at the start). Online starts, a state written on the way
+    resumes, and finalize() equals batch calibration on the same rows."""
+    q = _raster(tetra)
+    oc = OnlineCalibrator(tetra, fix=["l_post"])
+    for k in range(300):
+        oc.update(q[k], [str(k)])
+    assert oc.isam is not None
+    oc.save(tmp_path / "s.npz")
+    resumed = OnlineCalibrator.load(tmp_path / "s.npz", tetra, expect=oc)
+    for c in (oc, resumed):
+        c.replay(q[300:], [str(k) for k in range(300, len(q))])
+    batch = Calibrator(tetra, fix=["l_post"]).fit(q)
+    for c in (oc, resumed):
+        res = c.finalize()
+        std = batch.bse.to_numpy()
+        assert np.max(np.abs(res.g - batch.g)[batch.free] / std) < 1e-6
+        assert np.allclose(res.bse.to_numpy(), std, rtol=1e-6)
+        assert res.chi2 == pytest.approx(batch.chi2, rel=1e-9)
+
+
+def test_pose_weights_online_as_in_batch(tetra):
+    """The w column online: pose k's covariance Sigma_as / w_k, as batch takes it; bad
+    weights are refused, not ignored."""
+    from redcal.estimation.transforms import reading_covariance
+
+    S = reading_covariance(tetra, 5e-5, 2e-5)
+    q = simulate(tetra, random_settings(tetra, 60, seed=4), tetra.true_geometry(), S, seed=5)
+    w = np.random.default_rng(6).uniform(0.2, 5.0, len(q))
+    oc = OnlineCalibrator(tetra, fix=["l_post"]).replay(q, weights=w)
+    res = oc.finalize()
+    batch = Calibrator(tetra, fix=["l_post"]).fit(q, weights=w)
+    unweighted = Calibrator(tetra, fix=["l_post"]).fit(q)
+    assert res.chi2 == pytest.approx(batch.chi2, rel=1e-9)
+    assert abs(res.chi2 - unweighted.chi2) > 1e-3 * unweighted.chi2
+    assert np.allclose(res.bse.to_numpy(), batch.bse.to_numpy(), rtol=1e-6)
+    for bad in (0.0, -1.0, np.nan, np.inf, 1e308):
+        with pytest.raises(ValueError, match="pose weight"):
+            OnlineCalibrator(tetra, fix=["l_post"]).update(q[0], weights=[bad])
