@@ -28,6 +28,7 @@ import numpy as np
 import pandas as pd
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.problem import MAX_WEIGHT, weight_ok
 
 OPTIONAL = ("pose", "t", "w")
 LENGTH_UNITS = {"m": 1.0, "mm": 1e-3, "um": 1e-6}  # metres per unit
@@ -114,18 +115,8 @@ def _columns(path: Path, frame: pd.DataFrame, required: tuple[str, ...]) -> None
         )
 
 
-MAX_WEIGHT = 1e12  # a pose weight scales its inverse covariance: 1e12 is 1e-6 of the std
-
-
-def weight_ok(w: np.ndarray) -> np.ndarray:
-    """Per pose: is the weight a usable one, finite, positive and at most MAX_WEIGHT (larger
-    ones overflow the information matrix; 1e308 gave every std nan)."""
-    w = np.asarray(w, float)
-    return np.isfinite(w) & (w > 0) & (w <= MAX_WEIGHT)
-
-
 def weight_reason(w: float) -> str:
-    """Why a weight that ``weight_ok`` refuses is refused."""
+    """Why a weight that ``problem.weight_ok`` refuses is refused."""
     if not np.isfinite(w):
         return f"column 'w': weight {w:g} is not a finite number"
     if w <= 0:
@@ -135,7 +126,7 @@ def weight_reason(w: float) -> str:
         )
     return (
         f"column 'w': weight {w:g} is above {MAX_WEIGHT:g} (a pose weight scales its inverse "
-        f"covariance; use relative weights)"
+        "covariance; use relative weights)"
     )
 
 
