@@ -411,8 +411,9 @@ def test_command_table_flags_are_the_commands_flags():
     assert not problems, "\n".join(problems)
 
 
-def test_readme_prose_names_only_flags_that_exist():
-    """`redcal COMMAND --flag ...` anywhere in the README's prose names a flag of COMMAND."""
+def test_readme_prose_names_only_flags_that_exist(monkeypatch):
+    """`redcal COMMAND --flag ...` anywhere in the README's prose names a flag of COMMAND
+    (of the study, for `redcal study NAME --flag`)."""
     parsers = subparsers()
     text = re.sub(r"^```.*?^```", "", README.read_text(), flags=re.S | re.M)  # blocks run
     problems = []
@@ -421,12 +422,16 @@ def test_readme_prose_names_only_flags_that_exist():
         if command not in parsers:
             problems.append(f"`redcal {command}{rest}`: no command {command}")
             continue
+        flags = long_flags(parsers[command])
         if command == "study":
-            continue  # a study's flags: test_studies_table_flags_are_the_studies_flags
+            name = rest.split()[0] if rest.split() else ""
+            if name not in STUDIES:
+                continue  # `redcal study NAME`: no study named
+            command, flags = f"study {name}", long_flags(study_parser(name, monkeypatch))
         problems += [
             f"`redcal {command}{rest}`: {command} has no {f}"
             for f in FLAG.findall(rest)
-            if f not in long_flags(parsers[command])
+            if f not in flags
         ]
     assert not problems, "\n".join(problems)
 
