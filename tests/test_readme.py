@@ -246,9 +246,13 @@ def _setup_plugin(folder: Path, section: list[Block]) -> dict:
 SETUPS = {"ur5.urdf": _setup_ur5, "plugin": _setup_plugin}
 
 
-def run_block(block: Block, folder: Path, env: dict) -> subprocess.CompletedProcess:
+def run_block(
+    block: Block, folder: Path, env: dict, before: str = ""
+) -> subprocess.CompletedProcess:
+    """Run a block in ``folder``; a Python block after the Python blocks ``before`` of its
+    chain (a reader continues one session: their names are still defined)."""
     if block.info == "python":
-        argv = [sys.executable, "-c", block.code]
+        argv = [sys.executable, "-c", before + block.code]
     else:
         argv = ["bash", "-e", "-o", "pipefail", "-c", block.code]
     return subprocess.run(argv, cwd=folder, env=env, capture_output=True, text=True, timeout=900)
@@ -275,8 +279,10 @@ def test_readme_block_runs_and_prints_what_it_quotes(chain: list[Block], tmp_pat
         for need in b.needs:
             assert need in SETUPS, f"README.md:{b.line}: unknown 'needs {need}'"
             env.update(SETUPS[need](tmp_path, section))
+    session = ""
     for b in chain:
-        r = run_block(b, tmp_path, env)
+        r = run_block(b, tmp_path, env, session if b.info == "python" else "")
+        session = session + b.code if b.info == "python" else ""
         assert r.returncode == 0, f"README.md:{b.line} exits {r.returncode}:\n{r.stderr[-3000:]}"
         assert "Traceback" not in r.stderr, f"README.md:{b.line}:\n{r.stderr[-3000:]}"
         for q in outputs(b):
