@@ -18,7 +18,13 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 from redcal.estimation import OPTIMIZERS, ROBUST, factors
-from redcal.estimation.errors import CalibrationError, RankDeficientError
+from redcal.estimation.errors import (
+    CalibrationError,
+    ExcludedPosesWarning,
+    InputError,
+    RankDeficientError,
+    fix_hint,
+)
 from redcal.estimation.identifiability import analyse
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import (
@@ -74,7 +80,7 @@ def robust_weight(loss: str, k: float, r: np.ndarray) -> np.ndarray:
         return k**2 / (k**2 + r**2)
     if loss == "tukey":
         return np.where(r <= k, (1.0 - (r / k) ** 2) ** 2, 0.0)
-    raise ValueError(f"unknown robust loss {loss!r}; choose one of {', '.join(ROBUST)}")
+    raise InputError(f"unknown robust loss {loss!r}; choose one of {', '.join(ROBUST)}")
 
 
 def m_estimator(loss: str, k: float) -> gtsam.noiseModel.mEstimator.Base:
@@ -82,7 +88,7 @@ def m_estimator(loss: str, k: float) -> gtsam.noiseModel.mEstimator.Base:
     try:
         return {"huber": me.Huber, "cauchy": me.Cauchy, "tukey": me.Tukey}[loss].Create(k)
     except KeyError:
-        raise ValueError(
+        raise InputError(
             f"unknown robust loss {loss!r}; choose one of {', '.join(ROBUST)}"
         ) from None
 
@@ -137,15 +143,15 @@ class Calibrator:
         noise_max_iter: int = 50,
     ):
         if form not in FORMS:
-            raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
+            raise InputError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
         if optimizer not in OPTIMIZERS:
-            raise ValueError(
+            raise InputError(
                 f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}"
             )
         if factors not in ("block", "pose"):
-            raise ValueError(f"unknown factor layout {factors!r}; choose block or pose")
+            raise InputError(f"unknown factor layout {factors!r}; choose block or pose")
         if robust is not None and robust not in ROBUST:
-            raise ValueError(f"unknown robust loss {robust!r}; choose one of {', '.join(ROBUST)}")
+            raise InputError(f"unknown robust loss {robust!r}; choose one of {', '.join(ROBUST)}")
         self.model = model
         fix = [fix] if isinstance(fix, str) else list(fix)
         self.fix_auto = "auto" in fix
@@ -157,7 +163,7 @@ class Calibrator:
             ]
         self.free = self.candidates = model.index(list(free))
         if len(self.free) == 0:
-            raise ValueError("no free parameters left to calibrate")
+            raise InputError("no free parameters left to calibrate")
         self.Sigma_as = (
             reading_covariance(model, sigma_a, sigma_s)
             if Sigma_as is None
@@ -165,7 +171,7 @@ class Calibrator:
         )
         whitener(self.Sigma_as, "Sigma_as")  # singular or ill-formed: clear error now
         if self.Sigma_as.shape != (model.n_q, model.n_q):
-            raise ValueError(
+            raise InputError(
                 f"Sigma_as must be {model.n_q} x {model.n_q}, got {self.Sigma_as.shape}"
             )
         self.form, self.optimizer, self.factors, self.block_size = (
@@ -186,7 +192,7 @@ class Calibrator:
         )
         if estimate_noise:
             if form != "ml":
-                raise ValueError(
+                raise InputError(
                     "noise estimation needs the ml form (the paper form treats the actuator "
                     "readings as exact, so their residuals carry no information on their noise)"
                 )
@@ -242,12 +248,12 @@ class Calibrator:
             if np.linalg.matrix_rank(N.T @ info @ N) == N.shape[1]:
                 return
         combos = "; ".join(ident.null_statements())
-        fix = " ".join(f"--fix {n}" for n in ident.dependent)
         raise RankDeficientError(
             f"the free parameters are not identifiable from these {H.shape[0]} poses: "
             f"rank {ident.rank} of {len(self.names)}; {combos}. "
-            f"Fix {' and '.join(ident.dependent)} ({fix}, or --fix auto) or give a prior "
-            "(--prior tolerances)."
+            f"Fix {' and '.join(ident.dependent)} ({fix_hint(ident.dependent)}, or "
+            'fix="auto") or give a prior (prior="tolerances").',
+            dependent=ident.dependent,
         )
 
     # ------------------------------------------------------------------------------
@@ -340,13 +346,13 @@ class Calibrator:
         Sigma_as / weights[k] (e.g. a measurement file's ``w`` column)."""
         q = np.asarray(q, float)
         if q.ndim != 2 or q.shape[1] != self.model.n_q or len(q) == 0:
-            raise ValueError(f"readings must have shape (K, {self.model.n_q}), got {q.shape}")
+            raise InputError(f"readings must have shape (K, {self.model.n_q}), got {q.shape}")
         if not np.all(np.isfinite(q)):
-            raise ValueError("readings contain NaN or inf")
+            raise InputError("readings contain NaN or inf")
         if weights is not None:
             weights = np.asarray(weights, float)
             if weights.shape != (len(q),) or not np.all(np.isfinite(weights) & (weights > 0)):
-                raise ValueError(f"pose weights must be {len(q)} positive finite numbers")
+                raise InputError(f"pose weights must be {len(q)} positive finite numbers")
         ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
         g0 = self.start_geometry(q)
         if self.estimate_noise:
@@ -367,6 +373,7 @@ class Calibrator:
             warnings.warn(
                 f"{len(excluded)} pose(s) excluded, their transforms did not converge: "
                 f"{', '.join(excluded[:20])}",
+                ExcludedPosesWarning,
                 stacklevel=3,
             )
         if len(rows) == 0:
@@ -379,7 +386,7 @@ class Calibrator:
                     [i for i in self.candidates if self.model.parameter_names[i] not in dep], int
                 )
                 if len(self.free) == 0:
-                    raise CalibrationError("--fix auto leaves no free parameter")
+                    raise CalibrationError('fix="auto" leaves no free parameter')
                 ev.set_free(self.free)
                 x0 = g0[self.free]
         if check and self.check_rank:

@@ -49,6 +49,7 @@ import numpy as np
 import pandas as pd
 import scipy.linalg
 from redcal.estimation import ALGORITHMS, CRITERIA, DEFAULT_GRID
+from redcal.estimation.errors import DesignError, UnidentifiableDesignError, fix_hint
 from redcal.estimation.identifiability import (
     H_PRECISION,
     Identifiability,
@@ -66,10 +67,6 @@ RIDGE = 1e-10  # relative ridge that keeps the information invertible while it i
 
 
 MAX_GRID = 200_000  # candidates of a default grid: 17^6 settings of a hexapod would be 24 million
-
-
-class DesignError(ValueError):
-    """The design problem cannot be set up or solved; the message says why."""
 
 
 # candidates ---------------------------------------------------------------------------
@@ -664,11 +661,12 @@ def _check_identifiable(cands: Candidates, P: np.ndarray | None, n: int) -> None
             N = ident.null_space / cands.scale[:, None]
             if np.linalg.matrix_rank(N.T @ P @ N) == N.shape[1]:
                 return
-        fix = " ".join(f"--fix {d}" for d in ident.dependent)
-        raise DesignError(
+        raise UnidentifiableDesignError(
             f"no pose set from these {len(cands)} candidates identifies the parameters: rank "
             f"{ident.rank} of {cands.m}; no information on {'; '.join(ident.null_combinations())}. "
-            f"Fix {' and '.join(ident.dependent)} ({fix}) or give a prior (--prior tolerances)."
+            f"Fix {' and '.join(ident.dependent)} ({fix_hint(ident.dependent)}) or give a prior "
+            '(prior="tolerances").',
+            dependent=ident.dependent,
         )
     per_pose = cands.model.redundancy  # rank of W H_x <= n_q - DoF
     need = -(-cands.m // max(per_pose, 1))
@@ -728,7 +726,7 @@ def design(
             raise DesignError(
                 f"a {k}-point grid over the {model.n_a} actuators of model {model.name} has "
                 f"{k**model.n_a:,} candidates (at most {MAX_GRID:,}); give candidate settings "
-                "(--candidates) or a smaller --grid"
+                "(candidates=) or a smaller grid="
             )
         candidates, source = settings_grid(model, k), source or f"{k} x {k} grid"
     cands = candidate_set(
@@ -737,8 +735,8 @@ def design(
     if not replicate and n > len(cands):
         raise DesignError(
             f"{source or 'candidates'}: {n} poses requested but only {len(cands)} usable "
-            f"candidates (of {cands.n_input}); lower --n, give more candidates or allow "
-            "repeated poses"
+            f"candidates (of {cands.n_input}); lower n, give more candidates or allow "
+            "repeated poses (replicate=True)"
         )
     P = None
     if isinstance(prior, str):

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 import scipy.linalg
+from redcal.estimation.errors import InputError, UnknownNameError
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import check_reachable, random_settings
@@ -48,7 +49,7 @@ def column_scale(model: Mechanism, idx: np.ndarray, scaling: str = "tolerance") 
         return model.tolerances[idx]
     if scaling == "unit":
         return np.ones(len(idx))
-    raise ValueError(f"unknown scaling {scaling!r}; choose one of {', '.join(SCALINGS)}")
+    raise InputError(f"unknown scaling {scaling!r}; choose one of {', '.join(SCALINGS)}")
 
 
 def stacked(H: np.ndarray, Sigma_as: np.ndarray, idx: np.ndarray, scale: np.ndarray) -> np.ndarray:
@@ -443,7 +444,7 @@ def analyse_matrix(
     J = np.asarray(J, float)
     scale = np.asarray(scale, float)
     if J.ndim != 2 or J.shape[1] != len(names) or len(scale) != len(names):
-        raise ValueError(f"J has shape {J.shape}, expected (rows, {len(names)})")
+        raise InputError(f"J has shape {J.shape}, expected (rows, {len(names)})")
     n = len(names)
     _, s, Vt = np.linalg.svd(J, full_matrices=J.shape[0] < n)
     s = np.concatenate([s, np.zeros(n - len(s))])  # fewer rows than parameters: zeros
@@ -503,7 +504,7 @@ def noise_covariance(model: Mechanism, Sigma_as: np.ndarray | None) -> np.ndarra
         return np.asarray(Sigma_as, float)
     sc = model.scenario or {}
     if "sigma_a" not in sc or "sigma_s" not in sc:
-        raise ValueError(f"model {model.name} has no reference noise; give Sigma_as")
+        raise InputError(f"model {model.name} has no reference noise; give Sigma_as")
     return reading_covariance(model, sc["sigma_a"], sc["sigma_s"])
 
 
@@ -551,7 +552,7 @@ def practical(
     H, ok = redundancy_at_settings(model, q_a, g, Sigma_as, form)
     if not ok.all():
         rows = ", ".join(str(r + 1) for r in np.flatnonzero(~ok)[:10])
-        raise ValueError(
+        raise InputError(
             f"the transforms of model {model.name} do not converge at pose rows {rows}"
         )
     out = analyse(model, H, Sigma_as, names, scaling, prior_information, g)
@@ -577,7 +578,7 @@ def structural(
     Sigma_as = noise_covariance(model, Sigma_as)
     H, ok = redundancy_at_settings(model, random_settings(model, K, seed), g, Sigma_as, form)
     if not ok.any():
-        raise ValueError(f"no random pose of model {model.name} was reachable")
+        raise InputError(f"no random pose of model {model.name} was reachable")
     out = analyse(model, H[ok], Sigma_as, names, scaling, g=g)
     out.extras.update(kind="structural", random_poses=int(ok.sum()), seed=seed)
     return out
@@ -590,7 +591,7 @@ def compare(structural_: Identifiability, practical_: Identifiability) -> dict:
     the pose set's null directions outside the structural null space, in names.
     """
     if structural_.names != practical_.names:
-        raise ValueError("compare needs the same parameters in both analyses")
+        raise InputError("compare needs the same parameters in both analyses")
     Ns, Np = structural_.null_space, practical_.null_space
     Q = np.linalg.qr(Ns)[0]  # the null spaces are in parameter units, not orthonormal
     lost = Np - Q @ (Q.T @ Np) if Ns.shape[1] else Np
@@ -651,12 +652,12 @@ def sensor_subset(model: Mechanism, keep: Sequence[str]) -> SensorSubset:
     """
     unknown = [s for s in keep if s not in model.sensor_names]
     if unknown:
-        raise KeyError(
+        raise UnknownNameError(
             f"unknown sensor(s) {', '.join(unknown)} for model {model.name}; "
             f"known: {', '.join(model.sensor_names)}"
         )
     if not keep:
-        raise ValueError("a sensor subset needs at least one sensor")
+        raise InputError("a sensor subset needs at least one sensor")
     rows = tuple(i for i, s in enumerate(model.sensor_names) if s in set(keep))
     base = model.parent if isinstance(model, SensorSubset) else model
     rows = tuple(model.rows[i] for i in rows) if isinstance(model, SensorSubset) else rows

@@ -76,6 +76,7 @@ from functools import partial
 
 import gtsam
 import numpy as np
+from redcal.estimation.errors import CalibrationError, InputError
 from redcal.estimation.factors import gaussian
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.transforms import FORMS, forward, left, whitener
@@ -138,24 +139,24 @@ class JointProblem:
         form: str = "ml",
     ):
         if form not in FORMS:
-            raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
+            raise InputError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
         q = np.asarray(q, float)
         if q.ndim != 2 or q.shape[1] != model.n_q or len(q) == 0:
-            raise ValueError(f"readings must have shape (K, {model.n_q}), got {q.shape}")
+            raise InputError(f"readings must have shape (K, {model.n_q}), got {q.shape}")
         if not np.all(np.isfinite(q)):
-            raise ValueError("readings contain NaN or inf")
+            raise InputError("readings contain NaN or inf")
         Sigma_as = np.asarray(Sigma_as, float)
         if Sigma_as.shape != (model.n_q, model.n_q):
-            raise ValueError(f"Sigma_as must be {model.n_q} x {model.n_q}, got {Sigma_as.shape}")
+            raise InputError(f"Sigma_as must be {model.n_q} x {model.n_q}, got {Sigma_as.shape}")
         whitener(Sigma_as, "Sigma_as")
         self.model, self.form, self.Sigma_as = model, form, Sigma_as
         self.q_a, self.q_s = q[:, : model.n_a], q[:, model.n_a :]
         self.free = model.index(list(free_names))
         if len(self.free) == 0:
-            raise ValueError("no free parameters to estimate")
+            raise InputError("no free parameters to estimate")
         self.g_base = (model.nominal if g0 is None else np.asarray(g0, float)).copy()
         if self.g_base.shape != (len(model.parameters),):
-            raise ValueError(
+            raise InputError(
                 f"g0 must have {len(model.parameters)} entries, got {self.g_base.shape}"
             )
         if form == "ml":
@@ -193,7 +194,7 @@ class JointProblem:
         fwd = forward(self.model, self.q_a, self.q_s, self.g_base, self.Sigma_as, form=self.form)
         if not fwd.converged.all():
             bad = np.flatnonzero(~fwd.converged)
-            raise ValueError(
+            raise CalibrationError(
                 f"the forward transform does not converge at g0 for poses "
                 f"{', '.join(str(k) for k in bad[:20])}"
             )
@@ -331,7 +332,7 @@ def solve_joint_gtsam(
         try:
             values = values.retract(graph.linearize(values).optimize())
         except RuntimeError as exc:  # IndeterminantLinearSystemException
-            raise ValueError(
+            raise CalibrationError(
                 "the joint problem's linear system is singular: the free parameters are not "
                 f"identifiable from these poses ({str(exc).splitlines()[0]})"
             ) from None
@@ -373,7 +374,7 @@ class _ChangeOfVariables:
         A_x, A_g = A[:, :, :n_x], A[:, :, n_x:]
         Q, R = np.linalg.qr(A_x)
         if not np.all(np.abs(np.diagonal(R, axis1=1, axis2=2)) > 1e-12 * np.abs(R).max()):
-            raise ValueError(
+            raise CalibrationError(
                 "a pose's unknowns are not determined by its readings and loop closure"
             )
         T_x = np.linalg.inv(R)
@@ -383,7 +384,9 @@ class _ChangeOfVariables:
         try:
             T_g = np.linalg.inv(np.linalg.cholesky(S).T)
         except np.linalg.LinAlgError:
-            raise ValueError("the free parameters are not identifiable from these poses") from None
+            raise CalibrationError(
+                "the free parameters are not identifiable from these poses"
+            ) from None
         return cls(T_x, -T_x @ QA @ T_g, T_g)
 
     def z(self, z0: np.ndarray, y: np.ndarray, K: int, n_x: int) -> np.ndarray:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import sympy as sp
+from redcal.estimation.errors import InputError, UnknownNameError
 
 
 @dataclass(frozen=True)
@@ -168,23 +169,23 @@ class Mechanism:
         }
         for what, (a, b) in sizes.items():
             if a != b:
-                raise ValueError(f"mechanism {self.name}: {what} sizes disagree ({a} vs {b})")
+                raise InputError(f"mechanism {self.name}: {what} sizes disagree ({a} vs {b})")
         free = self.f_s.free_symbols - set(self.p) - set(self.g)
         if free:
-            raise ValueError(f"mechanism {self.name}: f_s depends on {sorted(map(str, free))}")
+            raise InputError(f"mechanism {self.name}: f_s depends on {sorted(map(str, free))}")
         if self.reading_units is not None and len(self.reading_units) != len(self.reading_names):
-            raise ValueError(
+            raise InputError(
                 f"mechanism {self.name}: reading_units names {len(self.reading_units)} units "
                 f"for {len(self.reading_names)} readings"
             )
         if self.groups is not None:
             named = [r for names in self.groups.values() for r in names]
             if sorted(named) != sorted(self.reading_names):
-                raise ValueError(
+                raise InputError(
                     f"mechanism {self.name}: groups must name every reading once, got {named}"
                 )
         if self.dof < 1:
-            raise ValueError(f"mechanism {self.name}: loop closure leaves {self.dof} DoF")
+            raise InputError(f"mechanism {self.name}: loop closure leaves {self.dof} DoF")
 
     # sizes -------------------------------------------------------------------------
     @property
@@ -255,7 +256,7 @@ class Mechanism:
         lookup = {n: i for i, n in enumerate(self.parameter_names)}
         unknown = [n for n in names if n not in lookup]
         if unknown:
-            raise KeyError(
+            raise UnknownNameError(
                 f"unknown parameter(s) {', '.join(unknown)} for model {self.name}; "
                 f"known: {', '.join(self.parameter_names)}"
             )
@@ -310,7 +311,7 @@ class Mechanism:
         K = p.shape[0]
         g = np.asarray(g, float)
         if g.shape[-1] != len(self.g):
-            raise ValueError(f"g has {g.shape[-1]} entries, model {self.name} has {len(self.g)}")
+            raise InputError(f"g has {g.shape[-1]} entries, model {self.name} has {len(self.g)}")
         if K == 1 and g.size == len(self.g):  # one pose: plain floats, as the scalar code takes
             return [*p.ravel().tolist(), *q_a.ravel().tolist(), *q_c.ravel().tolist()] + (
                 g.ravel().tolist()
@@ -343,7 +344,7 @@ class Mechanism:
     def evaluate_tool(self, p, g) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tool point t(p, g) (K, n_t) and its Jacobians dt/dp, dt/dg (K, n_t, .)."""
         if self.tool is None:
-            raise ValueError(f"model {self.name} declares no tool point")
+            raise InputError(f"model {self.name} declares no tool point")
         if self._tool is None:
             t = self.tool
             blocks = [t, t.jacobian(sp.Matrix(self.p)), t.jacobian(sp.Matrix(self.g))]

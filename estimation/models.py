@@ -50,7 +50,7 @@ def load_model(spec: str) -> Mechanism:
 
     spec = str(spec).strip()
     if not spec:
-        raise InputError("--model: empty model name")
+        raise InputError("empty model name")
     if spec in BUILTIN:
         return _named(get(spec), spec)
     path = Path(spec).expanduser()

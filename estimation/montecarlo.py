@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from redcal.estimation.calibrate import CalibrationError, Calibrator, Prior
+from redcal.estimation.errors import InputError, NonlinearityWarning
 from redcal.estimation.identifiability import noise_covariance, practical
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.redundancy import redundancy
@@ -103,12 +104,12 @@ def monte_carlo(
             (trials, len(idx))
         )
     elif prior is not None:
-        raise ValueError(f"unknown prior {prior!r} for the Monte Carlo; use None or 'tolerances'")
+        raise InputError(f"unknown prior {prior!r} for the Monte Carlo; use None or 'tolerances'")
     if method == "batched":
         p = None if means is None else (np.diag(model.tolerances[idx] ** -2.0), means)
         return _batched_gauss_newton(model, data, Sigma_as, idx, g0, p)
     if method != "calibrator":
-        raise ValueError(f"unknown Monte Carlo method {method!r}; choose batched or calibrator")
+        raise InputError(f"unknown Monte Carlo method {method!r}; choose batched or calibrator")
     est = np.full((trials, len(idx)), np.nan)
     ok = np.zeros(trials, bool)
     for t in range(trials):
@@ -229,5 +230,5 @@ def nonlinearity_check(
     bias = good.mean(axis=0) - g_true[idx] if len(good) else np.full(len(idx), np.nan)
     check = NonlinearityCheck(tuple(lin.names), lin.std, std_mc, bias, trials, int(ok.sum()), band)
     if not check.ok:
-        warnings.warn(check.message, stacklevel=2)
+        warnings.warn(check.message, NonlinearityWarning, stacklevel=2)
     return check

@@ -38,6 +38,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from redcal.estimation.errors import ConvergenceWarning, InputError, NoiseEstimateWarning
 from redcal.estimation.mechanism import Mechanism
 from scipy import stats
 
@@ -55,7 +56,7 @@ def group_masks(model: Mechanism, Sigma_as: np.ndarray) -> tuple[tuple[str, ...]
     Sigma_as = np.asarray(Sigma_as, float)
     cross = Sigma_as[~(E.T.astype(int) @ E.astype(int)).astype(bool)]
     if np.any(cross != 0.0):
-        raise ValueError(
+        raise InputError(
             "noise estimation needs a reading covariance without correlations between the "
             f"reading groups ({', '.join(groups)})"
         )
@@ -188,6 +189,12 @@ class NoiseEstimate:
     @property
     def problems(self) -> list[str]:
         """Why some groups' sigmas cannot be told apart (empty when they can)."""
+        return self._separation() + ([] if self.converged else [self._unsettled()])
+
+    def _unsettled(self) -> str:
+        return f"variance components did not settle in {self.iterations} iterations"
+
+    def _separation(self) -> list[str]:
         out = []
         C = self.correlation
         bound = np.zeros(len(self.groups), bool) if self.at_bound is None else self.at_bound
@@ -209,8 +216,6 @@ class NoiseEstimate:
                         f"groups {self.groups[i]} and {self.groups[j]} are not separable: "
                         f"their variance estimates correlate {C[i, j]:+.2f}"
                     )
-        if not self.converged:
-            out.append(f"variance components did not settle in {self.iterations} iterations")
         return out
 
     def summary_lines(self) -> list[str]:
@@ -273,8 +278,12 @@ class NoiseEstimate:
         )
 
     def warn(self) -> None:
-        for p in self.problems:
-            warnings.warn(f"noise estimation: {p}", stacklevel=3)
+        for p in self._separation():
+            warnings.warn(f"noise estimation: {p}", NoiseEstimateWarning, stacklevel=3)
+        if not self.converged:
+            warnings.warn(
+                f"noise estimation: {self._unsettled()}", ConvergenceWarning, stacklevel=3
+            )
 
 
 def group_sigma(Sigma_as: np.ndarray, E: np.ndarray) -> np.ndarray:

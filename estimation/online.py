@@ -41,18 +41,13 @@ import gtsam
 import numpy as np
 from redcal.estimation import factors
 from redcal.estimation.calibrate import CalibrationError, Calibrator, Prior
-from redcal.estimation.errors import InputError
+from redcal.estimation.errors import DuplicatePoseError, InputError, StateError
 from redcal.estimation.identifiability import WEAK
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.results import CalibrationResult
 
 STATE_FORMAT = "redcal-online-state"
 STATE_VERSION = 1  # bump when the layout changes; newer states are refused
-
-
-class StateError(InputError):
-    """A state file that cannot be resumed here: not a state, a newer format, another
-    model or other options."""
 
 
 class Checkpoints:
@@ -63,7 +58,7 @@ class Checkpoints:
 
     def __init__(self, every: int | None = None, min_seconds: float = 1.0, share: float = 20.0):
         if every is not None and every < 1:
-            raise ValueError(f"checkpoint every must be at least 1, got {every}")
+            raise InputError(f"checkpoint every must be at least 1, got {every}")
         self.every, self.min_seconds, self.share = every, min_seconds, share
         self.pending = 0  # poses folded in since the last write
         self.last = time.monotonic()
@@ -82,10 +77,6 @@ class Checkpoints:
         oc.save(path, extra)
         self.last = time.monotonic()
         self.seconds, self.pending = self.last - t0, 0
-
-
-class DuplicatePoseError(ValueError):
-    """A pose id that is already folded into the estimate."""
 
 
 @dataclass
@@ -119,22 +110,22 @@ class OnlineCalibrator:
         **options,
     ):
         if options.get("robust"):
-            raise ValueError("robust losses are available in batch calibration only")
+            raise InputError("robust losses are available in batch calibration only")
         self._options = dict(options)
         self.config = Calibrator(model, **options)
         self.model = model
         self.free = self.config.free
         n = len(self.free)
         if relinearize <= 0:
-            raise ValueError(f"relinearize must be positive, got {relinearize}")
+            raise InputError(f"relinearize must be positive, got {relinearize}")
         self.relinearize = relinearize
         self.drift = None
         if drift is not None:
             d = np.broadcast_to(np.asarray(drift, float), (n,)).copy()
             if not np.all(np.isfinite(d)) or np.any(d <= 0):
-                raise ValueError("drift std must be positive")
+                raise InputError("drift std must be positive")
             if (segment_poses is None) == (segment_seconds is None):
-                raise ValueError("with drift, give exactly one of segment_poses or segment_seconds")
+                raise InputError("with drift, give exactly one of segment_poses or segment_seconds")
             self.drift = d
         self.segment_poses, self.segment_seconds = segment_poses, segment_seconds
         self.W = factors.whitener(self.config.Sigma_as, "Sigma_as")
@@ -342,7 +333,7 @@ class OnlineCalibrator:
         """Add one pose (q of shape (n_q,)) or a few (k, n_q); returns the new state."""
         q = np.atleast_2d(np.asarray(q, float))
         if q.shape[1] != self.model.n_q or not np.all(np.isfinite(q)):
-            raise ValueError(f"readings must be finite, of shape (k, {self.model.n_q})")
+            raise InputError(f"readings must be finite, of shape (k, {self.model.n_q})")
         start = len(self.q)
         ids = (
             [str(start + i) for i in range(len(q))]
@@ -350,7 +341,7 @@ class OnlineCalibrator:
             else [str(p) for p in pose_ids]
         )
         if len(ids) != len(q):
-            raise ValueError(f"{len(ids)} pose ids for {len(q)} poses")
+            raise InputError(f"{len(ids)} pose ids for {len(q)} poses")
         known = [p for p in ids if p in self._seen]
         if known or len(set(ids)) < len(ids):
             raise DuplicatePoseError(
@@ -617,7 +608,7 @@ class OnlineCalibrator:
                 f"{path}: state of model '{saved['name']}' (spec {saved.get('spec')}, "
                 f"fingerprint {saved['fingerprint'][:12]}), not of '{model.name}' (spec "
                 f"{model.spec}, fingerprint {model.fingerprint[:12]}); "
-                "use another --state file for another model"
+                "use another state file for another model"
             )
         opts = header["options"]
         if expect is not None:
@@ -627,7 +618,7 @@ class OnlineCalibrator:
                 raise StateError(
                     f"{path}: state written with other options ({', '.join(differ)} differ: "
                     + "; ".join(f"{k} was {opts.get(k)!r}, now {now.get(k)!r}" for k in differ)
-                    + "); resume with the same options or use another --state file"
+                    + "); resume with the same options or use another state file"
                 )
         prior = opts["prior"]
         oc = cls(
@@ -680,7 +671,7 @@ def _read_state(path: Path) -> tuple[dict, dict]:
             arrays = {k: z[k] for k in z.files}
         header = json.loads(str(arrays.pop("header")))
         if not isinstance(header, dict):
-            raise ValueError("header is not an object")
+            raise InputError("header is not an object")
     except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
         raise StateError(f"{path}: not a redcal online state file ({exc})") from None
     if header.get("format") != STATE_FORMAT:

@@ -29,17 +29,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from redcal.estimation.errors import InputError
-
-
-class TrialError(RuntimeError):
-    """A trial raised: the message names the task and the original error."""
+from redcal.estimation.errors import InputError, TrialError
 
 
 def trial_seeds(seed: int, n: int) -> list[int]:
     """n independent seeds derived from one study seed (numpy SeedSequence spawning)."""
     if n < 0:
-        raise ValueError(f"number of trials must not be negative, got {n}")
+        raise InputError(f"number of trials must not be negative, got {n}")
     children = np.random.SeedSequence(seed).spawn(n)
     return [int(c.generate_state(1)[0]) for c in children]
 
@@ -98,7 +94,7 @@ class Runner:
         """fn(task) for every task, results in task order."""
         tasks = list(tasks)
         if self.workers is not None and self.workers < 1:
-            raise ValueError(f"--workers must be at least 1, got {self.workers}")
+            raise InputError(f"workers must be at least 1, got {self.workers}")
         if not tasks:
             return []
         if self.scheduler is not None:
@@ -144,7 +140,7 @@ class Runner:
             from distributed import as_completed as dask_completed
         except ImportError:
             raise InputError(
-                "--scheduler needs dask.distributed, an optional extra: pip install 'redcal[dask]'"
+                "scheduler= needs dask.distributed, an optional extra: pip install 'redcal[dask]'"
             ) from None
         out: list = [None] * len(tasks)
         with (

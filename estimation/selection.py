@@ -52,9 +52,9 @@ def folds(n_poses: int, k: int, seed: int = 0) -> np.ndarray:
     """Fold index (0 .. k-1) of each pose: a seeded random permutation dealt round-robin,
     so fold sizes differ by at most one."""
     if k < 2:
-        raise ValueError(f"cross-validation needs at least 2 folds, got {k}")
+        raise InputError(f"cross-validation needs at least 2 folds, got {k}")
     if k > n_poses:
-        raise ValueError(f"{k} folds for {n_poses} poses: at most one fold per pose")
+        raise InputError(f"{k} folds for {n_poses} poses: at most one fold per pose")
     order = np.random.default_rng(seed).permutation(n_poses)
     out = np.empty(n_poses, int)
     out[order] = np.arange(n_poses) % k
@@ -199,7 +199,7 @@ def candidate_sets(
             raise InputError(f"parameter set {label!r} is given twice")
         names = [n for n in names if n not in set(fix)]
         if not names:
-            raise InputError(f"parameter set {label!r} leaves no free parameter after --fix")
+            raise InputError(f"parameter set {label!r} leaves no free parameter after fix=")
         out[label] = names
     if not out:
         raise InputError("no candidate parameter sets given")
@@ -436,7 +436,7 @@ def compare(
     when that model contains the true one (Mallows 1973, Technometrics 15, 661)."""
     for key in ("free", "fix", "extra", "prior", "estimate_noise"):
         if key in options:
-            raise ValueError(f"compare sets {key!r} itself; do not pass it")
+            raise InputError(f"compare sets {key!r} itself; do not pass it")
     q = np.asarray(q, float)
     probe = Calibrator(model, free=list(next(iter(candidates.values()))), **options)
     red = redundancy(model, q, probe.g0, probe.Sigma_as, probe.form)

@@ -3,22 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
+from redcal.estimation.errors import InputError, UnreachableError
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.transforms import kinematics
-
-
-class UnreachableError(ValueError):
-    """Actuator settings outside the travel limits, or where the kinematics fail."""
-
-    def __init__(self, message: str, rows: np.ndarray):
-        super().__init__(message)
-        self.rows = rows
 
 
 def grid(model: Mechanism, n: int) -> np.ndarray:
     """An n x ... x n grid of actuator settings over the reference ranges, (n^n_a, n_a)."""
     if n < 1:
-        raise ValueError(f"grid size must be at least 1, got {n}")
+        raise InputError(f"grid size must be at least 1, got {n}")
     axes = [np.linspace(lo, hi, n) for lo, hi in model.actuator_ranges]
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, model.n_a)
 

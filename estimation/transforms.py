@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from redcal.estimation import FORMS
+from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 from scipy.linalg import lapack
 
@@ -153,7 +154,7 @@ def factor(C: np.ndarray | None, J: np.ndarray | None, rcond: float = 1e-13) -> 
     if m_c:
         n = C.shape[2]
         if m_c > n:
-            raise ValueError(f"{m_c} constraints on {n} unknowns")
+            raise InputError(f"{m_c} constraints on {n} unknowns")
         out.C_inv, ok = _inverse(C[:, :, :m_c], _finite(C))
         out.B = -(out.C_inv @ C[:, :, m_c:])
         if J is None or n == m_c:
@@ -233,13 +234,13 @@ def whitener(Sigma: np.ndarray, what: str = "covariance") -> np.ndarray:
 
 def _whitener(Sigma: np.ndarray, what: str) -> np.ndarray:
     if Sigma.ndim != 2 or Sigma.shape[0] != Sigma.shape[1]:
-        raise ValueError(f"{what} must be a square matrix, got shape {Sigma.shape}")
+        raise InputError(f"{what} must be a square matrix, got shape {Sigma.shape}")
     if not np.all(np.isfinite(Sigma)) or not np.allclose(Sigma, Sigma.T, rtol=1e-10, atol=0):
-        raise ValueError(f"{what} must be finite and symmetric")
+        raise InputError(f"{what} must be finite and symmetric")
     try:
         L = np.linalg.cholesky(Sigma)
     except np.linalg.LinAlgError:
-        raise ValueError(f"{what} is not positive definite (singular or negative)") from None
+        raise InputError(f"{what} is not positive definite (singular or negative)") from None
     return np.linalg.inv(L)
 
 
@@ -247,7 +248,7 @@ def reading_covariance(model: Mechanism, sigma_a: float, sigma_s: float) -> np.n
     """Sigma_as for independent readings: sigma_a on each actuator, sigma_s on each sensor."""
     for name, s in (("sigma_a", sigma_a), ("sigma_s", sigma_s)):
         if not np.isfinite(s) or s <= 0:
-            raise ValueError(f"{name} must be a positive number, got {s}")
+            raise InputError(f"{name} must be a positive number, got {s}")
     return np.diag([sigma_a**2] * model.n_a + [sigma_s**2] * model.n_s)
 
 
@@ -548,7 +549,7 @@ def forward(
     ``start``'s prediction from the nominal pose p0.
     """
     if form not in FORMS:
-        raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
+        raise InputError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
     q_a = _as2d(q_a, model.n_a)
     g = np.asarray(g, float)
     if q_s is not None:
@@ -558,7 +559,7 @@ def forward(
     W = W_s = W_c = None
     if q_s is not None:
         if Sigma_as is None:
-            raise ValueError("the forward transform with sensor readings needs Sigma_as")
+            raise InputError("the forward transform with sensor readings needs Sigma_as")
         W = whitener(Sigma_as, "Sigma_as")
         W_s = whitener(np.asarray(Sigma_as)[model.n_a :, model.n_a :], "Sigma_s")
     if M_c is not None and form == "paper":

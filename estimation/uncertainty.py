@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from redcal.estimation.calibrate import Calibrator, Prior
-from redcal.estimation.errors import CalibrationError
+from redcal.estimation.errors import CalibrationError, InputError
 from redcal.estimation.parallel import Runner, trial_seeds
 from redcal.estimation.results import CalibrationResult
 from redcal.estimation.simulate import true_readings
@@ -169,12 +169,12 @@ def bootstrap(
     """Parametric bootstrap of ``result`` (fitted by ``cal``): ``n_boot`` replicates at ĝ
     from the result's actuator readings, with its reading covariance and pose weights."""
     if n_boot < 2:
-        raise ValueError(f"the bootstrap needs at least 2 replicates, got {n_boot}")
+        raise InputError(f"the bootstrap needs at least 2 replicates, got {n_boot}")
     if result.q is None:
-        raise ValueError("the bootstrap needs the result's readings (result.q)")
+        raise InputError("the bootstrap needs the result's readings (result.q)")
     model = result.model
     if model.spec is None:
-        raise ValueError(f"model {model.name} has no spec to rebuild it in worker processes")
+        raise InputError(f"model {model.name} has no spec to rebuild it in worker processes")
     runner = Runner(workers=1) if runner is None else runner
     opts = _refit_options(cal, result)
     q0 = true_readings(model, result.q[:, : model.n_a], result.g)
@@ -265,7 +265,7 @@ def profile(
     """Profile-likelihood intervals of every free parameter of ``result`` (fitted by ``cal``
     from readings q), at the result's reading covariance; std = interval width / (2 z)."""
     if cal.robust:
-        raise ValueError(
+        raise InputError(
             "the profile likelihood needs a least-squares fit; with a robust loss use the bootstrap"
         )
     opts = _refit_options(cal, result)

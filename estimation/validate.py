@@ -64,7 +64,7 @@ def predict(model: Mechanism, q_a: np.ndarray, g: np.ndarray, jacobians: bool = 
     """Sensor readings predicted from actuator settings q_a (K, n_a) at geometry g, by the
     forward kinematics; with their implicit-function derivatives (module docstring)."""
     if model.dof != model.n_a:
-        raise ValueError(
+        raise InputError(
             f"model {model.name}: the actuators ({model.n_a}) do not fix the pose "
             f"({model.dof} degrees of freedom), so sensor readings cannot be predicted from them"
         )

@@ -1,13 +1,18 @@
 """The ``redcal`` command line: a thin layer over the estimation library.
 
-Exit status: 0 ok, 1 failed calibration, 2 bad input (no traceback, the message names the
-file, row and column or the parameter).
+Exit status: 0 ok, 1 failed calibration (``CalibrationError``), 2 bad input (``InputError``,
+or a file that cannot be read or written; no traceback, the message names the file, row and
+column or the parameter), 3 a bug in redcal (any other exception; its traceback follows).
+Library messages spell options in Python (``fix=["l_post"]``); they are shown here as flags.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import re
 import sys
+import traceback
 import warnings
 from importlib import import_module
 
@@ -31,10 +36,52 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _warning(message, category, filename, lineno, file=None, line=None):
-    print(f"redcal: warning: {message}", file=sys.stderr)
+    print(f"redcal: warning: {_flags(str(message), _FLAGS)}", file=sys.stderr)
+
+
+_FLAGS: frozenset[str] = frozenset()  # the running command's options, for _flags
+
+# the library's Python spellings of options: name=["a", "b"], name="value", name=True, name=
+_SPELLING = re.compile(r'\b([a-z][a-z_]*)=(\[[^\]]*\]|"[^"]*"|True\b|(?![\w\[("]))')
+
+
+def _flags(message: str, flags: frozenset[str], dependent: tuple[str, ...] = ()) -> str:
+    """``message`` with the library's Python spellings of the command's options as flags:
+    ``fix=["a", "b"]`` -> ``--fix a --fix b``, ``prior="tolerances"`` -> ``--prior
+    tolerances``, ``replicate=True`` -> ``--replicate``, ``grid=`` -> ``--grid``."""
+    from redcal.estimation.errors import fix_hint
+
+    if dependent and "--fix" in flags:
+        message = message.replace(fix_hint(dependent), " ".join(f"--fix {n}" for n in dependent))
+
+    def flag(m: re.Match) -> str:
+        name, value = m.group(1), m.group(2)
+        option = "--" + name.replace("_", "-")
+        if option not in flags:
+            return m.group(0)
+        if value.startswith("["):
+            try:
+                names = json.loads(value)
+            except json.JSONDecodeError:
+                return m.group(0)
+            return " ".join(f"{option} {n}" for n in names)
+        if value.startswith('"'):
+            return f"{option} {value[1:-1]}"
+        return option
+
+    return _SPELLING.sub(flag, message)
+
+
+def _options(parser: argparse.ArgumentParser, command: str) -> frozenset[str]:
+    """The option strings of ``command``'s sub-parser."""
+    for action in parser._subparsers._group_actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return frozenset(action.choices[command]._option_string_actions)
+    return frozenset()
 
 
 def main(argv: list[str] | None = None) -> int:
+    global _FLAGS
     from redcal.estimation.errors import CalibrationError, InputError
 
     parser = build_parser()
@@ -43,18 +90,29 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_usage(sys.stderr)
         print("redcal: error: give a command (redcal --help lists them)", file=sys.stderr)
         return 2
+    _FLAGS = _options(parser, args.command)
     warnings.showwarning = _warning
+    name = f"redcal {args.command}"
     try:
         return int(args.run(args) or 0)
     except CalibrationError as exc:
-        print(f"redcal {args.command}: calibration failed: {exc}", file=sys.stderr)
+        msg = _flags(str(exc), _FLAGS, getattr(exc, "dependent", ()))
+        print(f"{name}: calibration failed: {msg}", file=sys.stderr)
         return 1
-    except (InputError, ValueError, KeyError, OSError) as exc:
-        msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
-        print(f"redcal {args.command}: error: {msg}", file=sys.stderr)
+    except (InputError, OSError) as exc:  # an unreadable or unwritable file is bad input too
+        msg = _flags(str(exc), _FLAGS, getattr(exc, "dependent", ()))
+        print(f"{name}: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:
+        print(
+            f"{name}: error: this is a bug in redcal: {type(exc).__name__}: {exc} (please "
+            "report it with the traceback below)",
+            file=sys.stderr,
+        )
+        traceback.print_exc(file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

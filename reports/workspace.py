@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.transforms import kinematics
 
@@ -83,7 +84,7 @@ def std_map(
     """The norm of the predicted tool-point std on an n x n grid of the first two actuators
     (over ``ranges``, default the model's reference actuator ranges; others at mid-range)."""
     if model.n_a < 2:
-        raise ValueError(f"a workspace map needs two actuators; model {model.name} has {model.n_a}")
+        raise InputError(f"a workspace map needs two actuators; model {model.name} has {model.n_a}")
     ranges = model.actuator_ranges if ranges is None else np.asarray(ranges, float)
     axes = (np.linspace(*ranges[0], n), np.linspace(*ranges[1], n))
     a, b = np.meshgrid(*axes)

@@ -257,7 +257,7 @@ def test_D_optimal_design_beats_the_25_pose_grid(tetra):
 
 def test_design_with_tolerance_prior_covers_rank_deficiency(tetra):
     names = list(tetra.default_names)
-    with pytest.raises(D.DesignError, match=r"--fix l_post"):
+    with pytest.raises(D.DesignError, match=r'fix=\["l_post"\]'):
         D.design(tetra, 25, "D", grid=9, names=names)
     des = D.design(tetra, 25, "D", grid=9, names=names, prior="tolerances", restarts=0)
     P = np.diag(tetra.tolerances[:11] ** -2.0)

@@ -93,7 +93,7 @@ def test_failing_trial_is_named():
 
 
 def test_bad_worker_count():
-    with pytest.raises(ValueError, match="--workers"):
+    with pytest.raises(ValueError, match="workers must be at least 1"):
         Runner(workers=0).map(_fails_on_second, [0])
 
 

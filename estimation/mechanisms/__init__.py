@@ -3,6 +3,7 @@
 from functools import cache
 from importlib import import_module
 
+from redcal.estimation.errors import UnknownNameError
 from redcal.estimation.mechanism import Mechanism
 
 BUILTIN = ("tetra2dof", "planar2r", "hexapod")
@@ -12,7 +13,7 @@ BUILTIN = ("tetra2dof", "planar2r", "hexapod")
 def get(name: str) -> Mechanism:
     """The mechanism registered under ``name``, built (and later compiled) once per process."""
     if name not in BUILTIN:
-        raise KeyError(f"unknown model {name!r}; known models: {', '.join(BUILTIN)}")
+        raise UnknownNameError(f"unknown model {name!r}; known models: {', '.join(BUILTIN)}")
     model = import_module(f"redcal.estimation.mechanisms.{name}").build()
     model.spec = name
     return model

@@ -80,15 +80,16 @@ def register(sub) -> None:
 def run(args) -> int:
     from redcal.estimation.calibrate import Calibrator
     from redcal.estimation.design import design
+    from redcal.estimation.errors import InputError
     from redcal.estimation.io import read_settings, write_table
 
     model = model_of(args)
     inputs = [args.candidates, args.geometry, args.prior, args.measured]
     guard_outputs(args, inputs, [args.out, args.json], [args.report])
     if args.restarts < 0:
-        raise ValueError(f"--restarts must not be negative, got {args.restarts}")
+        raise InputError(f"--restarts must not be negative, got {args.restarts}")
     if args.n < 1:
-        raise ValueError(f"--n: the number of poses must be a positive integer, got {args.n}")
+        raise InputError(f"--n: the number of poses must be a positive integer, got {args.n}")
     cal = Calibrator(model, **calibrator_options(args, model))
     candidates = None if args.candidates is None else read_settings(args.candidates, model)
     measured = None if args.measured is None else load_readings(args.measured, model).q
@@ -131,7 +132,7 @@ def run(args) -> int:
     print("indices: " + ", ".join(f"{k} {v:.4g}" for k, v in data["indices"].items()))
     write_table(result.frame(), args.out)
     print(f"wrote {result.n} poses to {args.out}", file=sys.stderr)
-    emit_json(data, args.json)
+    emit_json(data, args.json, "design")
     if args.report is not None:
         from redcal.reports.html import write_report
 
