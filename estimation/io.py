@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from redcal.estimation import records
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 
@@ -354,23 +355,11 @@ def read_settings(path: str | Path, model: Mechanism) -> np.ndarray:
     return np.column_stack([_numeric(path, frame, c) for c in model.actuator_names])
 
 
-def load_json(path: Path) -> dict:
-    if not path.exists():
-        raise InputError(f"{path}: no such file")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise InputError(f"{path}: expected a JSON object")
-    return data
-
-
 def read_geometry(path: str | Path, model: Mechanism) -> np.ndarray:
     """Full g from a geometry file {"model": ..., "parameters": {name: value}} (missing
     names stay nominal); also accepts a result file of ``calibrate --json``."""
     path = Path(path)
-    data = load_json(path)
+    data = records.read(path, ("geometry", "result"))
     if data.get("model", model.name) != model.name:
         raise InputError(f"{path}: geometry of model '{data['model']}', not '{model.name}'")
     prov = data.get("provenance")
@@ -378,7 +367,7 @@ def read_geometry(path: str | Path, model: Mechanism) -> np.ndarray:
         if prov["model_hash"] != model.fingerprint:
             raise InputError(
                 f"{path}: made with another model {prov.get('model_spec') or data.get('model')} "
-                f"(model hash {str(prov['model_hash'])[:12]}) than --model "
+                f"(model hash {str(prov['model_hash'])[:12]}) than the model "
                 f"{model.spec or model.name} (hash {model.fingerprint[:12]})"
             )
     params = data.get("parameters")
@@ -412,7 +401,7 @@ def read_prior(path: str | Path, model: Mechanism) -> tuple[np.ndarray, np.ndarr
     covariance), checked for size, names and finiteness. Parameters it does not name get no
     prior (zero information); the calibrator restricts it to the free parameters."""
     path = Path(path)
-    data = load_json(path)
+    data = records.read(path, "prior")
     try:
         pnames = list(data["names"])
         mean = np.asarray(data["mean"], float)
@@ -450,7 +439,7 @@ def read_result(path: str | Path):
     from redcal.estimation.results import CalibrationResult
 
     path = Path(path)
-    data = load_json(path)
+    data = records.read(path, "result")
     try:
         return CalibrationResult.from_dict(data, str(path))
     except InputError:

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from pandas.api.types import is_numeric_dtype
-from redcal.estimation.io import InputError, atomic_write, write_bytes
+from redcal.estimation.errors import InputError
+from redcal.estimation.io import atomic_write, write_bytes
 from redcal.estimation.mechanism import Mechanism
 from redcal.reports import figures
 from redcal.reports.workspace import std_map, tool_points
@@ -205,7 +206,7 @@ def check_result(data: object, source: str = "result") -> None:
         ("model", "parameters", "free", "covariance"),
         source,
         "a calibration result",
-        "identifiability files go to --identify, designs to --design",
+        "identifiability analyses go to identify=, designs to design=",
     )
     params = data["parameters"]
     if not isinstance(params, list) or not all(
@@ -236,7 +237,7 @@ def check_identify(data: object, source: str = "identify") -> None:
         ("parameters", "singular_values", "rank_threshold"),
         source,
         "an identifiability analysis",
-        "calibration results are the first argument, designs go to --design",
+        "calibration results go to result, designs to design=",
     )
     try:
         s = np.asarray(data["singular_values"], float)
@@ -253,7 +254,7 @@ def check_design(data: object, source: str = "design") -> None:
         raise InputError(f"{source}: expected a non-empty JSON object (a pose design)")
     if "singular_values" in data and "poses" not in data and "settings" not in data:
         raise InputError(
-            f"{source}: this is an identifiability analysis, not a design; use --identify"
+            f"{source}: this is an identifiability analysis, not a design; give it as identify="
         )
 
 
@@ -1151,7 +1152,7 @@ def write_report(
     Each input is the JSON document (as a dict) that ``redcal calibrate|identify|design
     --json`` writes. ``map_grid`` is the size of the workspace grid of the std map."""
     if all(d is None for d in (result, identify, design, validation, comparison)):
-        raise ValueError(
+        raise InputError(
             "write_report needs a result, an identifiability analysis, a design, a validation "
             "or a comparison"
         )

@@ -31,8 +31,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 from redcal.estimation import design as D  # noqa: E402
+from redcal.estimation import records  # noqa: E402
 from redcal.estimation.identifiability import practical  # noqa: E402
-from redcal.estimation.io import write_json  # noqa: E402
 from redcal.estimation.mechanisms import get  # noqa: E402
 from redcal.estimation.simulate import random_settings  # noqa: E402
 
@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        write_json(res, args.out / "bench_design.json")
+        records.write(args.out / "bench_design.json", "summary", res)
     return 0
 
 

@@ -31,8 +31,8 @@ from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
+from redcal.estimation import records
 from redcal.estimation.calibrate import CalibrationError, Calibrator
-from redcal.estimation.io import write_json
 from redcal.estimation.mechanisms import get
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, simulate, true_readings
@@ -306,7 +306,7 @@ def write_outputs(summary: dict, out) -> None:
         }
         for f, by in summary["forms"].items()
     }
-    write_json(compact, out / "summary.json")
+    records.write(out / "summary.json", "summary", compact)
     per_trial.to_csv(out / "trials.csv", index=False)
 
     rep = Report(

@@ -31,8 +31,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from redcal.estimation import design as D
+from redcal.estimation import records
 from redcal.estimation.identifiability import analyse_matrix
-from redcal.estimation.io import write_json, write_table
+from redcal.estimation.io import write_table
 from redcal.estimation.mechanisms import get
 from redcal.estimation.montecarlo import monte_carlo
 from redcal.estimation.simulate import grid, random_settings
@@ -188,7 +189,7 @@ def run(
 
 def write(out: Path, res: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    write_json(res["summary"], out / "summary.json")
+    records.write(out / "summary.json", "summary", res["summary"])
     flat = [{k: v for k, v in r.items() if not isinstance(v, list)} for r in res["rows"]]
     write_table(pd.DataFrame(flat), out / "designs.csv")
     par = []

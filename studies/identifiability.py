@@ -22,8 +22,8 @@ from pathlib import Path
 
 import pandas as pd
 from redcal.estimation import identifiability as ident
-from redcal.estimation import montecarlo
-from redcal.estimation.io import write_json, write_table
+from redcal.estimation import montecarlo, records
+from redcal.estimation.io import write_table
 from redcal.estimation.mechanisms import BUILTIN, get
 from redcal.estimation.simulate import grid
 from redcal.estimation.transforms import reading_covariance
@@ -189,7 +189,7 @@ def text(res: dict) -> str:
 
 def write(out: Path, res: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    write_json(res, out / "summary.json")
+    records.write(out / "summary.json", "summary", res)
     write_table(pd.DataFrame(res["sensors"]), out / "sensors.csv")
     write_table(pd.DataFrame(res["nonlinearity"]), out / "nonlinearity.csv")
     sv = []

@@ -20,8 +20,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from redcal.estimation import records
 from redcal.estimation.calibrate import Calibrator
-from redcal.estimation.io import write_json
 from redcal.estimation.mechanisms import get
 from redcal.estimation.online import Checkpoints, OnlineCalibrator
 from redcal.estimation.simulate import random_settings, true_readings
@@ -211,8 +211,8 @@ def main(argv: list[str] | None = None) -> int:
         from redcal.reports.html import write_report
 
         args.out.mkdir(parents=True, exist_ok=True)
-        write_json(summary, args.out / "summary.json")
-        write_json(online.to_dict(), args.out / "result.json")
+        records.write(args.out / "summary.json", "summary", summary)
+        records.write(args.out / "result.json", "result", online.to_dict())
         plot(args.out / "drift_tracking.png", tracked, still, truth)
         write_report(args.out / "report", result=online.to_dict())
     return 0

@@ -11,9 +11,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from redcal.estimation import records
 from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.identifiability import Identifiability, analyse
-from redcal.estimation.io import geometry_dict, measurement_frame, write_json, write_table
+from redcal.estimation.io import geometry_dict, measurement_frame, write_table
 from redcal.estimation.mechanisms import get
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.results import CalibrationResult
@@ -92,7 +93,9 @@ def write_data(exp: PaperExperiment, folder: Path = DATA) -> None:
     model = exp.result.model
     sc = model.scenario
     write_table(measurement_frame(model, exp.q), folder / "tetra2dof_demo.csv")
-    write_json(
+    records.write(
+        folder / "tetra2dof_demo_truth.json",
+        "geometry",
         geometry_dict(
             model,
             exp.g_true,
@@ -101,7 +104,6 @@ def write_data(exp: PaperExperiment, folder: Path = DATA) -> None:
             seed=sc["seed"],
             poses=f"{sc['grid']}x{sc['grid']} grid over the actuator ranges",
         ),
-        folder / "tetra2dof_demo_truth.json",
     )
 
 
@@ -130,8 +132,8 @@ def main(argv: list[str] | None = None) -> int:
         from redcal.reports.html import write_report
 
         result, ident = exp.result.to_dict(), dict(exp.nominal.to_dict(), model="tetra2dof")
-        write_json(result, args.out / "result.json")
-        write_json(ident, args.out / "identify.json")
+        records.write(args.out / "result.json", "result", result)
+        records.write(args.out / "identify.json", "identify", ident)
         html = write_report(args.out / "report", result=result, identify=ident)
         if not args.quiet:
             print(f"wrote {html}")

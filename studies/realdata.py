@@ -39,8 +39,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from redcal.estimation import records
 from redcal.estimation.calibrate import Calibrator
-from redcal.estimation.io import measurement_frame, write_json, write_table
+from redcal.estimation.io import measurement_frame, write_table
 from redcal.estimation.mechanisms import get
 from redcal.estimation.results import CalibrationResult
 from redcal.estimation.selection import Comparison, compare
@@ -358,10 +359,10 @@ def write_outputs(out: Path, c: Campaign, w: Workflow, summary: dict) -> Path:
     result = w.final.to_dict()
     cmp = w.comparison.to_dict()
     val = w.validation.to_dict()
-    write_json(result, out / "result.json")
-    write_json(cmp, out / "compare.json")
-    write_json(val, out / "validation.json")
-    write_json(summary, out / "summary.json")
+    records.write(out / "result.json", "result", result)
+    records.write(out / "compare.json", "comparison", cmp)
+    records.write(out / "validation.json", "validation", val)
+    records.write(out / "summary.json", "summary", summary)
     return write_report(out / "report", result=result, validation=val, comparison=cmp)
 
 

@@ -58,8 +58,9 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from redcal.estimation import records  # noqa: E402
 from redcal.estimation.calibrate import Calibrator  # noqa: E402
-from redcal.estimation.io import write_json, write_table  # noqa: E402
+from redcal.estimation.io import write_table  # noqa: E402
 from redcal.estimation.joint import solve_joint_gtsam, solve_joint_scipy  # noqa: E402
 from redcal.estimation.mechanisms import get  # noqa: E402
 from redcal.estimation.redundancy import redundancy  # noqa: E402
@@ -587,7 +588,7 @@ def plot(summary: dict, path: Path) -> None:
 
 def write_outputs(summary: dict, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    write_json(summary, out / "scaling.json")
+    records.write(out / "scaling.json", "summary", summary)
     write_table(pd.DataFrame(summary["rows"]), out / "scaling.csv")
     plot(summary, out / "scaling.png")
 

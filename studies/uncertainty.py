@@ -26,8 +26,8 @@ import time
 import warnings
 
 import numpy as np
+from redcal.estimation import records
 from redcal.estimation.calibrate import Calibrator
-from redcal.estimation.io import write_json
 from redcal.estimation.models import load_model
 from redcal.estimation.parallel import Runner, trial_seeds
 from redcal.estimation.transforms import reading_covariance
@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.quiet:
         print(text(s))
     if args.out is not None:
-        write_json(s, args.out / "summary.json")
+        records.write(args.out / "summary.json", "summary", s)
     return 0
 
 

@@ -196,11 +196,12 @@ def guard_outputs(args, inputs, files=(), folders=()) -> None:
         raise _input_error("two outputs are the same path; give each its own")
 
 
-def emit_json(data: dict, path: Path | None) -> None:
-    from redcal.estimation.io import write_json
+def emit_json(data: dict, path: Path | None, kind: str) -> None:
+    """Write ``data`` as a record of ``kind`` (``estimation.records``) to ``path``, if given."""
+    from redcal.estimation import records
 
     if path is not None:
-        write_json(data, path)
+        records.write(path, kind, data)
         print(f"wrote {path}", file=sys.stderr)
 
 
@@ -270,7 +271,7 @@ def emit_result(args, model: Mechanism, result, extra: dict | None = None) -> di
     """A calibration result with its provenance (and ``extra`` keys, e.g. ``cv``): to --json
     and --report when asked."""
     data = dict(result.to_dict(), **(extra or {}), provenance=provenance(args, model, args.file))
-    emit_json(data, args.json)
+    emit_json(data, args.json, "result")
     if args.report is not None:
         from redcal.reports.html import write_report
 

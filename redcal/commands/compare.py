@@ -112,7 +112,7 @@ def run(args) -> int:
     )
     print(cmp.summary())
     data = dict(cmp.to_dict(), provenance=provenance(args, model, args.file))
-    emit_json(data, args.json)
+    emit_json(data, args.json, "comparison")
     if args.report is not None:
         from redcal.reports.html import write_report
 

@@ -34,7 +34,7 @@ def run(args) -> int:
         f"{time.perf_counter() - t0:.1f} s)"
     )
     result = dict(exp.result.to_dict(), verdict=exp.verdict(), claim_holds=exp.claim_holds)
-    emit_json(result, args.json)
+    emit_json(result, args.json, "result")
     if args.report is not None:
         from redcal.reports.html import write_report
 

@@ -33,13 +33,13 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
+    from redcal.estimation import records
     from redcal.estimation.errors import InputError
-    from redcal.estimation.io import load_json
     from redcal.estimation.models import model_of_record
     from redcal.estimation.urdf import SerialChain, export_urdf
 
     guard_outputs(args, [args.result], [args.urdf])
-    data = load_json(args.result)
+    data = records.read(args.result, "result")
     model = model_of_record(data, args.result)
     if not isinstance(model, SerialChain):
         raise InputError(

@@ -151,7 +151,7 @@ def run(args) -> int:
             data["nonlinearity"] = check.to_dict()
             print(f"\n{check.message}")
     data["provenance"] = provenance(args, model, args.poses)
-    emit_json(data, args.json)
+    emit_json(data, args.json, "identify")
     if args.report is not None:
         from redcal.reports.html import write_report
 

@@ -27,6 +27,7 @@ from redcal.commands.common import (
     load_readings,
     model_of,
 )
+from redcal.estimation import records
 
 MAX_BATCH = 256  # lines already waiting are folded in together (a fast stream keeps up)
 
@@ -166,7 +167,7 @@ class Updates:
                 chi2=h["chi2"],
                 relinearised=h["relinearised"],
             )
-            self.fh.write(json.dumps(rec) + "\n")
+            self.fh.write(json.dumps(records.dump("update", rec)) + "\n")
         else:
             row = _flat(h, self.names)
             self._csv.writerow({k: ("" if v is None else v) for k, v in row.items()})
@@ -453,10 +454,10 @@ def run(args) -> int:
     )
     opts = calibrator_options(args, model)
     if args.drift is not None and args.segment_poses is None and args.segment_seconds is None:
-        raise ValueError("--drift needs --segment-poses or --segment-seconds")
+        raise _input_error("--drift needs --segment-poses or --segment-seconds")
     meas = None if data is None or args.follow is not None else load_readings(data, model)
     if args.segment_seconds is not None and meas is not None and meas.t is None:
-        raise ValueError(f"{args.file}: --segment-seconds needs a 't' column")
+        raise _input_error(f"{args.file}: --segment-seconds needs a 't' column")
     oc = OnlineCalibrator(
         model,
         relinearize=args.relinearize,

@@ -44,13 +44,14 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from redcal.estimation.io import load_json
+    from redcal.estimation import records
+    from redcal.estimation.errors import InputError
     from redcal.estimation.models import model_of_record
     from redcal.reports.html import check_design, check_identify, check_result, write_report
 
     inputs = [args.result, args.identify, args.design]
     if all(i is None for i in inputs):
-        raise ValueError("give a RESULT.json, --identify IDENT.json or --design DESIGN.json")
+        raise InputError("give a RESULT.json, --identify IDENT.json or --design DESIGN.json")
     guard_outputs(args, inputs, folders=[args.out])
     docs = {}
     for key, path, check in (
@@ -59,7 +60,7 @@ def run(args) -> int:
         ("design", args.design, check_design),
     ):
         if path is not None:
-            docs[key] = load_json(path)
+            docs[key] = records.read(path, key)
             check(docs[key], str(path))
             if key != "identify" and "model_spec" in (docs[key].get("provenance") or {}):
                 model_of_record(docs[key], path)  # refused here, naming the file

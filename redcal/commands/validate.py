@@ -27,7 +27,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from redcal.estimation.io import InputError, load_json, read_measurements, read_result
+    from redcal.estimation import records
+    from redcal.estimation.io import InputError, read_measurements, read_result
     from redcal.estimation.validate import validate
 
     guard_outputs(args, [args.result, args.file], [args.json], [args.report])
@@ -41,10 +42,11 @@ def run(args) -> int:
     print(val.summary())
     data = dict(val.to_dict(), provenance=provenance(args, model, args.file))
     data["provenance"]["result_file"] = str(args.result)
-    emit_json(data, args.json)
+    emit_json(data, args.json, "validation")
     if args.report is not None:
         from redcal.reports.html import write_report
 
-        html = write_report(args.report, result=load_json(args.result), validation=data)
+        result_doc = records.read(args.result, "result")
+        html = write_report(args.report, result=result_doc, validation=data)
         print(f"wrote {html}", file=sys.stderr)
     return 0
