@@ -13,20 +13,16 @@ evaluation of code from any data file.
 
 from __future__ import annotations
 
-import contextlib
 import difflib
 import hashlib
-import json
 import math
-import os
-import tempfile
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 from redcal.estimation import records
+from redcal.estimation.atomic import atomic_write, write_bytes
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 
@@ -296,38 +292,6 @@ def measurement_frame(
     return frame
 
 
-@contextlib.contextmanager
-def atomic_write(path: str | Path) -> Iterator[Path]:
-    """Write ``path`` all at once: yields a temporary path in the same folder, which is
-    fsynced and renamed onto ``path`` (``os.replace``, atomic on POSIX) when the block ends
-    without an exception, and removed otherwise. An interrupted write leaves either the old
-    file or the complete new one, never a torn one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(name)
-    try:
-        yield tmp
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    with contextlib.suppress(OSError):  # the rename itself durable; not every FS allows it
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-
-
-def write_bytes(data: bytes, path: str | Path) -> None:
-    with atomic_write(path) as tmp:
-        tmp.write_bytes(data)
-
-
 def write_table(frame: pd.DataFrame, path: str | Path) -> None:
     path = Path(path)
     with atomic_write(path) as tmp:
@@ -451,13 +415,6 @@ def read_result(path: str | Path):
 
 
 def write_json(data: dict, path: str | Path) -> None:
-    text = json.dumps(data, indent=2, allow_nan=False, default=_jsonable) + "\n"
-    write_bytes(text.encode(), path)
-
-
-def _jsonable(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.integer | np.floating | np.bool_):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    """``data`` as indented JSON (numpy arrays and scalars as lists and numbers), atomically;
+    redcal's own documents go through ``records.write``, which adds their kind."""
+    write_bytes(records.encode(data).encode(), path)

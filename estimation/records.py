@@ -13,6 +13,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from redcal.estimation.atomic import write_bytes
 from redcal.estimation.errors import RecordError
 
 PREFIX = "redcal."
@@ -56,11 +57,20 @@ def dump(kind: str, payload: dict) -> dict:
     return {"format": PREFIX + kind, "format_version": spec.version, **body}
 
 
-def write(path: str | Path, kind: str, payload: dict) -> None:
-    """Write ``payload`` as a record of ``kind`` to ``path`` (atomically, ``io.write_json``)."""
-    from redcal.estimation.io import write_json  # io reads through this module
+def encode(data: dict) -> str:
+    """Indented JSON text; numpy arrays and scalars as lists and numbers, no NaN."""
+    return json.dumps(data, indent=2, allow_nan=False, default=_jsonable) + "\n"
 
-    write_json(dump(kind, payload), path)
+
+def _jsonable(o):
+    if hasattr(o, "tolist"):  # numpy arrays and scalars (duck-typed: the CLI starts without numpy)
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def write(path: str | Path, kind: str, payload: dict) -> None:
+    """Write ``payload`` as a record of ``kind`` to ``path``, atomically."""
+    write_bytes(encode(dump(kind, payload)).encode(), path)
 
 
 def parse(data: object, kind: str | tuple[str, ...], source: str) -> dict:

@@ -35,12 +35,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _warning(message, category, filename, lineno, file=None, line=None):
-    print(f"redcal: warning: {_flags(str(message), _FLAGS)}", file=sys.stderr)
-
-
-_FLAGS: frozenset[str] = frozenset()  # the running command's options, for _flags
-
 # the library's Python spellings of options: name=["a", "b"], name="value", name=True, name=
 _SPELLING = re.compile(r'\b([a-z][a-z_]*)=(\[[^\]]*\]|"[^"]*"|True\b|(?![\w\[("]))')
 
@@ -81,7 +75,6 @@ def _options(parser: argparse.ArgumentParser, command: str) -> frozenset[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    global _FLAGS
     from redcal.estimation.errors import CalibrationError, InputError
 
     parser = build_parser()
@@ -90,17 +83,21 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_usage(sys.stderr)
         print("redcal: error: give a command (redcal --help lists them)", file=sys.stderr)
         return 2
-    _FLAGS = _options(parser, args.command)
-    warnings.showwarning = _warning
+    flags = _options(parser, args.command)
+
+    def warning(message, category, filename, lineno, file=None, line=None):
+        print(f"redcal: warning: {_flags(str(message), flags)}", file=sys.stderr)
+
+    warnings.showwarning = warning
     name = f"redcal {args.command}"
     try:
         return int(args.run(args) or 0)
     except CalibrationError as exc:
-        msg = _flags(str(exc), _FLAGS, getattr(exc, "dependent", ()))
+        msg = _flags(str(exc), flags, getattr(exc, "dependent", ()))
         print(f"{name}: calibration failed: {msg}", file=sys.stderr)
         return 1
     except (InputError, OSError) as exc:  # an unreadable or unwritable file is bad input too
-        msg = _flags(str(exc), _FLAGS, getattr(exc, "dependent", ()))
+        msg = _flags(str(exc), flags, getattr(exc, "dependent", ()))
         print(f"{name}: error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
