@@ -9,7 +9,6 @@ Library messages spell options in Python (``fix=["l_post"]``); they are shown he
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import sys
 import traceback
@@ -53,12 +52,8 @@ def _flags(message: str, flags: frozenset[str], dependent: tuple[str, ...] = ())
         option = "--" + name.replace("_", "-")
         if option not in flags:
             return m.group(0)
-        if value.startswith("["):
-            try:
-                names = json.loads(value)
-            except json.JSONDecodeError:
-                return m.group(0)
-            return " ".join(f"{option} {n}" for n in names)
+        if value.startswith("["):  # ["a", "b"] or ['a', 'b']: the quoted names
+            return " ".join(f"{option} {n}" for n in re.findall(r"[\"']([^\"']*)[\"']", value))
         if value.startswith('"'):
             return f"{option} {value[1:-1]}"
         return option

@@ -197,6 +197,7 @@ def test_flags_rewrites_only_the_commands_options():
     assert _flags(msg, flags) == (
         "--fix a --fix b; --prior tolerances; a smaller --grid; --replicate; sigma_a=; n=5"
     )
+    assert _flags("fix=['a']", flags) == "--fix a"
     assert _flags('fix="auto" leaves no free parameter', frozenset()) == (
         'fix="auto" leaves no free parameter'
     )
