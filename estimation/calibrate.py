@@ -17,7 +17,12 @@ from collections.abc import Sequence
 import gtsam
 import numpy as np
 from redcal.estimation import OPTIMIZERS, ROBUST, factors
-from redcal.estimation.errors import CalibrationError, RankDeficientError
+from redcal.estimation.errors import (
+    CalibrationError,
+    ExcludedPosesWarning,
+    InputError,
+    RankDeficientError,
+)
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import (
     NoiseEstimate,
@@ -51,7 +56,7 @@ def robust_weight(loss: str, k: float, r: np.ndarray) -> np.ndarray:
         return k**2 / (k**2 + r**2)
     if loss == "tukey":
         return np.where(r <= k, (1.0 - (r / k) ** 2) ** 2, 0.0)
-    raise ValueError(f"unknown robust loss {loss!r}; choose one of {', '.join(ROBUST)}")
+    raise InputError(f"unknown robust loss {loss!r}; choose one of {', '.join(ROBUST)}")
 
 
 def m_estimator(loss: str, k: float) -> gtsam.noiseModel.mEstimator.Base:
@@ -59,7 +64,7 @@ def m_estimator(loss: str, k: float) -> gtsam.noiseModel.mEstimator.Base:
     try:
         return {"huber": me.Huber, "cauchy": me.Cauchy, "tukey": me.Tukey}[loss].Create(k)
     except KeyError:
-        raise ValueError(
+        raise InputError(
             f"unknown robust loss {loss!r}; choose one of {', '.join(ROBUST)}"
         ) from None
 
@@ -103,16 +108,16 @@ class Calibrator:
     ):
         problem = Problem.of(problem, "Calibrator", **problem_options)
         if optimizer not in OPTIMIZERS:
-            raise ValueError(
+            raise InputError(
                 f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}"
             )
         if factors not in ("block", "pose"):
-            raise ValueError(f"unknown factor layout {factors!r}; choose block or pose")
+            raise InputError(f"unknown factor layout {factors!r}; choose block or pose")
         if robust is not None and robust not in ROBUST:
-            raise ValueError(f"unknown robust loss {robust!r}; choose one of {', '.join(ROBUST)}")
+            raise InputError(f"unknown robust loss {robust!r}; choose one of {', '.join(ROBUST)}")
         if estimate_noise:
             if problem.form != "ml":
-                raise ValueError(
+                raise InputError(
                     "noise estimation needs the ml form (the paper form treats the actuator "
                     "readings as exact, so their residuals carry no information on their noise)"
                 )
@@ -247,9 +252,9 @@ class Calibrator:
         Sigma_as / weights[k] (e.g. a measurement file's ``w`` column)."""
         q = np.asarray(q, float)
         if q.ndim != 2 or q.shape[1] != self.model.n_q or len(q) == 0:
-            raise ValueError(f"readings must have shape (K, {self.model.n_q}), got {q.shape}")
+            raise InputError(f"readings must have shape (K, {self.model.n_q}), got {q.shape}")
         if not np.all(np.isfinite(q)):
-            raise ValueError("readings contain NaN or inf")
+            raise InputError("readings contain NaN or inf")
         weights = pose_weights(weights, len(q))
         ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
         g0 = self.problem.start_geometry(q)
@@ -275,6 +280,7 @@ class Calibrator:
             warnings.warn(
                 f"{len(excluded)} pose(s) excluded, their transforms did not converge: "
                 f"{', '.join(excluded[:20])}",
+                ExcludedPosesWarning,
                 stacklevel=3,
             )
         if len(rows) == 0:

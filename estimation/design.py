@@ -49,6 +49,7 @@ import numpy as np
 import pandas as pd
 import scipy.linalg
 from redcal.estimation import ALGORITHMS, CRITERIA, DEFAULT_GRID
+from redcal.estimation.errors import DesignError, InputError, UnidentifiableDesignError, fix_hint
 from redcal.estimation.identifiability import (
     H_PRECISION,
     Identifiability,
@@ -68,10 +69,6 @@ RIDGE = 1e-10  # relative ridge that keeps the information invertible while it i
 
 
 MAX_GRID = 200_000  # candidates of a default grid: 17^6 settings of a hexapod would be 24 million
-
-
-class DesignError(ValueError):
-    """The design problem cannot be set up or solved; the message says why."""
 
 
 # candidates ---------------------------------------------------------------------------
@@ -498,7 +495,7 @@ def efficiency_bound(
     P = _prior(prior, cands.m)
     n = len(indices)
     if cert.n != n:
-        raise ValueError(f"the certificate is for {cert.n} poses, the design has {n}")
+        raise InputError(f"the certificate is for {cert.n} poses, the design has {n}")
     sign, log_det = np.linalg.slogdet(P + cands.total(indices))
     if sign <= 0:
         return dict(
@@ -666,11 +663,12 @@ def _check_identifiable(cands: Candidates, P: np.ndarray | None, n: int) -> None
             N = ident.null_space / cands.scale[:, None]
             if np.linalg.matrix_rank(N.T @ P @ N) == N.shape[1]:
                 return
-        fix = " ".join(f"--fix {d}" for d in ident.dependent)
-        raise DesignError(
+        raise UnidentifiableDesignError(
             f"no pose set from these {len(cands)} candidates identifies the parameters: rank "
             f"{ident.rank} of {cands.m}; no information on {'; '.join(ident.null_combinations())}. "
-            f"Fix {' and '.join(ident.dependent)} ({fix}) or give a prior (--prior tolerances)."
+            f"Fix {' and '.join(ident.dependent)} ({fix_hint(ident.dependent)}) or give a prior "
+            '(prior="tolerances").',
+            dependent=ident.dependent,
         )
     per_pose = cands.model.redundancy  # rank of W H_x <= n_q - DoF
     need = -(-cands.m // max(per_pose, 1))
@@ -727,7 +725,7 @@ def design(
             if v is not None
         ]
         if given:
-            raise ValueError(f"design of a Problem: {', '.join(given)} come from the problem")
+            raise InputError(f"design of a Problem: {', '.join(given)} come from the problem")
         problem = model
         model, names, prior = problem.model, list(problem.names), problem.prior_information()
         g, Sigma_as = problem.geometry, problem.Sigma_as
@@ -745,7 +743,7 @@ def design(
             raise DesignError(
                 f"a {k}-point grid over the {model.n_a} actuators of model {model.name} has "
                 f"{k**model.n_a:,} candidates (at most {MAX_GRID:,}); give candidate settings "
-                "(--candidates) or a smaller --grid"
+                "(candidates=) or a smaller grid="
             )
         candidates, source = settings_grid(model, k), source or f"{k} x {k} grid"
     cands = candidate_set(
@@ -754,8 +752,8 @@ def design(
     if not replicate and n > len(cands):
         raise DesignError(
             f"{source or 'candidates'}: {n} poses requested but only {len(cands)} usable "
-            f"candidates (of {cands.n_input}); lower --n, give more candidates or allow "
-            "repeated poses"
+            f"candidates (of {cands.n_input}); lower n, give more candidates or allow "
+            "repeated poses (replicate=True)"
         )
     P = None
     if isinstance(prior, str):

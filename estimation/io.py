@@ -13,19 +13,16 @@ evaluation of code from any data file.
 
 from __future__ import annotations
 
-import contextlib
 import difflib
 import hashlib
-import json
 import math
-import os
-import tempfile
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from redcal.estimation import records
+from redcal.estimation.atomic import atomic_write, write_bytes
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.problem import MAX_WEIGHT, weight_ok
@@ -93,8 +90,7 @@ def _columns(path: Path, frame: pd.DataFrame, required: tuple[str, ...]) -> None
     dup = sorted({c for c in cols if cols.count(c) > 1})
     if dup:
         raise InputError(
-            f"{path}: "
-            + "; ".join(f"column '{c}' appears {_times(cols.count(c))}" for c in dup)
+            f"{path}: " + "; ".join(f"column '{c}' appears {_times(cols.count(c))}" for c in dup)
         )
     missing = [c for c in required if c not in cols]
     extra = [c for c in cols if c not in required and c not in OPTIONAL]
@@ -315,46 +311,6 @@ def measurement_frame(
     return frame
 
 
-@contextlib.contextmanager
-def atomic_write(path: str | Path) -> Iterator[Path]:
-    """Write ``path`` all at once: yields a temporary path in the same folder, which is
-    fsynced and renamed onto ``path`` (``os.replace``, atomic on POSIX) when the block ends
-    without an exception, and removed otherwise. An interrupted write leaves either the old
-    file or the complete new one, never a torn one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.fchmod(fd, 0o666 & ~_umask())  # mkstemp's 0600 would hide results from the user's group
-    os.close(fd)
-    tmp = Path(name)
-    try:
-        yield tmp
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    with contextlib.suppress(OSError):  # the rename itself durable; not every FS allows it
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-
-
-def _umask() -> int:
-    """The process's umask (read by setting it, so set back at once)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def write_bytes(data: bytes, path: str | Path) -> None:
-    with atomic_write(path) as tmp:
-        tmp.write_bytes(data)
-
-
 def write_table(frame: pd.DataFrame, path: str | Path) -> None:
     path = Path(path)
     with atomic_write(path) as tmp:
@@ -382,23 +338,11 @@ def read_settings(path: str | Path, model: Mechanism) -> np.ndarray:
     return np.column_stack([_numeric(path, frame, c) for c in model.actuator_names])
 
 
-def load_json(path: Path) -> dict:
-    if not path.exists():
-        raise InputError(f"{path}: no such file")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise InputError(f"{path}: expected a JSON object")
-    return data
-
-
 def read_geometry(path: str | Path, model: Mechanism) -> np.ndarray:
     """Full g from a geometry file {"model": ..., "parameters": {name: value}} (missing
     names stay nominal); also accepts a result file of ``calibrate --json``."""
     path = Path(path)
-    data = load_json(path)
+    data = records.read(path, ("geometry", "result"))
     if data.get("model", model.name) != model.name:
         raise InputError(f"{path}: geometry of model '{data['model']}', not '{model.name}'")
     prov = data.get("provenance")
@@ -406,7 +350,7 @@ def read_geometry(path: str | Path, model: Mechanism) -> np.ndarray:
         if prov["model_hash"] != model.fingerprint:
             raise InputError(
                 f"{path}: made with another model {prov.get('model_spec') or data.get('model')} "
-                f"(model hash {str(prov['model_hash'])[:12]}) than --model "
+                f"(model hash {str(prov['model_hash'])[:12]}) than the model "
                 f"{model.spec or model.name} (hash {model.fingerprint[:12]})"
             )
     params = data.get("parameters")
@@ -440,7 +384,7 @@ def read_prior(path: str | Path, model: Mechanism) -> tuple[np.ndarray, np.ndarr
     covariance), checked for size, names and finiteness. Parameters it does not name get no
     prior (zero information); the calibrator restricts it to the free parameters."""
     path = Path(path)
-    data = load_json(path)
+    data = records.read(path, "prior")
     try:
         pnames = list(data["names"])
         mean = np.asarray(data["mean"], float)
@@ -479,7 +423,7 @@ def read_result(path: str | Path, model=None):
     from redcal.estimation.results import CalibrationResult
 
     path = Path(path)
-    data = load_json(path)
+    data = records.read(path, "result")
     try:
         return CalibrationResult.from_dict(data, str(path), model)
     except InputError:
@@ -491,13 +435,6 @@ def read_result(path: str | Path, model=None):
 
 
 def write_json(data: dict, path: str | Path) -> None:
-    text = json.dumps(data, indent=2, allow_nan=False, default=_jsonable) + "\n"
-    write_bytes(text.encode(), path)
-
-
-def _jsonable(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.integer | np.floating | np.bool_):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    """``data`` as indented JSON (numpy arrays and scalars as lists and numbers), atomically;
+    redcal's own documents go through ``records.write``, which adds their kind."""
+    write_bytes(records.encode(data).encode(), path)

@@ -16,6 +16,7 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
+from redcal.estimation.errors import InputError
 from scipy.linalg import lapack
 
 
@@ -148,7 +149,7 @@ def factorise(
     if m_c:
         n = C.shape[2]
         if m_c > n:
-            raise ValueError(f"{m_c} constraints on {n} unknowns")
+            raise InputError(f"{m_c} constraints on {n} unknowns")
         out.C_inv, ok = _inverse(C[:, :, :m_c], finite(C))
         out.B = -(out.C_inv @ C[:, :, m_c:])
         if J is None or n == m_c:
@@ -228,11 +229,11 @@ def whitener(Sigma: np.ndarray, what: str = "covariance") -> np.ndarray:
 
 def _whitener(Sigma: np.ndarray, what: str) -> np.ndarray:
     if Sigma.ndim != 2 or Sigma.shape[0] != Sigma.shape[1]:
-        raise ValueError(f"{what} must be a square matrix, got shape {Sigma.shape}")
+        raise InputError(f"{what} must be a square matrix, got shape {Sigma.shape}")
     if not np.all(np.isfinite(Sigma)) or not np.allclose(Sigma, Sigma.T, rtol=1e-10, atol=0):
-        raise ValueError(f"{what} must be finite and symmetric")
+        raise InputError(f"{what} must be finite and symmetric")
     try:
         L = np.linalg.cholesky(Sigma)
     except np.linalg.LinAlgError:
-        raise ValueError(f"{what} is not positive definite (singular or negative)") from None
+        raise InputError(f"{what} is not positive definite (singular or negative)") from None
     return np.linalg.inv(L)

@@ -49,7 +49,7 @@ def load_model(spec: str) -> Mechanism:
     Bad specs raise InputError naming the file, module or key and the reason."""
     spec = str(spec).strip()
     if not spec:
-        raise InputError("--model: empty model name")
+        raise InputError("empty model name")
     if spec in BUILTIN:
         return _named(get(spec), spec)
     path = Path(spec).expanduser()

@@ -40,7 +40,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 from redcal.estimation import factors
-from redcal.estimation.errors import CalibrationError, InputError
+from redcal.estimation.errors import CalibrationError, DuplicatePoseError, InputError, StateError
 from redcal.estimation.identifiability import WEAK
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.problem import Problem, pose_weights
@@ -51,11 +51,6 @@ STATE_FORMAT = "redcal-online-state"
 STATE_VERSION = 1  # bump when the layout changes; newer states are refused
 
 
-class StateError(InputError):
-    """A state file that cannot be resumed here: not a state, a newer format, another
-    model or other options."""
-
-
 class Checkpoints:
     """When to write the state: every ``every`` poses if given; by default whenever the
     input is idle (a slow stream: after every pose) and, while poses keep coming, at most
@@ -64,7 +59,7 @@ class Checkpoints:
 
     def __init__(self, every: int | None = None, min_seconds: float = 1.0, share: float = 20.0):
         if every is not None and every < 1:
-            raise ValueError(f"checkpoint every must be at least 1, got {every}")
+            raise InputError(f"checkpoint every must be at least 1, got {every}")
         self.every, self.min_seconds, self.share = every, min_seconds, share
         self.pending = 0  # poses folded in since the last write
         self.last = time.monotonic()
@@ -83,10 +78,6 @@ class Checkpoints:
         oc.save(path, extra)
         self.last = time.monotonic()
         self.seconds, self.pending = self.last - t0, 0
-
-
-class DuplicatePoseError(ValueError):
-    """A pose id that is already folded into the estimate."""
 
 
 @dataclass
@@ -121,10 +112,10 @@ class OnlineCalibrator:
         **problem_options,
     ):
         if problem_options.get("robust"):
-            raise ValueError("robust losses are available in batch calibration only")
+            raise InputError("robust losses are available in batch calibration only")
         problem = Problem.of(problem, "OnlineCalibrator", **problem_options)
         if problem.auto:
-            raise ValueError(
+            raise InputError(
                 'fix="auto": only batch calibration fixes parameters automatically; '
                 "name the parameters to fix"
             )
@@ -134,15 +125,15 @@ class OnlineCalibrator:
         self._g0 = problem.geometry
         n = len(self.free)
         if relinearize <= 0:
-            raise ValueError(f"relinearize must be positive, got {relinearize}")
+            raise InputError(f"relinearize must be positive, got {relinearize}")
         self.relinearize = relinearize
         self.drift = None
         if drift is not None:
             d = np.broadcast_to(np.asarray(drift, float), (n,)).copy()
             if not np.all(np.isfinite(d)) or np.any(d <= 0):
-                raise ValueError("drift std must be positive")
+                raise InputError("drift std must be positive")
             if (segment_poses is None) == (segment_seconds is None):
-                raise ValueError("with drift, give exactly one of segment_poses or segment_seconds")
+                raise InputError("with drift, give exactly one of segment_poses or segment_seconds")
             self.drift = d
         self.segment_poses, self.segment_seconds = segment_poses, segment_seconds
         self.W = factors.whitener(problem.Sigma_as, "Sigma_as")
@@ -424,7 +415,7 @@ class OnlineCalibrator:
         column: pose k's reading covariance is Sigma_as / w_k)."""
         q = np.atleast_2d(np.asarray(q, float))
         if q.shape[1] != self.model.n_q or not np.all(np.isfinite(q)):
-            raise ValueError(f"readings must be finite, of shape (k, {self.model.n_q})")
+            raise InputError(f"readings must be finite, of shape (k, {self.model.n_q})")
         w = pose_weights(weights, len(q))
         start = len(self.q)
         ids = (
@@ -433,7 +424,7 @@ class OnlineCalibrator:
             else [str(p) for p in pose_ids]
         )
         if len(ids) != len(q):
-            raise ValueError(f"{len(ids)} pose ids for {len(q)} poses")
+            raise InputError(f"{len(ids)} pose ids for {len(q)} poses")
         known = [p for p in ids if p in self._seen]
         if known or len(set(ids)) < len(ids):
             raise DuplicatePoseError(
@@ -692,7 +683,7 @@ class OnlineCalibrator:
                 f"{path}: state of model '{saved['name']}' (spec {saved.get('spec')}, "
                 f"fingerprint {saved['fingerprint'][:12]}), not of '{model.name}' (spec "
                 f"{model.spec}, fingerprint {model.fingerprint[:12]}); "
-                "use another --state file for another model"
+                "use another state file for another model"
             )
         opts = header["options"]
         if expect is not None:
@@ -702,7 +693,7 @@ class OnlineCalibrator:
                 raise StateError(
                     f"{path}: state written with other options ({', '.join(differ)} differ: "
                     + "; ".join(f"{k} was {opts.get(k)!r}, now {now.get(k)!r}" for k in differ)
-                    + "); resume with the same options or use another --state file"
+                    + "); resume with the same options or use another state file"
                 )
         oc = cls(
             Problem.from_dict(model, opts),
@@ -745,7 +736,7 @@ def _read_state(path: Path) -> tuple[dict, dict]:
             arrays = {k: z[k] for k in z.files}
         header = json.loads(str(arrays.pop("header")))
         if not isinstance(header, dict):
-            raise ValueError("header is not an object")
+            raise InputError("header is not an object")
     except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
         raise StateError(f"{path}: not a redcal online state file ({exc})") from None
     if header.get("format") != STATE_FORMAT:

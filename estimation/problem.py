@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from redcal.estimation import FORMS
-from redcal.estimation.errors import RankDeficientError
+from redcal.estimation.errors import InputError, RankDeficientError, fix_hint
 from redcal.estimation.identifiability import Identifiability, analyse
 from redcal.estimation.linalg import whitener
 from redcal.estimation.mechanism import Mechanism
@@ -44,10 +44,10 @@ def pose_weights(weights: np.ndarray | None, K: int) -> np.ndarray | None:
         return None
     w = np.asarray(weights, float).reshape(-1)
     if w.shape != (K,):
-        raise ValueError(f"{len(w)} pose weights for {K} poses")
+        raise InputError(f"{len(w)} pose weights for {K} poses")
     bad = np.flatnonzero(~weight_ok(w))
     if len(bad):
-        raise ValueError(
+        raise InputError(
             f"pose weight {w[bad[0]]:g} (pose {bad[0]}) is not a positive finite number of "
             f"at most {MAX_WEIGHT:g}"
         )
@@ -130,23 +130,23 @@ class Problem:
     def __post_init__(self):
         m = self.model
         if self.form not in FORMS:
-            raise ValueError(f"unknown form {self.form!r}; choose one of {', '.join(FORMS)}")
+            raise InputError(f"unknown form {self.form!r}; choose one of {', '.join(FORMS)}")
         names = tuple(self.names)
         m.index(list(names))  # unknown names raise here, by name
         if not names:
-            raise ValueError("no free parameters left to calibrate")
+            raise InputError("no free parameters left to calibrate")
         if len(set(names)) < len(names):
-            raise ValueError(f"free parameters named twice: {', '.join(names)}")
+            raise InputError(f"free parameters named twice: {', '.join(names)}")
         object.__setattr__(self, "names", names)
         S = np.asarray(self.Sigma_as, float)
         whitener(S, "Sigma_as")  # singular or ill-formed: clear error now
         if S.shape != (m.n_q, m.n_q):
-            raise ValueError(f"Sigma_as must be {m.n_q} x {m.n_q}, got {S.shape}")
+            raise InputError(f"Sigma_as must be {m.n_q} x {m.n_q}, got {S.shape}")
         object.__setattr__(self, "Sigma_as", S)
         if self.g0 is not None:
             g0 = np.asarray(self.g0, float)
             if g0.shape != (len(m.parameters),) or not np.all(np.isfinite(g0)):
-                raise ValueError(
+                raise InputError(
                     f"g0 must be {len(m.parameters)} finite numbers, got shape {g0.shape}"
                 )
             object.__setattr__(self, "g0", g0)
@@ -157,7 +157,7 @@ class Problem:
             m.index(list(p.names))
             n = len(p.names)
             if np.shape(p.mean) != (n,) or np.shape(p.cov) != (n, n):
-                raise ValueError(
+                raise InputError(
                     f"prior of the wrong size: {n} names, mean of shape {np.shape(p.mean)}, "
                     f"covariance of shape {np.shape(p.cov)}"
                 )
@@ -194,7 +194,7 @@ class Problem:
             ]
         if isinstance(prior, str):
             if prior != "tolerances":
-                raise ValueError(f"unknown prior {prior!r}; use 'tolerances' or a Prior")
+                raise InputError(f"unknown prior {prior!r}; use 'tolerances' or a Prior")
             prior = Prior.tolerances(model)
         return cls(
             model=model,
@@ -300,7 +300,7 @@ class Problem:
         raise RankDeficientError(
             f"the free parameters are not identifiable from these {H.shape[0]} poses: "
             f"rank {ident.rank} of {len(self.names)}; {combos}. "
-            f'Fix {" and ".join(dep)} (fix={dep!r}, or fix="auto") or give a prior '
+            f'Fix {" and ".join(dep)} ({fix_hint(dep)}, or fix="auto") or give a prior '
             '(prior="tolerances").',
             dependent=dep,
         )

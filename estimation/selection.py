@@ -52,9 +52,9 @@ def folds(n_poses: int, k: int, seed: int = 0) -> np.ndarray:
     """Fold index (0 .. k-1) of each pose: a seeded random permutation dealt round-robin,
     so fold sizes differ by at most one."""
     if k < 2:
-        raise ValueError(f"cross-validation needs at least 2 folds, got {k}")
+        raise InputError(f"cross-validation needs at least 2 folds, got {k}")
     if k > n_poses:
-        raise ValueError(f"{k} folds for {n_poses} poses: at most one fold per pose")
+        raise InputError(f"{k} folds for {n_poses} poses: at most one fold per pose")
     order = np.random.default_rng(seed).permutation(n_poses)
     out = np.empty(n_poses, int)
     out[order] = np.arange(n_poses) % k
@@ -199,7 +199,7 @@ def candidate_sets(
             raise InputError(f"parameter set {label!r} is given twice")
         names = [n for n in names if n not in set(fix)]
         if not names:
-            raise InputError(f"parameter set {label!r} leaves no free parameter after --fix")
+            raise InputError(f"parameter set {label!r} leaves no free parameter after fix=")
         out[label] = names
     if not out:
         raise InputError("no candidate parameter sets given")
@@ -438,7 +438,7 @@ def compare(
     when that model contains the true one (Mallows 1973, Technometrics 15, 661)."""
     for key in ("free", "fix", "extra", "prior", "estimate_noise"):
         if key in options:
-            raise ValueError(f"compare sets {key!r} itself; do not pass it")
+            raise InputError(f"compare sets {key!r} itself; do not pass it")
     first = list(next(iter(candidates.values())))
     if isinstance(problem, Problem):
         problem = problem.with_free(first)
@@ -446,7 +446,7 @@ def compare(
         kw = {k: options.pop(k) for k in BUILD_KEYWORDS if k in options}
         problem = Problem.build(problem, free=first, **kw)
     if problem.prior is not None:
-        raise ValueError("compare fits without a prior (its criteria count the poses only)")
+        raise InputError("compare fits without a prior (its criteria count the poses only)")
     model = problem.model
     q = np.asarray(q, float)
     red = redundancy(model, q, problem.geometry, problem.Sigma_as, problem.form)

@@ -3,18 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
-from redcal.estimation.errors import InputError
+from redcal.estimation.errors import InputError, UnreachableError
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.transforms import kinematics
-
-
-class UnreachableError(ValueError):
-    """Actuator settings outside the travel limits, or where the kinematics fail."""
-
-    def __init__(self, message: str, rows: np.ndarray):
-        super().__init__(message)
-        self.rows = rows
-
 
 MAX_GRID = 10**6  # settings in one grid: 1e6 poses of readings is already ~100 MB of CSV
 
@@ -23,7 +14,7 @@ def grid(model: Mechanism, n: int) -> np.ndarray:
     """An n x ... x n grid of actuator settings over the reference ranges, (n^n_a, n_a); at
     most MAX_GRID settings (the size is checked before anything is allocated)."""
     if n < 1:
-        raise ValueError(f"grid size must be at least 1, got {n}")
+        raise InputError(f"grid size must be at least 1, got {n}")
     if n**model.n_a > MAX_GRID:
         largest = int(MAX_GRID ** (1 / model.n_a) + 1e-9)
         raise InputError(

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from redcal.estimation import FORMS
+from redcal.estimation.errors import InputError
 from redcal.estimation.linalg import (
     ConstrainedFactorisation,
     factorise,
@@ -35,7 +36,7 @@ def reading_covariance(model: Mechanism, sigma_a: float, sigma_s: float) -> np.n
     """Sigma_as for independent readings: sigma_a on each actuator, sigma_s on each sensor."""
     for name, s in (("sigma_a", sigma_a), ("sigma_s", sigma_s)):
         if not np.isfinite(s) or s <= 0:
-            raise ValueError(f"{name} must be a positive number, got {s}")
+            raise InputError(f"{name} must be a positive number, got {s}")
     return np.diag([sigma_a**2] * model.n_a + [sigma_s**2] * model.n_s)
 
 
@@ -336,7 +337,7 @@ def forward(
     ``start``'s prediction from the nominal pose p0.
     """
     if form not in FORMS:
-        raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
+        raise InputError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
     q_a = _as2d(q_a, model.n_a)
     g = np.asarray(g, float)
     if q_s is not None:
@@ -346,7 +347,7 @@ def forward(
     W = W_s = W_c = None
     if q_s is not None:
         if Sigma_as is None:
-            raise ValueError("the forward transform with sensor readings needs Sigma_as")
+            raise InputError("the forward transform with sensor readings needs Sigma_as")
         W = whitener(Sigma_as, "Sigma_as")
         W_s = whitener(np.asarray(Sigma_as)[model.n_a :, model.n_a :], "Sigma_s")
     if M_c is not None and form == "paper":

@@ -166,7 +166,7 @@ def run(args) -> int:
         from redcal.estimation.online import OnlineCalibrator
 
         if settings["robust"]:
-            raise ValueError("robust losses are available in batch calibration only")
+            raise InputError("robust losses are available in batch calibration only")
         result = OnlineCalibrator(problem).replay(meas.q, meas.pose, meas.t).finalize()
     else:
         cal = Calibrator(problem, **settings)

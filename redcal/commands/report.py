@@ -45,7 +45,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from redcal.estimation.io import load_json
+    from redcal.estimation import records
+    from redcal.estimation.errors import InputError
     from redcal.estimation.models import model_of_record
     from redcal.reports.html import (
         check_design,
@@ -57,7 +58,7 @@ def run(args) -> int:
 
     inputs = [args.result, args.identify, args.design]
     if all(i is None for i in inputs):
-        raise ValueError("give a RESULT.json, --identify IDENT.json or --design DESIGN.json")
+        raise InputError("give a RESULT.json, --identify IDENT.json or --design DESIGN.json")
     guard_outputs(args, inputs, folders=[args.out])
     docs, paths, given = {}, {}, model_arg(args)
     for key, path, check in (
@@ -66,7 +67,7 @@ def run(args) -> int:
         ("design", args.design, check_design),
     ):
         if path is not None:
-            docs[key], paths[key] = load_json(path), str(path)
+            docs[key], paths[key] = records.read(path, key), str(path)
             check(docs[key], str(path))
             if "model_spec" in (docs[key].get("provenance") or {}):
                 model_of_record(docs[key], path, given)  # refused here, naming the file
