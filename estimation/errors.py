@@ -74,7 +74,7 @@ class _Dependent:
 
     def __init__(self, message: str, *, dependent: Sequence[str] = ()):
         super().__init__(message)
-        self.dependent = tuple(dependent)
+        self.dependent = list(dependent)
 
 
 class UnidentifiableDesignError(_Dependent, DesignError):

@@ -75,7 +75,7 @@ def test_rank_deficiency_named_and_prior_covers_it(tetra):
     with pytest.raises(RankDeficientError) as err:
         Calibrator(tetra, Sigma_as=S).fit(q)
     msg = str(err.value)
-    assert "l_post" in msg and "h_apex" in msg and "a_base" in msg and "fix=['l_post']" in msg
+    assert "l_post" in msg and "h_apex" in msg and "a_base" in msg and 'fix=["l_post"]' in msg
     assert err.value.dependent == ["l_post"] and "--fix" not in msg  # Python terms, not flags
     assert "Indeterminant" not in msg
     # a tolerance prior: every parameter free, l_post pulled to nominal, its std shows it

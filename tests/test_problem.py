@@ -79,7 +79,7 @@ def test_check_identifiable_speaks_python_and_names_dependent(tetra):
     H = redundancy(tetra, q, tetra.nominal, S).H
     with pytest.raises(RankDeficientError) as err:
         p.check_identifiable(H)
-    assert err.value.dependent == ["l_post"] and "fix=['l_post']" in str(err.value)
+    assert err.value.dependent == ["l_post"] and 'fix=["l_post"]' in str(err.value)
     assert "--" not in str(err.value)
     p.replace(prior=Prior.tolerances(tetra)).check_identifiable(H)  # the prior covers it
     p.with_free(FREE_TETRA).check_identifiable(H)

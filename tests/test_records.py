@@ -177,7 +177,7 @@ def test_a_calibration_error_exits_1_in_flag_spelling(monkeypatch, capsys, tmp_p
         'fix="auto") or give a prior (prior="tolerances").',
         dependent=["l_post", "h_apex"],
     )
-    assert exc.dependent == ("l_post", "h_apex") and isinstance(exc, CalibrationError)
+    assert exc.dependent == ["l_post", "h_apex"] and isinstance(exc, CalibrationError)
     monkeypatch.setattr("redcal.commands.calibrate.run", lambda args: (_ for _ in ()).throw(exc))
     code, _, err = run(capsys, "calibrate", tmp_path / "m.csv")
     assert code == 1 and "Traceback" not in err
