@@ -37,6 +37,7 @@ from redcal.estimation.mechanism import Mechanism
 GROUP = "redcal.mechanisms"  # the entry-point group of plugins
 FAMILIES = {
     "hexapod": "redcal.estimation.hexapod:from_config",
+    "tripod": "redcal.estimation.tripod:from_config",
     "urdf": "redcal.estimation.urdf:from_config",
 }
 _CACHE: dict[tuple, Mechanism] = {}

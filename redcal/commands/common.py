@@ -14,6 +14,7 @@ BUILTIN = (
     "tetra2dof",
     "planar2r",
     "hexapod",
+    "tripod",
 )  # listed in --help; redcal.estimation.mechanisms.BUILTIN is the registry
 
 
