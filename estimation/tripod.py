@@ -29,7 +29,9 @@ For probes the platform frame is chosen so that the probed face is its z = 0 pla
 Parameters (mm; rail directions as direction cosines and revolute axes in rad): ``r1_x``,
 ``r1_y``, ``u1_x``, ``u1_y``, ``q0_1``, ``w1_az``, ``w1_el``, ``L_1`` (per leg, 8),
 ``a1_x .. a3_z``, then the sensors' ``c_x, c_y, c_z`` (``c1_x``, ... for several points) or
-``m1_x, m1_y, o_1`` per probe: 36 with one tracked point, 42 with three probes.
+``m1_x, m1_y, o_1`` per probe: 36 with one tracked point, 42 with three probes. The rail feet,
+leg lengths and axis azimuths are optional (``extra``, see ``WEAK``): the default set is 24
+with one tracked point.
 
 Gauge: the sensors see the platform, never its frame. A rigid motion of everything on the
 platform (δa = ω × a + v, δc = ω × c + v) compensated by the pose leaves every reading
@@ -108,6 +110,14 @@ GAUGE_FIX = {
     "pose": ("a1_x", "a1_y", "a1_z"),
     "probes": ("a1_x", "a1_y", "a2_x", "r1_x", "r1_y", "r2_x", "q0_1"),
 }
+# Optional parameters (not in the default set): the leg lengths, the revolute axes'
+# azimuths and the rail feet. The joints move nearly along the rails (radially 0.8 mm over
+# ±8 deg of tilt), so these are nearly indistinguishable from the slider zeros and the
+# platform joints (with all of them free, six singular values are 1e-7 of the largest,
+# growing with the fourth power of the tilt range; the rail feet's std is then still ten
+# times their tolerance). Measured before assembly, they are held; ``--extra-params`` frees
+# them, best with the tolerance prior.
+WEAK = ("L_{i}", "w{i}_az", "r{i}_x", "r{i}_y")
 LEG = ("r{i}_x", "r{i}_y", "u{i}_x", "u{i}_y", "q0_{i}", "w{i}_az", "w{i}_el", "L_{i}")
 
 
@@ -280,7 +290,8 @@ def from_config(config: dict, source: Path) -> Mechanism:
     pars = []
     for i, row in enumerate(leg_values, 1):
         for name, v, unit, t, descr in zip(LEG, row, units, tols, what, strict=True):
-            pars.append(Parameter(name.format(i=i), float(v), unit, t, f"{descr}, leg {i}"))
+            extra = name in WEAK
+            pars.append(Parameter(name.format(i=i), float(v), unit, t, f"{descr}, leg {i}", extra))
     for i, row in enumerate(platform, 1):
         for axis, v in zip("xyz", row, strict=True):
             pars.append(
@@ -420,7 +431,10 @@ def from_config(config: dict, source: Path) -> Mechanism:
         gauges={"platform frame": _platform_frame(measure, n_legpars, len(pars))}
         | ({"base frame": _base_frame(n_legpars, len(pars))} if measure == "probes" else {}),
         parameter_sets={
-            "gauge fixed": tuple(p.name for p in pars if p.name not in GAUGE_FIX[measure])
+            "gauge fixed": tuple(
+                p.name for p in pars if not p.extra and p.name not in GAUGE_FIX[measure]
+            ),
+            "all, gauge fixed": tuple(p.name for p in pars if p.name not in GAUGE_FIX[measure]),
         },
     )
 
