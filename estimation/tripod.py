@@ -53,30 +53,25 @@ from redcal.estimation.errors import InputError
 from redcal.estimation.hexapod import _array, _number, _rot_sym, rotation
 from redcal.estimation.mechanism import Mechanism, Parameter
 
-
-def _circle(radius: float, degrees: Iterable[float], z: float | None = None) -> list:
-    rows = [[radius * np.cos(np.radians(d)), radius * np.sin(np.radians(d))] for d in degrees]
-    return [[round(x, 3) + 0.0 for x in row] + ([] if z is None else [z]) for row in rows]
-
-
 # The default tripod: three vertical rails on a 150 mm circle at 90, 210, 330 deg, the
 # revolute axes tangential (each leg swings in its rail's radial plane), 200 mm legs to
 # spherical joints on an 80 mm circle of the platform at the same angles, platform 300 mm
 # above the base at home (legs about 20 deg from vertical). Workspace (about home): ±20 mm in
 # z, ±8 deg about x and y; slider travel ±60 mm about home (readings 0 there). Sensors: one
 # tracked reflector 50 mm above the platform centre (``measure = "probes"``: three probes
-# on a 50 mm circle at 30, 150, 270 deg, between the legs).
+# on a 50 mm circle at 30, 150, 270 deg, between the legs). Coordinates rounded to the
+# micrometre (mm).
 DEFAULT = {
     "kind": "tripod",
     "name": "tripod",
-    "rails": _circle(150.0, (90, 210, 330)),
+    "rails": [[0.0, 150.0], [-129.904, -75.0], [129.904, -75.0]],
     "rail_directions": [[0.0, 0.0, 1.0]] * 3,
-    "axes": [[-1.0, 0.0, 0.0], [0.5, -np.sqrt(0.75), 0.0], [0.5, np.sqrt(0.75), 0.0]],
+    "axes": [[-1.0, 0.0, 0.0], [0.5, -0.8660254037844386, 0.0], [0.5, 0.8660254037844386, 0.0]],
     "legs": [200.0, 200.0, 200.0],
-    "platform": _circle(80.0, (90, 210, 330), 0.0),
+    "platform": [[0.0, 80.0, 0.0], [-69.282, -40.0, 0.0], [69.282, -40.0, 0.0]],
     "home": [300.0, 0.0, 0.0],
     "points": [[0.0, 0.0, 50.0]],
-    "probes": _circle(50.0, (30, 150, 270)),
+    "probes": [[43.301, 25.0], [-43.301, 25.0], [0.0, -50.0]],
     "measure": "points",
     "workspace": [[-20.0, 20.0], [-8.0, 8.0], [-8.0, 8.0]],
     "travel": [-60.0, 60.0],
