@@ -38,6 +38,7 @@ GROUP = "redcal.mechanisms"  # the entry-point group of plugins
 FAMILIES = {
     "hexapod": "redcal.estimation.hexapod:from_config",
     "tripod": "redcal.estimation.tripod:from_config",
+    "fivebar": "redcal.estimation.fivebar:from_config",
     "urdf": "redcal.estimation.urdf:from_config",
 }
 _CACHE: dict[tuple, Mechanism] = {}

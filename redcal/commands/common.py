@@ -15,6 +15,7 @@ BUILTIN = (
     "planar2r",
     "hexapod",
     "tripod",
+    "fivebar",
 )  # listed in --help; redcal.estimation.mechanisms.BUILTIN is the registry
 
 
