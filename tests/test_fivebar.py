@@ -231,3 +231,18 @@ def test_monte_carlo_slow(five, camera):
     for model in (five, camera):
         nees, (lo, hi), ratio = _monte_carlo(model, K=40, trials=1000, seed=3)
         assert lo <= nees <= hi and 0.9 <= ratio.min() and ratio.max() <= 1.1, (nees, ratio)
+
+
+@pytest.mark.slow
+def test_monte_carlo_small_workspace():
+    """A small workspace (±10 mm): the linear covariance still holds (NEES in its band)."""
+    small = from_config(dict(DEFAULT, workspace=[[-10, 10], [-10, 10]], name="small"), "small")
+    nees, (lo, hi), ratio = _monte_carlo(small, K=40, trials=400, seed=4)
+    assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
+
+
+def test_readme_worked_example(capsys, monkeypatch, tmp_path):
+    """The README's five-bar example runs and prints what the README shows."""
+    from .readme_examples import run_worked_example
+
+    run_worked_example("A model file: the 5R five-bar", capsys, monkeypatch, tmp_path)

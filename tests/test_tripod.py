@@ -284,3 +284,24 @@ def test_monte_carlo_slow_points_and_probes(tri, probes):
     assert nees > 2 * hi, (nees, hi)
     nees, (lo, hi), ratio = _monte_carlo(probes, K=60, trials=400, seed=9, prior="tolerances")
     assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
+
+
+@pytest.mark.slow
+def test_monte_carlo_small_workspace_needs_the_prior():
+    """A small workspace (±5 mm, ±2 deg): the tracked point's NEES is far above its band
+    (the weak directions couple in at second order, as in the hexapod's small workspace);
+    the tolerance prior bounds them and the NEES is back in its band."""
+    small = from_config(
+        dict(DEFAULT, workspace=[[-5, 5], [-2, 2], [-2, 2]], name="tripod_small"), "small"
+    )
+    nees, (lo, hi), _ = _monte_carlo(small, K=60, trials=100, seed=5)
+    assert nees > 10 * hi, (nees, hi)
+    nees, (lo, hi), ratio = _monte_carlo(small, K=60, trials=400, seed=6, prior="tolerances")
+    assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
+
+
+def test_readme_worked_example(capsys, monkeypatch, tmp_path):
+    """The README's tripod example runs and prints what the README shows."""
+    from .readme_examples import run_worked_example
+
+    run_worked_example("A model file: the 3-PRS tripod", capsys, monkeypatch, tmp_path)
