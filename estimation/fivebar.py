@@ -114,10 +114,6 @@ def workspace_settings(
     return inverse_angles(model, workspace_points(model, K, seed), g)
 
 
-def _corners(box: np.ndarray) -> np.ndarray:
-    return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, 2)
-
-
 # the model ----------------------------------------------------------------------------
 def from_config(config: dict, source: Path) -> Mechanism:
     """The five-bar a model file describes (``kind = "fivebar"``); keys not given take the
@@ -201,16 +197,11 @@ def from_config(config: dict, source: Path) -> Mechanism:
         f_s = P
     sensors = sensor_names(config, ("u", "v"), source)
 
-    # the reference encoder ranges: the encoders over the workspace box's corners and edges
-    # (nominal geometry), inside the travel; the distal links' angles at home start Newton
-    edges = np.concatenate(
-        [
-            _corners(box),
-            _corners([np.linspace(*box[0], 9), box[1]]),
-            _corners([box[0], np.linspace(*box[1], 9)]),
-        ]
-    )
-    reach = _inverse(values, edges)
+    # the reference encoder ranges: the encoders over a 9 x 9 grid of the workspace box
+    # (nominal geometry; the extremes may lie inside), within the travel; the distal links'
+    # angles at home start Newton
+    points = np.stack(np.meshgrid(*(np.linspace(lo, hi, 9) for lo, hi in box), indexing="ij"), -1)
+    reach = _inverse(values, points.reshape(-1, 2))
     if not np.all(np.isfinite(reach)):
         raise InputError(f"{source}: the arms do not reach the whole workspace")
     if np.any(reach < travel[0]) or np.any(reach > travel[1]):

@@ -99,7 +99,8 @@ OPTIONAL = (
 TOLERANCE_KEYS = tuple(DEFAULT["tolerance"])
 # minimal gauge fixes, by measure: a1 fixes the platform frame's translations, a2_z and
 # a3_z its tilts, a2_x its rotation about z (a2 - a1 is not along x); for probes r1 fixes
-# the base frame's x and y, r2_x its rotation about z and q0_1 its height
+# the base frame's x and y, r2_x its rotation about z (with the optional rail feet free)
+# and q0_1 its height
 GAUGE_FIX = {
     "points": ("a1_x", "a1_y", "a1_z", "a2_x", "a2_z", "a3_z"),
     "pose": ("a1_x", "a1_y", "a1_z"),
@@ -156,8 +157,8 @@ def _unit_rows(a: np.ndarray, key: str, source) -> np.ndarray:
 
 
 def _corners(box: np.ndarray) -> np.ndarray:
-    """The 8 corners (8, 3) of a box of platform states (3, 2)."""
-    return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, 3)
+    """The 2^n corners (2^n, n) of a box (n, 2), e.g. of platform states."""
+    return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, len(box))
 
 
 # closed form, numpy -------------------------------------------------------------------
