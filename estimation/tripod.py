@@ -36,7 +36,10 @@ with one tracked point.
 Gauge: the sensors see the platform, never its frame. A rigid motion of everything on the
 platform (δa = ω × a + v, δc = ω × c + v) compensated by the pose leaves every reading
 unchanged: the gauge ``platform frame``, 6 directions for points, 3 for a pose (v), 3 for
-probes (the face fixes z and the tilts: v_x, v_y, ω_z). Minimal fixes: ``GAUGE_FIX``.
+probes (the face fixes z and the tilts: v_x, v_y, ω_z). Probes read distances only, so for
+them the base frame is one too (``base frame``: x, y, height and rotation about z of rails,
+axes and probes together; 4 directions with the rail feet free, the height alone in the
+default set). Minimal fixes: ``GAUGE_FIX``.
 
 Built from a model file (``kind = "tripod"``, keys in ``OPTIONAL``) or from ``DEFAULT``, the
 default geometry of the built-in ``tripod``. Angles in model files are in degrees.
