@@ -6,7 +6,7 @@ from importlib import import_module
 from redcal.estimation.errors import UnknownNameError
 from redcal.estimation.mechanism import Mechanism
 
-BUILTIN = ("tetra2dof", "planar2r", "hexapod")
+BUILTIN = ("tetra2dof", "planar2r", "hexapod", "tripod", "fivebar")
 
 
 @cache

@@ -15,6 +15,8 @@ BUILTIN = (
     "tetra2dof",
     "planar2r",
     "hexapod",
+    "tripod",
+    "fivebar",
 )  # listed in --help; redcal.estimation.mechanisms.BUILTIN is the registry
 
 
