@@ -30,10 +30,9 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
+from redcal.estimation.config import array_key, check_keys, number_key, sensor_names_key
 from redcal.estimation.errors import InputError
-from redcal.estimation.hexapod import _array, _number
 from redcal.estimation.mechanism import Mechanism, Parameter
-from redcal.estimation.tripod import check_keys, sensor_names
 
 # The default five-bar: base joints 100 mm apart on the x axis, proximal links 150 mm,
 # distal links 200 mm, elbows out (arm 1's to the left, arm 2's to the right), the end joint
@@ -118,28 +117,28 @@ def workspace_settings(
 def from_config(config: dict, source: Path) -> Mechanism:
     """The five-bar a model file describes (``kind = "fivebar"``); keys not given take the
     values of ``DEFAULT``. ``source`` is the file, named in errors."""
-    check_keys(config, OPTIONAL, source)
+    check_keys(config, (), OPTIONAL, source)
     cfg = {**DEFAULT, **{k: v for k, v in config.items() if k != "kind"}}
     if "tolerance" in config:
-        check_keys(config["tolerance"], TOLERANCE_KEYS, source, section="tolerance")
+        check_keys(config["tolerance"], (), TOLERANCE_KEYS, source, section="tolerance")
         cfg["tolerance"] = {**DEFAULT["tolerance"], **config["tolerance"]}
-    base = _array(cfg, "base", (2, 2), source)
-    l_p = _array(cfg, "proximal", (2,), source)
-    l_d = _array(cfg, "distal", (2,), source)
+    base = array_key(cfg, "base", (2, 2), source)
+    l_p = array_key(cfg, "proximal", (2,), source)
+    l_d = array_key(cfg, "distal", (2,), source)
     if np.any(l_p <= 0) or np.any(l_d <= 0):
         raise InputError(f"{source}: keys 'proximal' and 'distal' must hold positive lengths")
-    home = _array(cfg, "home", (2,), source)
-    box = _array(cfg, "workspace", (2, 2), source)
-    travel = np.radians(_array(cfg, "travel", (2,), source))
+    home = array_key(cfg, "home", (2,), source)
+    box = array_key(cfg, "workspace", (2, 2), source)
+    travel = np.radians(array_key(cfg, "travel", (2,), source))
     if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
         raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
     camera = cfg["camera"]
     if not isinstance(camera, bool):
         raise InputError(f"{source}: key 'camera' must be true or false, got {camera!r}")
-    cam = _array(cfg, "camera_pose", (3,), source)
-    tol = {k: _number(cfg["tolerance"], k, f"{source}: [tolerance]") for k in TOLERANCE_KEYS}
+    cam = array_key(cfg, "camera_pose", (3,), source)
+    tol = {k: number_key(cfg["tolerance"], k, f"{source}: [tolerance]") for k in TOLERANCE_KEYS}
     sigma_encoders, sigma_camera = (
-        _number(cfg, k, source) for k in ("sigma_encoders", "sigma_camera")
+        number_key(cfg, k, source) for k in ("sigma_encoders", "sigma_camera")
     )
     box = home[:, None] + box
 
@@ -148,7 +147,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     theta_home = _inverse(geometry, home[None])[0]
     if not np.all(np.isfinite(theta_home)):
         raise InputError(f"{source}: the arms do not reach the home point {home.tolist()}")
-    off = np.radians(_array(cfg, "zero", (2,), source)) if "zero" in config else theta_home
+    off = np.radians(array_key(cfg, "zero", (2,), source)) if "zero" in config else theta_home
     values = np.concatenate([base.ravel(), off, l_p, l_d])
     names = ("A1_x", "A1_y", "A2_x", "A2_y", "off_1", "off_2", "l_p1", "l_p2", "l_d1", "l_d2")
     units = ("mm",) * 4 + ("rad",) * 2 + ("mm",) * 4
@@ -195,7 +194,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         f_s = sp.Matrix([[c, s], [-s, c]]) * (P - sp.Matrix(g[10:12]))
     else:
         f_s = P
-    sensors = sensor_names(config, ("u", "v"), source)
+    sensors = sensor_names_key(config, ("u", "v"), source)
 
     # the reference encoder ranges: the encoders over a 9 x 9 grid of the workspace box
     # (nominal geometry; the extremes may lie inside), within the travel; the distal links'

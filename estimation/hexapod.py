@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
-from redcal.estimation.config import check_keys
+from redcal.estimation.config import array_key, check_keys, number_key
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
@@ -104,26 +104,6 @@ def _corners(box: np.ndarray) -> np.ndarray:
     return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, 6)
 
 
-def _array(config: dict, key: str, shape: tuple, source) -> np.ndarray:
-    try:
-        a = np.asarray(config[key], float)
-    except (TypeError, ValueError):
-        a = None
-    if a is None or (shape[0] != -1 and a.shape != shape) or a.shape[1:] != shape[1:]:
-        want = " x ".join("n" if s == -1 else str(s) for s in shape)
-        raise InputError(f"{source}: key {key!r} must be an array of {want} numbers")
-    if not np.all(np.isfinite(a)):
-        raise InputError(f"{source}: key {key!r} must hold finite numbers")
-    return a
-
-
-def _number(config: dict, key: str, source) -> float:
-    v = config[key]
-    if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0 or not np.isfinite(v):
-        raise InputError(f"{source}: key {key!r} must be a positive number, got {v!r}")
-    return float(v)
-
-
 def _leg_lengths(base, platform, poses) -> np.ndarray:
     """|t + R a_i - b_i| for poses (K, 6) with angles in rad: (K, 6)."""
     R = rpy_matrix(poses[:, 3:])
@@ -139,17 +119,17 @@ def from_config(config: dict, source: Path) -> Mechanism:
     if "tolerance" in config:
         check_keys(config["tolerance"], (), TOLERANCE_KEYS, source, section="tolerance")
         cfg["tolerance"] = {**DEFAULT["tolerance"], **config["tolerance"]}
-    base = _array(cfg, "base", (6, 3), source)
-    platform = _array(cfg, "platform", (6, 3), source)
-    home = _array(cfg, "home", (6,), source)
+    base = array_key(cfg, "base", (6, 3), source)
+    platform = array_key(cfg, "platform", (6, 3), source)
+    home = array_key(cfg, "home", (6,), source)
     home = np.concatenate([home[:3], np.radians(home[3:])])
-    points = _array(cfg, "points", (-1, 3), source)
-    box = _array(cfg, "workspace", (6, 2), source)
-    travel = _array(cfg, "travel", (2,), source)
+    points = array_key(cfg, "points", (-1, 3), source)
+    box = array_key(cfg, "workspace", (6, 2), source)
+    travel = array_key(cfg, "travel", (2,), source)
     if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
         raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
     l_home = _leg_lengths(base, platform, home[None])[0]
-    l0 = _array(cfg, "leg_zero", (6,), source) if "leg_zero" in config else l_home
+    l0 = array_key(cfg, "leg_zero", (6,), source) if "leg_zero" in config else l_home
     measure = cfg["measure"]
     if measure not in ("points", "pose"):
         raise InputError(f"{source}: key 'measure' must be 'points' or 'pose', got {measure!r}")
@@ -159,8 +139,10 @@ def from_config(config: dict, source: Path) -> Mechanism:
         )
     tol = {}
     for key in TOLERANCE_KEYS:
-        tol[key] = _number(cfg["tolerance"], key, f"{source}: [tolerance]")
-    sigma_legs, sigma_tracker = (_number(cfg, k, source) for k in ("sigma_legs", "sigma_tracker"))
+        tol[key] = number_key(cfg["tolerance"], key, f"{source}: [tolerance]")
+    sigma_legs, sigma_tracker = (
+        number_key(cfg, k, source) for k in ("sigma_legs", "sigma_tracker")
+    )
 
     # parameters: b (18), a (18), l0 (6), c (3 per tracked point)
     pars = []

@@ -47,14 +47,14 @@ default geometry of the built-in ``tripod``. Angles in model files are in degree
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 import sympy as sp
+from redcal.estimation.config import array_key, check_keys, number_key, sensor_names_key
 from redcal.estimation.errors import InputError
-from redcal.estimation.hexapod import _array, _number, _rot_sym, rotation
 from redcal.estimation.mechanism import Mechanism, Parameter
+from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
 
 # The default tripod: three vertical rails on a 150 mm circle at 90, 210, 330 deg, the
 # revolute axes tangential (each leg swings in its rail's radial plane), 200 mm legs to
@@ -120,38 +120,6 @@ WEAK = ("L_{i}", "w{i}_az", "r{i}_x", "r{i}_y")
 LEG = ("r{i}_x", "r{i}_y", "u{i}_x", "u{i}_y", "q0_{i}", "w{i}_az", "w{i}_el", "L_{i}")
 
 
-def check_keys(
-    config: dict, optional: Iterable[str], source: str | Path, section: str = ""
-) -> None:
-    """InputError naming the file and the key for a key that is not in ``optional`` (a
-    model-file family's keys are all optional: they default to the family's DEFAULT)."""
-    where = f"{source}: " + (f"[{section}] " if section else "")
-    if not isinstance(config, dict):
-        raise InputError(f"{where}expected a table of keys")
-    known = set(optional) | (set() if section else {"kind"})
-    unknown = [k for k in config if k not in known]
-    if unknown:
-        raise InputError(
-            f"{where}unknown key {', '.join(map(repr, unknown))} "
-            f"(known keys: {', '.join(sorted(known))})"
-        )
-
-
-def sensor_names(config: dict, default: tuple[str, ...], source) -> tuple[str, ...]:
-    """The ``sensors`` key (the CSV columns of the sensor readings) or ``default``."""
-    if "sensors" not in config:
-        return default
-    named = config["sensors"]
-    if not (
-        isinstance(named, list)
-        and len(named) == len(default)
-        and all(isinstance(s, str) for s in named)
-        and len(set(named)) == len(named)
-    ):
-        raise InputError(f"{source}: key 'sensors' must list {len(default)} distinct column names")
-    return tuple(named)
-
-
 def _unit_rows(a: np.ndarray, key: str, source) -> np.ndarray:
     norm = np.linalg.norm(a, axis=1, keepdims=True)
     if np.any(norm < 1e-9):
@@ -180,7 +148,7 @@ class Geometry:
 
     def joints(self, poses: np.ndarray) -> np.ndarray:
         """Spherical joint centres t + R a_i (K, 3, 3) in the base frame."""
-        R = rotation(poses[:, 3:])
+        R = rpy_matrix(poses[:, 3:])
         return poses[:, None, :3] + np.einsum("kij,nj->kni", R, self.a)
 
     def sliders(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -226,45 +194,45 @@ class Geometry:
 def from_config(config: dict, source: Path) -> Mechanism:
     """The tripod a model file describes (``kind = "tripod"``); keys not given take the
     values of ``DEFAULT``. ``source`` is the file, named in errors."""
-    check_keys(config, OPTIONAL, source)
+    check_keys(config, (), OPTIONAL, source)
     cfg = {**DEFAULT, **{k: v for k, v in config.items() if k != "kind"}}
     if "tolerance" in config:
-        check_keys(config["tolerance"], TOLERANCE_KEYS, source, section="tolerance")
+        check_keys(config["tolerance"], (), TOLERANCE_KEYS, source, section="tolerance")
         cfg["tolerance"] = {**DEFAULT["tolerance"], **config["tolerance"]}
     measure = cfg["measure"]
     if measure not in GAUGE_FIX:
         raise InputError(
             f"{source}: key 'measure' must be 'points', 'pose' or 'probes', got {measure!r}"
         )
-    rails = _array(cfg, "rails", (3, 2), source)
+    rails = array_key(cfg, "rails", (3, 2), source)
     rail_dirs = _unit_rows(
-        _array(cfg, "rail_directions", (3, 3), source), "rail_directions", source
+        array_key(cfg, "rail_directions", (3, 3), source), "rail_directions", source
     )
     if np.any(rail_dirs[:, 2] <= 0.1):
         raise InputError(f"{source}: key 'rail_directions' must point upwards (z > 0)")
-    axes = _unit_rows(_array(cfg, "axes", (3, 3), source), "axes", source)
+    axes = _unit_rows(array_key(cfg, "axes", (3, 3), source), "axes", source)
     if np.any(np.abs(np.einsum("ij,ij->i", axes, rail_dirs)) > 0.5):
         raise InputError(f"{source}: key 'axes': a revolute axis must be across its rail")
-    legs = _array(cfg, "legs", (3,), source)
+    legs = array_key(cfg, "legs", (3,), source)
     if np.any(legs <= 0):
         raise InputError(f"{source}: key 'legs' must hold positive lengths")
-    platform = _array(cfg, "platform", (3, 3), source)
-    home = _array(cfg, "home", (3,), source)
-    box = _array(cfg, "workspace", (3, 2), source)
-    travel = _array(cfg, "travel", (2,), source)
+    platform = array_key(cfg, "platform", (3, 3), source)
+    home = array_key(cfg, "home", (3,), source)
+    box = array_key(cfg, "workspace", (3, 2), source)
+    travel = array_key(cfg, "travel", (2,), source)
     if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
         raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
-    points = _array(cfg, "points", (-1, 3), source)
-    probes = _array(cfg, "probes", (-1, 2), source)
+    points = array_key(cfg, "points", (-1, 3), source)
+    probes = array_key(cfg, "probes", (-1, 2), source)
     if measure == "pose" and len(points) != 1 or len(points) < 1:
         raise InputError(
             f"{source}: key 'points' needs one point (measure = 'pose') or more ('points')"
         )
     if measure == "probes" and len(probes) < 1:
         raise InputError(f"{source}: key 'probes' needs at least one probe")
-    tol = {k: _number(cfg["tolerance"], k, f"{source}: [tolerance]") for k in TOLERANCE_KEYS}
+    tol = {k: number_key(cfg["tolerance"], k, f"{source}: [tolerance]") for k in TOLERANCE_KEYS}
     sigma_sliders, sigma_sensors = (
-        _number(cfg, k, source) for k in ("sigma_sliders", "sigma_sensors")
+        number_key(cfg, k, source) for k in ("sigma_sliders", "sigma_sensors")
     )
     home = np.array([0.0, 0.0, home[0], *np.radians(home[1:]), 0.0])
     box = home[[2, 3, 4], None] + np.concatenate([box[:1], np.radians(box[1:])])
@@ -307,7 +275,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
             f"{source}: the legs do not reach the home pose (check 'home', 'legs', 'platform')"
         ) from None
     home = home[0]
-    q0 = _array(cfg, "slider_zero", (3,), source) if "slider_zero" in config else q_home[0]
+    q0 = array_key(cfg, "slider_zero", (3,), source) if "slider_zero" in config else q_home[0]
     for i in range(3):
         pars[8 * i + 4] = Parameter(
             f"q0_{i + 1}", float(q0[i]), "mm", tol["slider_zero"], pars[8 * i + 4].description
@@ -315,7 +283,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     tags = [""] if len(points) == 1 else [str(j) for j in range(1, len(points) + 1)]
     if measure == "probes":
         zero = home[2]  # readings 0 at home, a level platform
-        o = _array(cfg, "probe_zero", (len(probes),), source) if "probe_zero" in config else None
+        o = array_key(cfg, "probe_zero", (len(probes),), source) if "probe_zero" in config else None
         for j, (mx, my) in enumerate(probes, 1):
             pars += [
                 Parameter(f"m{j}_x", float(mx), "mm", tol["probes"], f"probe {j} x (base frame)"),
@@ -346,7 +314,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     q = sp.symbols("q1:4")
     g = sp.symbols([p.name for p in pars])
     t = sp.Matrix(pose[:3])
-    R = _rot_sym(*pose[3:])
+    R = rpy_matrix_symbolic(*pose[3:])
     f_c = []
     for i in range(3):
         rx_, ry_, ux, uy, q0_i, az_i, el_i, L_i = g[8 * i : 8 * i + 8]
@@ -376,7 +344,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         else:
             f_s = sp.Matrix([e for pt in tracked for e in pt])
             default_sensors = tuple(f"{axis}{tag}" for tag in tags for axis in "xyz")
-    sensors = sensor_names(config, default_sensors, source)
+    sensors = sensor_names_key(config, default_sensors, source)
     actuators = ("slider1", "slider2", "slider3")
 
     # The workspace box must stay inside the slider travel (checked at its 8 corners, at the
