@@ -48,8 +48,8 @@ def pose_weights(weights: np.ndarray | None, K: int) -> np.ndarray | None:
     bad = np.flatnonzero(~weight_ok(w))
     if len(bad):
         raise InputError(
-            f"pose weight {w[bad[0]]:g} (pose {bad[0]}) is not a positive finite number of "
-            f"at most {MAX_WEIGHT:g}"
+            f"pose weights must be positive finite numbers of at most {MAX_WEIGHT:g}: pose "
+            f"{bad[0]} has {w[bad[0]]:g}"
         )
     return w
 
