@@ -22,6 +22,7 @@ import os
 import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 
 import numpy as np
@@ -120,7 +121,7 @@ def _refuse_rows(path: Path, bad: np.ndarray, why, more: str | None = None) -> N
 
 def _numeric(path: Path, frame: pd.DataFrame, column: str) -> np.ndarray:
     """One column as finite floats; InputError naming the first bad row otherwise."""
-    values, reason = _numbers(frame[column].to_numpy(), column)
+    values, _, reason = _numbers(frame[column].to_numpy(), column)
     bad = np.flatnonzero(reason != None)  # noqa: E711 (element-wise)
     _refuse_rows(path, bad, lambda i: reason[i], "more such values in this column")
     return values
@@ -144,31 +145,51 @@ def unit_factor(model: Mechanism, length_unit: str | None) -> np.ndarray:
     return np.where(np.asarray(model.reading_units) == model.length_unit, f, 1.0)
 
 
-def _numbers(raw: np.ndarray, column: str) -> tuple[np.ndarray, np.ndarray]:
-    """Cells (strings or numbers) as floats, and per cell None or why it is not a finite
-    number. Clean cells convert in one numpy call; pandas finds the bad ones otherwise."""
+class RowProblem(Enum):
+    """Why a measurement row (or a line of a stream) is not used; the value is its label in
+    the counts of skipped lines."""
+
+    NOT_FINITE = "not a finite number"
+    EMPTY_VALUE = "empty value"
+    EMPTY_POSE = "empty pose id"
+    DUPLICATE_POSE = "duplicate pose id"
+    TIME_DECREASES = "timestamp decreases"
+    UNREACHABLE = "unreachable"
+    FIELD_COUNT = "wrong number of fields"
+    NOT_UTF8 = "not UTF-8 text"
+    NO_CONVERGENCE = "transforms do not converge"
+
+
+def _numbers(raw: np.ndarray, column: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cells (strings or numbers) as floats, and per cell None or what is wrong with it
+    (RowProblem) and a message saying so. Clean cells convert in one numpy call; pandas
+    finds the bad ones otherwise."""
     try:
         values = np.asarray(raw, dtype=float)
     except (ValueError, TypeError):
         values = pd.to_numeric(pd.Series(raw), errors="coerce").to_numpy(dtype=float)
+    problem = np.full(len(values), None, dtype=object)
     reason = np.full(len(values), None, dtype=object)
     bad = np.flatnonzero(~np.isfinite(values))
     for i in bad:  # only the bad cells: messages
         text = str(raw[i]).strip()
-        what = "is empty" if text in ("", "nan", "None") else f"'{text}' is not a finite number"
+        empty = text in ("", "nan", "None")
+        problem[i] = RowProblem.EMPTY_VALUE if empty else RowProblem.NOT_FINITE
+        what = "is empty" if empty else f"'{text}' is not a finite number"
         reason[i] = f"column '{column}': value {what}"
-    return values, reason
+    return values, problem, reason
 
 
 @dataclass
 class Rows:
     """A validated set of measurement rows: readings, pose ids, timestamps, and per row None
-    (valid) or the reason it is not (the first problem, in column order)."""
+    (valid) or what is wrong with it and the reason (the first problem, in column order)."""
 
     q: np.ndarray  # (n, n_q); rows with a reason are not to be used
     pose: np.ndarray  # (n,) pose ids (strings)
     t: np.ndarray | None  # (n,) timestamps [s]
     reason: np.ndarray  # (n,) object: None or a message naming the column
+    problem: np.ndarray  # (n,) object: None or the RowProblem the reason describes
 
     @property
     def ok(self) -> np.ndarray:
@@ -200,27 +221,30 @@ def check_rows(
     cells = np.asarray(cells, dtype=object).reshape(-1, len(columns))
     n = len(cells)
     reason = np.full(n, None, dtype=object)
+    problem = np.full(n, None, dtype=object)
 
-    def note(mask: np.ndarray, text) -> None:  # first problem of a row wins
+    def note(mask: np.ndarray, kind, text) -> None:  # first problem of a row wins
         for i in np.flatnonzero(mask & (reason == None)):  # noqa: E711
             reason[i] = text(i)
+            problem[i] = kind if isinstance(kind, RowProblem) else kind(i)
 
     q = np.empty((n, model.n_q))
     for j, name in enumerate(model.reading_names):
-        q[:, j], why = _numbers(cells[:, columns.index(name)], name)
-        note(why != None, why.__getitem__)  # noqa: E711
+        q[:, j], kind, why = _numbers(cells[:, columns.index(name)], name)
+        note(why != None, kind.__getitem__, why.__getitem__)  # noqa: E711
     if factor is not None:
         q = q * factor
     t = None
     if "t" in columns:
-        t, why = _numbers(cells[:, columns.index("t")], "t")
-        note(why != None, why.__getitem__)  # noqa: E711
+        t, kind, why = _numbers(cells[:, columns.index("t")], "t")
+        note(why != None, kind.__getitem__, why.__getitem__)  # noqa: E711
     if "pose" in columns:
         pose = np.array([str(p).strip() for p in cells[:, columns.index("pose")]], dtype=object)
-        note(pose == "", lambda i: "column 'pose': empty")
+        note(pose == "", RowProblem.EMPTY_POSE, lambda i: "column 'pose': empty")
         dup = pd.Series(pose).duplicated().to_numpy() & (pose != "")
         note(
             dup,
+            RowProblem.DUPLICATE_POSE,
             lambda i: (
                 f"column 'pose': duplicate pose id '{pose[i]}' "
                 f"(first at row {int(np.flatnonzero(pose == pose[i])[0]) + 1})"
@@ -231,6 +255,7 @@ def check_rows(
     if seen:
         note(
             np.array([p in seen for p in pose], bool),
+            RowProblem.DUPLICATE_POSE,
             lambda i: f"column 'pose': duplicate pose id '{pose[i]}' (first at {seen[pose[i]]})",
         )
     if t is not None:
@@ -238,6 +263,7 @@ def check_rows(
         previous = np.maximum.accumulate(np.concatenate([[t_last], finite[:-1]]))
         note(
             t < previous,
+            RowProblem.TIME_DECREASES,
             lambda i: (
                 f"column 't': timestamp {t[i]:g} is earlier than the previous row's "
                 f"{previous[i]:g} (timestamps must not decrease)"
@@ -248,9 +274,10 @@ def check_rows(
         out = unreachable(model, q_a) & np.isfinite(q_a)
         note(
             out.any(axis=1),
+            RowProblem.UNREACHABLE,
             lambda i: unreachable_reason(model, q_a, i, int(np.flatnonzero(out[i])[0])),
         )
-    return Rows(q, pose.astype(str), t, reason)
+    return Rows(q, pose.astype(str), t, reason, problem)
 
 
 def read_measurements(

@@ -32,7 +32,6 @@ recognised (``has``) and refused by ``update``.
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,35 +52,6 @@ STATE_VERSION = 1  # bump when the layout changes; newer states are refused
 class StateError(InputError):
     """A state file that cannot be resumed here: not a state, a newer format, another
     model or other options."""
-
-
-class Checkpoints:
-    """When to write the state: every ``every`` poses if given; by default whenever the
-    input is idle (a slow stream: after every pose) and, while poses keep coming, at most
-    every ``min_seconds`` and never more than 1/``share`` of the time spent writing (the
-    state grows with K: a fast stream at large K is not slowed down by its checkpoints)."""
-
-    def __init__(self, every: int | None = None, min_seconds: float = 1.0, share: float = 20.0):
-        if every is not None and every < 1:
-            raise ValueError(f"checkpoint every must be at least 1, got {every}")
-        self.every, self.min_seconds, self.share = every, min_seconds, share
-        self.pending = 0  # poses folded in since the last write
-        self.last = time.monotonic()
-        self.seconds = 0.0  # how long the last write took
-
-    def due(self, idle: bool) -> bool:
-        if self.pending == 0:
-            return False
-        if self.every is not None:
-            return self.pending >= self.every
-        waited = time.monotonic() - self.last
-        return idle or waited >= max(self.min_seconds, self.share * self.seconds)
-
-    def write(self, oc: OnlineCalibrator, path: str | Path, extra: dict | None = None) -> None:
-        t0 = time.monotonic()
-        oc.save(path, extra)
-        self.last = time.monotonic()
-        self.seconds, self.pending = self.last - t0, 0
 
 
 class DuplicatePoseError(ValueError):

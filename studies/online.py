@@ -23,8 +23,9 @@ import numpy as np
 from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.io import write_json
 from redcal.estimation.mechanisms import get
-from redcal.estimation.online import Checkpoints, OnlineCalibrator
+from redcal.estimation.online import OnlineCalibrator
 from redcal.estimation.simulate import random_settings, true_readings
+from redcal.estimation.stream import Checkpoints
 from redcal.estimation.transforms import reading_covariance
 from redcal.studies.runner import study_parser
 

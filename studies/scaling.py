@@ -193,7 +193,8 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
     import tempfile
 
     try:
-        from redcal.estimation.online import Checkpoints, OnlineCalibrator
+        from redcal.estimation.online import OnlineCalibrator
+        from redcal.estimation.stream import Checkpoints
     except ImportError:
         return None
     oc = OnlineCalibrator(data.model, fix=FIX, Sigma_as=data.Sigma)

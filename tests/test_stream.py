@@ -1,0 +1,118 @@
+"""The stream engine in the library (estimation/stream.py): each kind of bad line skipped
+with its RowProblem (produced where the row is validated, not read back from the message),
+a header that is not one refused, and a stream folded in process with the counts of the
+command line's summary."""
+
+import os
+
+import numpy as np
+import pytest
+from redcal.estimation.errors import InputError
+from redcal.estimation.io import RowProblem, check_rows
+from redcal.estimation.mechanisms import get
+from redcal.estimation.online import OnlineCalibrator
+from redcal.estimation.stream import LineParser, Lines, OnlineRun, Pose, Skipped, Updates
+
+GOOD = "9.5,9.5,0.0,0.0,140.0"
+
+
+@pytest.fixture(scope="module")
+def tetra():
+    return get("tetra2dof")
+
+
+@pytest.mark.parametrize(
+    "line, problem",
+    [
+        (b"p1,9.5,9.5,0.0,0.0,nan,2.5", RowProblem.EMPTY_VALUE),
+        (b"p1,9.5,9.5,0.0,0.0,,2.5", RowProblem.EMPTY_VALUE),
+        (b"p1,9.5,9.5,0.0,abc,140.0,2.5", RowProblem.NOT_FINITE),
+        (b"p1,9.5,9.5,0.0,0.0,-inf,2.5", RowProblem.NOT_FINITE),
+        (b"p1,9.5,9.5,0.0,0.0,140.0,x", RowProblem.NOT_FINITE),
+        (b",9.5,9.5,0.0,0.0,140.0,2.5", RowProblem.EMPTY_POSE),
+        (b"p0,9.5,9.5,0.0,0.0,140.0,2.5", RowProblem.DUPLICATE_POSE),
+        (b"p1,9.5,9.5,0.0,0.0,140.0,0.5", RowProblem.TIME_DECREASES),
+        (b"p1,500,9.5,0.0,0.0,140.0,2.5", RowProblem.UNREACHABLE),
+        (b"p1,9.5,9.5,0.0,0.0,140.0", RowProblem.FIELD_COUNT),
+        (b"p1,9.5,\xff\xfe,0.0,0.0,140.0,2.5", RowProblem.NOT_UTF8),
+    ],
+)
+def test_each_bad_line_is_skipped_with_its_problem(tetra, line, problem):
+    parser = LineParser(tetra, "s.csv")
+    assert parser.parse(b"pose,qx,qy,sx,sy,sz,t") is None
+    first = parser.parse(f"p0,{GOOD},2".encode())
+    assert isinstance(first, Pose) and first.pose == "p0" and first.t == 2.0
+    got = parser.parse(line)
+    assert isinstance(got, Skipped) and got.problem is problem and got.line == 3
+    # the line after a bad one is read as usual
+    nxt = parser.parse(f"p2,{GOOD},3\r".encode())
+    assert isinstance(nxt, Pose) and nxt.pose == "p2" and nxt.line == 4
+
+
+def test_file_rows_carry_the_same_problems(tetra):
+    cols = ["pose", "qx", "qy", "sx", "sy", "sz"]
+    cells = [["a", *GOOD.split(",")], ["a", *GOOD.split(",")], ["b", "1e9", *GOOD.split(",")[1:]]]
+    rows = check_rows(tetra, cols, cells, reachable=True)
+    assert rows.problem.tolist() == [None, RowProblem.DUPLICATE_POSE, RowProblem.UNREACHABLE]
+    assert rows.reason[0] is None and "duplicate pose id 'a'" in rows.reason[1]
+
+
+def test_blank_lines_and_pose_ids_by_row(tetra):
+    parser = LineParser(tetra, "s.csv")
+    assert parser.parse(b" qx, qy, sx, sy, sz") is None  # spaces after commas, as in a file
+    assert parser.parse(b"") is None and parser.parse(b"  \r") is None
+    got = [parser.parse(x) for x in (GOOD.encode(), b"1,2", GOOD.encode())]
+    assert isinstance(got[1], Skipped) and got[1].problem is RowProblem.FIELD_COUNT
+    assert [g.pose for g in (got[0], got[2])] == ["0", "2"]  # bad lines take their row number
+
+
+@pytest.mark.parametrize(
+    "header, match",
+    [(b"qx,qy,sx,sy", "missing column 'sz'"), (b"\xff\xfe", "header is not UTF-8")],
+)
+def test_a_bad_header_is_refused(tetra, header, match):
+    with pytest.raises(InputError, match=match):
+        LineParser(tetra, "s.csv").parse(header)
+
+
+def test_a_stream_folded_in_process(tetra, tmp_path):
+    from redcal.estimation.simulate import random_settings, simulate
+    from redcal.estimation.transforms import reading_covariance
+
+    sc = tetra.scenario
+    S = reading_covariance(tetra, sc["sigma_a"], sc["sigma_s"])
+    q = simulate(tetra, random_settings(tetra, 30, seed=3), tetra.true_geometry(), S, seed=4)
+    text = "pose,qx,qy,sx,sy,sz\n" + "".join(
+        f"p{i}," + ",".join(f"{v:.17g}" for v in row) + "\n" for i, row in enumerate(q)
+    )
+    lines = text.splitlines(keepends=True)
+    lines.insert(5, "p99,1,2\n")  # wrong number of fields
+    lines.insert(9, "p3," + GOOD + "\n")  # a repeated id
+    r, w = os.pipe()
+    os.write(w, "".join(lines).encode())
+    os.close(w)
+    oc = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S)
+    oc.update(q[:4], ["p0", "p1", "p2", "p3"])  # already in, as after a resume
+    updates = Updates(tmp_path / "u.csv", False, oc.names)
+    run = OnlineRun(oc, updates, "<pipe>", tmp_path / "s.npz", checkpoint_every=10)
+    try:
+        events = list(run.lines(Lines(r), lambda: False))
+        run.checkpoint()
+    finally:
+        os.close(r)
+        updates.close()
+    skipped = [e for e in events if isinstance(e, Skipped)]
+    assert [(s.line, s.problem) for s in skipped] == [
+        (6, RowProblem.FIELD_COUNT),
+        (10, RowProblem.DUPLICATE_POSE),
+    ]
+    assert run.folded == 26 and run.already == 4 and len(oc.q) == 30
+    assert sum(e["poses"] for e in events if isinstance(e, dict)) == 26
+    assert run.summary() == (
+        "<pipe>: 33 lines read, 26 poses folded in, 4 already in the state, 2 lines skipped "
+        "(1 wrong number of fields, 1 duplicate pose id)"
+    )
+    back = OnlineCalibrator.load(tmp_path / "s.npz", tetra)
+    assert len(back.q) == 30 and np.allclose(back.estimate, oc.estimate, rtol=1e-12)
+    header = OnlineCalibrator.read_header(tmp_path / "s.npz")
+    assert header["extra"]["out_bytes"] == (tmp_path / "u.csv").stat().st_size
