@@ -156,6 +156,7 @@ class RowProblem(Enum):
     TIME_DECREASES = "timestamp decreases"
     UNREACHABLE = "unreachable"
     FIELD_COUNT = "wrong number of fields"
+    NOT_CSV = "not a CSV line"
     NOT_UTF8 = "not UTF-8 text"
     NO_CONVERGENCE = "transforms do not converge"
 

@@ -32,6 +32,7 @@ recognised (``has``) and refused by ``update``.
 from __future__ import annotations
 
 import json
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -642,6 +643,10 @@ class OnlineCalibrator:
         self._build(summarised, [a["estimate"][j].copy() for j in range(len(self.segments))])
 
 
+_STATE_ARRAYS = ("q", "ids", "t", "segment", "has", "g_lin", "Lam", "eta", "f", "estimate")
+_STATE_KEYS = ("model", "options", "started", "segments", "relinearizations")
+
+
 def _read_state(path: Path) -> tuple[dict, dict]:
     if not path.exists():
         raise StateError(f"{path}: no such state file")
@@ -651,7 +656,12 @@ def _read_state(path: Path) -> tuple[dict, dict]:
         header = json.loads(str(arrays.pop("header")))
         if not isinstance(header, dict):
             raise ValueError("header is not an object")
-    except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
+    except (EOFError, zipfile.BadZipFile) as exc:
+        why = str(exc) or type(exc).__name__
+        raise StateError(
+            f"{path}: not a redcal online state file (empty, cut short or damaged: {why})"
+        ) from None
+    except (OSError, ValueError, KeyError) as exc:
         raise StateError(f"{path}: not a redcal online state file ({exc})") from None
     if header.get("format") != STATE_FORMAT:
         raise StateError(f"{path}: not a redcal online state file")
@@ -660,5 +670,20 @@ def _read_state(path: Path) -> tuple[dict, dict]:
         raise StateError(
             f"{path}: state format {version} was written by a newer redcal "
             f"({header.get('redcal_version')}); this one reads up to format {STATE_VERSION}"
+        )
+    missing = [k for k in _STATE_KEYS if k not in header] + [
+        f"array {k}" for k in _STATE_ARRAYS if k not in arrays
+    ]
+    if missing:
+        raise StateError(f"{path}: not a whole state file ({', '.join(missing)} missing)")
+    K, S = len(arrays["ids"]), header["segments"]
+    sizes = {k: len(np.atleast_1d(arrays[k])) for k in _STATE_ARRAYS}
+    wrong = [k for k in ("q", "t", "segment") if sizes[k] != K] + [
+        k for k in ("has", "g_lin", "Lam", "eta", "f", "estimate") if sizes[k] != S
+    ]
+    if wrong or not isinstance(S, int):
+        raise StateError(
+            f"{path}: not a whole state file (arrays of inconsistent sizes: {', '.join(wrong)} "
+            f"for {K} poses in {S} segments)"
         )
     return header, arrays

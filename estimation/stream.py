@@ -14,11 +14,15 @@ from __future__ import annotations
 import contextlib
 import csv
 import datetime
+import fcntl
+import hashlib
+import io
 import json
 import math
 import os
 import select
 import sys
+import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable, Iterator
@@ -65,49 +69,106 @@ class Checkpoints:
 
 
 # ---------------------------------------------------------------------------------
-class Lines:
-    """Complete lines from a file descriptor, as they arrive: ``os.read`` of what is there
-    (select), never waiting for more than one line. ``follow``: a file being appended to,
-    whose end is not the end of the stream (until ``idle_timeout`` passes)."""
+@dataclass(frozen=True)
+class Notice:
+    """What the user is told about the input itself (a followed file truncated, replaced,
+    deleted); ``restart``: the lines after it are those of a new file, from its start."""
 
-    def __init__(self, fd: int, follow: bool = False, idle_timeout: float | None = None):
-        self.fd, self.follow, self.idle_timeout = fd, follow, idle_timeout
+    text: str
+    restart: bool = False
+
+
+class Lines:
+    """Complete lines from a pipe or a file, as they arrive: ``os.read`` of what is there
+    (select), never waiting for more than one line.
+
+    ``follow`` (the file's path): a file another program appends to, whose end is not the
+    end of the stream, followed as ``tail -F`` does. When it shrinks (truncated) it is read
+    again from its start; when another file takes its name (rotated: the inode changes) the
+    old one is read to its end, then the new one from its start; when it is deleted, it is
+    waited for. Each of these comes as a Notice among the lines. The stream ends after
+    ``idle_timeout`` seconds of waiting without a new line (default: never; the time the
+    caller spends on the lines it has does not count)."""
+
+    def __init__(self, fd: int, follow: Path | None = None, idle_timeout: float | None = None):
+        self.fd, self.path, self.idle_timeout = fd, follow, idle_timeout
         self.buf = b""
         self.eof = False
-        self.last = time.monotonic()
+        self.waited = 0.0  # seconds spent waiting since the last new bytes (not processing)
+        self.notices: list[Notice] = []
+        self.gone = False  # the followed file is deleted and not back yet
 
     def _fill(self, timeout: float) -> None:
-        if self.follow:
-            chunk = os.read(self.fd, 1 << 16)
-            if not chunk:
-                time.sleep(min(timeout, 0.05))
-        else:
+        if self.path is None:
             ready, _, _ = select.select([self.fd], [], [], timeout)
-            if not ready:
-                return
-            chunk = os.read(self.fd, 1 << 16)
-            if not chunk:
-                self.eof = True
+            if ready:
+                chunk = os.read(self.fd, 1 << 16)
+                self.eof = not chunk
+                self.buf += chunk
+            return
+        chunk = os.read(self.fd, 1 << 16)
         if chunk:
             self.buf += chunk
-            self.last = time.monotonic()
-        elif self.follow and self.idle_timeout is not None:
-            self.eof = time.monotonic() - self.last >= self.idle_timeout
+            self.waited = 0.0
+            return
+        if timeout > 0:  # at the end for now: is it still the same file?
+            t0 = time.monotonic()
+            self._check()
+            if not self.notices:
+                time.sleep(min(timeout, 0.05))
+            self.waited += time.monotonic() - t0
+        if self.idle_timeout is not None and not self.notices:
+            self.eof = self.waited >= self.idle_timeout
+            if self.eof and self.gone:
+                self.notices.append(
+                    Notice(
+                        f"{self.path}: deleted and not back after {self.idle_timeout:g} s "
+                        "of waiting; stopping"
+                    )
+                )
+
+    def _check(self) -> None:
+        """The followed file, once its lines so far are read: truncated, replaced or gone."""
+        try:
+            st = os.stat(self.path)
+            here = os.fstat(self.fd)
+            if self.gone or (st.st_ino, st.st_dev) != (here.st_ino, here.st_dev):
+                fd = os.open(self.path, os.O_RDONLY)
+                os.close(self.fd)
+                self.fd = fd
+                what = "back" if self.gone else "replaced by another file (rotated)"
+                self.gone = False
+                self._restart(f"{self.path}: {what}; reading it from its start")
+            elif st.st_size < os.lseek(self.fd, 0, os.SEEK_CUR):
+                os.lseek(self.fd, 0, os.SEEK_SET)
+                self._restart(f"{self.path}: truncated; reading it again from its start")
+        except FileNotFoundError:
+            if not self.gone:
+                self.gone = True
+                wait = "" if self.idle_timeout is None else f" (up to {self.idle_timeout:g} s)"
+                self.notices.append(Notice(f"{self.path}: deleted; waiting for it{wait}"))
+
+    def _restart(self, text: str) -> None:
+        if self.buf:  # the old file's last line, without its newline: a line of its own
+            self.buf += b"\n"
+        self.notices.append(Notice(text, restart=True))
 
     def ready(self) -> bool:
-        """A complete line is waiting (reads what the descriptor has, without blocking)."""
-        if b"\n" not in self.buf and not self.eof:
+        """A line (or a notice) is waiting (reads what there is, without blocking)."""
+        if b"\n" not in self.buf and not self.eof and not self.notices:
             self._fill(0.0)
-        return b"\n" in self.buf or (self.eof and bool(self.buf))
+        return b"\n" in self.buf or bool(self.notices) or (self.eof and bool(self.buf))
 
-    def get(self, timeout: float) -> bytes | None:
-        """The next line (without its newline); None if none came within ``timeout``;
-        raises EOFError at the end of the stream."""
-        if b"\n" not in self.buf and not self.eof:
+    def get(self, timeout: float) -> bytes | Notice | None:
+        """The next line (without its newline) or notice; None if none came within
+        ``timeout``; raises EOFError at the end of the stream."""
+        if b"\n" not in self.buf and not self.eof and not self.notices:
             self._fill(timeout)
         if b"\n" in self.buf:
             line, self.buf = self.buf.split(b"\n", 1)
             return line
+        if self.notices:
+            return self.notices.pop(0)
         if self.eof:
             if self.buf:
                 line, self.buf = self.buf, b""
@@ -115,23 +176,26 @@ class Lines:
             raise EOFError
         return None
 
+    def close(self) -> None:
+        os.close(self.fd)
+
 
 @contextlib.contextmanager
 def open_lines(
     path: Path | None, follow: bool = False, idle_timeout: float | None = None
 ) -> Iterator[Lines]:
     """The lines of standard input (``path`` None) or of the file ``path`` (``follow``: as
-    another program appends to it); the file is closed when the block ends."""
+    another program appends to it, see Lines); the file is closed when the block ends."""
     if path is None:
         yield Lines(sys.stdin.fileno())
         return
     if not Path(path).exists():
         raise InputError(f"{path}: no such file")
-    fd = os.open(path, os.O_RDONLY)
+    lines = Lines(os.open(path, os.O_RDONLY), Path(path) if follow else None, idle_timeout)
     try:
-        yield Lines(fd, follow, idle_timeout)
+        yield lines
     finally:
-        os.close(fd)
+        lines.close()
 
 
 # ---------------------------------------------------------------------------------
@@ -155,16 +219,30 @@ class Skipped:
 
 
 class LineParser:
-    """The lines of one CSV stream, one at a time: the header first (checked as a file's
-    header is), then each data line validated alone by a file's rules: UTF-8, the header's
-    number of fields, then ``check_rows`` (finite readings, pose ids present and unique,
-    timestamps non-decreasing from ``t_last`` on, actuator readings within the travel).
-    Without a pose column, a line's pose id is its data row number (from 0)."""
+    """The lines of a CSV stream, one at a time: the header first (checked as a file's
+    header is; a UTF-8 byte-order mark before it is dropped), then each data line validated
+    alone by a file's rules: UTF-8, CSV, the header's number of fields, then ``check_rows``
+    (finite readings, pose ids present and unique, timestamps non-decreasing from ``t_last``
+    on, actuator readings within the travel). Without a pose column, a line's pose id is
+    its data row number (from 0). ``known(pose id)``: poses already folded in, whose lines
+    are let through whatever their time (a stream fed again from its start)."""
 
-    def __init__(self, model: Mechanism, source: str, t_last: float = -np.inf):
-        self.model, self.source, self.t_last = model, source, t_last
+    def __init__(
+        self,
+        model: Mechanism,
+        source: str,
+        t_last: float = -np.inf,
+        known: Callable[[str], bool] | None = None,
+    ):
+        self.model, self.source, self.t_last, self.known = model, source, t_last, known
+        self.read = 0  # lines read, headers included, over every file
+        self.restart()
+
+    def restart(self) -> None:
+        """A new file from its start (after a truncation or rotation): its header first,
+        line and data row numbers from the start, its pose ids its own."""
         self.columns: list[str] | None = None
-        self.lineno = 0  # lines read, the header included
+        self.lineno = 0
         self.data_rows = 0
         self.seen: dict[str, str] = {}  # pose id -> where it was first
 
@@ -172,6 +250,7 @@ class LineParser:
         """The next line (bytes, without its newline): a Pose, a Skipped line, or None for
         the header and blank lines. A header that is not one raises InputError."""
         self.lineno += 1
+        self.read += 1
         try:
             text = raw.decode("utf-8").rstrip("\r")
         except UnicodeDecodeError:
@@ -185,7 +264,10 @@ class LineParser:
         self.data_rows += 1
         if text is None:
             return Skipped(self.lineno, RowProblem.NOT_UTF8, "not UTF-8 text")
-        cells = next(csv.reader([text], skipinitialspace=True), [])
+        try:
+            cells = next(csv.reader([text], skipinitialspace=True), [])
+        except csv.Error as exc:
+            return Skipped(self.lineno, RowProblem.NOT_CSV, f"not a CSV line ({exc})")
         if len(cells) != len(self.columns):
             return Skipped(
                 self.lineno,
@@ -201,21 +283,26 @@ class LineParser:
             t_last=self.t_last,
             reachable=True,
         )
-        if rows.problem[0] is not None:
-            return Skipped(self.lineno, rows.problem[0], rows.reason[0])
-        pid = rows.pose[0]
+        pid, problem = rows.pose[0], rows.problem[0]
+        late = problem is RowProblem.TIME_DECREASES and self.known is not None and self.known(pid)
+        if problem is not None and not late:
+            return Skipped(self.lineno, problem, rows.reason[0])
         self.seen[pid] = f"line {self.lineno}"
-        t = None
-        if rows.t is not None:
-            t = self.t_last = float(rows.t[0])
+        t = None if rows.t is None else float(rows.t[0])
+        if t is not None and not late:
+            self.t_last = t
         return Pose(self.lineno, rows.q[0], pid, t)
 
     def _header(self, text: str | None) -> None:
         import pandas as pd
 
+        where = f"{self.source}: line {self.lineno}"
         if text is None:
-            raise InputError(f"{self.source}: line {self.lineno}: the header is not UTF-8 text")
-        header = next(csv.reader([text], skipinitialspace=True), [])
+            raise InputError(f"{where}: the header is not UTF-8 text")
+        try:
+            header = next(csv.reader([text.removeprefix("\ufeff")], skipinitialspace=True), [])
+        except csv.Error as exc:
+            raise InputError(f"{where}: the header is not a CSV line ({exc})") from None
         frame = pd.DataFrame(columns=header)
         _columns(Path(self.source), frame, self.model.reading_names)
         self.columns = list(frame.columns)
@@ -230,30 +317,58 @@ def _flat(h: dict, names: list[str]) -> dict:
     return row
 
 
+def _prefix_hash(path: Path, size: int) -> hashlib._Hash:
+    """sha256 of the first ``size`` bytes of ``path``."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while size > 0 and (chunk := fh.read(min(size, 1 << 20))):
+            h.update(chunk)
+            size -= len(chunk)
+    return h
+
+
 class Updates:
     """Where the updates go: CSV rows or JSON lines, flushed one by one, to a file (appended
     to on resume, after cutting it back to the ``keep`` bytes the state recorded) or to
-    standard output (``path`` None)."""
+    standard output (``path`` None). The sha256 of what the file holds is kept as it is
+    written (``sync``), so that a state can tell its output from any other file."""
 
     def __init__(self, path: Path | None, jsonl: bool, names: list[str], keep: int | None = None):
         self.path, self.jsonl, self.names = path, jsonl, names
+        self.sha256 = hashlib.sha256()
         if path is None:
             self.fh = sys.stdout
+        elif keep is not None and path.exists():
+            self.fh = open(path, "r+b")  # noqa: SIM115 (open for the whole run)
+            self.fh.truncate(min(keep, path.stat().st_size))
+            self.fh.seek(0, os.SEEK_END)
+            self.sha256 = _prefix_hash(path, self.fh.tell())
         else:
-            mode = "r+" if keep is not None and path.exists() else "w"
-            self.fh = open(path, mode, newline="")  # noqa: SIM115 (open for the whole run)
-            if keep is not None and path.exists():
-                self.fh.truncate(min(keep, path.stat().st_size))
-                self.fh.seek(0, os.SEEK_END)
+            self.fh = open(path, "wb")  # noqa: SIM115
+        self._row = io.StringIO()
         self._csv = None
         if not jsonl:
             self._csv = csv.DictWriter(
-                self.fh,
+                self._row,
                 ["n", "pose", "t", "segment"] + [c for n in names for c in (n, f"{n}_std")],
                 lineterminator="\n",
             )
             if path is None or self.fh.tell() == 0:
                 self._csv.writeheader()
+                self._emit()
+
+    def _emit(self, text: str | None = None) -> None:
+        if text is None:
+            text = self._row.getvalue()
+            self._row.seek(0)
+            self._row.truncate()
+        if self.path is None:
+            self.fh.write(text)
+        else:
+            data = text.encode()
+            self.fh.write(data)
+            self.sha256.update(data)
+        self.fh.flush()
 
     def write(self, h: dict) -> None:
         """One update (a history record of OnlineCalibrator.update), flushed."""
@@ -271,19 +386,24 @@ class Updates:
                 chi2=h["chi2"],
                 relinearised=h["relinearised"],
             )
-            self.fh.write(json.dumps(rec) + "\n")
+            self._emit(json.dumps(rec) + "\n")
         else:
             row = _flat(h, self.names)
             self._csv.writerow({k: ("" if v is None else v) for k, v in row.items()})
-        self.fh.flush()
+            self._emit()
 
-    def sync(self) -> int | None:
-        """Flush to disk; the size written so far (what a state may promise)."""
+    def sync(self) -> dict:
+        """Flush to disk; what a state may promise of the file: its path, the size written
+        so far and the sha256 of those bytes (all None for standard output)."""
         if self.path is None:
-            return None
+            return dict(out=None, out_bytes=None, out_sha256=None)
         self.fh.flush()
         os.fsync(self.fh.fileno())
-        return self.fh.tell()
+        return dict(
+            out=str(self.path.resolve()),
+            out_bytes=self.fh.tell(),
+            out_sha256=self.sha256.hexdigest(),
+        )
 
     def close(self) -> None:
         if self.path is not None:
@@ -294,7 +414,9 @@ def resumed_output(state: Path | None, data: Path | None, out: Path | None) -> i
     """Before resuming from ``state`` (if it exists) with input ``data`` and output ``out``:
     refuses a state that is the input or the output; returns the bytes of ``out`` the state
     promised when ``out`` is the output the state was written with (it is cut back to them
-    and continued), None when ``out`` is a new output (or there is no state yet)."""
+    and continued), None when ``out`` is a new output (or there is no state yet). That
+    output must still be the file the state saw: at least as long, and the same bytes up to
+    the promise (its sha256), else it is refused and left alone."""
     if state is None or not state.exists():
         return None
     if data is not None and state.resolve() == Path(data).resolve():
@@ -308,11 +430,80 @@ def resumed_output(state: Path | None, data: Path | None, out: Path | None) -> i
     extra = OnlineCalibrator.read_header(state).get("extra", {})
     if extra.get("out") is None or Path(extra["out"]).resolve() != out.resolve():
         return None
-    return extra.get("out_bytes")
+    keep, digest = extra.get("out_bytes"), extra.get("out_sha256")
+    if keep is None or not out.exists():
+        return keep
+    size = out.stat().st_size
+    if size < keep or (digest is not None and _prefix_hash(out, keep).hexdigest() != digest):
+        what = f"{size} bytes" if size < keep else "other content"
+        raise InputError(
+            f"{out}: is not the output {state} was written with (the state saw {keep} bytes, "
+            f"the file has {what}); refusing to cut it back and append to it: move it away "
+            "or give another --out"
+        )
+    return keep
+
+
+def check_writable(state: Path) -> None:
+    """Refuse a state whose folder cannot be written, before any pose is read (a file is
+    created there and gone at once: not even a name appears)."""
+    folder = state.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent  # atomic_write creates the missing folders
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise InputError(
+            f"{state}: the state cannot be written in {folder} ({exc.strerror or exc})"
+        ) from None
+
+
+class StateLock:
+    """One writer per state: an exclusive ``flock`` on ``S.lock`` beside the state ``S``,
+    holding the process id, for as long as the block runs (the OS releases it when the
+    process dies); the lock file is removed at the end. A second run on the same state is
+    refused, naming the process that holds it; so is a state that cannot be written
+    (check_writable), before anything is read."""
+
+    def __init__(self, state: Path):
+        self.state = state
+        self.path = state.with_name(state.name + ".lock")
+        self.fd: int | None = None
+
+    def __enter__(self) -> StateLock:
+        check_writable(self.state)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                pid = os.read(fd, 64).decode(errors="replace").strip() or "unknown"
+                os.close(fd)
+                raise InputError(
+                    f"{self.state}: in use by another run (process {pid}, lock {self.path}); "
+                    "one run per state at a time"
+                ) from None
+            try:  # the holder may have removed the file as we locked it: lock the new one
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.path.unlink(missing_ok=True)  # while still held: no other run has it yet
+        os.close(self.fd)
 
 
 # ---------------------------------------------------------------------------------
-Event = dict | Skipped  # an update (OnlineCalibrator's history record) or a skipped line
+Event = dict | Skipped | Notice  # an update (a history record), a skipped line, a notice
 
 
 class OnlineRun:
@@ -381,9 +572,8 @@ class OnlineRun:
         the lines already waiting together (up to MAX_BATCH); the state is written when the
         input is idle or the policy says. A stream without a header raises InputError."""
         oc = self.oc
-        parser = self.parser = LineParser(
-            oc.model, self.source, max([x for x in oc.t if x == x], default=-np.inf)
-        )
+        t_last = max([x for x in oc.t if x == x], default=-np.inf)
+        parser = self.parser = LineParser(oc.model, self.source, t_last, oc.has)
         batch: list[Pose] = []
         while not stop():
             try:
@@ -395,6 +585,13 @@ class OnlineRun:
                 batch = []
                 if self.checkpoint_due(idle=True):
                     self.checkpoint()
+                continue
+            if isinstance(raw, Notice):  # the lines so far are folded in first
+                yield from self.fold(batch)
+                batch = []
+                if raw.restart:
+                    parser.restart()
+                yield raw
                 continue
             item = parser.parse(raw)
             if isinstance(item, Skipped):
@@ -426,14 +623,18 @@ class OnlineRun:
         """Write the state (with how far the output is written), if there is one."""
         if self.state is None:
             return
-        size = self.updates.sync()  # the output on disk first: the state promises it
-        out = None if self.updates.path is None else str(self.updates.path.resolve())
-        self.checkpoints.write(self.oc, self.state, dict(out=out, out_bytes=size))
+        promise = self.updates.sync()  # the output on disk first: the state promises it
+        try:
+            self.checkpoints.write(self.oc, self.state, promise)
+        except OSError as exc:
+            raise InputError(
+                f"{self.state}: the state could not be written ({exc.strerror or exc})"
+            ) from None
 
     def summary(self) -> str:
         """Lines read (of a stream), poses folded in, already in the state, lines skipped
         by problem."""
-        read = "" if self.parser is None else f"{self.parser.lineno} lines read, "
+        read = "" if self.parser is None else f"{self.parser.read} lines read, "
         text = f"{self.source}: {read}{self.folded} poses folded in"
         if self.already:
             text += f", {self.already} already in the state"

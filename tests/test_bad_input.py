@@ -10,13 +10,18 @@ installed entry point is held to the same rules.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
+import io
 import json
+import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
+import numpy as np
 import pytest
 
 from redcal.cli import main
@@ -46,6 +51,30 @@ def _drop(column: str, rename: str | None = None) -> str:
 
 
 PRIOR_OK = {"names": ["a_base"], "mean": [30.0], "covariance": [[0.01]]}
+ONLINE_STATE = ["online", "demo.csv", "--fix", "l_post", "--state", "s.npz"]
+HELD = object()  # a lock file this process holds (as another run on the same state would)
+
+
+class State(NamedTuple):
+    """A good online state (``online demo.csv --fix l_post --state s.npz --jsonl --out``),
+    and the output it promised."""
+
+    npz: bytes
+    out: bytes
+
+
+def _edit_state(state: State, drop: str | None = None, out: Path | None = None) -> bytes:
+    """The good state with one array dropped, or recorded as having written ``out``."""
+    with np.load(io.BytesIO(state.npz)) as z:
+        arrays = {k: z[k] for k in z.files if k != drop}
+    if out is not None:
+        header = json.loads(str(arrays["header"]))
+        header["extra"]["out"] = str(out.resolve())
+        arrays["header"] = np.array(json.dumps(header))
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
 
 # (id, files to create {name: text}, argv, what the message must name)
 CASES = [
@@ -206,6 +235,62 @@ CASES = [
         "r.json",
     ),
     ("demo-json-exists", {"d.json": "{}"}, ["demo", "--json", "d.json"], "d.json"),
+    # online: state files, output files, follow, flags
+    ("online-state-empty", {"s.npz": ""}, ONLINE_STATE, "s.npz: not a redcal online state file"),
+    (
+        "online-state-truncated",
+        {"s.npz": lambda folder, state: state.npz[: len(state.npz) // 2]},
+        ONLINE_STATE,
+        "s.npz: not a redcal online state file (empty, cut short",
+    ),
+    (
+        "online-state-missing-array",
+        {"s.npz": lambda folder, state: _edit_state(state, drop="q")},
+        ONLINE_STATE,
+        "s.npz: not a whole state file (array q missing)",
+    ),
+    (
+        "online-state-folder-is-a-file",
+        {},
+        [*ONLINE_STATE[:-1], "demo.csv/s.npz"],
+        "demo.csv/s.npz: the state cannot be written",
+    ),
+    (
+        "online-state-locked",
+        {"s.npz.lock": HELD},
+        ONLINE_STATE,
+        f"s.npz: in use by another run (process {os.getpid()}",
+    ),
+    (
+        "online-out-replaced",
+        {
+            "s.npz": lambda folder, state: _edit_state(state, out=folder / "u.jsonl"),
+            "u.jsonl": lambda folder, state: b"x" * len(state.out),
+        },
+        [*ONLINE_STATE, "--jsonl", "--out", "u.jsonl"],
+        "u.jsonl: is not the output s.npz was written with",
+    ),
+    (
+        "online-out-shorter",
+        {
+            "s.npz": lambda folder, state: _edit_state(state, out=folder / "u.jsonl"),
+            "u.jsonl": lambda folder, state: state.out[:100],
+        },
+        [*ONLINE_STATE, "--jsonl", "--out", "u.jsonl"],
+        "u.jsonl: is not the output",
+    ),
+    (
+        "online-idle-timeout-negative",
+        {},
+        ["online", "--follow", "demo.csv", "--idle-timeout", "-1"],
+        "--idle-timeout",
+    ),
+    (
+        "online-follow-missing",
+        {},
+        ["online", "--follow", "gone.csv", "--fix", "l_post", "--state", "s.npz"],
+        "gone.csv",
+    ),
     # export
     ("export-not-urdf", {}, ["export", "r.json", "--urdf", "o.urdf"], "not of a URDF model"),
     ("export-missing-result", {}, ["export", "gone.json", "--urdf", "o.urdf"], "gone.json"),
@@ -230,13 +315,41 @@ def good_result(tmp_path_factory) -> Path:
     return out
 
 
-def _setup(folder: Path, files: dict[str, str], good_result: Path) -> None:
+@pytest.fixture(scope="module")
+def good_state(tmp_path_factory) -> State:
+    folder = tmp_path_factory.mktemp("state")
+    state, out = folder / "s.npz", folder / "u.jsonl"
+    argv = ["online", str(DEMO), "--fix", "l_post", "--state", str(state), "--jsonl"]
+    assert main([*argv, "--out", str(out)]) == 0
+    return State(state.read_bytes(), out.read_bytes())
+
+
+@pytest.fixture
+def held():
+    """Lock files held by this test (closed, hence released, at its end)."""
+    fds: list[int] = []
+    yield fds
+    for fd in fds:
+        os.close(fd)
+
+
+def _setup(folder: Path, files: dict, good_result: Path, state=None, held=None) -> None:
+    """The scratch folder: the demo file, a good result and the row's files (text, or
+    bytes made from the folder and a good state, or a lock file held)."""
     shutil.copy(DEMO, folder / "demo.csv")
     shutil.copy(good_result, folder / "r.json")
     for name, text in files.items():
         path = folder / name
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_bytes(text.encode("latin-1") if "\x00" in text else text.encode())
+        if text is HELD:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT)
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            held.append(fd)
+        elif callable(text):
+            path.write_bytes(text(folder, state))
+        else:
+            path.write_bytes(text.encode("latin-1") if "\x00" in text else text.encode())
 
 
 def _run(argv: list[str], capsys) -> tuple[int, str]:
@@ -256,8 +369,10 @@ def test_the_table_is_large_and_distinct():
 
 
 @pytest.mark.parametrize("name, files, argv, culprit", CASES, ids=[c[0] for c in CASES])
-def test_bad_input(name, files, argv, culprit, tmp_path, monkeypatch, capsys, good_result):
-    _setup(tmp_path, files, good_result)
+def test_bad_input(
+    name, files, argv, culprit, tmp_path, monkeypatch, capsys, good_result, good_state, held
+):
+    _setup(tmp_path, files, good_result, good_state, held)
     monkeypatch.chdir(tmp_path)
     before = _snapshot(tmp_path)
     code, err = _run(argv, capsys)

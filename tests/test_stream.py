@@ -11,7 +11,7 @@ from redcal.estimation.errors import InputError
 from redcal.estimation.io import RowProblem, check_rows
 from redcal.estimation.mechanisms import get
 from redcal.estimation.online import OnlineCalibrator
-from redcal.estimation.stream import LineParser, Lines, OnlineRun, Pose, Skipped, Updates
+from redcal.estimation.stream import LineParser, Lines, Notice, OnlineRun, Pose, Skipped, Updates
 
 GOOD = "9.5,9.5,0.0,0.0,140.0"
 
@@ -116,3 +116,107 @@ def test_a_stream_folded_in_process(tetra, tmp_path):
     assert len(back.q) == 30 and np.allclose(back.estimate, oc.estimate, rtol=1e-12)
     header = OnlineCalibrator.read_header(tmp_path / "s.npz")
     assert header["extra"]["out_bytes"] == (tmp_path / "u.csv").stat().st_size
+
+
+def test_a_byte_order_mark_before_the_header_is_dropped(tetra, tmp_path):
+    from redcal.estimation.io import read_measurements
+
+    parser = LineParser(tetra, "s.csv")
+    assert parser.parse("\ufeffpose,qx,qy,sx,sy,sz".encode()) is None
+    assert parser.columns == ["pose", "qx", "qy", "sx", "sy", "sz"]
+    assert isinstance(parser.parse(f"p0,{GOOD}".encode()), Pose)
+    (tmp_path / "b.csv").write_bytes(
+        "\ufeffpose,qx,qy,sx,sy,sz\n".encode() + f"p0,{GOOD}\n".encode()
+    )
+    assert read_measurements(tmp_path / "b.csv", tetra).pose.tolist() == ["p0"]  # as a file
+
+
+def test_known_poses_pass_whatever_their_time(tetra):
+    """A stream fed again from its start after a resume: the lines of poses already folded
+    in are let through (to be counted as already in), though their times are earlier."""
+    parser = LineParser(tetra, "s.csv", t_last=10.0, known={"p0"}.__contains__)
+    parser.parse(b"pose,qx,qy,sx,sy,sz,t")
+    old = parser.parse(f"p0,{GOOD},1".encode())
+    assert isinstance(old, Pose) and old.pose == "p0" and parser.t_last == 10.0
+    new = parser.parse(f"p1,{GOOD},2".encode())
+    assert isinstance(new, Skipped) and new.problem is RowProblem.TIME_DECREASES
+
+
+def _drain(lines, n=50):
+    """What a followed file's Lines gives over n polls (lines and notices; None dropped)."""
+    got = []
+    for _ in range(n):
+        try:
+            x = lines.get(0.01)
+        except EOFError:
+            got.append(EOFError)
+            break
+        if x is not None:
+            got.append(x)
+    return got
+
+
+def _texts(got):
+    return [x.text if isinstance(x, Notice) else x for x in got]
+
+
+def test_follow_sees_a_rotation_after_the_old_file_ends(tmp_path):
+    path = tmp_path / "live.csv"
+    path.write_bytes(b"h\na\nb")  # 'b' not yet ended by a newline
+    lines = Lines(os.open(path, os.O_RDONLY), path)
+    try:
+        assert _drain(lines, 5) == [b"h", b"a"]
+        (tmp_path / "new").write_bytes(b"h\nc\n")
+        os.replace(tmp_path / "new", path)
+        got = _drain(lines, 10)
+        assert _texts(got) == [
+            b"b",  # the old file's last line, ended by the rotation
+            f"{path}: replaced by another file (rotated); reading it from its start",
+            b"h",
+            b"c",
+        ]
+        assert got[1].restart
+    finally:
+        lines.close()
+
+
+def test_follow_sees_a_truncation(tmp_path):
+    path = tmp_path / "live.csv"
+    path.write_bytes(b"h\na\nb\n")
+    lines = Lines(os.open(path, os.O_RDONLY), path)
+    try:
+        assert _drain(lines, 5) == [b"h", b"a", b"b"]
+        os.truncate(path, 0)
+        assert _texts(_drain(lines, 5)) == [f"{path}: truncated; reading it again from its start"]
+        path.write_bytes(b"h\nc\n")
+        assert _drain(lines, 5) == [b"h", b"c"]
+    finally:
+        lines.close()
+
+
+def test_follow_waits_for_a_deleted_file_up_to_the_idle_timeout(tmp_path):
+    path = tmp_path / "live.csv"
+    path.write_bytes(b"h\na\n")
+    lines = Lines(os.open(path, os.O_RDONLY), path, idle_timeout=0.3)
+    try:
+        assert _drain(lines, 3) == [b"h", b"a"]
+        path.unlink()
+        assert _texts(_drain(lines, 200)) == [
+            f"{path}: deleted; waiting for it (up to 0.3 s)",
+            f"{path}: deleted and not back after 0.3 s of waiting; stopping",
+            EOFError,
+        ]
+    finally:
+        lines.close()
+    # back in time: read from its start
+    path.write_bytes(b"h\na\n")
+    lines = Lines(os.open(path, os.O_RDONLY), path, idle_timeout=5)
+    try:
+        assert _drain(lines, 3) == [b"h", b"a"]
+        path.unlink()
+        assert _texts(_drain(lines, 3)) == [f"{path}: deleted; waiting for it (up to 5 s)"]
+        path.write_bytes(b"h\nb\n")
+        got = _texts(_drain(lines, 5))
+        assert got == [f"{path}: back; reading it from its start", b"h", b"b"]
+    finally:
+        lines.close()

@@ -35,15 +35,16 @@ def register(sub) -> None:
         "--follow",
         type=Path,
         metavar="FILE",
-        help="read FILE as another program appends lines to it (like tail -f)",
+        help="read FILE as another program appends lines to it, like tail -F: a file cut back "
+        "or replaced (rotated) is read from its start, a deleted one waited for",
     )
     p.add_argument(
         "--idle-timeout",
         type=float,
         default=None,
         metavar="S",
-        help="with --follow: stop after S seconds without a new line (default: never; "
-        "SIGINT or SIGTERM stop cleanly)",
+        help="with --follow: stop after waiting S seconds without a new line, or for a "
+        "deleted file to come back (default: never; SIGINT or SIGTERM stop cleanly)",
     )
     p.add_argument(
         "--relinearize",
@@ -115,7 +116,6 @@ def _show(h: dict) -> str:
 
 def run(args) -> int:
     from redcal.estimation import stream
-    from redcal.estimation.online import OnlineCalibrator
 
     model = model_of(args)
     stdin = args.file is not None and str(args.file) == "-"
@@ -125,7 +125,19 @@ def run(args) -> int:
         raise _input_error("--idle-timeout goes with --follow")
     if args.checkpoint_every is not None and args.checkpoint_every < 1:
         raise _input_error("--checkpoint-every must be at least 1")
+    if args.idle_timeout is not None and not args.idle_timeout >= 0:
+        raise _input_error(f"--idle-timeout must be 0 or more seconds, got {args.idle_timeout}")
     data = None if stdin else (args.file or args.follow)
+    if args.follow is not None and not args.follow.exists():
+        raise _input_error(f"{args.follow}: no such file")
+    with stream.StateLock(args.state) if args.state else contextlib.nullcontext():
+        return _run(args, model, stdin, data)
+
+
+def _run(args, model, stdin: bool, data: Path | None) -> int:
+    from redcal.estimation import stream
+    from redcal.estimation.online import OnlineCalibrator
+
     resume = args.state is not None and args.state.exists()
     keep = stream.resumed_output(args.state, data, args.out)  # None: a new output
     guard_outputs(
@@ -172,14 +184,16 @@ def run(args) -> int:
                 events = r.lines(lines, lambda: bool(stopped))
             shown = 0
             for ev in events:
-                if isinstance(ev, stream.Skipped):
+                if isinstance(ev, stream.Notice):
+                    print(ev.text, file=sys.stderr)
+                elif isinstance(ev, stream.Skipped):
                     if args.strict:
                         raise _input_error(f"{source}: line {ev.line}: {ev.reason} (--strict)")
                     print(f"{source}: line {ev.line}: skipped: {ev.reason}", file=sys.stderr)
-                    continue
-                shown += 1
-                if shown % every == 0:
-                    print(_show(ev), file=human, flush=True)
+                else:
+                    shown += 1
+                    if shown % every == 0:
+                        print(_show(ev), file=human, flush=True)
     finally:
         r.checkpoint()  # also when stopped by a signal or a --strict error
         updates.close()
@@ -195,6 +209,7 @@ def run(args) -> int:
     print(result.summary(), file=human)
     if args.out is not None:
         print(f"wrote {args.out}", file=sys.stderr)
-    args.file = data  # the file hashed into the provenance (none for a pipe)
+    # the file hashed into the provenance (none for a pipe, nor a followed file now gone)
+    args.file = data if data is not None and Path(data).exists() else None
     emit_result(args, model, result)
     return 0
