@@ -3,6 +3,7 @@ SIGKILL (state file, resume by pose id, output appended exactly once), garbled l
 and named, --follow on a file written in bursts and stopped by SIGTERM, the first estimate
 out before the input ends; and the state file's checks (model, options, format)."""
 
+import io
 import json
 import os
 import signal
@@ -12,6 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from redcal.estimation.io import measurement_frame
 from redcal.estimation.mechanisms import get
@@ -78,6 +80,73 @@ def uninterrupted(stream):
     return reference(m, S, q, [f"p{i}" for i in range(K)])
 
 
+def records(out: Path) -> int:
+    """Poses folded in, by the last complete line of a JSON-lines output."""
+    done = out.read_text().splitlines(keepends=True) if out.exists() else []
+    done = [x for x in done if x.endswith("\n")]
+    return json.loads(done[-1])["n"] if done else 0
+
+
+def check_resumed(r, before, n, ref, js, out):
+    """A resumed run: exit 0, the poses the state had not counted again, final estimate
+    and covariance as uninterrupted, every pose once in the output (cut back to the
+    state's promise, then appended to)."""
+    err = r.stderr.decode()
+    assert r.returncode == 0, err
+    assert f"{n - before} poses folded in" in err
+    data, est, cov = result_of(js)
+    assert sorted(data["residuals"]["pose"]) == sorted(ref.pose_ids)
+    assert rel(est, ref.g) < 1e-9
+    agree(cov, ref.cov_params().to_numpy())
+    recs = [json.loads(x) for x in out.read_text().splitlines()]
+    assert sum(x["poses"] for x in recs) == n and recs[-1]["n"] == n
+    assert all(b["n"] - a["n"] == b["poses"] for a, b in zip(recs, recs[1:], strict=False))
+
+
+def kill_and_resume(lines, ref, tmp_path, seed):
+    """SIGKILL at a random point (seeded) of a stream on a pipe, restart with the same
+    state and the stream from its start: as if uninterrupted (check_resumed)."""
+    n = len(lines) - 1
+    rng = np.random.default_rng(seed)
+    state, out, js = (
+        tmp_path / f"s{seed}.npz",
+        tmp_path / f"u{seed}.jsonl",
+        tmp_path / f"r{seed}.json",
+    )
+    kill_after = int(rng.integers(5, n - 20))  # poses seen folded in on the output
+    p = start("-", *FIX, "--state", state, "--jsonl", "--out", out)
+    p.stdin.write("".join(lines[:3]).encode())  # header and two poses: wait for start-up
+    p.stdin.flush()
+    deadline = time.monotonic() + 60
+    while records(out) == 0 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    for line in lines[3:]:
+        p.stdin.write(line.encode())
+        p.stdin.flush()
+        time.sleep(0.002 + 0.006 * rng.random())
+        if records(out) >= kill_after:
+            break
+    while records(out) < kill_after and time.monotonic() < deadline + 60:
+        time.sleep(0.01)
+    assert records(out) >= kill_after
+    p.kill()  # SIGKILL: no handler runs
+    p.wait(timeout=60)
+    assert p.returncode == -signal.SIGKILL
+    assert state.exists()
+    before = OnlineCalibrator.read_header(state)["poses"]
+    assert 0 < before <= n
+    # restart with the whole stream again: the poses in the state are recognised by id
+    r = subprocess.run(
+        [sys.executable, "-m", "redcal.cli", "online", "-", *FIX]
+        + ["--state", str(state), "--jsonl", "--out", str(out), "--json", str(js)],
+        input="".join(lines).encode(),
+        capture_output=True,
+        timeout=600,
+    )
+    assert f"{before} already in the state" in r.stderr.decode()
+    check_resumed(r, before, n, ref, js, out)
+
+
 @pytest.mark.parametrize(
     "seed", [1, 2, *(pytest.param(s, marks=pytest.mark.slow) for s in (3, 4, 5))]
 )
@@ -85,60 +154,28 @@ def test_killed_stream_resumes_to_the_uninterrupted_result(stream, uninterrupted
     """SIGKILL at a random point (seeded), restart with the same state and the stream from
     its start: every pose counted once, final estimate and covariance as uninterrupted."""
     m, S, q, lines = stream
-    ref = uninterrupted
-    rng = np.random.default_rng(seed)
-    state, out, js = (
-        tmp_path / f"s{seed}.npz",
-        tmp_path / f"u{seed}.jsonl",
-        tmp_path / f"r{seed}.json",
-    )
-    kill_after = int(rng.integers(5, K - 20))  # poses seen folded in on the output
-    p = start("-", *FIX, "--state", state, "--jsonl", "--out", out)
+    kill_and_resume(lines, uninterrupted, tmp_path, seed)
 
-    def records():  # poses folded in, by the last complete output line
-        done = out.read_text().splitlines(keepends=True) if out.exists() else []
-        done = [x for x in done if x.endswith("\n")]
-        return json.loads(done[-1])["n"] if done else 0
 
-    p.stdin.write("".join(lines[:3]).encode())  # header and two poses: wait for start-up
-    p.stdin.flush()
-    deadline = time.monotonic() + 60
-    while records() == 0 and time.monotonic() < deadline:
-        time.sleep(0.05)
-    for line in lines[3:]:
-        p.stdin.write(line.encode())
-        p.stdin.flush()
-        time.sleep(0.002 + 0.006 * rng.random())
-        if records() >= kill_after:
-            break
-    while records() < kill_after and time.monotonic() < deadline:
-        time.sleep(0.01)
-    assert records() >= kill_after
-    p.kill()  # SIGKILL: no handler runs
-    p.wait(timeout=60)
-    assert p.returncode == -signal.SIGKILL
-    assert state.exists()
-    before = OnlineCalibrator.read_header(state)["poses"]
-    assert 0 < before <= K
-    # restart with the whole stream again: the poses in the state are recognised by id
-    r = subprocess.run(
-        [sys.executable, "-m", "redcal.cli", "online", "-", *FIX]
-        + ["--state", str(state), "--jsonl", "--out", str(out), "--json", str(js)],
-        input="".join(lines).encode(),
-        capture_output=True,
-        timeout=300,
-    )
-    err = r.stderr.decode()
-    assert r.returncode == 0, err
-    assert f"{before} already in the state" in err and f"{K - before} poses folded in" in err
-    data, est, cov = result_of(js)
-    assert sorted(data["residuals"]["pose"]) == sorted(f"p{i}" for i in range(K))
-    assert rel(est, ref.g) < 1e-9
-    agree(cov, ref.cov_params().to_numpy())
-    # the output holds every pose once: cut back to the state's promise, then appended
-    recs = [json.loads(x) for x in out.read_text().splitlines()]
-    assert sum(x["poses"] for x in recs) == K and recs[-1]["n"] == K
-    assert all(b["n"] - a["n"] == b["poses"] for a, b in zip(recs, recs[1:], strict=False))
+@pytest.mark.xfail(
+    strict=True,
+    reason="OnlineCalibrator raises GTSAM's IndeterminateSystemException on a raster-ordered "
+    "stream (pose 251 of this one); fixed on another branch: remove this mark after merging it",
+)
+def test_killed_raster_stream_resumes_to_the_uninterrupted_result(tmp_path):
+    """As above on a raster-ordered stream (redcal simulate --grid 100 --seed 1, its first
+    2000 rows in file order: the poses sweep one row of the grid after another)."""
+    from redcal.cli import main
+
+    m = get("tetra2dof")
+    sc = m.scenario
+    S = reading_covariance(m, sc["sigma_a"], sc["sigma_s"])
+    assert main(["simulate", "--grid", "100", "--seed", "1", "--out", str(tmp_path / "g.csv")]) == 0
+    lines = (tmp_path / "g.csv").read_text().splitlines(keepends=True)[:2001]
+    frame = pd.read_csv(io.StringIO("".join(lines)))
+    q = frame[list(m.reading_names)].to_numpy()
+    ref = reference(m, S, q, frame["pose"].astype(str).tolist())
+    kill_and_resume(lines, ref, tmp_path, seed=1)
 
 
 def test_first_estimate_before_the_input_ends(stream):
@@ -361,3 +398,156 @@ def test_an_output_the_state_did_not_write_is_not_touched(stream, tmp_path):
     )
     assert r.returncode == 2 and "exists; refusing to overwrite" in r.stderr.decode()
     assert other.read_text() == "precious\n"
+
+
+def follow(data, state, out, *extra):
+    return subprocess.Popen(
+        [sys.executable, "-m", "redcal.cli", "online", *FIX, "--follow", str(data)]
+        + ["--state", str(state), "--jsonl", "--out", str(out), *map(str, extra)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+
+
+def stderr_until(p, text, timeout=120) -> str:
+    """A running process's standard error, read until it holds ``text``."""
+    os.set_blocking(p.stderr.fileno(), False)
+    buf, deadline = b"", time.monotonic() + timeout
+    while text.encode() not in buf and time.monotonic() < deadline:
+        buf += p.stderr.read() or b""
+        time.sleep(0.05)
+    os.set_blocking(p.stderr.fileno(), True)
+    return buf.decode()
+
+
+def wait_for(out, n, timeout=120):
+    """Until the output shows n poses folded in; returns how many it shows."""
+    deadline = time.monotonic() + timeout
+    while records(out) < n and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return records(out)
+
+
+@pytest.mark.parametrize("how", ["truncate", "rotate", "recreate"])
+def test_follow_reads_a_truncated_rotated_or_recreated_file_from_its_start(
+    stream, uninterrupted, tmp_path, how
+):
+    """Like tail -F: the followed file cut back and written again, another file renamed over
+    it (holding five poses already read and the rest), or deleted and written again: said
+    on stderr, the new content read from its start, no pose counted twice."""
+    m, S, q, lines = stream
+    data, state, out, js = (tmp_path / n for n in ("live.csv", "s.npz", "u.jsonl", "r.json"))
+    half = K // 2
+    data.write_text("".join(lines[: half + 1]))  # the header and the first half
+    p = follow(data, state, out, "--json", js, "--idle-timeout", 4)
+    assert wait_for(out, half) == half
+    early = ""
+    if how == "rotate":
+        new = tmp_path / "live.new"
+        new.write_text(lines[0] + "".join(lines[half - 4 :]))
+        os.replace(new, data)
+    else:
+        if how == "truncate":
+            os.truncate(data, 0)
+            early = stderr_until(p, "live.csv: truncated")  # seen before it grows again
+        else:
+            data.unlink()
+            early = stderr_until(p, "live.csv: deleted; waiting for it (up to 4 s)")
+        data.write_text("".join(lines))
+    _, err = p.communicate(timeout=300)
+    err = early + err.decode()
+    assert p.returncode == 0, err
+    notice = {
+        "truncate": "live.csv: truncated; reading it again from its start",
+        "rotate": "live.csv: replaced by another file (rotated); reading it from its start",
+        "recreate": "live.csv: back; reading it from its start",
+    }[how]
+    assert notice in err and "Traceback" not in err
+    assert f"{K} poses folded in" in err and "lines skipped" in err
+    overlap = 5 if how == "rotate" else half
+    assert f"{overlap} already in the state" in err
+    data_, est, cov = result_of(js)
+    assert rel(est, uninterrupted.g) < 1e-9
+    agree(cov, uninterrupted.cov_params().to_numpy())
+
+
+def test_follow_a_deleted_file_ends_with_the_state_written(stream, tmp_path):
+    m, S, q, lines = stream
+    data, state, out, js = (tmp_path / n for n in ("live.csv", "s.npz", "u.jsonl", "r.json"))
+    data.write_text("".join(lines[:31]))
+    p = follow(data, state, out, "--json", js, "--idle-timeout", 2)
+    assert wait_for(out, 30) == 30
+    data.unlink()
+    _, err = p.communicate(timeout=120)
+    err = err.decode()
+    assert p.returncode == 0, err
+    assert "live.csv: deleted; waiting for it (up to 2 s)" in err
+    assert "live.csv: deleted and not back after 2 s of waiting; stopping" in err
+    assert "Traceback" not in err and "Errno" not in err
+    assert OnlineCalibrator.read_header(state)["poses"] == 30
+    assert json.loads(js.read_text())["n_poses"] == 30
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_killed_after_a_rotation_resumes_to_the_uninterrupted_result(
+    stream, uninterrupted, tmp_path, seed
+):
+    """SIGKILL at a random point (seeded) after the followed file was rotated; the run
+    started again on the new file, which the writer goes on appending to: as if
+    uninterrupted."""
+    m, S, q, lines = stream
+    rng = np.random.default_rng(seed)
+    data, state, out, js = (tmp_path / n for n in ("live.csv", "s.npz", "u.jsonl", "r.json"))
+    half = K // 2
+    data.write_text("".join(lines[: half + 1]))
+    p = follow(data, state, out)  # no idle timeout: runs until killed
+    assert wait_for(out, half) == half
+    new = tmp_path / "live.new"
+    new.write_text(lines[0] + "".join(lines[half - 4 : half + 11]))  # 5 poses again, 10 new
+    os.replace(new, data)
+    kill_after = int(rng.integers(half + 1, half + 10))
+    assert wait_for(out, kill_after) >= kill_after
+    p.kill()
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == -signal.SIGKILL
+    assert "live.csv: replaced by another file (rotated)" in err.decode()
+    before = OnlineCalibrator.read_header(state)["poses"]
+    assert half <= before <= half + 10
+    with open(data, "a") as f:  # the writer goes on with the new file
+        f.write("".join(lines[half + 11 :]))
+    r = subprocess.run(
+        [sys.executable, "-m", "redcal.cli", "online", *FIX, "--follow", str(data)]
+        + ["--state", str(state), "--jsonl", "--out", str(out), "--json", str(js)]
+        + ["--idle-timeout", "1"],
+        capture_output=True,
+        timeout=300,
+    )
+    check_resumed(r, before, K, uninterrupted, js, out)
+
+
+def test_one_run_per_state(stream, tmp_path):
+    """A second run on a state in use exits 2 naming the state and the holder's process id;
+    the first one goes on and loses nothing."""
+    m, S, q, lines = stream
+    state = tmp_path / "s.npz"
+    p = start("-", *FIX, "--state", state)
+    p.stdin.write("".join(lines[:11]).encode())
+    p.stdin.flush()
+    lock = tmp_path / "s.npz.lock"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (
+        lock.exists() and lock.read_text().strip() == str(p.pid)
+    ):
+        time.sleep(0.05)
+    r = subprocess.run(
+        [sys.executable, "-m", "redcal.cli", "online", "-", *FIX, "--state", str(state)],
+        input="".join(lines).encode(),
+        capture_output=True,
+        timeout=120,
+    )
+    err = r.stderr.decode()
+    assert r.returncode == 2 and "Traceback" not in err
+    assert f"{state}: in use by another run (process {p.pid}" in err
+    _, err = p.communicate("".join(lines[11:]).encode(), timeout=300)
+    assert p.returncode == 0, err.decode()
+    assert OnlineCalibrator.read_header(state)["poses"] == K and not lock.exists()
