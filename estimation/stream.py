@@ -6,7 +6,9 @@ as it is made (``Updates``); the state written when the checkpoint policy says
 (``Checkpoints``).
 
 Nothing here prints: a run yields its events (the updates, as the calibrator's history
-records, and the skipped lines) and the caller shows them (the command ``redcal online``).
+records; the skipped lines; notices about a followed file) and the caller shows them (the
+command ``redcal online``). A state is written by one run at a time (``StateLock``), and
+its output is continued only while it is the file the state saw (``resumed_output``).
 """
 
 from __future__ import annotations

@@ -159,6 +159,7 @@ def test_killed_stream_resumes_to_the_uninterrupted_result(stream, uninterrupted
 
 @pytest.mark.xfail(
     strict=True,
+    raises=RuntimeError,
     reason="OnlineCalibrator raises GTSAM's IndeterminateSystemException on a raster-ordered "
     "stream (pose 251 of this one); fixed on another branch: remove this mark after merging it",
 )

@@ -4,6 +4,7 @@ a header that is not one refused, and a stream folded in process with the counts
 command line's summary."""
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -220,3 +221,33 @@ def test_follow_waits_for_a_deleted_file_up_to_the_idle_timeout(tmp_path):
         assert got == [f"{path}: back; reading it from its start", b"h", b"b"]
     finally:
         lines.close()
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=RuntimeError,
+    reason="a finite but absurd reading (sx = 1e300 mm) after iSAM2 has started makes "
+    "OnlineCalibrator.update raise GTSAM's IndeterminateSystemException (a RuntimeError) "
+    "instead of a CalibrationError the stream skips: the crash fixed on another branch",
+)
+def test_an_absurd_reading_after_the_start_is_skipped(tetra, tmp_path):
+    from redcal.estimation.io import read_measurements
+
+    demo = read_measurements(Path(__file__).parents[1] / "data" / "tetra2dof_demo.csv", tetra)
+    sc = tetra.scenario
+    oc = OnlineCalibrator(tetra, fix=["l_post"], sigma_a=sc["sigma_a"], sigma_s=sc["sigma_s"])
+    oc.update(demo.q[:20], demo.pose[:20])
+    assert oc.isam is not None  # started
+    last = ",".join(f"{v:.17g}" for v in demo.q[20])
+    r, w = os.pipe()
+    os.write(w, f"pose,qx,qy,sx,sy,sz\nx,9.5,9.5,1e300,0.0,140.0\nlast,{last}\n".encode())
+    os.close(w)
+    run = OnlineRun(oc, Updates(tmp_path / "u.csv", False, oc.names), "<pipe>")
+    try:
+        events = list(run.lines(Lines(r), lambda: False))
+    finally:
+        os.close(r)
+        run.updates.close()
+    skipped = [e for e in events if isinstance(e, Skipped)]
+    assert [(s.line, s.problem) for s in skipped] == [(2, RowProblem.NO_CONVERGENCE)]
+    assert run.folded == 1 and oc.has("last") and not oc.has("x")
