@@ -32,7 +32,7 @@ recognised (``has``) and refused by ``update``.
 from __future__ import annotations
 
 import json
-import time
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,35 +49,6 @@ from redcal.estimation.results import CalibrationResult
 
 STATE_FORMAT = "redcal-online-state"
 STATE_VERSION = 1  # bump when the layout changes; newer states are refused
-
-
-class Checkpoints:
-    """When to write the state: every ``every`` poses if given; by default whenever the
-    input is idle (a slow stream: after every pose) and, while poses keep coming, at most
-    every ``min_seconds`` and never more than 1/``share`` of the time spent writing (the
-    state grows with K: a fast stream at large K is not slowed down by its checkpoints)."""
-
-    def __init__(self, every: int | None = None, min_seconds: float = 1.0, share: float = 20.0):
-        if every is not None and every < 1:
-            raise InputError(f"checkpoint every must be at least 1, got {every}")
-        self.every, self.min_seconds, self.share = every, min_seconds, share
-        self.pending = 0  # poses folded in since the last write
-        self.last = time.monotonic()
-        self.seconds = 0.0  # how long the last write took
-
-    def due(self, idle: bool) -> bool:
-        if self.pending == 0:
-            return False
-        if self.every is not None:
-            return self.pending >= self.every
-        waited = time.monotonic() - self.last
-        return idle or waited >= max(self.min_seconds, self.share * self.seconds)
-
-    def write(self, oc: OnlineCalibrator, path: str | Path, extra: dict | None = None) -> None:
-        t0 = time.monotonic()
-        oc.save(path, extra)
-        self.last = time.monotonic()
-        self.seconds, self.pending = self.last - t0, 0
 
 
 @dataclass
@@ -191,6 +162,14 @@ class OnlineCalibrator:
         sqrt_w = np.sqrt(self.weights[rows])[:, None]
         e = (red.delta_q @ self.W.T) * sqrt_w
         J = factors.left(self.W, red.H[:, :, self.free]) * sqrt_w[:, :, None]
+        with np.errstate(over="ignore", invalid="ignore"):
+            finite = np.isfinite(np.einsum("ki,ki->k", e, e)) & np.isfinite(J).all(axis=(1, 2))
+        if not finite.all():  # e.g. a reading of 1e300 mm: its square overflows the summary
+            bad = [self.ids[rows[i]] for i in np.flatnonzero(~finite)]
+            raise CalibrationError(
+                f"the residuals of poses {', '.join(bad)} are not finite (readings far outside "
+                "what the model can produce)"
+            )
         return e, J
 
     def _g(self, x: np.ndarray) -> np.ndarray:
@@ -728,6 +707,10 @@ class OnlineCalibrator:
         self._guarded(lambda: self._build([s for s in self.segments if s.Lam is not None], x0))
 
 
+_STATE_ARRAYS = ("q", "ids", "t", "segment", "has", "g_lin", "Lam", "eta", "f", "estimate")
+_STATE_KEYS = ("model", "options", "started", "segments", "relinearizations")
+
+
 def _read_state(path: Path) -> tuple[dict, dict]:
     if not path.exists():
         raise StateError(f"{path}: no such state file")
@@ -736,8 +719,13 @@ def _read_state(path: Path) -> tuple[dict, dict]:
             arrays = {k: z[k] for k in z.files}
         header = json.loads(str(arrays.pop("header")))
         if not isinstance(header, dict):
-            raise InputError("header is not an object")
-    except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
+            raise ValueError("header is not an object")
+    except (EOFError, zipfile.BadZipFile) as exc:
+        why = str(exc) or type(exc).__name__
+        raise StateError(
+            f"{path}: not a redcal online state file (empty, cut short or damaged: {why})"
+        ) from None
+    except (OSError, ValueError, KeyError) as exc:
         raise StateError(f"{path}: not a redcal online state file ({exc})") from None
     if header.get("format") != STATE_FORMAT:
         raise StateError(f"{path}: not a redcal online state file")
@@ -746,5 +734,20 @@ def _read_state(path: Path) -> tuple[dict, dict]:
         raise StateError(
             f"{path}: state format {version} was written by a newer redcal "
             f"({header.get('redcal_version')}); this one reads up to format {STATE_VERSION}"
+        )
+    missing = [k for k in _STATE_KEYS if k not in header] + [
+        f"array {k}" for k in _STATE_ARRAYS if k not in arrays
+    ]
+    if missing:
+        raise StateError(f"{path}: not a whole state file ({', '.join(missing)} missing)")
+    K, S = len(arrays["ids"]), header["segments"]
+    sizes = {k: len(np.atleast_1d(arrays[k])) for k in _STATE_ARRAYS}
+    wrong = [k for k in ("q", "t", "segment") if sizes[k] != K] + [
+        k for k in ("has", "g_lin", "Lam", "eta", "f", "estimate") if sizes[k] != S
+    ]
+    if wrong or not isinstance(S, int):
+        raise StateError(
+            f"{path}: not a whole state file (arrays of inconsistent sizes: {', '.join(wrong)} "
+            f"for {K} poses in {S} segments)"
         )
     return header, arrays

@@ -85,7 +85,7 @@ def test_weights_and_units_cli(meas, tmp_path):  # noqa: F811
         ({}, ["--uncertainty", "bootstrap", "--n-boot", "1"], "--n-boot must be at least 2"),
         ({}, ["--uncertainty", "profile", "--robust", "huber"], "with --robust use bootstrap"),
         ({}, ["--uncertainty", "bootstrap", "--method", "online"], "needs --method batch"),
-        ({"w": "1"}, ["--method", "online"], "'w' needs --method batch"),
+        ({"w": "1e308"}, ["--method", "online"], "weight 1e+308 is above 1e+12"),
         ({}, ["--units", "inch"], "invalid choice"),
     ],
 )

@@ -123,8 +123,6 @@ def solver_settings(args, meas) -> dict:
     """The Calibrator's settings from the flags, checked against the measurements."""
     from redcal.estimation.io import InputError
 
-    if args.method == "online" and meas.w is not None:
-        raise InputError("a per-pose weight column 'w' needs --method batch")
     if args.uncertainty != "linear" and args.method == "online":
         raise InputError("--uncertainty bootstrap|profile needs --method batch")
     if args.uncertainty == "bootstrap" and args.n_boot < 2:
@@ -167,7 +165,7 @@ def run(args) -> int:
 
         if settings["robust"]:
             raise InputError("robust losses are available in batch calibration only")
-        result = OnlineCalibrator(problem).replay(meas.q, meas.pose, meas.t).finalize()
+        result = OnlineCalibrator(problem).replay(meas.q, meas.pose, meas.t, meas.w).finalize()
     else:
         cal = Calibrator(problem, **settings)
         result = cal.fit(meas.q, meas.pose, weights=meas.w)
