@@ -32,8 +32,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from redcal.estimation.calibrate import CalibrationError
 from redcal.estimation import records
+from redcal.estimation.calibrate import CalibrationError
 from redcal.estimation.errors import InputError
 from redcal.estimation.io import Measurements, RowProblem, _columns, check_rows
 from redcal.estimation.mechanism import Mechanism
