@@ -49,3 +49,15 @@ def test_naming_rule_needs_the_name():
 
 def test_readme_links_the_architecture_document():
     assert "](docs/ARCHITECTURE.md)" in (ROOT / "README.md").read_text()
+
+
+def test_every_module_the_document_names_exists():
+    """The other way round: no module named in the document is gone or misspelt."""
+    text = DOC.read_text()
+    paths = set(re.findall(r"`((?:estimation|redcal|studies|reports)/[\w/]+\.py)`", text))
+    for item in re.split(r"\n(?=- |\S)", text):
+        for folder in re.findall(r"`((?:estimation|redcal|studies|reports)/[\w/]+)/`", item):
+            paths |= {f"{folder}/{n}" for n in re.findall(r"`(\w+\.py)`", item)}
+    assert len(paths) > 40
+    gone = sorted(p for p in paths if not (ROOT / p).is_file())
+    assert not gone, f"docs/ARCHITECTURE.md names modules that do not exist: {', '.join(gone)}"
