@@ -456,7 +456,7 @@ def test_every_command_has_help_with_an_example_and_there_is_a_version():
     assert "--version" in long_flags(build_parser())
 
 
-class _Parsed(Exception):
+class _Parsed(SystemExit):  # not an error: a signal out of main(), past its except clauses
     """Raised in place of parsing: carries a study's parser out of its main()."""
 
 
