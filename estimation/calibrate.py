@@ -259,10 +259,10 @@ class Calibrator:
         ids = np.asarray([str(i) for i in range(len(q))] if pose_ids is None else pose_ids, str)
         g0 = self.problem.start_geometry(q)
         if self.estimate_noise:
-            return self._fit_noise(q, ids, weights, g0)
+            return self._fit_noise(q, ids, weights, g0).check_finite()
         p = self.problem
         fit = self._solve(p, q, ids, p.Sigma_as, weights, g0[p.free], g0, check=True)
-        return self._result(*fit, ids)
+        return self._result(*fit, ids).check_finite()
 
     def _solve(
         self, problem, q, ids, Sigma_as, weights, x0, g0, check: bool = False, quiet: bool = False

@@ -568,7 +568,7 @@ class OnlineCalibrator:
             settings=dict(self.settings(), segments=len(self.segments)),
             history=self.history,
             q=self.q.copy(),
-        )
+        ).check_finite()
 
     # ----------------------------------------------------------------------------
     def settings(self) -> dict:

@@ -125,6 +125,26 @@ class CalibrationResult:
         w = np.ones(len(self.residuals)) if self.weights is None else self.weights
         return float(np.sum(w[:, None] * self.residuals**2)) + self.prior_chi2
 
+    def check_finite(self) -> CalibrationResult:
+        """Raise CalibrationError unless the estimate, its std and the chi-square are finite
+        numbers (a fit that overflowed is no result to print as one); returns itself."""
+        from redcal.estimation.errors import CalibrationError
+
+        with np.errstate(invalid="ignore", over="ignore"):
+            values = {"estimate": self.g, "information": self.information, "chi-square": self.chi2}
+            if np.all(np.isfinite(self.information)):
+                try:
+                    values["std"] = np.sqrt(np.abs(np.diag(self.covariance)))
+                except np.linalg.LinAlgError:
+                    values["std"] = np.nan
+            bad = [what for what, v in values.items() if not np.all(np.isfinite(v))]
+        if bad:
+            raise CalibrationError(
+                f"the fit ended with a {' and '.join(bad)} that is not finite (overflow: readings "
+                "or weights too large for the model?); no result"
+            )
+        return self
+
     @property
     def pvalue(self) -> float:
         return float(stats.chi2.sf(self.chi2, self.dof)) if self.dof > 0 else float("nan")

@@ -158,3 +158,26 @@ def test_converges_from_a_distant_start(tetra):
     far[tetra.index(["a_base", "z_push_x", "off_qx"])] += [-5.0, 2.0, 1.0]
     fit = Calibrator(tetra, fix=["l_post"], Sigma_as=S, g0=far).fit(q)
     assert np.abs((fit.g - near.g)[near.free] / near.bse.to_numpy()).max() < 1e-4
+
+
+def test_a_non_finite_fit_is_no_result(tetra):
+    """An estimate, std or chi-square that is not finite is refused (CalibrationError: exit 1
+    on the command line), never printed as a converged fit."""
+    import dataclasses
+
+    from redcal.estimation.errors import CalibrationError
+    from redcal.estimation.transforms import reading_covariance
+
+    S = reading_covariance(tetra, 5e-5, 2e-5)
+    q = simulate(tetra, random_settings(tetra, 30, seed=3), tetra.true_geometry(), S, seed=4)
+    fit = Calibrator(tetra, fix=["l_post"], Sigma_as=S).fit(q)
+    assert fit.check_finite() is fit
+    info = fit.information.copy()
+    info[0, 0] = np.inf
+    for bad in (
+        dataclasses.replace(fit, information=info),
+        dataclasses.replace(fit, g=np.where(np.arange(len(fit.g)) == 1, np.nan, fit.g)),
+        dataclasses.replace(fit, residuals=fit.residuals * 1e200),
+    ):
+        with pytest.raises(CalibrationError, match="not finite"):
+            bad.check_finite()
