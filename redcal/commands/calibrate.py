@@ -65,6 +65,14 @@ def add_real_data(p) -> None:
         "load; angles stay rad)",
     )
     p.add_argument(
+        "--ignore-columns",
+        nargs="+",
+        default=(),
+        metavar="NAME",
+        help="columns of the measurement file to drop unread where present (e.g. other "
+        "markers, bookkeeping); any other column the model does not name is refused",
+    )
+    p.add_argument(
         "--uncertainty",
         choices=("linear", "bootstrap", "profile"),
         default="linear",
@@ -152,7 +160,7 @@ def run(args) -> int:
     guard_outputs(
         args, [args.file, args.geometry, args.truth, args.prior], [args.json], [args.report]
     )
-    meas = load_readings(args.file, model, args.units)
+    meas = load_readings(args.file, model, args.units, args.ignore_columns)
     opts = dict(calibrator_options(args, model), **real_data_options(args, meas))
     truth = None if args.truth is None else read_geometry(args.truth, model)
     if args.cv and (args.cv < 2 or args.cv > len(meas.q)):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -204,12 +205,14 @@ def emit_json(data: dict, path: Path | None) -> None:
         print(f"wrote {path}", file=sys.stderr)
 
 
-def load_readings(path: Path, model: Mechanism, length_unit: str | None = None):
+def load_readings(
+    path: Path, model: Mechanism, length_unit: str | None = None, ignore: Sequence[str] = ()
+):
     """Measurements of ``model`` from ``path`` (lengths in ``length_unit``, default the
-    model's), with actuator readings checked reachable."""
+    model's; the columns ``ignore`` dropped), with actuator readings checked reachable."""
     from redcal.estimation.io import read_measurements
 
-    return read_measurements(path, model, length_unit, reachable=True)
+    return read_measurements(path, model, length_unit, reachable=True, ignore=ignore)
 
 
 def calibrator_options(args, model: Mechanism) -> dict:
