@@ -22,11 +22,14 @@ from redcal.estimation.errors import CalibrationError, RankDeficientError
 from redcal.estimation.identifiability import analyse
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import (
+    FACTOR_RANGE,
+    ComponentFit,
     NoiseEstimate,
     component_statistics,
+    estimate_components,
     group_masks,
-    group_sigma,
     pose_projectors,
+    robust_scale,
     scaled,
 )
 from redcal.estimation.results import CalibrationResult
@@ -34,7 +37,6 @@ from redcal.estimation.transforms import FORMS, reading_covariance, whitener
 from scipy import stats
 
 G = gtsam.symbol("g", 0)
-NOISE_FLOOR = 1e-6  # smallest variance factor on the configured noise (sigma >= 1e-3 x)
 
 
 @dataclass
@@ -109,7 +111,9 @@ class Calibrator:
         by iterative variance-component estimation (redcal.estimation.noise, Förstner 1979)
         and report the covariance under the estimated noise; ``sigma_a``/``sigma_s`` are then
         the starting values (and the configured noise the result compares with). With a
-        robust loss the noise comes from the inliers (poses of robust weight >= 0.5).
+        robust loss the noise comes from the inliers (a chi-square cut on each pose's
+        whitened residual at the current noise, whatever the loss); groups the data do not
+        determine are held at the configured noise and flagged (``NoiseEstimate.held``).
     """
 
     def __init__(
@@ -299,13 +303,18 @@ class Calibrator:
         r = np.linalg.norm(ev.residuals(x, rows), axis=1)
         return robust_weight(loss, self.robust_k, r)
 
-    def _robust_fit(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray):
-        """Least squares, then Huber, then the chosen loss: redescending losses (Tukey) need a
-        good start. Per-pose factors use GTSAM's robust noise model; block factors reweight
+    def _robust_fit(
+        self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray, warm: bool = False
+    ):
+        """Least squares (unless ``warm``: x is already a least-squares fit or one of the
+        inliers), then Huber, then the chosen loss: redescending losses (Tukey) need a good
+        start. Per-pose factors use GTSAM's robust noise model; block factors reweight
         their poses from inside (IRLS) until the weights settle."""
         sqrt_w = np.zeros(len(ev.q))
         sqrt_w[rows] = 1.0
-        x, total, ok = self._optimize(self._graph(ev, rows, sqrt_w, None), x)
+        total, ok = 0, True
+        if not warm:
+            x, total, ok = self._optimize(self._graph(ev, rows, sqrt_w, None), x)
         for loss in dict.fromkeys(["huber", self.robust]):
             if self.factors == "pose":
                 x, it, ok = self._optimize(self._graph(ev, rows, None, loss), x)
@@ -354,12 +363,27 @@ class Calibrator:
         fit = self._solve(q, ids, self.Sigma_as, weights, g0[self.free], g0, check=True)
         return self._result(*fit, ids)
 
-    def _solve(self, q, ids, Sigma_as, weights, x0, g0, check: bool = False, quiet: bool = False):
-        """One fit at the reading covariance Sigma_as from x0, the fixed parameters held
-        at g0: (ev, x, rows, excluded, iterations, converged)."""
-        ev = factors.PoseEvaluator(
+    def _evaluator(self, q, Sigma_as, weights, g0) -> factors.PoseEvaluator:
+        return factors.PoseEvaluator(
             self.model, q, Sigma_as, self.free, g0, self.form, self.M_c, weights
         )
+
+    def _solve(
+        self,
+        q,
+        ids,
+        Sigma_as,
+        weights,
+        x0,
+        g0,
+        check: bool = False,
+        quiet: bool = False,
+        plain: bool = False,
+    ):
+        """One fit at the reading covariance Sigma_as from x0, the fixed parameters held
+        at g0 (least squares when ``plain``, even with a robust loss): (ev, x, rows,
+        excluded, iterations, converged)."""
+        ev = self._evaluator(q, Sigma_as, weights, g0)
         red0 = ev(x0)
         rows = np.flatnonzero(red0.converged)
         excluded = [ids[i] for i in np.flatnonzero(~red0.converged)]
@@ -384,66 +408,58 @@ class Calibrator:
                 x0 = g0[self.free]
         if check and self.check_rank:
             self.check_identifiable(red0.H[rows])
-        if self.robust:
+        if self.robust and not plain:
             x, iterations, ok = self._robust_fit(ev, x0, rows)
         else:
             x, iterations, ok = self._optimize(self._graph(ev, rows, None, None), x0)
         return ev, x, rows, excluded, iterations, ok
 
     def _fit_noise(self, q, ids, weights, g0) -> CalibrationResult:
-        """Iterative variance-component estimation (redcal.estimation.noise): fit, estimate
-        each group's variance factor from its residuals, rescale Sigma_as, refit from the
-        last estimate until the factors settle. The step is Helmert's (S^-1 q, REML's
-        Fisher scoring: a few iterations), or Förstner's q_g / r_g where that would turn a
-        factor negative; a factor that falls to NOISE_FLOOR is reported at the bound.
-        With a robust loss: the robust fit picks the inliers (weight >= 0.5), and the noise
-        comes from a least-squares fit of the inliers."""
+        """Iterative variance-component estimation (``noise.estimate_components``): the
+        start fit at the configured noise (robust when asked, with the rank checks), then
+        least-squares fits of the inliers at each noise iterate, warm-started; the result
+        is the fit (robust when asked) of all poses at the estimated noise."""
         groups, E = group_masks(self.model, self.Sigma_as)
-        Sigma, total = self.Sigma_as.copy(), np.ones(len(groups))
-        x, iterations, settled = g0[self.free], 0, False
-        for it in range(1, self.noise_max_iter + 1):
-            ev, x, rows, excluded, its, ok = self._solve(
-                q, ids, Sigma, weights, x, g0, check=it == 1, quiet=it > 1
-            )
-            iterations += its
-            used, x_in = rows, x
-            if self.robust:
-                used = rows[self._weights(ev, x, rows, self.robust) >= 0.5]
-                x_in, its, _ = self._optimize(self._graph(ev, used, None, None), x)
-                iterations += its
-            st = self._component_statistics(ev, x_in, used)
-            step = st.scoring
-            if np.any(step <= 0):  # Fisher scoring overshoots to <= 0: Förstner's step
-                step = st.factors
-            step = np.maximum(step, NOISE_FLOOR / total)
-            total = total * step
-            Sigma = scaled(Sigma, E, step)
-            if np.max(np.abs(step - 1.0)) < self.noise_tol:
-                settled = True
-                break
-            if np.any(total <= NOISE_FLOOR) and np.all(
-                (np.abs(step - 1.0) < self.noise_tol) | (total <= NOISE_FLOOR)
-            ):
-                break  # a component stuck at the floor: the REML maximum is on the boundary
-        cov = 2.0 * np.linalg.inv(st.S) * np.outer(total, total)
-        noise = NoiseEstimate(
-            groups=groups,
-            sigma=group_sigma(Sigma, E),
-            configured=group_sigma(self.Sigma_as, E),
-            factor=total,
-            redundancy=st.r,
-            cov_factor=cov,
-            iterations=it,
-            converged=settled,
-            n_poses=len(used),
-            inliers_only=bool(self.robust),
-            at_bound=total <= NOISE_FLOOR * (1 + 1e-9),
+        ev, x, rows, excluded, its, ok = self._solve(
+            q, ids, self.Sigma_as, weights, g0[self.free], g0, check=True, plain=True
+        )
+        e0 = ev.residuals(x, rows)
+        if self.robust:  # robust start at the robust scale of the configured noise (a noise
+            # configured 10x off down-weights every pose: IRLS then crawls for hundreds of steps)
+            s = np.clip(robust_scale(e0, self.model.redundancy), *FACTOR_RANGE)
+            ev = self._evaluator(q, s * self.Sigma_as, weights, g0)
+            x, it_r, _ = self._robust_fit(ev, x, rows, warm=True)
+            its += it_r
+            e0 = ev.residuals(x, rows) * np.sqrt(s)  # whitened at the configured noise
+        state = dict(x=x, iterations=its)
+
+        def fit(factor: np.ndarray, use: np.ndarray | None) -> ComponentFit:
+            ev = self._evaluator(q, scaled(self.Sigma_as, E, factor), weights, g0)
+            used = rows if use is None else rows[use]
+            x, its, _ = self._optimize(self._graph(ev, used, None, None), state["x"])
+            state.update(x=x, iterations=state["iterations"] + its)
+            return ComponentFit(self._component_statistics(ev, x, used), ev.residuals(x, rows))
+
+        noise = estimate_components(
+            fit,
+            e0,
+            self.Sigma_as,
+            E,
+            groups,
+            self.model.redundancy,
+            robust=bool(self.robust),
+            pose_ids=ids[rows],
+            tol=self.noise_tol,
+            max_iter=self.noise_max_iter,
         )
         noise.warn()
-        if not settled:  # refit at the last estimate, so that the result matches it
-            ev, x, rows, excluded, its, ok = self._solve(q, ids, Sigma, weights, x, g0, quiet=True)
-            iterations += its
-        return self._result(ev, x, rows, excluded, iterations, ok, ids, noise=noise)
+        # the result: all poses at the estimated noise, from the last (inliers') fit
+        ev = self._evaluator(q, scaled(self.Sigma_as, E, noise.factor), weights, g0)
+        if self.robust:  # warm: no least-squares stage through the outliers
+            x, its, ok = self._robust_fit(ev, state["x"], rows, warm=True)
+        else:
+            x, its, ok = self._optimize(self._graph(ev, rows, None, None), state["x"])
+        return self._result(ev, x, rows, excluded, state["iterations"] + its, ok, ids, noise)
 
     def _component_statistics(self, ev, x, rows):
         """The variance-component statistics of a least-squares fit of ``rows`` at x."""

@@ -30,12 +30,34 @@ the (K n_q)^2 matrix. ``sum_g r_g = K * redundancy - n_free + tr(N^-1 prior)``.
 Per-pose weights (the calibrator's sqrt-weights: a per-pose weight column, or 0/1 for the
 poses left out) scale each pose's whitened rows; the pose-level projector does not change
 with a scalar factor.
+
+Components the data cannot determine (``estimate_components``). A group whose effective dof
+``1 / (S_ff^-1)_gg`` (the REML information of its factor, the other free groups estimated
+alongside) falls below HOLD_DOF, whose factor runs out of FACTOR_RANGE, or whose rows make
+Helmert's matrix S_ff indefinite is held at its configured value, as a geodesist's VCE does
+with an undetermined component (a variance component is estimable only where its
+information is positive): its factor is no longer estimated, the others' scoring
+step solves ``S_ff step_f = q_f - S_fh 1``, and the group reports no interval (its sigma
+is an assumption, not an estimate). Every finished estimate thus has >= HOLD_DOF dof and a
+finite chi-square interval that contains it.
+
+With a robust loss the components come from the inliers: the poses whose squared whitened
+residual norm at the current noise is below the INLIER_PROBABILITY point of chi2(r) (r the
+redundancy per pose). At the right noise a good pose's norm^2 is chi2(r)-distributed
+whatever loss the fit used, so the cut drops 0.01% of them, against Tukey's weight >= 0.5
+(2.2 std) that dropped 19% and shrank the noise every pass. The cut is far out because it
+is applied at the estimated noise, itself 10-20% off in std on a few dozen poses: a good
+pose of p = 0.01 then passes 0.999's point, and every good pose dropped biases the noise
+low; gross errors (tens of std) lie far beyond either point. The first cut is at a robust
+common scale of the configured noise, the median of the norms^2 over chi2(r)'s median, so a
+noise configured 10x too small does not make every pose an outlier.
 """
 
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 from redcal.estimation.mechanism import Mechanism
@@ -43,6 +65,11 @@ from scipy import stats
 
 SEPARABLE_CORRELATION = 0.9  # |corr| of two groups' estimates above which they are confounded
 SEPARABLE_DOF = 5.0  # effective dof below which a group's sigma is barely determined
+# below 3 dof the 95% interval of a sigma spans more than 6.6x (and the chi-square
+# approximation of the REML estimate's law fails first for the smallest dof): not determined
+HOLD_DOF = 3.0
+FACTOR_RANGE = (1e-6, 1e6)  # variance factor on the configured noise (sigma 1e-3x .. 1e3x)
+INLIER_PROBABILITY = 0.9999  # chi-square cut of the inliers (robust fits)
 
 
 def group_masks(model: Mechanism, Sigma_as: np.ndarray) -> tuple[tuple[str, ...], np.ndarray]:
@@ -122,8 +149,13 @@ def component_statistics(
     sw = np.ones(len(e)) if sqrt_w is None else np.asarray(sqrt_w, float)
     use = sw > 0
     P, e, J, sw = P[use], e[use] * sw[use, None], J[use] * sw[use, None, None], sw[use]
-    L = np.linalg.cholesky(info)
-    U = np.linalg.solve(L, J.reshape(-1, J.shape[2]).T).T.reshape(J.shape)  # J L^-T
+    # U = J N^-1/2 by eigen-decomposition: N^-1 restricted to its range (a pseudo-inverse)
+    # where a collapsed noise factor makes N numerically singular; U U^T = J N^-1 J^T else
+    d, V = np.linalg.eigh(info)
+    keep = d > d.max() * 1e-12
+    U = (J.reshape(-1, J.shape[2]) @ (V[:, keep] / np.sqrt(d[keep]))).reshape(
+        (*J.shape[:2], int(keep.sum()))
+    )
     UU = U @ U.transpose(0, 2, 1)
     numbers = np.diagonal(P, axis1=1, axis2=2) - np.diagonal(UU, axis1=1, axis2=2)
     Ef = E.astype(float)
@@ -145,10 +177,14 @@ class NoiseEstimate:
     ``sigma``: estimated std of each group (root mean square of its readings' std, in the
     readings' units); ``configured``: the same of the configured noise; ``factor``: the
     estimated variance factor lambda_g = (sigma / configured)^2 on the configured
-    covariance; ``redundancy``: r_g; ``cov_factor``: the REML covariance 2 S^-1 of the
-    factors; ``dof``: Satterthwaite's effective dof 2 lambda^2 / var(lambda) behind the
-    interval nu lambda_hat / lambda ~ chi2(nu) (equal to r_g when the groups separate and
-    the group's projector block is idempotent).
+    covariance; ``redundancy``: r_g; ``cov_factor``: the REML covariance 2 S_ff^-1 of the
+    estimated factors (zero rows and columns for the held groups); ``dof``: Satterthwaite's
+    effective dof 2 lambda^2 / var(lambda) behind the interval nu lambda_hat / lambda ~
+    chi2(nu) (equal to r_g when the groups separate and the group's projector block is
+    idempotent). ``held``: the groups held at their configured value because the data do
+    not determine them, ``held_reason`` why ('' where estimated); a held group has no dof
+    and no interval (NaN here, null in JSON). ``outliers``: the poses the inlier cut left
+    out (robust fits).
     """
 
     groups: tuple[str, ...]
@@ -162,48 +198,65 @@ class NoiseEstimate:
     n_poses: int
     level: float = 0.95
     inliers_only: bool = False
-    at_bound: np.ndarray | None = None  # (G,) factor stuck at the calibrator's floor
+    held: np.ndarray | None = None  # (G,) bool
+    held_reason: tuple[str, ...] = ()
+    outliers: tuple[str, ...] = field(default_factory=tuple)
+
+    def __post_init__(self) -> None:
+        G = len(self.groups)
+        self.held = np.zeros(G, bool) if self.held is None else np.asarray(self.held, bool)
+        if len(self.held_reason) != G:
+            self.held_reason = tuple("" for _ in range(G))
+
+    @property
+    def estimated(self) -> np.ndarray:
+        return ~self.held
 
     @property
     def dof(self) -> np.ndarray:
-        return 2.0 * self.factor**2 / np.diag(self.cov_factor)
+        var = np.diag(self.cov_factor)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self.held, np.nan, 2.0 * self.factor**2 / var)
 
     @property
     def ci(self) -> np.ndarray:
-        """(G, 2) confidence interval of each group's sigma at ``level``."""
+        """(G, 2) confidence interval of each group's sigma at ``level`` (NaN where held)."""
         a = 1.0 - self.level
-        nu = self.dof
-        with np.errstate(divide="ignore", invalid="ignore"):  # nu -> 0: [0, inf]
-            lo = nu * self.factor / stats.chi2.ppf(1 - a / 2, nu)
-            hi = np.where(nu > 0, nu * self.factor / stats.chi2.ppf(a / 2, nu), np.inf)
-        lo = np.nan_to_num(lo, nan=0.0)
+        nu = np.where(self.held, 1.0, self.dof)
+        lo = nu * self.factor / stats.chi2.ppf(1 - a / 2, nu)
+        hi = nu * self.factor / stats.chi2.ppf(a / 2, nu)
         base = (self.sigma / np.sqrt(self.factor))[:, None]
-        return base * np.sqrt(np.column_stack([lo, hi]))
+        ci = base * np.sqrt(np.column_stack([lo, hi]))
+        ci[self.held] = np.nan
+        return ci
 
     @property
     def correlation(self) -> np.ndarray:
         d = np.sqrt(np.diag(self.cov_factor))
-        return self.cov_factor / np.outer(d, d)
+        d = np.where(d > 0, d, 1.0)  # held groups: no variance, correlation 0
+        C = self.cov_factor / np.outer(d, d)
+        np.fill_diagonal(C, 1.0)
+        return C
 
     @property
     def problems(self) -> list[str]:
         """Why some groups' sigmas cannot be told apart (empty when they can)."""
-        out = []
-        C = self.correlation
-        bound = np.zeros(len(self.groups), bool) if self.at_bound is None else self.at_bound
-        out += [
-            f"group {g}: the estimate fell to the lower bound (the data put the maximum of "
-            "the likelihood at zero noise); its sigma is not determined"
-            for g, b in zip(self.groups, bound, strict=True)
-            if b
+        out = [
+            f"group {g}: held at the configured sigma {c:.4g}, not estimated: {why}"
+            for g, c, h, why in zip(
+                self.groups, self.configured, self.held, self.held_reason, strict=True
+            )
+            if h
         ]
-        for i in range(len(self.groups)):
+        C = self.correlation
+        free = np.flatnonzero(self.estimated)
+        for n, i in enumerate(free):
             if self.dof[i] < SEPARABLE_DOF:
                 out.append(
                     f"group {self.groups[i]}: only {self.dof[i]:.1f} effective dof "
                     f"(redundancy {self.redundancy[i]:.1f}); its sigma is barely determined"
                 )
-            for j in range(i + 1, len(self.groups)):
+            for j in free[n + 1 :]:
                 if abs(C[i, j]) > SEPARABLE_CORRELATION:
                     out.append(
                         f"groups {self.groups[i]} and {self.groups[j]} are not separable: "
@@ -220,25 +273,41 @@ class NoiseEstimate:
         ]
         ci = self.ci
         for i, g in enumerate(self.groups):
+            interval = (
+                "held (not determined)    "
+                if self.held[i]
+                else f"{self.level:.0%} CI [{ci[i, 0]:.4g}, {ci[i, 1]:.4g}]"
+            )
             lines.append(
-                f"  {g:<10} sigma {self.sigma[i]:.4g}  {self.level:.0%} CI "
-                f"[{ci[i, 0]:.4g}, {ci[i, 1]:.4g}]  configured {self.configured[i]:.4g}  "
-                f"redundancy {self.redundancy[i]:.1f}"
+                f"  {g:<10} sigma {self.sigma[i]:.4g}  {interval}  configured "
+                f"{self.configured[i]:.4g}  redundancy {self.redundancy[i]:.1f}"
+            )
+        if self.outliers:
+            lines.append(
+                f"  outliers left out of the noise estimate ({len(self.outliers)}): "
+                + ", ".join(self.outliers[:20])
+                + (" ..." if len(self.outliers) > 20 else "")
             )
         lines += [f"  warning: {p}" for p in self.problems]
         return lines
 
     def to_dict(self) -> dict:
-        ci = self.ci
+        ci, dof = self.ci, self.dof
+
+        def num(v: float) -> float | None:
+            return float(v) if np.isfinite(v) else None
+
         return dict(
             groups={
                 g: dict(
                     sigma=float(self.sigma[i]),
-                    ci=[float(ci[i, 0]), float(ci[i, 1])],
+                    ci=None if self.held[i] else [float(ci[i, 0]), float(ci[i, 1])],
                     redundancy=float(self.redundancy[i]),
-                    dof=float(self.dof[i]),
+                    dof=num(dof[i]),
                     configured=float(self.configured[i]),
                     factor=float(self.factor[i]),
+                    held=bool(self.held[i]),
+                    held_reason=self.held_reason[i] or None,
                 )
                 for i, g in enumerate(self.groups)
             },
@@ -249,7 +318,7 @@ class NoiseEstimate:
             n_poses=int(self.n_poses),
             level=self.level,
             inliers_only=self.inliers_only,
-            at_bound=None if self.at_bound is None else [bool(b) for b in self.at_bound],
+            outliers=list(self.outliers),
             problems=self.problems,
         )
 
@@ -257,6 +326,7 @@ class NoiseEstimate:
     def from_dict(cls, data: dict) -> NoiseEstimate:
         groups = tuple(data["groups"])
         col = lambda key: np.array([data["groups"][g][key] for g in groups], float)  # noqa: E731
+        held = np.array([bool(data["groups"][g].get("held", False)) for g in groups])
         return cls(
             groups=groups,
             sigma=col("sigma"),
@@ -269,12 +339,148 @@ class NoiseEstimate:
             n_poses=int(data["n_poses"]),
             level=float(data.get("level", 0.95)),
             inliers_only=bool(data.get("inliers_only", False)),
-            at_bound=None if data.get("at_bound") is None else np.asarray(data["at_bound"], bool),
+            held=held,
+            held_reason=tuple(data["groups"][g].get("held_reason") or "" for g in groups),
+            outliers=tuple(data.get("outliers", ())),
         )
 
     def warn(self) -> None:
         for p in self.problems:
             warnings.warn(f"noise estimation: {p}", stacklevel=3)
+
+
+@dataclass
+class ComponentFit:
+    """What the VCE needs of one fit (``estimate_components``' callback): the component
+    statistics of the poses used and the whitened residuals (K, n_q) of every pose."""
+
+    stats: ComponentStatistics
+    e: np.ndarray
+
+
+def robust_scale(e: np.ndarray, redundancy_per_pose: int) -> float:
+    """Common variance factor that makes the median squared whitened norm of the poses
+    chi2(r)'s median: a start that outliers (under half the poses) do not move."""
+    return float(np.median(np.sum(e**2, axis=1)) / stats.chi2.ppf(0.5, redundancy_per_pose))
+
+
+def inlier_cut(e: np.ndarray, redundancy_per_pose: int) -> np.ndarray:
+    """(K,) poses whose squared whitened norm is below chi2(r)'s INLIER_PROBABILITY point."""
+    return np.sum(e**2, axis=1) <= stats.chi2.ppf(INLIER_PROBABILITY, redundancy_per_pose)
+
+
+def _hold_candidate(st: ComponentStatistics, free: np.ndarray) -> tuple[int, str] | None:
+    """The free group (index, reason) the data do not determine, or None: Helmert's S_ff not
+    positive definite (the group of least information), or the least effective dof below
+    HOLD_DOF, at the current iterate (factor 1 in its units)."""
+    idx = np.flatnonzero(free)
+    S_ff = st.S[np.ix_(idx, idx)]
+    w, V = np.linalg.eigh(S_ff)
+    if w[0] <= 1e-12 * max(w[-1], 1e-300):
+        g = idx[np.argmax(np.abs(V[:, 0]))]
+        return int(g), "Helmert's matrix of the components is not positive definite"
+    dof = 1.0 / np.diag(np.linalg.inv(S_ff))
+    i = int(np.argmin(dof))
+    if dof[i] < HOLD_DOF:
+        return int(idx[i]), (
+            f"only {dof[i]:.2g} effective dof (redundancy {st.r[idx[i]]:.2g}), below {HOLD_DOF:g}"
+        )
+    return None
+
+
+def estimate_components(
+    fit: Callable[[np.ndarray, np.ndarray | None], ComponentFit],
+    e0: np.ndarray,
+    Sigma_as: np.ndarray,
+    E: np.ndarray,
+    groups: Sequence[str],
+    redundancy_per_pose: int,
+    robust: bool = False,
+    pose_ids: Sequence[str] | None = None,
+    tol: float = 1e-4,
+    max_iter: int = 50,
+    level: float = 0.95,
+) -> NoiseEstimate:
+    """Iterative variance-component estimation (module docstring).
+
+    ``fit(factor, use)``: a least-squares fit of the poses ``use`` ((K,) bool, None: all)
+    at the reading covariance ``scaled(Sigma_as, E, factor)``, from the last fit's estimate;
+    ``e0``: the whitened residuals (K, n_q) of the start fit at Sigma_as (robust, when
+    ``robust``: its residuals give the robust scale and the first inliers). The step is
+    Helmert's (S_ff^-1 (q_f - S_fh 1): REML's Fisher scoring, a few iterations), or
+    Förstner's q_g / r_g where that would turn a factor negative; groups the data do not
+    determine are held at the configured value (factor 1). Stops when the step and the
+    inliers settle; the last fit is at the returned factors."""
+    G = len(groups)
+    factor, held, reason = np.ones(G), np.zeros(G, bool), [""] * G
+    use = None
+    if robust:
+        factor *= np.clip(robust_scale(e0, redundancy_per_pose), *FACTOR_RANGE)
+        use = inlier_cut(e0 / np.sqrt(factor[0]), redundancy_per_pose)
+    f, settled, passes = fit(factor, use), False, 0
+    for it in range(1, max_iter + 1):
+        passes, st = it, f.stats
+        hold = _hold_candidate(st, ~held) if np.any(~held) else None
+        if hold is not None:
+            g, why = hold
+            held[g], reason[g], factor[g] = True, why, 1.0
+            f = fit(factor, use)
+            continue
+        if np.all(held):
+            settled = True
+            break
+        idx = np.flatnonzero(~held)
+        step = np.ones(G)
+        rhs = st.q[idx] - st.S[np.ix_(idx, np.flatnonzero(held))].sum(axis=1)
+        step[idx] = np.linalg.solve(st.S[np.ix_(idx, idx)], rhs)
+        if np.any(step[idx] <= 0):  # Fisher scoring overshoots to <= 0: Förstner's step
+            step[idx] = st.factors[idx]
+        new = factor * step
+        out = ~held & ((new < FACTOR_RANGE[0]) | (new > FACTOR_RANGE[1]))
+        if out.any():
+            g = int(np.flatnonzero(out)[0])
+            bound = "lower" if new[g] < FACTOR_RANGE[0] else "upper"
+            held[g], factor[g] = True, 1.0
+            limit = FACTOR_RANGE[bound == "upper"]
+            reason[g] = f"its variance factor ran to the {bound} bound {limit:g}"
+            f = fit(factor, use)
+            continue
+        factor = new
+        new_use = use
+        if robust:
+            scale = np.sqrt(step @ E.astype(float))  # each reading's std grows by this
+            new_use = inlier_cut(f.e / scale, redundancy_per_pose)
+        done = np.max(np.abs(step - 1.0)) < tol and (use is None or np.array_equal(new_use, use))
+        use = new_use
+        f = fit(factor, use)
+        if done:
+            settled = True
+            break
+    st = f.stats
+    idx = np.flatnonzero(~held)
+    cov = np.zeros((G, G))
+    if len(idx):
+        cov[np.ix_(idx, idx)] = (
+            2.0 * np.linalg.inv(st.S[np.ix_(idx, idx)]) * np.outer(factor[idx], factor[idx])
+        )
+    n = len(f.e) if use is None else int(use.sum())
+    ids = np.asarray(range(len(f.e)) if pose_ids is None else pose_ids).astype(str)
+    return NoiseEstimate(
+        groups=tuple(groups),
+        sigma=group_sigma(scaled(Sigma_as, E, factor), E),
+        configured=group_sigma(Sigma_as, E),
+        factor=factor,
+        redundancy=st.r,
+        cov_factor=cov,
+        iterations=passes,
+        converged=settled,
+        n_poses=n,
+        level=level,
+        inliers_only=robust,
+        held=held,
+        held_reason=tuple(reason),
+        outliers=() if use is None else tuple(ids[~use]),
+    )
 
 
 def group_sigma(Sigma_as: np.ndarray, E: np.ndarray) -> np.ndarray:
