@@ -391,12 +391,13 @@ def _noise(rep: Report, result: dict) -> None:
         dict(
             group=g,
             sigma=v["sigma"],
-            ci_lower=v["ci"][0],
-            ci_upper=v["ci"][1],
+            ci_lower=None if v["ci"] is None else v["ci"][0],
+            ci_upper=None if v["ci"] is None else v["ci"][1],
             configured=v["configured"],
             ratio=v["sigma"] / v["configured"],
             redundancy=v["redundancy"],
             effective_dof=v["dof"],
+            held="yes" if v.get("held") else "no",
         )
         for g, v in noise["groups"].items()
     ]
@@ -406,7 +407,8 @@ def _noise(rep: Report, result: dict) -> None:
         f"{noise['iterations']} iterations, {noise['n_poses']} poses"
         + (", inliers of the robust fit only" if noise.get("inliers_only") else "")
         + f"); {noise.get('level', 0.95):.0%} intervals from chi-square with the effective "
-        "dof. The parameter covariance above is under the estimated noise."
+        "dof. A held group is not determined by the data and stays at its configured noise "
+        "(no interval). The parameter covariance above is under the estimated noise."
     )
     for p in noise.get("problems") or []:
         rep.text(f"Warning: {p}.", "note")

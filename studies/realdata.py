@@ -10,25 +10,28 @@ of its std); a held-out run of ``--held-out`` other random settings is kept apar
 The workflow, on every campaign:
   1. naive: least squares, configured noise, the smaller set (what one would do first);
   2. robust fit (Huber) of the richer set with noise estimation (variance components from
-     the inliers, poses of robust weight >= 0.5): the outliers and the true noise are found;
+     the inliers: poses whose whitened residual at the current noise passes a chi-square
+     cut, redcal.estimation.noise): the outliers and the true noise are found;
   3. ``compare`` of the two candidate sets on the inliers, at the estimated noise;
   4. the chosen set, fitted robustly with noise estimation on all calibration poses;
   5. ``validate`` of that fit on the held-out run (and, for contrast, of the naive fit and of
      the chosen set at the configured noise).
-Why Huber: an inlier is a pose of weight >= 0.5. Huber's weight k/r falls to 0.5 only at
-twice its threshold (r = 5.6 std for tetra2dof's 3 redundant readings), which no good pose
-reaches even when the configured noise is 2x off, while the gross errors (50-200 std) do.
-Tukey's weight falls to 0.5 at r = 0.54 k = 2.2 std, which 19% of good poses exceed at the
-right noise: the noise estimated from the rest is too small, the next robust pass rejects
-more, and with the configured noise 2x off the estimate collapses (``--tukey`` reruns step
-2 with Tukey's loss to show it).
+The inlier rule does not depend on the loss (it used to be a robust weight >= 0.5, which
+with Tukey's loss dropped good poses beyond 2.2 std and shrank the noise every pass);
+``--tukey`` reruns step 2 with Tukey's loss to show that it now finds the same noise.
+
+The real sessions. The study also runs the noise estimation on the two real TIAGo sessions
+shipped in ``data/tiago/`` (model file ``tiago.toml``, marker 1, ``--fix auto``), least
+squares and Huber, and reports per reading group the sigma, its interval and whether it was
+held (the joint readings' noise is not determined by these sessions: held at the configured
+value).
 
 The first campaign (seed ``--seed``) writes its result, comparison, validation and report;
 ``--trials`` campaigns with derived seeds give the rates (correct choice, outliers found,
 noise intervals covering the truth, held-out coverage and chi2/dof).
 
     python -m redcal.studies.realdata [--out DIR] [--seed N] [--trials N] [--poses N]
-        [--held-out N] [--workers N] [--quiet]
+        [--held-out N] [--workers N] [--no-real] [--quiet]
 """
 
 from __future__ import annotations
@@ -54,9 +57,22 @@ OFFSETS = {"off_sx": 0.002, "off_sy": -0.0015, "off_sz": 0.001}  # probe zeros [
 NOISE_FACTOR = {"actuators": 2.0, "probes": 0.5}  # true sigma / configured sigma
 OUTLIER_FRACTION = 0.05
 OUTLIER_RANGE = (50.0, 200.0)  # gross errors in multiples of the reading's true std
-LOSS = "huber"  # see the module docstring for why not tukey
+LOSS = "huber"
 SMALL, RICH = "base", "base+sensor_offsets"
 TRIALS = 20
+TIAGO = Path(__file__).resolve().parents[1] / "data" / "tiago"
+SESSIONS = {  # name -> measurement file of the real TIAGo sessions (NOTICE.md)
+    "2021-11-30 (37 postures)": "qualisys_2021-11-30_static_postures.csv",
+    "2021-11-26 (62 postures)": "qualisys_2021-11-26_static_postures.csv",
+}
+# the sessions' columns tiago.toml does not read: the other markers and the bookkeeping
+IGNORED_COLUMNS = (
+    *(f"{a}{i}" for i in (2, 3, 4) for a in "xyz"),
+    "shipped_row",
+    "t_start_robot",
+    "t_end_robot",
+    "marker_std_mm",
+)
 
 
 @dataclass
@@ -137,7 +153,7 @@ def workflow(c: Campaign, cv: int = 5, cv_seed: int = 0, tukey: bool = False) ->
         estimate_noise=True,
     )
     t["robust_noise"] = time.perf_counter() - t0
-    inliers = np.flatnonzero(robust.weights >= 0.5)
+    inliers = np.flatnonzero(~np.isin(c.pose_ids, robust.noise.outliers))
     Sigma_hat = np.asarray(robust.options["Sigma_as"], float)
     t0 = time.perf_counter()
     cmp = compare(
@@ -181,23 +197,64 @@ def workflow(c: Campaign, cv: int = 5, cv_seed: int = 0, tukey: bool = False) ->
     return Workflow(naive, robust, cmp, final, val, naive_val, conf_val, inliers, t, tk)
 
 
-def _noise(result: CalibrationResult, Sigma_true: np.ndarray) -> dict:
-    """Estimated against true sigma of every group, and whether its interval covers it."""
+def _noise(result: CalibrationResult, Sigma_true: np.ndarray | None = None) -> dict:
+    """Estimated (against true, when known) sigma of every group, its interval (None where
+    the group was held at the configured value) and whether that covers the truth."""
     m = result.model
     est = result.noise
     out = {}
     for i, group in enumerate(est.groups):
-        cols = [m.reading_names.index(r) for r in m.reading_groups[group]]
-        true = float(np.sqrt(np.mean(np.diag(Sigma_true)[cols])))
-        lo, hi = est.ci[i]
-        out[group] = dict(
-            true=true,
+        held = bool(est.held[i])
+        ci = None if held else [float(v) for v in est.ci[i]]
+        d = dict(
             configured=float(est.configured[i]),
             estimate=float(est.sigma[i]),
-            ci=[float(lo), float(hi)],
-            ratio=float(est.sigma[i] / true),
-            covered=bool(lo <= true <= hi),
+            ci=ci,
+            held=held,
+            held_reason=est.held_reason[i] or None,
         )
+        if Sigma_true is not None:
+            cols = [m.reading_names.index(r) for r in m.reading_groups[group]]
+            true = float(np.sqrt(np.mean(np.diag(Sigma_true)[cols])))
+            d.update(
+                true=true,
+                ratio=float(est.sigma[i] / true),
+                covered=None if held else bool(ci[0] <= true <= ci[1]),
+            )
+        out[group] = d
+    return out
+
+
+def real_sessions() -> dict:
+    """Noise estimation on the real TIAGo sessions (least squares and Huber): per session
+    and fit, each group's sigma, interval and held flag, the outliers and the iterations."""
+    from redcal.estimation.io import read_measurements
+    from redcal.estimation.models import load_model
+
+    m = load_model(str(TIAGO / "tiago.toml"))
+    out = {}
+    for name, file in SESSIONS.items():
+        meas = read_measurements(TIAGO / file, m, ignore=IGNORED_COLUMNS)
+        out[name] = {}
+        for fit, robust in (("least squares", None), (LOSS, LOSS)):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                r = Calibrator(
+                    m,
+                    fix="auto",
+                    sigma_a=m.scenario["sigma_a"],  # the model file's configured noise
+                    sigma_s=m.scenario["sigma_s"],
+                    robust=robust,
+                    estimate_noise=True,
+                ).fit(meas.q, meas.pose)
+            out[name][fit] = dict(
+                poses=len(meas.q),
+                noise=_noise(r),
+                outliers=list(r.noise.outliers),
+                iterations=int(r.iterations),
+                noise_iterations=int(r.noise.iterations),
+                converged=bool(r.noise.converged),
+            )
     return out
 
 
@@ -250,7 +307,7 @@ def summarise(c: Campaign, w: Workflow) -> dict:
         seconds=w.seconds,
         tukey=None
         if w.tukey is None
-        else dict(flagged=int(np.sum(w.tukey.weights < 0.5)), noise=_noise(w.tukey, c.Sigma_true)),
+        else dict(flagged=len(w.tukey.noise.outliers), noise=_noise(w.tukey, c.Sigma_true)),
     )
 
 
@@ -281,7 +338,10 @@ def rates(trials: list[dict]) -> dict:
         ),
         false_alarms_per_campaign=mean(["outliers", "false_alarms"]),
         noise_ratio={g: mean(["noise", g, "ratio"]) for g in groups},
-        noise_ci_covers={g: mean(["noise", g, "covered"]) for g in groups},
+        noise_ci_covers={
+            g: float(np.mean([t["noise"][g]["covered"] is True for t in trials])) for g in groups
+        },
+        noise_held={g: mean(["noise", g, "held"]) for g in groups},
         heldout_coverage_95=mean(["validation", "coverage_95"]),
         heldout_chi2_per_dof=mean(["validation", "chi2_per_dof"]),
         heldout_rmse=mean(["validation", "rmse"]),
@@ -293,6 +353,24 @@ def rates(trials: list[dict]) -> dict:
         final_nees=mean(["final", "nees"]),
         final_n_free=mean(["final", "n_free"]),
     )
+
+
+def _interval(d: dict) -> str:
+    return "(held: not determined)" if d["held"] else f"[{d['ci'][0]:.3g}, {d['ci'][1]:.3g}]"
+
+
+def real_text(real: dict) -> str:
+    lines = ["real TIAGo sessions (marker 1, --fix auto, --estimate-noise):"]
+    for name, fits in real.items():
+        for fit, d in fits.items():
+            groups = ", ".join(
+                f"{g} {v['estimate']:.3g} {_interval(v)}" for g, v in d["noise"].items()
+            )
+            lines.append(
+                f"  {name}, {fit}: {groups}; {len(d['outliers'])} outliers, "
+                f"{d['iterations']} iterations"
+            )
+    return "\n".join(lines)
 
 
 def text(first: dict, together: dict | None) -> str:
@@ -309,7 +387,7 @@ def text(first: dict, together: dict | None) -> str:
     for g, d in n.items():
         lines.append(
             f"  noise {g}: configured {d['configured']:.3g}, true {d['true']:.3g}, estimated "
-            f"{d['estimate']:.3g} [{d['ci'][0]:.3g}, {d['ci'][1]:.3g}]"
+            f"{d['estimate']:.3g} {_interval(d)}"
         )
     cmp = first["comparison"]
     lines.append(
@@ -375,6 +453,9 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also run the robust noise step with Tukey's loss on the first campaign",
     )
+    ap.add_argument(
+        "--no-real", action="store_true", help="skip the real TIAGo sessions of data/tiago/"
+    )
     args = ap.parse_args(argv)
     if args.poses < 20 or args.held_out < 1 or args.trials < 0 or args.cv < 2:
         ap.error("need --poses >= 20, --held-out >= 1, --trials >= 0 and --cv >= 2")
@@ -388,9 +469,12 @@ def main(argv: list[str] | None = None) -> int:
             for s in trial_seeds(args.seed, args.trials)
         ]
         together = rates(Runner.from_args(args, warm=(MODEL,)).map(trial, tasks, "campaigns"))
-    summary = dict(seed=args.seed, campaign=first, campaigns=together)
+    real = None if args.no_real else real_sessions()
+    summary = dict(seed=args.seed, campaign=first, campaigns=together, real_sessions=real)
     if not args.quiet:
         print(text(first, together))
+        if real is not None:
+            print(real_text(real))
     if args.out is not None:
         html = write_outputs(args.out, c, w, summary)
         if not args.quiet:

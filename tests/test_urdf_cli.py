@@ -154,6 +154,12 @@ def model_file(folder: Path, **changes) -> Path:
         (dict(tool='[0, "a", 0]'), "tool must be a number"),
         (dict(tolerances="{ spin = 1e-3 }"), "tolerances.spin names no parameter and no kind"),
         (dict(sensors='["x", "y", "wrist_1_joint"]'), "'wrist_1_joint' appears twice"),
+        (dict(urdf='{ package = "no-such-dist", path = "r.urdf" }'), "'no-such-dist' is not"),
+        (
+            dict(urdf='{ package = "example-robot-data", path = "none.urdf" }'),
+            "package 'example-robot-data' installs no file 'none.urdf'",
+        ),
+        (dict(urdf='{ package = "example-robot-data" }'), "[urdf] missing key 'path'"),
     ],
 )
 def test_bad_model_files_exit_2(folder, capsys, changes, expect):

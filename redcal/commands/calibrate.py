@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from redcal.commands.common import (
+    add_ignore_columns,
     add_measurements,
     add_outputs,
     calibrator_options,
@@ -64,14 +65,7 @@ def add_real_data(p) -> None:
         help="length unit of the measurement file when it is not the model's (converted on "
         "load; angles stay rad)",
     )
-    p.add_argument(
-        "--ignore-columns",
-        nargs="+",
-        default=(),
-        metavar="NAME",
-        help="columns of the measurement file to drop unread where present (e.g. other "
-        "markers, bookkeeping); any other column the model does not name is refused",
-    )
+    add_ignore_columns(p)
     p.add_argument(
         "--uncertainty",
         choices=("linear", "bootstrap", "profile"),

@@ -205,6 +205,17 @@ def emit_json(data: dict, path: Path | None) -> None:
         print(f"wrote {path}", file=sys.stderr)
 
 
+def add_ignore_columns(p) -> None:
+    p.add_argument(
+        "--ignore-columns",
+        nargs="+",
+        default=(),
+        metavar="NAME",
+        help="columns of the measurement file to drop unread where present (e.g. other "
+        "markers, bookkeeping); any other column the model does not name is refused",
+    )
+
+
 def load_readings(
     path: Path, model: Mechanism, length_unit: str | None = None, ignore: Sequence[str] = ()
 ):

@@ -6,7 +6,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from redcal.commands.common import add_outputs, command, emit_json, guard_outputs, provenance
+from redcal.commands.common import (
+    add_ignore_columns,
+    add_outputs,
+    command,
+    emit_json,
+    guard_outputs,
+    provenance,
+)
 
 
 def register(sub) -> None:
@@ -22,6 +29,7 @@ def register(sub) -> None:
     p.add_argument(
         "file", type=Path, help="held-out measurement file of the same model (.csv or .parquet)"
     )
+    add_ignore_columns(p)
     add_outputs(p)
     p.set_defaults(run=run)
 
@@ -33,7 +41,7 @@ def run(args) -> int:
     guard_outputs(args, [args.result, args.file], [args.json], [args.report])
     result = read_result(args.result)
     model = result.model
-    meas = read_measurements(args.file, model)
+    meas = read_measurements(args.file, model, ignore=args.ignore_columns)
     try:
         val = validate(result, meas.q, meas.pose, weights=getattr(meas, "w", None))
     except InputError as exc:
