@@ -42,15 +42,18 @@ is an assumption, not an estimate). Every finished estimate thus has >= HOLD_DOF
 finite chi-square interval that contains it.
 
 With a robust loss the components come from the inliers: the poses whose squared whitened
-residual norm at the current noise is below the INLIER_PROBABILITY point of chi2(r) (r the
+residual norm at the current noise lies below chi2(r)'s upper INLIER_TAIL point (r the
 redundancy per pose). At the right noise a good pose's norm^2 is chi2(r)-distributed
-whatever loss the fit used, so the cut drops 0.01% of them, against Tukey's weight >= 0.5
-(2.2 std) that dropped 19% and shrank the noise every pass. The cut is far out because it
-is applied at the estimated noise, itself 10-20% off in std on a few dozen poses: a good
-pose of p = 0.01 then passes 0.999's point, and every good pose dropped biases the noise
-low; gross errors (tens of std) lie far beyond either point. The first cut is at a robust
-common scale of the configured noise, the median of the norms^2 over chi2(r)'s median, so a
-noise configured 10x too small does not make every pose an outlier.
+whatever loss the fit used, so the rule is the same for every loss, against the robust
+weight >= 0.5 it replaces (Tukey's weight is 0.5 at 2.2 std: 19% of good poses dropped and
+the noise shrank every pass). The cut is far out (30.7 for r = 3, where Huber's weight was
+0.5, at 31.3) because it is applied at the estimated noise, itself 10-20% off in std on a
+few dozen poses, and every good pose dropped biases the noise low (with a 1e-4 tail the
+realdata study's 20 campaigns lost 2 good poses and 0.5% of their mean noise ratio; at 1e-6
+its figures are those of the old rule with Huber); gross errors (tens of std) lie far
+beyond it. The first cut is at a robust common scale of
+the configured noise, the median of the norms^2 over chi2(r)'s median, so that a noise
+configured 10x too small does not make every pose an outlier.
 """
 
 from __future__ import annotations
@@ -69,7 +72,7 @@ SEPARABLE_DOF = 5.0  # effective dof below which a group's sigma is barely deter
 # approximation of the REML estimate's law fails first for the smallest dof): not determined
 HOLD_DOF = 3.0
 FACTOR_RANGE = (1e-6, 1e6)  # variance factor on the configured noise (sigma 1e-3x .. 1e3x)
-INLIER_PROBABILITY = 0.9999  # chi-square cut of the inliers (robust fits)
+INLIER_TAIL = 1e-6  # chi-square tail probability beyond the inlier cut (robust fits)
 
 
 def group_masks(model: Mechanism, Sigma_as: np.ndarray) -> tuple[tuple[str, ...], np.ndarray]:
@@ -365,8 +368,8 @@ def robust_scale(e: np.ndarray, redundancy_per_pose: int) -> float:
 
 
 def inlier_cut(e: np.ndarray, redundancy_per_pose: int) -> np.ndarray:
-    """(K,) poses whose squared whitened norm is below chi2(r)'s INLIER_PROBABILITY point."""
-    return np.sum(e**2, axis=1) <= stats.chi2.ppf(INLIER_PROBABILITY, redundancy_per_pose)
+    """(K,) poses whose squared whitened norm is below chi2(r)'s upper INLIER_TAIL point."""
+    return np.sum(e**2, axis=1) <= stats.chi2.isf(INLIER_TAIL, redundancy_per_pose)
 
 
 def _hold_candidate(st: ComponentStatistics, free: np.ndarray) -> tuple[int, str] | None:

@@ -31,7 +31,7 @@ The first campaign (seed ``--seed``) writes its result, comparison, validation a
 noise intervals covering the truth, held-out coverage and chi2/dof).
 
     python -m redcal.studies.realdata [--out DIR] [--seed N] [--trials N] [--poses N]
-        [--held-out N] [--workers N] [--no-real] [--quiet]
+        [--held-out N] [--workers N] [--coverage N] [--no-real] [--quiet]
 """
 
 from __future__ import annotations
@@ -311,6 +311,36 @@ def summarise(c: Campaign, w: Workflow) -> dict:
     )
 
 
+def noise_trial(task: dict) -> dict:
+    """Step 2 alone on one campaign (robust fit of the richer set with noise estimation):
+    each group's estimate against the truth, for the coverage of the intervals."""
+    c = campaign(task["seed"], task["poses"], task["held_out"])
+    r = _fit(
+        q=c.q,
+        ids=c.pose_ids,
+        free=list(get(MODEL).parameter_sets[RICH]),
+        Sigma_as=c.Sigma_configured,
+        robust=LOSS,
+        estimate_noise=True,
+    )
+    return dict(noise=_noise(r, c.Sigma_true), iterations=int(r.iterations))
+
+
+def coverage(trials: list[dict]) -> dict:
+    """Coverage of the noise intervals (held groups count as not covering), mean ratio to the
+    truth and the median optimizer iterations, over ``noise_trial`` results."""
+    groups = list(trials[0]["noise"])
+    return dict(
+        trials=len(trials),
+        covered={
+            g: float(np.mean([t["noise"][g]["covered"] is True for t in trials])) for g in groups
+        },
+        held={g: float(np.mean([t["noise"][g]["held"] for t in trials])) for g in groups},
+        ratio={g: float(np.mean([t["noise"][g]["ratio"] for t in trials])) for g in groups},
+        median_iterations=float(np.median([t["iterations"] for t in trials])),
+    )
+
+
 def trial(task: dict) -> dict:
     c = campaign(task["seed"], task["poses"], task["held_out"])
     return summarise(c, workflow(c, task["cv"], task["seed"] % 1000))
@@ -454,6 +484,13 @@ def main(argv: list[str] | None = None) -> int:
         help="also run the robust noise step with Tukey's loss on the first campaign",
     )
     ap.add_argument(
+        "--coverage",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also N campaigns of step 2 alone: coverage of the noise intervals",
+    )
+    ap.add_argument(
         "--no-real", action="store_true", help="skip the real TIAGo sessions of data/tiago/"
     )
     args = ap.parse_args(argv)
@@ -469,10 +506,28 @@ def main(argv: list[str] | None = None) -> int:
             for s in trial_seeds(args.seed, args.trials)
         ]
         together = rates(Runner.from_args(args, warm=(MODEL,)).map(trial, tasks, "campaigns"))
+    cov = None
+    if args.coverage:
+        tasks = [
+            dict(seed=s, poses=args.poses, held_out=args.held_out)
+            for s in trial_seeds(args.seed, args.coverage)
+        ]
+        runner = Runner.from_args(args, warm=(MODEL,))
+        cov = coverage(runner.map(noise_trial, tasks, "noise campaigns"))
     real = None if args.no_real else real_sessions()
-    summary = dict(seed=args.seed, campaign=first, campaigns=together, real_sessions=real)
+    summary = dict(
+        seed=args.seed, campaign=first, campaigns=together, noise_coverage=cov, real_sessions=real
+    )
     if not args.quiet:
         print(text(first, together))
+        if cov is not None:
+            print(
+                f"noise intervals over {cov['trials']} campaigns (step 2): covering "
+                + ", ".join(f"{g} {v:.3f}" for g, v in cov["covered"].items())
+                + "; sigma / true "
+                + ", ".join(f"{g} {v:.3f}" for g, v in cov["ratio"].items())
+                + f"; median {cov['median_iterations']:.0f} iterations"
+            )
         if real is not None:
             print(real_text(real))
     if args.out is not None:

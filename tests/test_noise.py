@@ -2,13 +2,22 @@
 numbers against an independent dense formulation (finite differences of the ml fit), their
 sum, and Monte Carlo coverage of the intervals with the parameter NEES after estimation."""
 
+import json
 import warnings
 
 import numpy as np
 import pytest
 from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.montecarlo import datasets
-from redcal.estimation.noise import component_statistics, group_masks, pose_projectors
+from redcal.estimation.noise import (
+    ComponentFit,
+    ComponentStatistics,
+    NoiseEstimate,
+    component_statistics,
+    estimate_components,
+    group_masks,
+    pose_projectors,
+)
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.results import CalibrationResult
 from redcal.estimation.simulate import grid, simulate
@@ -178,3 +187,56 @@ def test_noise_result_round_trip_and_errors(tetra):
     full[0, 3] = full[3, 0] = 1e-12
     with pytest.raises(ValueError, match="correlations between the reading groups"):
         Calibrator(tetra, fix=["l_post"], Sigma_as=full, estimate_noise=True)
+
+
+def _fake_fit(true, r, S=None, calls=None):
+    """A callback whose statistics are their expectations in a problem with Helmert matrix S
+    (default diag(r)) and true factors ``true``: q = S (true / factor) at the current factors,
+    r_g = sum_h S_gh (the projector is idempotent). The VCE's bookkeeping without a fit."""
+    true = np.asarray(true, float)
+    S = np.diag(np.asarray(r, float)) if S is None else np.asarray(S, float)
+
+    def fit(factor, use):
+        if calls is not None:
+            calls.append(factor.copy())
+        st = ComponentStatistics(S @ (true / factor), S.sum(axis=1), S, np.zeros((4, 2)))
+        return ComponentFit(st, np.zeros((4, 2)))
+
+    return fit
+
+
+@pytest.mark.parametrize(
+    "true, r, S, held, reason",
+    [
+        ([4.0, 9.0], [50.0, 0.5], None, 1, "effective dof"),
+        ([1e-9, 1.0], [50.0, 50.0], None, 0, "lower bound"),
+        ([4.0, 1.0], None, [[40.0, 20.0], [20.0, 10.0]], 1, "not positive definite"),
+    ],
+)
+def test_undetermined_component_is_held_and_the_others_estimated(true, r, S, held, reason):
+    """One group the data cannot determine (too few effective dof, a factor that runs to
+    zero, a singular Helmert matrix): held at the configured value (factor 1) and flagged,
+    no interval; the other group still estimated, inside its own finite interval; the JSON
+    has no non-finite number."""
+    Sigma = np.diag([1e-2, 1e-4])
+    E = np.eye(2, dtype=bool)
+    calls = []
+    est = estimate_components(
+        _fake_fit(true, r, S, calls), np.zeros((4, 2)), Sigma, E, ("a", "b"), 1
+    )
+    assert est.converged and est.held.sum() == 1
+    h = held
+    assert est.held[h] and reason in est.held_reason[h]
+    k = 1 - h
+    assert est.factor[h] == 1.0 and est.sigma[h] == pytest.approx(np.sqrt(Sigma[h, h]))
+    assert est.factor[k] == pytest.approx(true[k], rel=1e-6)
+    lo, hi = est.ci[k]
+    assert 0 < lo < est.sigma[k] < hi < np.inf
+    assert np.all(np.isnan(est.ci[h]))
+    d = est.to_dict()
+    assert d["groups"]["ab"[h]]["ci"] is None and d["groups"]["ab"[h]]["held"]
+    json.dumps(d, allow_nan=False)  # raises on NaN or inf
+    back = NoiseEstimate.from_dict(d)
+    assert list(back.held) == list(est.held) and back.held_reason == est.held_reason
+    assert any(p.startswith(f"group {'ab'[h]}: held at the configured sigma") for p in est.problems)
+    assert len(calls) < 10  # holding does not stall the iteration

@@ -94,3 +94,18 @@ def test_noise_estimation_on_the_real_sessions(path, robust, tmp_path):
     assert noise["groups"]["joints"]["redundancy"] < 0.05 * result["n_poses"]
     assert result["iterations"] < 100  # robust + noise: tens of optimizer iterations
     assert "held" in (tmp_path / "rep" / "report.html").read_text()
+
+
+def test_readme_tiago_command_runs(tmp_path):
+    import re
+    import shlex
+
+    text = (TIAGO.parents[1] / "README.md").read_text()
+    section = re.search(r"### Real data: a TIAGo arm\n(.*?)\n## ", text, re.S)[1]
+    block = re.search(r"```sh\n(.*?)```", section, re.S)[1].replace("\\\n", " ")
+    argv = shlex.split(block.replace("data/tiago/", f"{TIAGO}/"))
+    assert argv[0] == "redcal"
+    r = redcal(*argv[1:], cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    noise = json.loads((tmp_path / "tiago.json").read_text())["noise"]["groups"]
+    assert noise["joints"]["held"] and not noise["tool"]["held"]
