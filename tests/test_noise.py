@@ -240,3 +240,24 @@ def test_undetermined_component_is_held_and_the_others_estimated(true, r, S, hel
     assert list(back.held) == list(est.held) and back.held_reason == est.held_reason
     assert any(p.startswith(f"group {'ab'[h]}: held at the configured sigma") for p in est.problems)
     assert len(calls) < 10  # holding does not stall the iteration
+
+
+@pytest.mark.slow
+def test_realdata_campaign_noise_intervals_cover_200_trials():
+    """The realdata study's simulation (tetra2dof, actuators 2x and probes 0.5x the configured
+    noise, 5% gross outliers, Huber + noise estimation): over 200 campaigns each group's 95%
+    interval covers the true sigma at the nominal rate (99.9% binomial band), nothing is
+    held, and the fits take tens of optimizer iterations. (300 campaigns, `redcal study
+    realdata --coverage 300`: 0.957 and 0.953.)"""
+    from redcal.estimation.parallel import trial_seeds
+    from redcal.studies import realdata
+
+    T = 200
+    tasks = [dict(seed=s, poses=60, held_out=1) for s in trial_seeds(2026, T)]
+    cov = realdata.coverage([realdata.noise_trial(t) for t in tasks])
+    band = stats.binom.ppf([0.0005, 0.9995], T, 0.95) / T
+    print(cov)
+    for g in ("actuators", "probes"):
+        assert band[0] <= cov["covered"][g] <= band[1], cov
+        assert cov["held"][g] == 0.0 and abs(cov["ratio"][g] - 1) < 0.03, cov
+    assert cov["median_iterations"] < 100, cov

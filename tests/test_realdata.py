@@ -11,6 +11,7 @@ from redcal.studies import realdata
 def test_realdata_study_smoke(tmp_path):
     out = tmp_path / "rd"
     args = ["--trials", "1", "--workers", "1", "--poses", "24", "--held-out", "8", "--cv", "2"]
+    args += ["--coverage", "2"]
     assert realdata.main([*args, "--quiet", "--out", str(out)]) == 0
     for name in ("result.json", "compare.json", "validation.json", "summary.json"):
         assert (out / name).exists(), name
@@ -27,3 +28,17 @@ def test_realdata_study_smoke(tmp_path):
     v = first["validation"]
     assert v["rmse"] < v["nominal_rmse"] / 100 and v["coverage_95"] > 0.5
     assert s["campaigns"]["trials"] == 1
+    assert s["noise_coverage"]["trials"] == 2
+    real = s["real_sessions"]
+    assert len(real) == 2
+    for session in real.values():
+        assert set(session) == {"least squares", "huber"}
+        for fit in session.values():
+            assert fit["converged"] and fit["iterations"] < 100
+            for group, d in fit["noise"].items():
+                assert math.isfinite(d["estimate"]) and d["estimate"] > 0, (group, d)
+                if d["held"]:
+                    assert d["ci"] is None and d["held_reason"], (group, d)
+                else:
+                    assert d["ci"][0] < d["estimate"] < d["ci"][1] < math.inf, (group, d)
+            assert not fit["noise"]["tool"]["held"]  # the marker noise is determined
