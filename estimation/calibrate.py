@@ -415,10 +415,11 @@ class Calibrator:
         return ev, x, rows, excluded, iterations, ok
 
     def _fit_noise(self, q, ids, weights, g0) -> CalibrationResult:
-        """Iterative variance-component estimation (``noise.estimate_components``): the
-        start fit at the configured noise (robust when asked, with the rank checks), then
-        least-squares fits of the inliers at each noise iterate, warm-started; the result
-        is the fit (robust when asked) of all poses at the estimated noise."""
+        """Iterative variance-component estimation (``noise.estimate_components``): a
+        least-squares start at the configured noise (with the rank checks; with a robust
+        loss then the robust fit at the residuals' median scale), least-squares fits of the
+        inliers at each noise iterate, warm-started; the result is the fit (robust when
+        asked) of all poses at the estimated noise."""
         groups, E = group_masks(self.model, self.Sigma_as)
         ev, x, rows, excluded, its, ok = self._solve(
             q, ids, self.Sigma_as, weights, g0[self.free], g0, check=True, plain=True
