@@ -38,8 +38,8 @@ Helmert's matrix S_ff indefinite is held at its configured value, as a geodesist
 with an undetermined component (a variance component is estimable only where its
 information is positive): its factor is no longer estimated, the others' scoring
 step solves ``S_ff step_f = q_f - S_fh 1``, and the group reports no interval (its sigma
-is an assumption, not an estimate). Every finished estimate thus has >= HOLD_DOF dof and a
-finite chi-square interval that contains it.
+is an assumption, not an estimate). Every estimated group of a converged estimate thus has
+>= HOLD_DOF dof and a finite chi-square interval that contains it.
 
 With a robust loss the components come from the inliers: the poses whose squared whitened
 residual norm at the current noise lies below chi2(r)'s upper INLIER_TAIL point (r the
@@ -413,23 +413,24 @@ def estimate_components(
     Helmert's (S_ff^-1 (q_f - S_fh 1): REML's Fisher scoring, a few iterations), or
     Förstner's q_g / r_g where that would turn a factor negative; groups the data do not
     determine are held at the configured value (factor 1). Stops when the step and the
-    inliers settle; the last fit is at the returned factors."""
+    inliers settle and the last fit, at the returned factors, holds no further group;
+    ``iterations`` counts the refits."""
     G = len(groups)
     factor, held, reason = np.ones(G), np.zeros(G, bool), [""] * G
     use = None
     if robust:
         factor *= np.clip(robust_scale(e0, redundancy_per_pose), *FACTOR_RANGE)
         use = inlier_cut(e0 / np.sqrt(factor[0]), redundancy_per_pose)
-    f, settled, passes = fit(factor, use), False, 0
-    for it in range(1, max_iter + 1):
-        passes, st = it, f.stats
+    f, settled, done, passes = fit(factor, use), False, False, 0
+    for _ in range(max_iter):
+        st = f.stats
         hold = _hold_candidate(st, ~held) if np.any(~held) else None
         if hold is not None:
             g, why = hold
             held[g], reason[g], factor[g] = True, why, 1.0
-            f = fit(factor, use)
+            f, done, passes = fit(factor, use), False, passes + 1
             continue
-        if np.all(held):
+        if done or np.all(held):  # the last fit is at the settled factors and passes the checks
             settled = True
             break
         idx = np.flatnonzero(~held)
@@ -446,7 +447,7 @@ def estimate_components(
             held[g], factor[g] = True, 1.0
             limit = FACTOR_RANGE[bound == "upper"]
             reason[g] = f"its variance factor ran to the {bound} bound {limit:g}"
-            f = fit(factor, use)
+            f, passes = fit(factor, use), passes + 1
             continue
         factor = new
         new_use = use
@@ -455,10 +456,7 @@ def estimate_components(
             new_use = inlier_cut(f.e / scale, redundancy_per_pose)
         done = np.max(np.abs(step - 1.0)) < tol and (use is None or np.array_equal(new_use, use))
         use = new_use
-        f = fit(factor, use)
-        if done:
-            settled = True
-            break
+        f, passes = fit(factor, use), passes + 1
     st = f.stats
     idx = np.flatnonzero(~held)
     cov = np.zeros((G, G))
