@@ -25,11 +25,14 @@ from redcal.estimation.errors import (
 )
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import (
+    FACTOR_RANGE,
+    ComponentFit,
     NoiseEstimate,
     component_statistics,
+    estimate_components,
     group_masks,
-    group_sigma,
     pose_projectors,
+    robust_scale,
     scaled,
 )
 from redcal.estimation.problem import Prior, Problem, pose_weights
@@ -37,7 +40,6 @@ from redcal.estimation.results import CalibrationResult
 from scipy import stats
 
 G = gtsam.symbol("g", 0)
-NOISE_FLOOR = 1e-6  # smallest variance factor on the configured noise (sigma >= 1e-3 x)
 
 
 def robust_threshold(loss: str, redundancy_per_pose: int) -> float:
@@ -87,7 +89,9 @@ class Calibrator:
         by iterative variance-component estimation (redcal.estimation.noise, Förstner 1979)
         and report the covariance under the estimated noise; the problem's Sigma_as is then
         the starting value (and the configured noise the result compares with). With a
-        robust loss the noise comes from the inliers (poses of robust weight >= 0.5).
+        robust loss the noise comes from the inliers (a chi-square cut on each pose's
+        whitened residual at the current noise, whatever the loss); groups the data do not
+        determine are held at the configured noise and flagged (``NoiseEstimate.held``).
     """
 
     def __init__(
@@ -219,13 +223,23 @@ class Calibrator:
         r = np.linalg.norm(ev.residuals(x, rows), axis=1)
         return robust_weight(loss, self.robust_k, r)
 
-    def _robust_fit(self, problem, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray):
-        """Least squares, then Huber, then the chosen loss: redescending losses (Tukey) need a
-        good start. Per-pose factors use GTSAM's robust noise model; block factors reweight
+    def _robust_fit(
+        self,
+        problem,
+        ev: factors.PoseEvaluator,
+        x: np.ndarray,
+        rows: np.ndarray,
+        warm: bool = False,
+    ):
+        """Least squares (unless ``warm``: x is already a least-squares fit or one of the
+        inliers), then Huber, then the chosen loss: redescending losses (Tukey) need a good
+        start. Per-pose factors use GTSAM's robust noise model; block factors reweight
         their poses from inside (IRLS) until the weights settle."""
         sqrt_w = np.zeros(len(ev.q))
         sqrt_w[rows] = 1.0
-        x, total, ok = self._optimize(self._graph(problem, ev, rows, sqrt_w, None), x)
+        total, ok = 0, True
+        if not warm:
+            x, total, ok = self._optimize(self._graph(problem, ev, rows, sqrt_w, None), x)
         for loss in dict.fromkeys(["huber", self.robust]):
             if self.factors == "pose":
                 x, it, ok = self._optimize(self._graph(problem, ev, rows, None, loss), x)
@@ -264,15 +278,31 @@ class Calibrator:
         fit = self._solve(p, q, ids, p.Sigma_as, weights, g0[p.free], g0, check=True)
         return self._result(*fit, ids).check_finite()
 
-    def _solve(
-        self, problem, q, ids, Sigma_as, weights, x0, g0, check: bool = False, quiet: bool = False
-    ):
-        """One fit of ``problem`` at the reading covariance Sigma_as from x0, the fixed
-        parameters held at g0: (problem fitted, ev, x, rows, excluded, iterations, converged).
-        With ``check``, ``fix="auto"`` chooses the problem fitted and its rank is checked."""
-        ev = factors.PoseEvaluator(
+    @staticmethod
+    def _evaluator(problem, q, Sigma_as, weights, g0) -> factors.PoseEvaluator:
+        """All poses' evaluation for ``problem`` at the reading covariance Sigma_as."""
+        return factors.PoseEvaluator(
             problem.model, q, Sigma_as, problem.free, g0, problem.form, problem.M_c, weights
         )
+
+    def _solve(
+        self,
+        problem,
+        q,
+        ids,
+        Sigma_as,
+        weights,
+        x0,
+        g0,
+        check: bool = False,
+        quiet: bool = False,
+        plain: bool = False,
+    ):
+        """One fit of ``problem`` at the reading covariance Sigma_as from x0, the fixed
+        parameters held at g0 (least squares when ``plain``, even with a robust loss):
+        (problem fitted, ev, x, rows, excluded, iterations, converged). With ``check``,
+        ``fix="auto"`` chooses the problem fitted and its rank is checked."""
+        ev = self._evaluator(problem, q, Sigma_as, weights, g0)
         red0 = ev(x0)
         rows = np.flatnonzero(red0.converged)
         excluded = [ids[i] for i in np.flatnonzero(~red0.converged)]
@@ -295,68 +325,62 @@ class Calibrator:
             x0 = g0[problem.free]
         if check and self.check_rank:
             problem.check_identifiable(red0.H[rows])
-        if self.robust:
+        if self.robust and not plain:
             x, iterations, ok = self._robust_fit(problem, ev, x0, rows)
         else:
             x, iterations, ok = self._optimize(self._graph(problem, ev, rows, None, None), x0)
         return problem, ev, x, rows, excluded, iterations, ok
 
     def _fit_noise(self, q, ids, weights, g0) -> CalibrationResult:
-        """Iterative variance-component estimation (redcal.estimation.noise): fit, estimate
-        each group's variance factor from its residuals, rescale Sigma_as, refit from the
-        last estimate until the factors settle. The step is Helmert's (S^-1 q, REML's
-        Fisher scoring: a few iterations), or Förstner's q_g / r_g where that would turn a
-        factor negative; a factor that falls to NOISE_FLOOR is reported at the bound.
-        With a robust loss: the robust fit picks the inliers (weight >= 0.5), and the noise
-        comes from a least-squares fit of the inliers."""
+        """Iterative variance-component estimation (``noise.estimate_components``): a
+        least-squares start at the configured noise (with the rank checks; with a robust
+        loss then the robust fit at the residuals' median scale), least-squares fits of the
+        inliers at each noise iterate, warm-started; the result is the fit (robust when
+        asked) of all poses at the estimated noise."""
         problem = self.problem
-        groups, E = group_masks(problem.model, problem.Sigma_as)
-        Sigma, total = problem.Sigma_as.copy(), np.ones(len(groups))
-        x, iterations, settled = g0[problem.free], 0, False
-        for it in range(1, self.noise_max_iter + 1):
-            problem, ev, x, rows, excluded, its, ok = self._solve(
-                problem, q, ids, Sigma, weights, x, g0, check=it == 1, quiet=it > 1
-            )
-            iterations += its
-            used, x_in = rows, x
-            if self.robust:
-                used = rows[self._weights(ev, x, rows, self.robust) >= 0.5]
-                x_in, its, _ = self._optimize(self._graph(problem, ev, used, None, None), x)
-                iterations += its
-            st = self._component_statistics(problem, ev, x_in, used)
-            step = st.scoring
-            if np.any(step <= 0):  # Fisher scoring overshoots to <= 0: Förstner's step
-                step = st.factors
-            step = np.maximum(step, NOISE_FLOOR / total)
-            total = total * step
-            Sigma = scaled(Sigma, E, step)
-            if np.max(np.abs(step - 1.0)) < self.noise_tol:
-                settled = True
-                break
-            if np.any(total <= NOISE_FLOOR) and np.all(
-                (np.abs(step - 1.0) < self.noise_tol) | (total <= NOISE_FLOOR)
-            ):
-                break  # a component stuck at the floor: the REML maximum is on the boundary
-        cov = 2.0 * np.linalg.inv(st.S) * np.outer(total, total)
-        noise = NoiseEstimate(
-            groups=groups,
-            sigma=group_sigma(Sigma, E),
-            configured=group_sigma(problem.Sigma_as, E),
-            factor=total,
-            redundancy=st.r,
-            cov_factor=cov,
-            iterations=it,
-            converged=settled,
-            n_poses=len(used),
-            inliers_only=bool(self.robust),
-            at_bound=total <= NOISE_FLOOR * (1 + 1e-9),
+        S0 = problem.Sigma_as
+        groups, E = group_masks(problem.model, S0)
+        problem, ev, x, rows, excluded, its, ok = self._solve(
+            problem, q, ids, S0, weights, g0[problem.free], g0, check=True, plain=True
+        )
+        e0 = ev.residuals(x, rows)
+        if self.robust:  # robust start at the robust scale of the configured noise (a noise
+            # configured 10x off down-weights every pose: IRLS then crawls for hundreds of steps)
+            s = np.clip(robust_scale(e0, problem.model.redundancy), *FACTOR_RANGE)
+            ev = self._evaluator(problem, q, s * S0, weights, g0)
+            x, it_r, _ = self._robust_fit(problem, ev, x, rows, warm=True)
+            its += it_r
+            e0 = ev.residuals(x, rows) * np.sqrt(s)  # whitened at the configured noise
+        state = dict(x=x, iterations=its)
+
+        def fit(factor: np.ndarray, use: np.ndarray | None) -> ComponentFit:
+            ev = self._evaluator(problem, q, scaled(S0, E, factor), weights, g0)
+            used = rows if use is None else rows[use]
+            x, its, _ = self._optimize(self._graph(problem, ev, used, None, None), state["x"])
+            state.update(x=x, iterations=state["iterations"] + its)
+            stats = self._component_statistics(problem, ev, x, used)
+            return ComponentFit(stats, ev.residuals(x, rows))
+
+        noise = estimate_components(
+            fit,
+            e0,
+            S0,
+            E,
+            groups,
+            problem.model.redundancy,
+            robust=bool(self.robust),
+            pose_ids=ids[rows],
+            tol=self.noise_tol,
+            max_iter=self.noise_max_iter,
         )
         noise.warn()
-        if not settled:  # refit at the last estimate, so that the result matches it
-            problem, ev, x, rows, excluded, its, ok = self._solve(
-                problem, q, ids, Sigma, weights, x, g0, quiet=True
-            )
-            iterations += its
+        # the result: all poses at the estimated noise, from the last (inliers') fit
+        ev = self._evaluator(problem, q, scaled(S0, E, noise.factor), weights, g0)
+        if self.robust:  # warm: no least-squares stage through the outliers
+            x, its, ok = self._robust_fit(problem, ev, state["x"], rows, warm=True)
+        else:
+            x, its, ok = self._optimize(self._graph(problem, ev, rows, None, None), state["x"])
+        iterations = state["iterations"] + its
         return self._result(problem, ev, x, rows, excluded, iterations, ok, ids, noise=noise)
 
     def _component_statistics(self, problem, ev, x, rows):
