@@ -285,23 +285,28 @@ class Mechanism:
         return self._fingerprint
 
     # compiled model (eq. 1-2) ------------------------------------------------------
+    def symbolic_blocks(self) -> tuple[tuple[sp.Symbol, ...], list[sp.Matrix], list[sp.Matrix]]:
+        """The arguments (p, q_a, q_c, g) and the blocks of eq. 1-2 as sympy matrices: CORE
+        (f_c, f_s, A_c, B_a, B_c, A_s) and PARAM (L_c, L_s), in order."""
+
+        def jac(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
+            return f.jacobian(sp.Matrix(v)) if v else sp.zeros(f.shape[0], 0)
+
+        args = (*self.p, *self.q_a, *self.q_c, *self.g)
+        core = [
+            self.f_c,
+            self.f_s,
+            jac(self.f_c, self.p),
+            jac(self.f_c, self.q_a),
+            jac(self.f_c, self.q_c),
+            jac(self.f_s, self.p),
+        ]
+        return args, core, [jac(self.f_c, self.g), jac(self.f_s, self.g)]
+
     @property
     def compiled(self) -> Compiled:
         if self._compiled is None:
-
-            def jac(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
-                return f.jacobian(sp.Matrix(v)) if v else sp.zeros(f.shape[0], 0)
-
-            args = (*self.p, *self.q_a, *self.q_c, *self.g)
-            core = [
-                self.f_c,
-                self.f_s,
-                jac(self.f_c, self.p),
-                jac(self.f_c, self.q_a),
-                jac(self.f_c, self.q_c),
-                jac(self.f_s, self.p),
-            ]
-            param = [jac(self.f_c, self.g), jac(self.f_s, self.g)]
+            args, core, param = self.symbolic_blocks()
             self._compiled = Compiled(_compile(args, core), _compile(args, param))
         return self._compiled
 

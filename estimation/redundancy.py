@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from redcal.estimation import kernel as compiled_kernel
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.transforms import Forward, forward, inverse, inverse_jacobians
 
@@ -99,6 +100,21 @@ def _concat(parts: list[Redundancy]) -> Redundancy:
     return Redundancy(*(cat("", n) for n in names), fwd)
 
 
+def _compiled(model, q, g, Sigma_as, form, M_c, warm, jacobians) -> Redundancy:
+    """``redundancy`` on the compiled kernel: the same start, the same result fields."""
+    res = compiled_kernel.solve(
+        model, q, g, Sigma_as, form, M_c, _predicted_start(warm, g), jacobians
+    )
+    n_p, n_c, x = model.n_p, model.n_c, res.x
+    p, q_c = x[:, :n_p], x[:, n_p : n_p + n_c]
+    q_a_fit = x[:, n_p + n_c :] if form == "ml" else q[:, : model.n_a].copy()
+    L_plus = None if res.dx_dg is None else res.dx_dg[:, :n_p]
+    g = np.asarray(g, float)
+    fwd = Forward(p, q_c, q_a_fit, res.fwd_converged, res.iterations, x, L_plus, g=g)
+    fwd.dx_dg = res.dx_dg
+    return Redundancy(res.delta_q, res.H, res.h, p, q_c, q_a_fit, res.converged, fwd)
+
+
 def redundancy(
     model: Mechanism,
     q: np.ndarray,
@@ -108,14 +124,18 @@ def redundancy(
     M_c: np.ndarray | None = None,
     warm: Redundancy | None = None,
     jacobians: bool = True,
+    kernel: str | None = None,
 ) -> Redundancy:
     """Delta_q = h(q_a, q_s, g) - q (eq. 15-16) and H = A^- L^+ + L^- (eq. 20).
 
     ``q`` (K, n_q) are the readings (q_a then q_s). ``warm`` is a previous result on the
     same readings, whose poses start the Newton iterations (the calibration loop).
     With ``jacobians=False`` only Delta_q is computed (H is None), at about half the cost.
+    ``kernel``: ``auto``, ``compiled`` or ``numpy`` (default: REDCAL_KERNEL, see kernel.py).
     """
     q = np.asarray(q, float).reshape(-1, model.n_q)
+    if kernel != "numpy" and compiled_kernel.use_compiled(model, kernel):
+        return _compiled(model, q, g, Sigma_as, form, M_c, warm, jacobians)
     if len(q) > CHUNK:
         parts = []
         for i in range(0, len(q), CHUNK):
@@ -123,7 +143,15 @@ def redundancy(
             w = None if warm is None else _slice(warm, sl)
             parts.append(
                 redundancy(
-                    model, q[sl], g if np.ndim(g) == 1 else g[sl], Sigma_as, form, M_c, w, jacobians
+                    model,
+                    q[sl],
+                    g if np.ndim(g) == 1 else g[sl],
+                    Sigma_as,
+                    form,
+                    M_c,
+                    w,
+                    jacobians,
+                    "numpy",
                 )
             )
         return _concat(parts)

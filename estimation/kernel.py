@@ -1,0 +1,391 @@
+"""The compiled per-pose kernel and the switch between it and the numpy path.
+
+The kernel (``_kernel.c``, an optional C extension built at install) runs the whole per-pose
+loop of ``redundancy.redundancy`` in one compiled routine: the forward transform's Newton
+iterations (eq. 12-13), eq. 14's sensitivity from the last factorisation, the inverse
+transform with a finite M_c (eq. 4-6), eq. 9's inverse Jacobians and H (eq. 20). The model
+blocks of eq. 1-2 come from sympy through symengine's LLVM ``Lambdify``, compiled in-process
+(no C compiler needed at run time) and handed to the kernel as C function pointers.
+
+Which path runs: ``kernel=`` where the library takes it, else ``REDCAL_KERNEL`` in the
+environment, ``auto`` (default: compiled where it can be had, numpy otherwise), ``compiled``
+(an InputError saying why where it cannot) or ``numpy`` (the test oracle). One log line per
+process says which is used.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import pickle
+import platform
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from redcal.estimation.errors import InputError
+from redcal.estimation.mechanism import Mechanism
+
+KERNELS = ("auto", "compiled", "numpy")
+log = logging.getLogger("redcal.kernel")
+
+
+class _Spec(ctypes.Structure):
+    """rc_spec of _kernel.c."""
+
+    _fields_ = [
+        *((n, ctypes.c_int) for n in ("n_p", "n_a", "n_c", "n_s", "n_fc", "n_g")),
+        *((n, ctypes.c_int) for n in ("ml", "finite_mc", "jacobians", "max_iter")),
+        ("xtol", ctypes.c_double),
+        ("etol", ctypes.c_double),
+        *((n, ctypes.c_void_p) for n in ("core", "param", "core_user", "param_user")),
+        *((n, ctypes.c_void_p) for n in ("W", "W_s", "W_c", "E_c", "E_r")),
+    ]
+
+
+_P = ctypes.c_void_p
+
+
+@dataclass
+class _Library:
+    fn: ctypes._CFuncPtr | None
+    reason: str  # why it cannot be had ("" when it can)
+
+
+_LIB: list[_Library] = []
+
+
+def _library() -> _Library:
+    """The C kernel's entry point, loaded once, or the reason it cannot be had."""
+    if _LIB:
+        return _LIB[0]
+    try:
+        import symengine  # noqa: F401
+        from redcal.estimation import _kernel
+    except ImportError as exc:
+        lib = _Library(None, f"not built or not importable ({exc})")
+    else:
+        fn = ctypes.CDLL(_kernel.__file__).rc_redundancy
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.POINTER(_Spec), ctypes.c_long, _P, _P, ctypes.c_long, *[_P] * 5]
+        fn.argtypes += [_P, _P, _P]
+        lib = _Library(fn, "")
+        if not _llvm_available():
+            lib = _Library(None, "symengine was built without LLVM")
+    _LIB.append(lib)
+    return lib
+
+
+def _llvm_available() -> bool:
+    import symengine as se
+
+    try:
+        se.Lambdify([se.Symbol("x")], [se.Symbol("x")], backend="llvm")
+    except (RuntimeError, ValueError):
+        return False
+    return True
+
+
+def choice(kernel: str | None = None) -> str:
+    """The kernel asked for: ``kernel`` if given, else REDCAL_KERNEL, else ``auto``."""
+    source = "kernel"
+    if kernel is None:
+        kernel, source = os.environ.get("REDCAL_KERNEL", "auto") or "auto", "REDCAL_KERNEL"
+    if kernel not in KERNELS:
+        raise InputError(f"{source}={kernel!r}: choose one of {', '.join(KERNELS)}")
+    return kernel
+
+
+def unsupported(model: Mechanism) -> str:
+    """Why the compiled kernel cannot run this model ("" when it can)."""
+    evaluators = ("evaluate", "evaluate_param", "evaluate_all")
+    if any(getattr(type(model), f) is not getattr(Mechanism, f) for f in evaluators):
+        return f"model {model.name} evaluates its blocks numerically (not from sympy)"
+    if model.n_fc < model.n_a + model.n_c:
+        return f"model {model.name} has fewer loop closures than joints"
+    return ""
+
+
+_SAID: set[str] = set()
+
+
+def _say(line: str, level: int = logging.INFO) -> None:
+    if line not in _SAID:
+        _SAID.add(line)
+        log.log(level, line)
+
+
+def use_compiled(model: Mechanism, kernel: str | None = None) -> bool:
+    """Whether the compiled kernel runs this model; ``compiled`` where it cannot be had
+    raises InputError with the reason. Says once which kernel is used."""
+    kernel = choice(kernel)
+    if kernel == "numpy":
+        _say("redcal: kernel numpy (asked for)")
+        return False
+    reason = _library().reason or unsupported(model)
+    if reason:
+        if kernel == "compiled":
+            raise InputError(f"the compiled kernel cannot be had: {reason}")
+        _say(f"redcal: kernel numpy ({reason})", logging.WARNING)
+        return False
+    _say("redcal: kernel compiled (C with symengine LLVM model blocks)")
+    return True
+
+
+# the model blocks, compiled by LLVM ---------------------------------------------------
+@dataclass
+class Blocks:
+    """The LLVM-compiled CORE and PARAM blocks of one model (kept alive with their pointers)."""
+
+    core: object
+    param: object
+    pointers: tuple[int, int, int, int]  # core fn, param fn, core user data, param user data
+
+
+_BLOCKS: dict[str, Blocks] = {}
+
+
+def _cpu() -> str:
+    """What LLVM compiled for: the machine, and the CPU's model and flags where known."""
+    info = ""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+        info = "".join(
+            line for line in text.splitlines(True) if line.startswith(("model name", "flags"))
+        )
+        info = "".join(dict.fromkeys(info.splitlines(True)))  # one CPU's lines
+    except OSError:
+        pass
+    return f"{platform.machine()}|{platform.processor()}|{info}"
+
+
+def cache_dir() -> Path | None:
+    """The user's private cache folder for compiled blocks (0700, owned by the user), or
+    None where it cannot be made so (then nothing is cached on disk)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    d = Path(base) / "redcal" / "kernel"
+    try:
+        d.mkdir(parents=True, exist_ok=True, mode=0o700)
+        st = d.stat()
+    except OSError:
+        return None
+    if st.st_uid != os.getuid() or st.st_mode & 0o077:
+        return None
+    return d
+
+
+def _cache_key(model: Mechanism) -> str:
+    import symengine as se
+
+    text = f"{model.fingerprint}|{_cpu()}|symengine {se.__version__}|{platform.python_version()}"
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _compile(model: Mechanism) -> tuple[object, object]:
+    import symengine as se
+
+    args, core, param = model.symbolic_blocks()
+    sargs = [se.sympify(a) for a in args]
+
+    def llvm(blocks):
+        flat = [se.sympify(e) for b in blocks for e in b]
+        return se.Lambdify(sargs, flat, backend="llvm", cse=True)
+
+    return llvm(core), llvm(param)
+
+
+def _load_or_compile(model: Mechanism) -> tuple[object, object]:
+    """From the private disk cache where it holds this model for this CPU, else compiled
+    and written there atomically (a temporary file renamed into place)."""
+    d = cache_dir()
+    path = None if d is None else d / f"{_cache_key(model)}.pickle"
+    if path is not None and path.is_file():
+        st = path.stat()
+        if st.st_uid == os.getuid() and not st.st_mode & 0o077:
+            try:
+                with path.open("rb") as f:
+                    return pickle.load(f)  # our own file in a folder only we can write
+            except Exception as exc:  # a stale or truncated entry: compile again
+                log.debug("redcal: kernel cache entry %s not used (%s)", path, exc)
+    blocks = _compile(model)
+    if path is not None:
+        try:
+            fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-")
+            with os.fdopen(fd, "wb") as f:
+                pickle.dump(blocks, f)
+            os.replace(tmp, path)
+        except (OSError, pickle.PicklingError) as exc:
+            log.debug("redcal: kernel cache not written (%s)", exc)
+    return blocks
+
+
+def blocks(model: Mechanism) -> Blocks:
+    """The model's compiled blocks, once per process and model fingerprint."""
+    key = model.fingerprint
+    if key not in _BLOCKS:
+        core, param = _load_or_compile(model)
+        (cf, cu), (pf, pu) = core.as_ctypes(), param.as_ctypes()
+        ptr = [ctypes.cast(a, ctypes.c_void_p).value for a in (cf, pf, cu, pu)]
+        _BLOCKS[key] = Blocks(core, param, tuple(ptr))
+    return _BLOCKS[key]
+
+
+# one call --------------------------------------------------------------------------------
+@dataclass
+class Plan:
+    """Everything constant across calls of one problem: sizes, whiteners, eq. 14's constant
+    right-hand sides, the block pointers, as the kernel takes them."""
+
+    spec: _Spec
+    keep: tuple  # arrays the spec points into
+    n_x: int
+
+
+_PLANS: dict[tuple, Plan] = {}
+
+
+def _ptr(a: np.ndarray | None) -> int | None:
+    return None if a is None else a.ctypes.data
+
+
+def plan(
+    model: Mechanism,
+    Sigma_as: np.ndarray,
+    form: str,
+    M_c: np.ndarray | None,
+    jacobians: bool,
+    max_iter: int = 50,
+    xtol: float = 1e-9,
+) -> Plan:
+    """The kernel's setup for one model, noise model and form (cached: an online update
+    calls it for every pose)."""
+    from redcal.estimation.transforms import ETOL, whitener
+
+    Sigma_as = np.asarray(Sigma_as, float)
+    M_c = None if M_c is None else np.asarray(M_c, float)
+    key = (
+        model.fingerprint,
+        id(model),
+        Sigma_as.tobytes(),
+        Sigma_as.shape,
+        form,
+        None if M_c is None else (M_c.tobytes(), M_c.shape),
+        jacobians,
+        max_iter,
+        xtol,
+    )
+    if key in _PLANS:
+        return _PLANS[key]
+    n_a, n_s, n_fc, n_q = model.n_a, model.n_s, model.n_fc, model.n_q
+    W = whitener(Sigma_as, "Sigma_as")
+    W_s = whitener(Sigma_as[n_a:, n_a:], "Sigma_s")
+    W_c = None if M_c is None else np.ascontiguousarray(np.linalg.cholesky(M_c).T)
+    ml = form == "ml"
+    # eq. 14's right-hand sides for the columns of [L_c; L_s] (transforms._forward_parts)
+    if ml:
+        E_c = np.eye(n_fc, n_fc + n_s)
+        E_r = np.hstack([np.zeros((n_q, n_fc)), W[:, n_a:]])
+    elif W_c is None:
+        E_c, E_r = np.eye(n_fc, n_fc + n_s), np.hstack([np.zeros((n_s, n_fc)), W_s])
+    else:
+        E_c = None
+        E_r = np.block([[W_c, np.zeros((n_fc, n_s))], [np.zeros((n_s, n_fc)), W_s]])
+    arrays = [None if a is None else np.ascontiguousarray(a) for a in (W, W_s, W_c, E_c, E_r)]
+    b = blocks(model)
+    spec = _Spec(
+        model.n_p,
+        n_a,
+        model.n_c,
+        n_s,
+        n_fc,
+        len(model.g),
+        int(ml),
+        int(M_c is not None),
+        int(jacobians),
+        max_iter,
+        xtol,
+        ETOL,
+        *b.pointers,
+        *(_ptr(a) for a in arrays),
+    )
+    if len(_PLANS) > 64:
+        _PLANS.clear()
+    out = Plan(spec, (arrays, b), model.n_p + model.n_c + (n_a if ml else 0))
+    _PLANS[key] = out
+    return out
+
+
+@dataclass
+class Result:
+    """The kernel's output for K poses (see rc_redundancy in _kernel.c)."""
+
+    x: np.ndarray  # (K, n_x) the forward transform's state
+    delta_q: np.ndarray  # (K, n_q)
+    h: np.ndarray  # (K, n_q)
+    H: np.ndarray | None  # (K, n_q, n_g)
+    dx_dg: np.ndarray | None  # (K, n_x, n_g)
+    fwd_converged: np.ndarray  # (K,)
+    converged: np.ndarray  # (K,)
+    iterations: np.ndarray  # (K,) forward Newton iterations
+
+
+def run(pl: Plan, q: np.ndarray, g: np.ndarray, x0: np.ndarray) -> Result:
+    """The kernel on readings q (K, n_q) at g ((n_g,) or (K, n_g)) from the states x0."""
+    s = pl.spec
+    K, n_q, n_g = len(q), s.n_a + s.n_s, s.n_g
+    q = np.ascontiguousarray(q, float)
+    g = np.ascontiguousarray(g, float)
+    x = np.array(x0, float, order="C").reshape(K, pl.n_x)
+    dq, h = np.empty((K, n_q)), np.empty((K, n_q))
+    H = np.empty((K, n_q, n_g)) if s.jacobians else None
+    dx_dg = np.empty((K, pl.n_x, n_g)) if s.jacobians else None
+    fwd_ok, ok = np.empty(K, np.uint8), np.empty(K, np.uint8)
+    iters = np.empty(K, np.int_)
+    g_stride = 0 if g.ndim == 1 else n_g
+    status = _library().fn(
+        ctypes.byref(s),
+        K,
+        q.ctypes.data,
+        g.ctypes.data,
+        g_stride,
+        x.ctypes.data,
+        dq.ctypes.data,
+        h.ctypes.data,
+        _ptr(H),
+        _ptr(dx_dg),
+        fwd_ok.ctypes.data,
+        ok.ctypes.data,
+        iters.ctypes.data,
+    )
+    if status:
+        raise MemoryError("the compiled kernel could not allocate its workspace")
+    return Result(x, dq, h, H, dx_dg, fwd_ok.view(bool), ok.view(bool), iters)
+
+
+def solve(
+    model: Mechanism,
+    q: np.ndarray,
+    g: np.ndarray,
+    Sigma_as: np.ndarray,
+    form: str,
+    M_c: np.ndarray | None,
+    x0: np.ndarray | None,
+    jacobians: bool,
+) -> Result:
+    """The kernel for ``redundancy.redundancy``: readings q (K, n_q), starting from x0 (the
+    warm prediction) or, for None, ``transforms.start``'s."""
+    from redcal.estimation import FORMS
+    from redcal.estimation.transforms import start
+
+    if form not in FORMS:
+        raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
+    g = np.asarray(g, float)
+    if g.shape[-1] != len(model.g) or g.ndim > 2 or (g.ndim == 2 and len(g) != len(q)):
+        raise ValueError(f"g has shape {g.shape}, model {model.name} has {len(model.g)} entries")
+    if x0 is None:
+        q_a = q[:, : model.n_a]
+        x0 = np.hstack([*start(model, q_a)] + ([q_a] if form == "ml" else []))
+    return run(plan(model, Sigma_as, form, M_c, jacobians), q, g, x0)

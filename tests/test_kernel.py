@@ -1,0 +1,160 @@
+"""The compiled per-pose kernel against the numpy path (the oracle): the same iterations and
+convergence flags, Delta_q within 1e-9 of max |Delta_q| and H within 1e-12 relative per pose,
+for every built-in family, both forms, finite M_c, warm starts, per-pose g and weights; and
+the switch (REDCAL_KERNEL, kernel=)."""
+
+import os
+
+import numpy as np
+import pytest
+from redcal.estimation import kernel
+from redcal.estimation.errors import InputError
+from redcal.estimation.factors import PoseEvaluator
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.mechanisms import get
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.simulate import random_settings, true_readings
+from redcal.estimation.transforms import reading_covariance
+
+FAMILIES = ("tetra2dof", "planar2r", "hexapod")
+
+
+def _problem(name, K=60, seed=0):
+    """Noisy readings of K random settings at a true geometry, evaluated at nominal."""
+    m = get(name)
+    sc = m.scenario
+    S = reading_covariance(m, sc["sigma_a"], sc["sigma_s"])
+    q = true_readings(m, random_settings(m, K, seed=seed), m.true_geometry())
+    q = q + np.random.default_rng(seed + 1).standard_normal(q.shape) * np.sqrt(np.diag(S))
+    return m, q, S
+
+
+def assert_same(a, b, jacobians=True):
+    """b (compiled) agrees with a (numpy) to the kernel's tolerances."""
+    np.testing.assert_array_equal(a.fwd.iterations, b.fwd.iterations)
+    np.testing.assert_array_equal(a.fwd.converged, b.fwd.converged)
+    np.testing.assert_array_equal(a.converged, b.converged)
+    ok = a.converged
+    assert ok.sum() >= len(ok) // 2  # the comparison covers most poses
+    scale = np.abs(a.delta_q[ok]).max()
+    assert scale > 0
+    assert np.abs(a.delta_q[ok] - b.delta_q[ok]).max() <= 1e-9 * scale
+    assert np.abs(a.fwd.x[ok] - b.fwd.x[ok]).max() <= 1e-9 * np.abs(a.fwd.x[ok]).max()
+    if not jacobians:
+        assert a.H is None and b.H is None
+        return
+    per_pose = np.abs(a.H - b.H).max(axis=(1, 2)) / np.abs(a.H).max(axis=(1, 2))
+    assert per_pose[ok].max() <= 1e-12
+    dx = np.abs(a.fwd.dx_dg - b.fwd.dx_dg).max(axis=(1, 2)) / np.abs(a.fwd.dx_dg).max(axis=(1, 2))
+    assert dx[ok].max() <= 1e-11
+
+
+def test_the_compiled_kernel_is_built_here():
+    """CI must run the compiled path, not fall back silently (unless asked for numpy)."""
+    if os.environ.get("REDCAL_KERNEL") == "numpy":
+        assert not kernel.use_compiled(get("tetra2dof"))
+    else:
+        assert kernel._library().reason == ""
+        assert kernel.use_compiled(get("tetra2dof"))
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+@pytest.mark.parametrize("form", ["ml", "paper"])
+@pytest.mark.parametrize("jacobians", [True, False])
+def test_compiled_equals_numpy(name, form, jacobians):
+    m, q, S = _problem(name)
+    g = m.nominal
+    a = redundancy(m, q, g, S, form, jacobians=jacobians, kernel="numpy")
+    b = redundancy(m, q, g, S, form, jacobians=jacobians, kernel="compiled")
+    assert_same(a, b, jacobians)
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+@pytest.mark.parametrize("form", ["ml", "paper"])
+def test_compiled_equals_numpy_with_finite_M_c(name, form):
+    m, q, S = _problem(name, seed=3)
+    # the closure weighted above the readings: a much weaker one leaves a fit so
+    # ill-conditioned that the numpy path's own one-pose and batched code differ by 1e-11
+    M_c = np.diag(np.linspace(1.0, 100.0, m.n_fc)) / np.diag(S).min()
+    a = redundancy(m, q, m.nominal, S, form, M_c=M_c, kernel="numpy")
+    b = redundancy(m, q, m.nominal, S, form, M_c=M_c, kernel="compiled")
+    assert_same(a, b)
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+def test_warm_starts_and_per_pose_geometry(name):
+    """The calibration loop's warm start (prediction along dx/dg) and one g per pose."""
+    m, q, S = _problem(name, K=40, seed=5)
+    g0 = m.nominal
+    rng = np.random.default_rng(7)
+    G = g0 + 1e-4 * rng.standard_normal((len(q), len(g0))) * m.tolerances
+    prev = {k: redundancy(m, q, g0, S, kernel=k) for k in ("numpy", "compiled")}
+    a = redundancy(m, q, G, S, warm=prev["numpy"], kernel="numpy")
+    b = redundancy(m, q, G, S, warm=prev["compiled"], kernel="compiled")
+    assert_same(a, b)
+    assert a.fwd.iterations.max() <= 2  # really warm
+
+
+def test_failure_masks_agree():
+    """Unreachable and non-finite readings fail on both paths, at the same poses."""
+    m, q, S = _problem("tetra2dof", K=30, seed=9)
+    q[3] = np.nan
+    q[7, 0] = 1e6  # far outside the workspace
+    q[11, 2] = np.inf
+    a = redundancy(m, q, m.nominal, S, kernel="numpy")
+    b = redundancy(m, q, m.nominal, S, kernel="compiled")
+    assert not a.converged[[3, 7, 11]].any()
+    assert_same(a, b)
+
+
+def test_one_pose_equals_numpy():
+    """The online path: one pose per call."""
+    m, q, S = _problem("hexapod", K=3, seed=2)
+    for k in range(len(q)):
+        a = redundancy(m, q[k : k + 1], m.nominal, S, kernel="numpy")
+        b = redundancy(m, q[k : k + 1], m.nominal, S, kernel="compiled")
+        assert_same(a, b)
+
+
+def test_per_pose_weights_through_the_pose_evaluator(monkeypatch):
+    """The factors' whitened rows with known per-pose weights, chosen by REDCAL_KERNEL."""
+    m, q, S = _problem("tetra2dof", K=20, seed=4)
+    free = m.index(m.default_names[:6])
+    w = np.linspace(0.5, 2.0, len(q))
+    rows = np.arange(len(q))
+    out = {}
+    for k in ("numpy", "compiled"):
+        monkeypatch.setenv("REDCAL_KERNEL", k)
+        ev = PoseEvaluator(m, q, S, free, m.nominal, weights=w)
+        out[k] = ev.whitened(m.nominal[free], rows)
+    e, J = out["numpy"]
+    assert np.abs(out["compiled"][0] - e).max() <= 1e-9 * np.abs(e).max()
+    assert np.abs(out["compiled"][1] - J).max() <= 1e-12 * np.abs(J).max()
+
+
+def test_the_switch_names_bad_values(monkeypatch):
+    m, q, S = _problem("planar2r", K=2)
+    monkeypatch.setenv("REDCAL_KERNEL", "fast")
+    with pytest.raises(InputError, match="REDCAL_KERNEL='fast'"):
+        redundancy(m, q, m.nominal, S)
+    with pytest.raises(InputError, match="kernel='gpu'"):
+        redundancy(m, q, m.nominal, S, kernel="gpu")
+
+
+class _Numerical(Mechanism):
+    """A model that evaluates its blocks itself (as a URDF chain does)."""
+
+    def evaluate(self, p, q_a, q_c, g):
+        return super().evaluate(p, q_a, q_c, g)
+
+
+def test_compiled_names_why_it_cannot_be_had(monkeypatch):
+    base = get("planar2r")
+    m = _Numerical(**{f: getattr(base, f) for f in base.__dataclass_fields__ if f[0] != "_"})
+    q = true_readings(base, random_settings(base, 3), base.nominal)
+    S = reading_covariance(base, 1e-3, 1e-3)
+    with pytest.raises(InputError, match="compiled kernel cannot be had: .*numerically"):
+        redundancy(m, q, m.nominal, S, kernel="compiled")
+    monkeypatch.setenv("REDCAL_KERNEL", "auto")  # auto falls back to numpy, same answer
+    a, b = redundancy(m, q, m.nominal, S), redundancy(base, q, base.nominal, S, kernel="numpy")
+    np.testing.assert_allclose(a.delta_q, b.delta_q, rtol=0, atol=1e-12)
