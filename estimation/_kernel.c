@@ -556,6 +556,187 @@ int rc_redundancy(const rc_spec *s, long K, const double *q, const double *g, lo
     return 0;
 }
 
+/* URDF serial chains (urdf.SerialChain, measure "point") --------------------------------
+ * The model blocks of a chain evaluated numerically as urdf.Kinematics does: one pass along
+ * the chain for the frames, then every joint's and parameter's twist (omega, v) in W, so
+ * that a measured point x moves by omega x x + v. Called through the rc_eval signature with
+ * an rc_chain as user data, in = (p, q_a, g) (no q_c): which = 0 gives the CORE blocks
+ * (f_c = p - q_a, f_s, A_c = I, B_a = -I, A_s), which = 1 the PARAM blocks (L_c = 0, L_s). */
+enum { EL_FIXED = 0, EL_REVOLUTE = 1, EL_PRISMATIC = 2 };
+
+typedef struct {
+    int n_el, n_pts, n_a, n_g, which;
+    /* per element: type, q column, offset column, xyz columns (3), rpy columns (3); -1: none */
+    const int *el_int;   /* (n_el, 9) */
+    const double *el;    /* (n_el, 9): xyz0, rpy0, axis */
+    const int *tool_idx; /* (n_pts, 3), -1: the constant */
+    const double *tool0; /* (n_pts, 3) */
+} rc_chain;
+
+static void rpy_matrix(const double *rpy, double *R) {
+    double cr = cos(rpy[0]), sr = sin(rpy[0]), cp = cos(rpy[1]), sp = sin(rpy[1]);
+    double cy = cos(rpy[2]), sy = sin(rpy[2]);
+    R[0] = cy * cp, R[1] = cy * sp * sr - sy * cr, R[2] = cy * sp * cr + sy * sr;
+    R[3] = sy * cp, R[4] = sy * sp * sr + cy * cr, R[5] = sy * sp * cr - cy * sr;
+    R[6] = -sp, R[7] = cp * sr, R[8] = cp * cr;
+}
+
+static void mat3(const double *A, const double *B, double *C) { /* C = A B (C may not alias) */
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++)
+            C[3 * i + j] = A[3 * i] * B[j] + A[3 * i + 1] * B[3 + j] + A[3 * i + 2] * B[6 + j];
+}
+
+static void matvec3(const double *A, const double *x, double *y) {
+    for (int i = 0; i < 3; i++) y[i] = A[3 * i] * x[0] + A[3 * i + 1] * x[1] + A[3 * i + 2] * x[2];
+}
+
+static void cross3(const double *a, const double *b, double *c) {
+    c[0] = a[1] * b[2] - a[2] * b[1];
+    c[1] = a[2] * b[0] - a[0] * b[2];
+    c[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+/* Rodrigues, as urdf.axis_rotation: I + s S + (1 - c) S S */
+static void axis_rotation(const double *a, double angle, double *R) {
+    double S[9] = {0.0, -a[2], a[1], a[2], 0.0, -a[0], -a[1], a[0], 0.0}, SS[9];
+    mat3(S, S, SS);
+    double s = sin(angle), c = 1.0 - cos(angle);
+    for (int i = 0; i < 9; i++) R[i] = (i % 4 == 0 ? 1.0 : 0.0) + s * S[i] + c * SS[i];
+}
+
+static void twist_to_world(const double *R_pre, const double *t_pre, const double *w,
+                           const double *v, double *wW, double *vW) {
+    double c[3];
+    matvec3(R_pre, w, wW);
+    matvec3(R_pre, v, vW);
+    cross3(wW, t_pre, c);
+    for (int i = 0; i < 3; i++) vW[i] -= c[i];
+}
+
+void rc_chain_eval(double *out, const double *in, void *user) {
+    const rc_chain *ch = (const rc_chain *)user;
+    int n_a = ch->n_a, n_g = ch->n_g, n_s = 3 * ch->n_pts, params = ch->which == 1;
+    const double *theta = in, *q_a = in + n_a, *g = in + 2 * n_a;
+    /* on the stack (the kernel may run in several threads): per element R_pre, t_pre, R_o,
+     * rpy, xyz; the twists of the joints (n_a, 3) and parameters (n_g, 3); the points */
+    double work[27 * ch->n_el + 6 * (n_a + n_g) + n_s];
+    double *frames = work, *w_q = work + 27 * ch->n_el, *v_q = w_q + 3 * n_a;
+    double *w_g = v_q + 3 * n_a, *v_g = w_g + 3 * n_g, *pts = v_g + 3 * n_g;
+    double R[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1}, t[3] = {0, 0, 0}, T[9], dt[3];
+    for (int k = 0; k < ch->n_el; k++) {
+        const int *ei = ch->el_int + 9 * k;
+        const double *e = ch->el + 9 * k;
+        double *f = frames + 27 * k, *R_o = f + 12, *rpy = f + 21, *xyz = f + 24;
+        for (int c = 0; c < 3; c++) {
+            xyz[c] = ei[3 + c] < 0 ? e[c] : g[ei[3 + c]];
+            rpy[c] = ei[6 + c] < 0 ? e[3 + c] : g[ei[6 + c]];
+        }
+        rpy_matrix(rpy, R_o);
+        memcpy(f, R, sizeof R);
+        memcpy(f + 9, t, sizeof t);
+        matvec3(R, xyz, dt);
+        for (int c = 0; c < 3; c++) t[c] += dt[c];
+        mat3(R, R_o, T);
+        memcpy(R, T, sizeof R);
+        if (ei[0] == EL_FIXED) continue;
+        double q = theta[ei[1]] + (ei[2] < 0 ? 0.0 : g[ei[2]]);
+        if (ei[0] == EL_REVOLUTE) {
+            double Ra[9];
+            axis_rotation(e + 6, q, Ra);
+            mat3(R, Ra, T);
+            memcpy(R, T, sizeof R);
+        } else {
+            double shift[3] = {q * e[6], q * e[7], q * e[8]};
+            matvec3(R, shift, dt);
+            for (int c = 0; c < 3; c++) t[c] += dt[c];
+        }
+    }
+    /* the measured points */
+    int n_pts = ch->n_pts;
+    for (int j = 0; j < n_pts; j++) {
+        double tool[3];
+        for (int c = 0; c < 3; c++) {
+            int idx = ch->tool_idx[3 * j + c];
+            tool[c] = idx < 0 ? ch->tool0[3 * j + c] : g[idx];
+        }
+        matvec3(R, tool, pts + 3 * j);
+        for (int c = 0; c < 3; c++) pts[3 * j + c] += t[c];
+    }
+    /* the twists of the joints (and parameters) in W */
+    memset(w_q, 0, sizeof(double) * 6 * (n_a + n_g));
+    for (int k = 0; k < ch->n_el; k++) {
+        const int *ei = ch->el_int + 9 * k;
+        const double *e = ch->el + 9 * k;
+        const double *f = frames + 27 * k, *R_pre = f, *t_pre = f + 9, *R_o = f + 12;
+        const double *rpy = f + 21, *xyz = f + 24;
+        if (ei[0] != EL_FIXED) {
+            double axis[3], w[3] = {0, 0, 0}, v[3];
+            matvec3(R_o, e + 6, axis);
+            if (ei[0] == EL_REVOLUTE) {
+                memcpy(w, axis, sizeof w);
+                cross3(axis, xyz, v);
+                for (int c = 0; c < 3; c++) v[c] = -v[c];
+            } else {
+                memcpy(v, axis, sizeof v);
+            }
+            twist_to_world(R_pre, t_pre, w, v, w_q + 3 * ei[1], v_q + 3 * ei[1]);
+            if (params && ei[2] >= 0)
+                twist_to_world(R_pre, t_pre, w, v, w_g + 3 * ei[2], v_g + 3 * ei[2]);
+        }
+        if (!params) continue;
+        for (int c = 0; c < 3; c++)
+            if (ei[3 + c] >= 0) {
+                double zero[3] = {0, 0, 0}, unit[3] = {0, 0, 0};
+                unit[c] = 1.0;
+                twist_to_world(R_pre, t_pre, zero, unit, w_g + 3 * ei[3 + c], v_g + 3 * ei[3 + c]);
+            }
+        if (ei[6] >= 0) {
+            /* dR_o/dyaw = [e_z]x R_o, dR_o/dpitch = [Rz e_y]x R_o, dR_o/droll = [Rz Ry e_x]x R_o */
+            double a[3] = {0.0, 0.0, rpy[2]}, b[3] = {0.0, rpy[1], rpy[2]}, Rz[9], Rzy[9];
+            rpy_matrix(a, Rz);
+            rpy_matrix(b, Rzy);
+            double ws[3][3] = {{Rzy[0], Rzy[3], Rzy[6]}, {Rz[1], Rz[4], Rz[7]}, {0.0, 0.0, 1.0}};
+            for (int c = 0; c < 3; c++) {
+                double v[3];
+                cross3(ws[c], xyz, v);
+                for (int i = 0; i < 3; i++) v[i] = -v[i];
+                twist_to_world(R_pre, t_pre, ws[c], v, w_g + 3 * ei[6 + c], v_g + 3 * ei[6 + c]);
+            }
+        }
+    }
+    /* the blocks */
+    if (!params) {
+        double *f_c = out, *f_s = out + n_a, *A_c = f_s + n_s, *B_a = A_c + n_a * n_a;
+        double *A_s = B_a + n_a * n_a;
+        for (int i = 0; i < n_a; i++) f_c[i] = theta[i] - q_a[i];
+        memcpy(f_s, pts, sizeof(double) * n_s);
+        memset(A_c, 0, sizeof(double) * 2 * n_a * n_a);
+        for (int i = 0; i < n_a; i++) A_c[i * n_a + i] = 1.0, B_a[i * n_a + i] = -1.0;
+        for (int j = 0; j < n_pts; j++)
+            for (int i = 0; i < n_a; i++) {
+                double c[3];
+                cross3(w_q + 3 * i, pts + 3 * j, c);
+                for (int r = 0; r < 3; r++) A_s[(3 * j + r) * n_a + i] = c[r] + v_q[3 * i + r];
+            }
+        return;
+    }
+    double *L_c = out, *L_s = out + (size_t)n_a * n_g;
+    memset(L_c, 0, sizeof(double) * n_a * n_g);
+    for (int j = 0; j < n_pts; j++) {
+        for (int i = 0; i < n_g; i++) {
+            double c[3];
+            cross3(w_g + 3 * i, pts + 3 * j, c);
+            for (int r = 0; r < 3; r++) L_s[(3 * j + r) * n_g + i] = c[r] + v_g[3 * i + r];
+        }
+        for (int b = 0; b < 3; b++) {
+            int idx = ch->tool_idx[3 * j + b];
+            if (idx >= 0)
+                for (int r = 0; r < 3; r++) L_s[(3 * j + r) * n_g + idx] = R[3 * r + b];
+        }
+    }
+}
+
 static struct PyModuleDef module = {
     PyModuleDef_HEAD_INIT, "_kernel", "The compiled per-pose kernel (loaded by ctypes).", -1,
     NULL, NULL, NULL, NULL, NULL};

@@ -51,8 +51,9 @@ _P = ctypes.c_void_p
 
 @dataclass
 class _Library:
-    fn: ctypes._CFuncPtr | None
+    fn: ctypes._CFuncPtr | None  # rc_redundancy
     reason: str  # why it cannot be had ("" when it can)
+    chain: ctypes._CFuncPtr | None = None  # rc_chain_eval
 
 
 _LIB: list[_Library] = []
@@ -72,7 +73,7 @@ def _library() -> _Library:
         fn.restype = ctypes.c_int
         fn.argtypes = [ctypes.POINTER(_Spec), ctypes.c_long, _P, _P, ctypes.c_long, *[_P] * 5]
         fn.argtypes += [_P, _P, _P]
-        lib = _Library(fn, "")
+        lib = _Library(fn, "", ctypes.CDLL(_kernel.__file__).rc_chain_eval)
         if not _llvm_available():
             lib = _Library(None, "symengine was built without LLVM")
     _LIB.append(lib)
@@ -99,11 +100,25 @@ def choice(kernel: str | None = None) -> str:
     return kernel
 
 
+def _chain(model: Mechanism):
+    """The model's ``urdf.Kinematics`` where it is a URDF chain, else None."""
+    if type(model) is Mechanism:
+        return None
+    from redcal.estimation.urdf import SerialChain
+
+    return model.kinematics if isinstance(model, SerialChain) else None
+
+
 def unsupported(model: Mechanism) -> str:
-    """Why the compiled kernel cannot run this model ("" when it can)."""
-    evaluators = ("evaluate", "evaluate_param", "evaluate_all")
-    if any(getattr(type(model), f) is not getattr(Mechanism, f) for f in evaluators):
-        return f"model {model.name} evaluates its blocks numerically (not from sympy)"
+    """Why the compiled kernel cannot run this model ("" when it can): sympy-defined models
+    and URDF chains that measure points run on it."""
+    if _chain(model) is not None:
+        if model.measure != "point":
+            return f"URDF chain {model.name} measures a {model.measure} (points only compiled)"
+    else:
+        evaluators = ("evaluate", "evaluate_param", "evaluate_all")
+        if any(getattr(type(model), f) is not getattr(Mechanism, f) for f in evaluators):
+            return f"model {model.name} evaluates its blocks numerically (not from sympy)"
     if model.n_fc < model.n_a + model.n_c:
         return f"model {model.name} has fewer loop closures than joints"
     return ""
@@ -140,7 +155,7 @@ def use_compiled(model: Mechanism, kernel: str | None = None) -> bool:
 class Blocks:
     """The LLVM-compiled CORE and PARAM blocks of one model (kept alive with their pointers)."""
 
-    core: object
+    core: object  # what the pointers point into: LLVM Lambdify objects or rc_chain structs
     param: object
     pointers: tuple[int, int, int, int]  # core fn, param fn, core user data, param user data
 
@@ -222,9 +237,50 @@ def _load_or_compile(model: Mechanism) -> tuple[object, object]:
     return blocks
 
 
+class _Chain(ctypes.Structure):
+    """rc_chain of _kernel.c: a URDF chain as the kernel's chain evaluator takes it."""
+
+    _fields_ = [
+        *((n, ctypes.c_int) for n in ("n_el", "n_pts", "n_a", "n_g", "which")),
+        *((n, ctypes.c_void_p) for n in ("el_int", "el", "tool_idx", "tool0")),
+    ]
+
+
+_JOINT_TYPES = {"fixed": 0, "revolute": 1, "continuous": 1, "prismatic": 2}
+
+
+def _chain_blocks(model: Mechanism, kin) -> Blocks:
+    """The compiled chain evaluator (rc_chain_eval) set up for one URDF chain: its elements'
+    types, columns in p and g (-1: a constant) and constants, and the measured points."""
+
+    def cols(idx):
+        return [-1, -1, -1] if idx is None else list(idx)
+
+    ints = np.array(
+        [
+            [_JOINT_TYPES[e.type], -1 if e.q is None else e.q, -1 if e.offset is None else e.offset]
+            + cols(e.xyz)
+            + cols(e.rpy)
+            for e in kin.elements
+        ],
+        np.intc,
+    )
+    dbl = np.array([[*e.xyz0, *e.rpy0, *e.axis] for e in kin.elements], float)
+    tool_idx = np.array([cols(idx) for idx in kin.tool], np.intc).reshape(-1, 3)
+    tool0 = np.ascontiguousarray(kin.tool0, float)
+    arrays = (ints, dbl, tool_idx, tool0)
+    n = (len(kin.elements), len(tool0), model.n_a, len(model.g))
+    chains = [_Chain(*n, which, *(a.ctypes.data for a in arrays)) for which in (0, 1)]
+    fn = ctypes.cast(_library().chain, ctypes.c_void_p).value
+    user = [ctypes.addressof(c) for c in chains]
+    return Blocks(chains, arrays, (fn, fn, *user))
+
+
 def blocks(model: Mechanism) -> Blocks:
     """The model's compiled blocks, once per process and model fingerprint."""
     key = model.fingerprint
+    if key not in _BLOCKS and _chain(model) is not None:
+        _BLOCKS[key] = _chain_blocks(model, _chain(model))
     if key not in _BLOCKS:
         core, param = _load_or_compile(model)
         (cf, cu), (pf, pu) = core.as_ctypes(), param.as_ctypes()

@@ -13,8 +13,11 @@ from redcal.estimation.factors import PoseEvaluator
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.mechanisms import get
 from redcal.estimation.redundancy import redundancy
-from redcal.estimation.simulate import random_settings, true_readings
+from redcal.estimation.simulate import random_settings, simulate, true_readings
 from redcal.estimation.transforms import reading_covariance
+from redcal.estimation.urdf import build_chain, read_chain
+
+from tests.robots import ROBOTS, robot_urdf
 
 FAMILIES = ("tetra2dof", "planar2r", "hexapod")
 
@@ -93,6 +96,49 @@ def test_warm_starts_and_per_pose_geometry(name):
     b = redundancy(m, q, G, S, warm=prev["compiled"], kernel="compiled")
     assert_same(a, b)
     assert a.fwd.iterations.max() <= 2  # really warm
+
+
+def _arm(name, level, tool, measure="point"):
+    _, base_link, tip_link = ROBOTS[name]
+    path = robot_urdf(name)
+    return build_chain(
+        read_chain(path, base_link, tip_link),
+        level=level,
+        base=level == "full",
+        tool=np.array(tool, float),
+        measure=measure,
+        sensors=["x", "y", "z", "rx", "ry", "rz"] if measure == "pose" else None,
+        urdf=path,
+        base_link=base_link,
+        tip_link=tip_link,
+    )
+
+
+@pytest.mark.parametrize(
+    "name, level, tool",
+    [
+        ("panda", "full", [[0.0, 0.0, 0.05]]),  # the scaling study's 58 parameters
+        ("ur5", "joint_offset", [[0.01, 0.02, 0.08], [-0.05, 0.0, 0.1]]),  # two points
+    ],
+)
+@pytest.mark.parametrize("form", ["ml", "paper"])
+def test_urdf_chains_compiled_equal_numpy(name, level, tool, form):
+    """The compiled chain evaluator (a URDF arm's blocks are numerical, not sympy)."""
+    m = _arm(name, level, tool)
+    S = reading_covariance(m, 1e-4, 1e-4)
+    rng = np.random.default_rng(11)
+    g = m.nominal + 0.5 * m.tolerances * rng.standard_normal(len(m.g))
+    q = simulate(m, random_settings(m, 40, seed=3), g, S, seed=4)
+    a = redundancy(m, q, m.nominal, S, form, kernel="numpy")
+    b = redundancy(m, q, m.nominal, S, form, kernel="compiled")
+    assert_same(a, b)
+
+
+def test_urdf_pose_measurement_stays_on_numpy():
+    """A tip pose (rotation vector) is not compiled: ``compiled`` says so, ``auto`` runs."""
+    m = _arm("ur5", "joint_offset", [[0.0, 0.0, 0.05]], measure="pose")
+    assert "measures a pose" in kernel.unsupported(m)
+    assert not kernel.use_compiled(m, "auto")
 
 
 def test_failure_masks_agree():
