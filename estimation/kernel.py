@@ -115,6 +115,8 @@ def unsupported(model: Mechanism) -> str:
     if _chain(model) is not None:
         if model.measure != "point":
             return f"URDF chain {model.name} measures a {model.measure} (points only compiled)"
+        if 3 * len(model.kinematics.tool0) != model.n_s:
+            return f"URDF chain {model.name} names {model.n_s} sensors for its measured points"
     else:
         evaluators = ("evaluate", "evaluate_param", "evaluate_all")
         if any(getattr(type(model), f) is not getattr(Mechanism, f) for f in evaluators):

@@ -48,8 +48,8 @@ def assert_same(a, b, jacobians=True):
         return
     per_pose = np.abs(a.H - b.H).max(axis=(1, 2)) / np.abs(a.H).max(axis=(1, 2))
     assert per_pose[ok].max() <= 1e-12
-    dx = np.abs(a.fwd.dx_dg - b.fwd.dx_dg).max(axis=(1, 2)) / np.abs(a.fwd.dx_dg).max(axis=(1, 2))
-    assert dx[ok].max() <= 1e-11
+    dx = np.abs(a.fwd.dx_dg - b.fwd.dx_dg)[ok].max()  # the warm start's sensitivity
+    assert dx <= 1e-11 * np.abs(a.fwd.dx_dg[ok]).max()  # (zero for a chain's paper form)
 
 
 def test_the_compiled_kernel_is_built_here():
@@ -107,7 +107,9 @@ def _arm(name, level, tool, measure="point"):
         base=level == "full",
         tool=np.array(tool, float),
         measure=measure,
-        sensors=["x", "y", "z", "rx", "ry", "rz"] if measure == "pose" else None,
+        sensors=["x", "y", "z", "rx", "ry", "rz"]
+        if measure == "pose"
+        else [f"{a}{i + 1}" for i in range(len(tool)) for a in "xyz"],
         urdf=path,
         base_link=base_link,
         tip_link=tip_link,
