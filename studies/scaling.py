@@ -58,6 +58,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from redcal.estimation import kernel  # noqa: E402
 from redcal.estimation.calibrate import Calibrator  # noqa: E402
 from redcal.estimation.io import write_json, write_table  # noqa: E402
 from redcal.estimation.joint import solve_joint_gtsam, solve_joint_scipy  # noqa: E402
@@ -125,19 +126,49 @@ class Data:
         self.idx = self.model.index(self.free)
 
 
+def _kernels(model) -> tuple[str, ...]:
+    """The kernels a Delta_q + H row is timed on: numpy, and compiled where it can be had."""
+    return ("numpy", "compiled") if kernel.use_compiled(model, "auto") else ("numpy",)
+
+
+def _both(fn: Callable[[str], object], model, K: int, repeats: int) -> dict:
+    """fn(kernel) timed on each kernel of ``_kernels``, the repeats interleaved so that both
+    see the same load: the row is the compiled kernel's (numpy's where it cannot be had), with
+    both kernels' medians and their ratio. The results must agree (same convergence)."""
+    kernels = _kernels(model)
+    times: dict[str, list[float]] = {k: [] for k in kernels}
+    outs = {k: fn(k) for k in kernels}  # once untimed: the compiled model blocks
+    while len(times[kernels[0]]) < repeats and sum(map(sum, times.values())) < BUDGET:
+        for k in kernels:
+            t = time.perf_counter()
+            outs[k] = fn(k)
+            times[k].append(time.perf_counter() - t)
+    assert all(o.converged.all() for o in outs.values())
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    main = kernels[-1]
+    row = dict(
+        median_s=med[main],
+        min_s=float(min(times[main])),
+        repeats=len(times[main]),
+        us_per_pose=1e6 * med[main] / K,
+        kernel=main,
+        numpy_us_per_pose=1e6 * med["numpy"] / K,
+    )
+    if main == "compiled":
+        row["compiled_us_per_pose"] = 1e6 * med["compiled"] / K
+        row["kernel_speedup"] = med["numpy"] / med["compiled"]
+    return row
+
+
 def bench_H(data: Data, K: int, repeats: int) -> dict:
     m, q = data.model, data.q[:K]
-    med, best, n, red = _time(lambda: redundancy(m, q, m.nominal, data.Sigma), repeats)
-    assert red.converged.all()
-    return dict(median_s=med, min_s=best, repeats=n, us_per_pose=1e6 * med / K)
+    return _both(lambda k: redundancy(m, q, m.nominal, data.Sigma, kernel=k), m, K, repeats)
 
 
 def bench_H_warm(data: Data, K: int, repeats: int) -> dict:
     m, q, g = data.model, data.q[:K], data.model.true_geometry()
-    prev = redundancy(m, q, g + 1e-4, data.Sigma)
-    med, best, n, red = _time(lambda: redundancy(m, q, g, data.Sigma, warm=prev), repeats)
-    assert red.converged.all()
-    return dict(median_s=med, min_s=best, repeats=n, us_per_pose=1e6 * med / K)
+    prev = {k: redundancy(m, q, g + 1e-4, data.Sigma, kernel=k) for k in _kernels(m)}
+    return _both(lambda k: redundancy(m, q, g, data.Sigma, warm=prev[k], kernel=k), m, K, repeats)
 
 
 def time_fit(cal: Calibrator, q: np.ndarray, repeats: int) -> tuple[dict, object]:
@@ -219,8 +250,12 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
     times = np.array(times)
     seg = oc.segments[-1]
     x = oc.estimate
+    one = data.q[K : K + 50]
     parts = dict(
-        linearise=lambda i: redundancy(data.model, data.q[K + i : K + i + 1], x, data.Sigma),
+        linearise=lambda i: redundancy(data.model, one[i : i + 1], x, data.Sigma),
+        linearise_numpy=lambda i: redundancy(
+            data.model, one[i : i + 1], x, data.Sigma, kernel="numpy"
+        ),
         isam2=lambda i: oc._swap(seg),
         covariance=lambda i: oc.covariance(),
     )
@@ -323,17 +358,21 @@ def bench_urdf(sizes: dict, seed: int, repeats: int) -> list[dict]:
     rows = [dict(method="urdf_build", K=0, median_s=time.perf_counter() - t0, repeats=1)]
     dependent = practical(model, q[:200, : model.n_a], model.nominal, S).dependent
     for K in sizes.get("urdf_H", []):
-        med, best, n, red = _time(lambda K=K: redundancy(model, q[:K], g, S), repeats)
-        assert red.converged.all()
-        rows.append(dict(method="urdf_H", K=K, median_s=med, min_s=best, repeats=n))
-        prev = redundancy(model, q[:K], g + 1e-6, S)
-        med, best, n, _ = _time(lambda K=K, p=prev: redundancy(model, q[:K], g, S, warm=p), repeats)
-        rows.append(dict(method="urdf_H_warm", K=K, median_s=med, min_s=best, repeats=n))
+        row = _both(lambda k, K=K: redundancy(model, q[:K], g, S, kernel=k), model, K, repeats)
+        rows.append(dict(method="urdf_H", K=K, **row))
+        prev = {k: redundancy(model, q[:K], g + 1e-6, S, kernel=k) for k in _kernels(model)}
+        row = _both(
+            lambda k, K=K, prev=prev: redundancy(model, q[:K], g, S, warm=prev[k], kernel=k),
+            model,
+            K,
+            repeats,
+        )
+        rows.append(dict(method="urdf_H_warm", K=K, **row))
     cal = Calibrator(model, fix=dependent, Sigma_as=S)
     for K in sizes.get("urdf_batch", []):
         rows.append(dict(method="urdf_batch", K=K, **time_fit(cal, q[:K], repeats)[0]))
     for r in rows:
-        if r["K"]:
+        if r["K"] and "us_per_pose" not in r:
             r["us_per_pose"] = 1e6 * r["median_s"] / r["K"]
     return rows
 
@@ -510,13 +549,19 @@ def table(summary: dict) -> str:
                 f"{r['ms_per_update']:.2f} ms/update, mean {1e3 * r['mean_s']:.2f}, "
                 f"{int(r['relinearizations'])} relinearisations, {int(r['checkpoints'])} "
                 f"checkpoints ({r['save_ms']:.1f} ms each); parts: linearise "
-                f"{r['linearise_ms']:.2f}, iSAM2 {r['isam2_ms']:.2f}, "
+                f"{r['linearise_ms']:.3f} (numpy {r['linearise_numpy_ms']:.3f}), "
+                f"iSAM2 {r['isam2_ms']:.2f}, "
                 f"covariance {r['covariance_ms']:.2f} ms"
             )
         if r["method"] == "stream":
             notes.append(
                 f"redcal online -: {r['poses_per_s']:.0f} poses/s overall, "
                 f"{r['stream_poses_per_s']:.0f} while streaming, {int(r['updates'])} updates"
+            )
+        if pd.notna(r.get("kernel_speedup", np.nan)):
+            notes.append(
+                f"compiled {r['compiled_us_per_pose']:.3g} | numpy "
+                f"{r['numpy_us_per_pose']:.3g} us/pose = {r['kernel_speedup']:.1f}x"
             )
         if "vs_batch_std" in r and pd.notna(r.get("vs_batch_std")):
             notes.append(f"{r['vs_batch_std']:.1e} std from batch")
@@ -528,9 +573,15 @@ def table(summary: dict) -> str:
             f"{per_pose} {int(r['repeats']):>4}  {'; '.join(notes)}"
         )
     for r in summary.get("hexapod", {}).get("rows", []):
+        notes = ""
+        if pd.notna(r.get("kernel_speedup", np.nan)):
+            notes = (
+                f"  compiled {r['compiled_us_per_pose']:.3g} | numpy "
+                f"{r['numpy_us_per_pose']:.3g} us/pose = {r['kernel_speedup']:.1f}x"
+            )
         lines.append(
             f"{'hexapod ' + r['method']:<12} {int(r['K']):>7} {r['median_s']:>10.4g} "
-            f"{r['us_per_pose']:>9.3g} {int(r['repeats']):>4}"
+            f"{r['us_per_pose']:>9.3g} {int(r['repeats']):>4}{notes}"
         )
     h = summary["headline"]
     ratio = h.get("joint_scipy_over_batch_K1000")

@@ -304,3 +304,6 @@ def test_scaling_hexapod_case_runs():
     out = run_hexapod(sizes=dict(H=[40], H_warm=[40], batch=[80]), repeats=1, log=lambda *a: None)
     assert [r["method"] for r in out["rows"]] == ["H", "H_warm", "batch"]
     assert out["rows"][-1]["converged"] and all(r["us_per_pose"] > 0 for r in out["rows"])
+    for r in out["rows"][:2]:  # Delta_q + H on both kernels, side by side
+        assert r["kernel"] == "compiled" and r["numpy_us_per_pose"] > 0
+        assert r["kernel_speedup"] == pytest.approx(r["numpy_us_per_pose"] / r["us_per_pose"])
