@@ -35,6 +35,10 @@ typedef struct {
     const double *W_c;  /* (n_fc, n_fc) Cholesky factor of M_c, transposed */
     const double *E_c;  /* (m_c, n_k) eq. 14's constant right-hand side of the constraints */
     const double *E_r;  /* (m_r, n_k) and of the residuals; n_k = n_fc + n_s */
+    /* transforms.start's default start for a cold call: 1 the first-order map
+     * (p, q_c) = x_0 + M (q_a - q_a0), 2 the constant x_0 = (p0, q_c0) */
+    int start;
+    const double *st_qa0, *st_x0, *st_M;  /* (n_a), (n_p + n_c), (n_p + n_c, n_a) */
 } rc_spec;
 
 /* dense helpers ---------------------------------------------------------------------- */
@@ -528,28 +532,44 @@ static int pose(const rc_spec *s, rc_work *w, const double *q, const double *g, 
     return conv;
 }
 
+/* the default start of a cold call (transforms.start), and q_a' = q_a for the ml form */
+static void cold_start(const rc_spec *s, const double *q, double *x) {
+    int n = s->n_p + s->n_c, n_a = s->n_a;
+    memcpy(x, s->st_x0, sizeof(double) * n);
+    if (s->start == 1)
+        for (int i = 0; i < n; i++) {
+            const double *M = s->st_M + (size_t)i * n_a;
+            double acc = 0.0;
+            for (int j = 0; j < n_a; j++) acc += (q[j] - s->st_qa0[j]) * M[j];
+            x[i] += acc;
+        }
+    if (s->ml) memcpy(x + n, q, sizeof(double) * n_a);
+}
+
 /* The entry point: K poses of readings q (K, n_q) at g (K, n_g; g_stride 0: one g for all),
- * starting from x (K, n_x), overwritten with the solutions. Writes dq, h (K, n_q), H
- * (K, n_q, n_g) and dx_dg (K, n_x, n_g) (with jacobians), the flags fwd_ok (the forward
- * transform converged) and conv (both transforms), and the forward iterations. Returns 0,
- * or -1 when out of memory. */
+ * from the states x (K, n_x) (with ``cold``: from the spec's start), overwritten with the
+ * solutions. Writes, one block after the other in ``out``, dq and h (K, n_q), and with
+ * jacobians H (K, n_q, n_g) and dx_dg (K, n_x, n_g); in ``flags`` (3, K) whether the forward
+ * transform converged, whether both did, and the forward iterations. Returns 0, or -1 when
+ * out of memory. */
 int rc_redundancy(const rc_spec *s, long K, const double *q, const double *g, long g_stride,
-                  double *x, double *dq, double *h, double *H, double *dx_dg,
-                  unsigned char *fwd_ok, unsigned char *conv, long *iters) {
+                  double *x, int cold, double *out, long *flags) {
     rc_work w = {0};
     if (!work_alloc(&w, s)) {
         free(w.mem), free(w.ipiv);
         return -1;
     }
     int n_q = w.n_q, n_x = w.n_x, n_g = s->n_g;
+    double *dq = out, *h = dq + K * n_q, *H = h + K * n_q, *dx_dg = H + K * n_q * n_g;
     for (long k = 0; k < K; k++) {
         int f_ok, it;
-        conv[k] = (unsigned char)pose(
+        if (cold) cold_start(s, q + k * n_q, x + k * n_x);
+        flags[K + k] = pose(
             s, &w, q + k * n_q, g + k * g_stride, x + k * n_x, dq + k * n_q, h + k * n_q,
             s->jacobians ? H + k * n_q * n_g : NULL, s->jacobians ? dx_dg + k * n_x * n_g : NULL,
             &f_ok, &it);
-        fwd_ok[k] = (unsigned char)f_ok;
-        iters[k] = it;
+        flags[k] = f_ok;
+        flags[2 * K + k] = it;
     }
     free(w.mem);
     free(w.ipiv);

@@ -43,6 +43,8 @@ class _Spec(ctypes.Structure):
         ("etol", ctypes.c_double),
         *((n, ctypes.c_void_p) for n in ("core", "param", "core_user", "param_user")),
         *((n, ctypes.c_void_p) for n in ("W", "W_s", "W_c", "E_c", "E_r")),
+        ("start", ctypes.c_int),
+        *((n, ctypes.c_void_p) for n in ("st_qa0", "st_x0", "st_M")),
     ]
 
 
@@ -71,8 +73,8 @@ def _library() -> _Library:
     else:
         fn = ctypes.CDLL(_kernel.__file__).rc_redundancy
         fn.restype = ctypes.c_int
-        fn.argtypes = [ctypes.POINTER(_Spec), ctypes.c_long, _P, _P, ctypes.c_long, *[_P] * 5]
-        fn.argtypes += [_P, _P, _P]
+        fn.argtypes = [ctypes.POINTER(_Spec), ctypes.c_long, _P, _P, ctypes.c_long, _P]
+        fn.argtypes += [ctypes.c_int, _P, _P]
         lib = _Library(fn, "", ctypes.CDLL(_kernel.__file__).rc_chain_eval)
         if not _llvm_available():
             lib = _Library(None, "symengine was built without LLVM")
@@ -351,7 +353,11 @@ def plan(
     else:
         E_c = None
         E_r = np.block([[W_c, np.zeros((n_fc, n_s))], [np.zeros((n_s, n_fc)), W_s]])
-    arrays = [None if a is None else np.ascontiguousarray(a) for a in (W, W_s, W_c, E_c, E_r)]
+    st = _start(model)
+    arrays = [
+        None if a is None else np.ascontiguousarray(a, float)
+        for a in (W, W_s, W_c, E_c, E_r, *st[1:])
+    ]
     b = blocks(model)
     spec = _Spec(
         model.n_p,
@@ -367,13 +373,30 @@ def plan(
         xtol,
         ETOL,
         *b.pointers,
-        *(_ptr(a) for a in arrays),
+        *(_ptr(a) for a in arrays[:5]),
+        st[0],
+        *(_ptr(a) for a in arrays[5:]),
     )
     if len(_PLANS) > 64:
         _PLANS.clear()
     out = Plan(spec, (arrays, b), model.n_p + model.n_c + (n_a if ml else 0))
     _PLANS[key] = out
     return out
+
+
+def _start(model: Mechanism) -> tuple:
+    """``transforms.start`` for the kernel: (1, q_a0, x_0, M) for the first-order map,
+    (2, None, (p0, q_c0), None) for a constant start, (0, None, None, None) where the model's
+    ``pose_start`` gives it (computed in Python)."""
+    from redcal.estimation.transforms import _start_map
+
+    if model.pose_start is not None:
+        return 0, None, None, None
+    if model._start is None:
+        model._start = _start_map(model)
+    if not model._start:
+        return 2, None, np.concatenate([model.p0, model.q_c0]), None
+    return 1, *model._start
 
 
 @dataclass
@@ -390,37 +413,38 @@ class Result:
     iterations: np.ndarray  # (K,) forward Newton iterations
 
 
-def run(pl: Plan, q: np.ndarray, g: np.ndarray, x0: np.ndarray) -> Result:
-    """The kernel on readings q (K, n_q) at g ((n_g,) or (K, n_g)) from the states x0."""
+def run(pl: Plan, q: np.ndarray, g: np.ndarray, x0: np.ndarray | None) -> Result:
+    """The kernel on readings q (K, n_q) at g ((n_g,) or (K, n_g)) from the states x0 (None:
+    the default start, which the plan holds)."""
     s = pl.spec
-    K, n_q, n_g = len(q), s.n_a + s.n_s, s.n_g
+    K, n_q, n_g, n_x = len(q), s.n_a + s.n_s, s.n_g, pl.n_x
     q = np.ascontiguousarray(q, float)
     g = np.ascontiguousarray(g, float)
-    x = np.array(x0, float, order="C").reshape(K, pl.n_x)
-    dq, h = np.empty((K, n_q)), np.empty((K, n_q))
-    H = np.empty((K, n_q, n_g)) if s.jacobians else None
-    dx_dg = np.empty((K, pl.n_x, n_g)) if s.jacobians else None
-    fwd_ok, ok = np.empty(K, np.uint8), np.empty(K, np.uint8)
-    iters = np.empty(K, np.int_)
-    g_stride = 0 if g.ndim == 1 else n_g
+    x = np.empty((K, n_x)) if x0 is None else np.array(x0, float, order="C").reshape(K, n_x)
+    # one buffer for the outputs (one pointer to pass: the single-pose call is overhead)
+    sizes = (K * n_q, K * n_q) + ((K * n_q * n_g, K * n_x * n_g) if s.jacobians else ())
+    out = np.empty(sum(sizes))
+    flags = np.empty((3, K), np.int_)
     status = _library().fn(
         ctypes.byref(s),
         K,
         q.ctypes.data,
         g.ctypes.data,
-        g_stride,
+        0 if g.ndim == 1 else n_g,
         x.ctypes.data,
-        dq.ctypes.data,
-        h.ctypes.data,
-        _ptr(H),
-        _ptr(dx_dg),
-        fwd_ok.ctypes.data,
-        ok.ctypes.data,
-        iters.ctypes.data,
+        x0 is None,
+        out.ctypes.data,
+        flags.ctypes.data,
     )
     if status:
         raise MemoryError("the compiled kernel could not allocate its workspace")
-    return Result(x, dq, h, H, dx_dg, fwd_ok.view(bool), ok.view(bool), iters)
+    dq, h = out[: K * n_q].reshape(K, n_q), out[K * n_q : 2 * K * n_q].reshape(K, n_q)
+    H = dx_dg = None
+    if s.jacobians:
+        H = out[2 * K * n_q : sizes[0] + sizes[1] + sizes[2]].reshape(K, n_q, n_g)
+        dx_dg = out[sizes[0] + sizes[1] + sizes[2] :].reshape(K, n_x, n_g)
+    ok = flags[:2].astype(bool)
+    return Result(x, dq, h, H, dx_dg, ok[0], ok[1], flags[2])
 
 
 def solve(
@@ -443,7 +467,8 @@ def solve(
     g = np.asarray(g, float)
     if g.shape[-1] != len(model.g) or g.ndim > 2 or (g.ndim == 2 and len(g) != len(q)):
         raise ValueError(f"g has shape {g.shape}, model {model.name} has {len(model.g)} entries")
-    if x0 is None:
+    pl = plan(model, Sigma_as, form, M_c, jacobians)
+    if x0 is None and not pl.spec.start:  # the model's pose_start, in Python
         q_a = q[:, : model.n_a]
         x0 = np.hstack([*start(model, q_a)] + ([q_a] if form == "ml" else []))
-    return run(plan(model, Sigma_as, form, M_c, jacobians), q, g, x0)
+    return run(pl, q, g, x0)
