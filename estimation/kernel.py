@@ -9,8 +9,9 @@ blocks of eq. 1-2 come from sympy through symengine's LLVM ``Lambdify``, compile
 
 Which path runs: ``kernel=`` where the library takes it, else ``REDCAL_KERNEL`` in the
 environment, ``auto`` (default: compiled where it can be had, numpy otherwise), ``compiled``
-(an InputError saying why where it cannot) or ``numpy`` (the test oracle). One log line per
-process says which is used.
+(an InputError saying why where it cannot) or ``numpy`` (the test oracle). One log line
+(logger ``redcal.kernel``) says which is used: INFO, or WARNING where the compiled kernel was
+not built or symengine has no LLVM (then everything runs on numpy).
 """
 
 from __future__ import annotations
@@ -144,11 +145,12 @@ def use_compiled(model: Mechanism, kernel: str | None = None) -> bool:
     if kernel == "numpy":
         _say("redcal: kernel numpy (asked for)")
         return False
-    reason = _library().reason or unsupported(model)
+    missing = _library().reason  # not built here: worth a warning, once
+    reason = missing or unsupported(model)
     if reason:
         if kernel == "compiled":
             raise InputError(f"the compiled kernel cannot be had: {reason}")
-        _say(f"redcal: kernel numpy ({reason})", logging.WARNING)
+        _say(f"redcal: kernel numpy ({reason})", logging.WARNING if missing else logging.INFO)
         return False
     _say("redcal: kernel compiled (C with symengine LLVM model blocks)")
     return True

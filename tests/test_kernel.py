@@ -206,3 +206,45 @@ def test_compiled_names_why_it_cannot_be_had(monkeypatch):
     monkeypatch.setenv("REDCAL_KERNEL", "auto")  # auto falls back to numpy, same answer
     a, b = redundancy(m, q, m.nominal, S), redundancy(base, q, base.nominal, S, kernel="numpy")
     np.testing.assert_allclose(a.delta_q, b.delta_q, rtol=0, atol=1e-12)
+
+
+def test_compiled_blocks_are_cached_privately_and_atomically(tmp_path, monkeypatch):
+    """First use compiles and writes one 0600 file into a 0700 folder; the next process (the
+    in-process table emptied) loads it; a folder others can write is never used."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(kernel, "_BLOCKS", {})
+    m = get("planar2r")
+    kernel.blocks(m)
+    folder = tmp_path / "redcal" / "kernel"
+    files = list(folder.iterdir())
+    assert len(files) == 1 and files[0].suffix == ".pickle"  # no temporary left behind
+    assert folder.stat().st_mode & 0o777 == 0o700 and files[0].stat().st_mode & 0o077 == 0
+    monkeypatch.setattr(kernel, "_BLOCKS", {})
+    monkeypatch.setattr(kernel, "_compile", lambda model: pytest.fail("compiled again"))
+    b = kernel.blocks(m)  # from the cache
+    _, q, S = _problem("planar2r", K=5)
+    monkeypatch.setattr(kernel, "_PLANS", {})
+    np.testing.assert_allclose(
+        redundancy(m, q, m.nominal, S, kernel="compiled").H,
+        redundancy(m, q, m.nominal, S, kernel="numpy").H,
+        rtol=1e-12,
+        atol=1e-12,
+    )
+    assert b.pointers[0]
+    folder.chmod(0o777)
+    assert kernel.cache_dir() is None
+
+
+def test_the_command_line_names_a_bad_kernel(tmp_path):
+    """REDCAL_KERNEL=fast: exit 2, one message naming it, no traceback."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, REDCAL_KERNEL="fast")
+    out = tmp_path / "meas.csv"
+    sim = [sys.executable, "-m", "redcal.cli", "simulate", "--model", "tetra2dof", "--out", out]
+    assert subprocess.run(sim, capture_output=True, timeout=600).returncode == 0
+    cmd = [sys.executable, "-m", "redcal.cli", "calibrate", out, "--fix", "l_post"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 2
+    assert "REDCAL_KERNEL='fast'" in r.stderr and "Traceback" not in r.stderr
