@@ -152,6 +152,7 @@ class Mechanism:
     _tool: Callable | None = field(default=None, repr=False)
     _fingerprint: str | None = field(default=None, repr=False)
     _start: tuple | None = field(default=None, repr=False)  # transforms.start's map
+    _symbolic: tuple | None = field(default=None, repr=False)  # symbolic_blocks, once
 
     def __post_init__(self) -> None:
         self.actuator_ranges = np.asarray(self.actuator_ranges, float).reshape(-1, 2)
@@ -287,7 +288,10 @@ class Mechanism:
     # compiled model (eq. 1-2) ------------------------------------------------------
     def symbolic_blocks(self) -> tuple[tuple[sp.Symbol, ...], list[sp.Matrix], list[sp.Matrix]]:
         """The arguments (p, q_a, q_c, g) and the blocks of eq. 1-2 as sympy matrices: CORE
-        (f_c, f_s, A_c, B_a, B_c, A_s) and PARAM (L_c, L_s), in order."""
+        (f_c, f_s, A_c, B_a, B_c, A_s) and PARAM (L_c, L_s), in order (derived once: the
+        numpy evaluators and the compiled kernel's both start from them)."""
+        if self._symbolic is not None:
+            return self._symbolic
 
         def jac(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
             return f.jacobian(sp.Matrix(v)) if v else sp.zeros(f.shape[0], 0)
@@ -301,7 +305,8 @@ class Mechanism:
             jac(self.f_c, self.q_c),
             jac(self.f_s, self.p),
         ]
-        return args, core, [jac(self.f_c, self.g), jac(self.f_s, self.g)]
+        self._symbolic = (args, core, [jac(self.f_c, self.g), jac(self.f_s, self.g)])
+        return self._symbolic
 
     @property
     def compiled(self) -> Compiled:
