@@ -10,7 +10,7 @@ setup(
         Extension(
             "redcal.estimation._kernel",
             sources=["estimation/_kernel.c"],
-            extra_compile_args=["-O3"],
+            extra_compile_args=["-O3", "-funroll-loops"],
             optional=True,
         )
     ]

@@ -63,8 +63,9 @@ static void mul(int m, int l, int n, const double *A, int lda, const double *B, 
     }
 }
 
-/* the inverse of A (n, n) by LU with partial pivoting; 0 where a pivot is exactly zero */
-static int lu_inverse(int n, const double *A, int lda, double *inv, double *lu, int *piv) {
+/* LU with partial pivoting of A (n, n) into lu; 0 where a pivot is exactly zero (singular,
+ * as numpy's inverse decides) */
+static int lu_factor(int n, const double *A, int lda, double *lu, int *piv) {
     for (int i = 0; i < n; i++) memcpy(lu + (size_t)i * n, A + (size_t)i * lda, sizeof(double) * n);
     for (int k = 0; k < n; k++) {
         int p = k;
@@ -88,39 +89,51 @@ static int lu_inverse(int n, const double *A, int lda, double *inv, double *lu, 
             for (int j = k + 1; j < n; j++) lu[(size_t)i * n + j] -= f * lu[(size_t)k * n + j];
         }
     }
-    /* solve L U X = P I, column block at once: rows of X are rows of the permuted identity */
-    memset(inv, 0, sizeof(double) * n * n);
-    for (int i = 0; i < n; i++) inv[(size_t)i * n + i] = 1.0;
-    for (int k = 0; k < n; k++)
-        if (piv[k] != k)
-            for (int j = 0; j < n; j++) {
-                double t = inv[(size_t)k * n + j];
-                inv[(size_t)k * n + j] = inv[(size_t)piv[k] * n + j];
-                inv[(size_t)piv[k] * n + j] = t;
-            }
-    for (int i = 1; i < n; i++)
-        for (int k = 0; k < i; k++) {
-            double f = lu[(size_t)i * n + k];
-            if (f != 0.0)
-                for (int j = 0; j < n; j++) inv[(size_t)i * n + j] -= f * inv[(size_t)k * n + j];
-        }
-    for (int i = n - 1; i >= 0; i--) {
-        double *x = inv + (size_t)i * n;
-        for (int k = i + 1; k < n; k++) {
-            double f = lu[(size_t)i * n + k];
-            if (f != 0.0)
-                for (int j = 0; j < n; j++) x[j] -= f * inv[(size_t)k * n + j];
-        }
-        double d = lu[(size_t)i * n + i];
-        for (int j = 0; j < n; j++) x[j] /= d;
-    }
     return 1;
 }
 
+/* X (n, k) = s A^-1 B for B (n, k) (ldb), from lu_factor; s = 1 or -1 */
+static void lu_solve(int n, const double *lu, const int *piv, const double *B, int ldb, int k,
+                     double s, double *X) {
+    for (int i = 0; i < n; i++) {
+        double *x = X + (size_t)i * k;
+        const double *b = B + (size_t)i * ldb;
+        for (int c = 0; c < k; c++) x[c] = s * b[c];
+    }
+    for (int i = 0; i < n; i++)
+        if (piv[i] != i)
+            for (int c = 0; c < k; c++) {
+                double t = X[(size_t)i * k + c];
+                X[(size_t)i * k + c] = X[(size_t)piv[i] * k + c];
+                X[(size_t)piv[i] * k + c] = t;
+            }
+    for (int i = 1; i < n; i++) {
+        double *x = X + (size_t)i * k;
+        for (int l = 0; l < i; l++) {
+            double f = lu[(size_t)i * n + l];
+            if (f == 0.0) continue;
+            const double *y = X + (size_t)l * k;
+            for (int c = 0; c < k; c++) x[c] -= f * y[c];
+        }
+    }
+    for (int i = n - 1; i >= 0; i--) {
+        double *x = X + (size_t)i * k;
+        for (int l = i + 1; l < n; l++) {
+            double f = lu[(size_t)i * n + l];
+            if (f == 0.0) continue;
+            const double *y = X + (size_t)l * k;
+            for (int c = 0; c < k; c++) x[c] -= f * y[c];
+        }
+        double d = 1.0 / lu[(size_t)i * n + i];
+        for (int c = 0; c < k; c++) x[c] *= d;
+    }
+}
+
 /* Householder QR of A (m, n), m >= n, in place: R in the upper triangle, the reflectors
- * v (v_j = 1 implied) below it with their tau. Returns 0 when the column rank is below full
- * (|R_jj| <= rcond max |R_ii|), as transforms.factor decides. */
-static int qr(int m, int n, double *A, double *tau, double rcond) {
+ * v (v_j = 1 implied) below it with their tau; row-wise updates (contiguous columns), d holds
+ * n doubles. Returns 0 when the column rank is below full (|R_jj| <= rcond max |R_ii|), as
+ * transforms.factor decides. */
+static int qr(int m, int n, double *A, double *tau, double rcond, double *d) {
     for (int j = 0; j < n; j++) {
         double norm2 = 0.0;
         for (int i = j + 1; i < m; i++) norm2 += A[(size_t)i * n + j] * A[(size_t)i * n + j];
@@ -134,35 +147,52 @@ static int qr(int m, int n, double *A, double *tau, double rcond) {
         double s = 1.0 / (a - beta);
         for (int i = j + 1; i < m; i++) A[(size_t)i * n + j] *= s;
         A[(size_t)j * n + j] = beta;
-        /* apply I - tau v v^T to the columns right of j */
-        for (int k = j + 1; k < n; k++) {
-            double d = A[(size_t)j * n + k];
-            for (int i = j + 1; i < m; i++) d += A[(size_t)i * n + j] * A[(size_t)i * n + k];
-            d *= tau[j];
-            A[(size_t)j * n + k] -= d;
-            for (int i = j + 1; i < m; i++) A[(size_t)i * n + k] -= d * A[(size_t)i * n + j];
+        /* apply I - tau v v^T to the columns right of j: d = tau v^T A[:, j+1:] */
+        int w = n - j - 1;
+        if (!w) continue;
+        double *row = A + (size_t)j * n + j + 1;
+        memcpy(d, row, sizeof(double) * w);
+        for (int i = j + 1; i < m; i++) {
+            double v = A[(size_t)i * n + j];
+            const double *r = A + (size_t)i * n + j + 1;
+            for (int c = 0; c < w; c++) d[c] += v * r[c];
+        }
+        for (int c = 0; c < w; c++) d[c] *= tau[j];
+        for (int c = 0; c < w; c++) row[c] -= d[c];
+        for (int i = j + 1; i < m; i++) {
+            double v = A[(size_t)i * n + j];
+            double *r = A + (size_t)i * n + j + 1;
+            for (int c = 0; c < w; c++) r[c] -= v * d[c];
         }
     }
     double lo = INFINITY, hi = 0.0;
     for (int j = 0; j < n; j++) {
-        double d = fabs(A[(size_t)j * n + j]);
-        if (d < lo) lo = d;
-        if (d > hi) hi = d;
+        double v = fabs(A[(size_t)j * n + j]);
+        if (v < lo) lo = v;
+        if (v > hi) hi = v;
     }
     return n == 0 || lo > rcond * hi;
 }
 
-/* X (n, k) = -R^-1 (Q^T Y)[:n] for the QR above; Y (m, k) is overwritten with Q^T Y */
+/* X (n, k) = -R^-1 (Q^T Y)[:n] for the QR above; Y (m, k) is overwritten with Q^T Y; d holds
+ * k doubles */
 static void qr_solve(int m, int n, const double *A, const double *tau, double *Y, int k,
-                     double *X) {
+                     double *X, double *d) {
     for (int j = 0; j < n; j++) {
         if (tau[j] == 0.0) continue;
-        for (int c = 0; c < k; c++) {
-            double d = Y[(size_t)j * k + c];
-            for (int i = j + 1; i < m; i++) d += A[(size_t)i * n + j] * Y[(size_t)i * k + c];
-            d *= tau[j];
-            Y[(size_t)j * k + c] -= d;
-            for (int i = j + 1; i < m; i++) Y[(size_t)i * k + c] -= d * A[(size_t)i * n + j];
+        double *yj = Y + (size_t)j * k;
+        memcpy(d, yj, sizeof(double) * k);
+        for (int i = j + 1; i < m; i++) {
+            double v = A[(size_t)i * n + j];
+            const double *y = Y + (size_t)i * k;
+            for (int c = 0; c < k; c++) d[c] += v * y[c];
+        }
+        for (int c = 0; c < k; c++) d[c] *= tau[j];
+        for (int c = 0; c < k; c++) yj[c] -= d[c];
+        for (int i = j + 1; i < m; i++) {
+            double v = A[(size_t)i * n + j];
+            double *y = Y + (size_t)i * k;
+            for (int c = 0; c < k; c++) y[c] -= v * d[c];
         }
     }
     for (int i = n - 1; i >= 0; i--) {
@@ -172,15 +202,15 @@ static void qr_solve(int m, int n, const double *A, const double *tau, double *Y
             double f = A[(size_t)i * n + l];
             for (int c = 0; c < k; c++) x[c] -= f * X[(size_t)l * k + c];
         }
-        double d = A[(size_t)i * n + i];
-        for (int c = 0; c < k; c++) x[c] /= d;
+        double dd = A[(size_t)i * n + i];
+        for (int c = 0; c < k; c++) x[c] /= dd;
     }
 }
 
 /* the factorisation of min ||r + J dx|| s.t. c + C dx = 0 (transforms.Factor) -------------- */
 typedef struct {
     int m_c, m_r, n, n_i, ok;
-    double *C_inv, *B, *J_d, *A, *tau;  /* A: the reduced Jacobian's QR */
+    double *LU, *B, *J_d, *A, *tau;  /* C_d's LU; A: the reduced Jacobian's QR */
     double *lu, *t1;  /* scratch */
     int *piv;
 } rc_factor;
@@ -191,10 +221,8 @@ static int factor(rc_factor *f, int m_c, int m_r, int n, const double *C, const 
     f->ok = 0;
     if (m_c) {
         if (!all_finite(C, m_c * n)) return 0;
-        if (!lu_inverse(m_c, C, n, f->C_inv, f->lu, f->piv)) return 0;
-        /* B = -C_inv C_i */
-        mul(m_c, m_c, n_i, f->C_inv, m_c, C + m_c, n, f->B, n_i, 0);
-        for (int i = 0; i < m_c * n_i; i++) f->B[i] = -f->B[i];
+        if (!lu_factor(m_c, C, n, f->LU, f->piv)) return 0;
+        lu_solve(m_c, f->LU, f->piv, C + m_c, n, n_i, -1.0, f->B);  /* B = -C_d^-1 C_i */
         if (n_i == 0) return f->ok = 1;
         for (int i = 0; i < m_r; i++) {
             memcpy(f->J_d + (size_t)i * m_c, J + (size_t)i * n, sizeof(double) * m_c);
@@ -205,7 +233,7 @@ static int factor(rc_factor *f, int m_c, int m_r, int n, const double *C, const 
         memcpy(f->A, J, sizeof(double) * m_r * n);
     }
     if (!all_finite(f->A, m_r * n_i)) return 0;
-    return f->ok = qr(m_r, n_i, f->A, f->tau, RCOND);
+    return f->ok = qr(m_r, n_i, f->A, f->tau, RCOND, f->lu);
 }
 
 /* dx (n, k) for c (m_c, k), r (m_r, k); 0 (and dx = 0) where the factorisation or the
@@ -217,20 +245,19 @@ static int solve(rc_factor *f, const double *c, double *r, int k, double *dx) {
         return 0;
     }
     if (m_c) {
-        double *a = f->t1;  /* a = -C_inv c */
-        mul(m_c, m_c, k, f->C_inv, m_c, c, k, a, k, 0);
-        for (int i = 0; i < m_c * k; i++) a[i] = -a[i];
+        double *a = f->t1;
+        lu_solve(m_c, f->LU, f->piv, c, k, k, -1.0, a);  /* a = -C_d^-1 c */
         if (n_i == 0) {
-            memcpy(dx, a, sizeof(double) * m_c * k);
+            memcpy(dx, a, sizeof(double) * (size_t)m_c * k);
             return 1;
         }
         mul(m_r, m_c, k, f->J_d, m_c, a, k, r, k, 1);  /* r + J_d a */
         double *dx_i = dx + (size_t)m_c * k;
-        qr_solve(m_r, n_i, f->A, f->tau, r, k, dx_i);
-        memcpy(dx, a, sizeof(double) * m_c * k);
+        qr_solve(m_r, n_i, f->A, f->tau, r, k, dx_i, f->lu);
+        memcpy(dx, a, sizeof(double) * (size_t)m_c * k);
         mul(m_c, n_i, k, f->B, n_i, dx_i, k, dx, k, 1);
     } else {
-        qr_solve(m_r, n_i, f->A, f->tau, r, k, dx);
+        qr_solve(m_r, n_i, f->A, f->tau, r, k, dx, f->lu);
     }
     return 1;
 }
@@ -252,7 +279,7 @@ static double *take(double **p, size_t n) {
 
 static void factor_alloc(rc_factor *f, double **p, int m, int n) {
     size_t mn = (size_t)m * n, nn = (size_t)n * n;
-    f->C_inv = take(p, nn);
+    f->LU = take(p, nn);
     f->B = take(p, nn);
     f->J_d = take(p, mn);
     f->A = take(p, mn);
@@ -456,8 +483,8 @@ static int inverse_jacobians(const rc_spec *s, rc_work *w) {
     rc_factor *g = &w->g;
     if (n_fc == n) {
         /* square: the LU inverse times the right-hand side (transforms._solve) */
-        if (!all_finite(WB, n * n) || !lu_inverse(n, WB, n, g->C_inv, g->lu, g->piv)) return 0;
-        mul(n, n, k, g->C_inv, n, rhs, k, w->d, k, 0);
+        if (!all_finite(WB, n * n) || !lu_factor(n, WB, n, g->LU, g->piv)) return 0;
+        lu_solve(n, g->LU, g->piv, rhs, k, k, 1.0, w->d);
         return all_finite(w->d, n * k);
     }
     /* least squares (transforms.lstsq): min ||WB d - rhs|| = solve(r = -rhs) */
