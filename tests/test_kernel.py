@@ -248,3 +248,20 @@ def test_the_command_line_names_a_bad_kernel(tmp_path):
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
     assert r.returncode == 2
     assert "REDCAL_KERNEL='fast'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_auto_falls_back_to_numpy_with_one_warning(monkeypatch, caplog):
+    """Where the extension was not built: numpy, one WARNING naming why; compiled refuses."""
+    monkeypatch.setattr(kernel, "_LIB", [kernel._Library(None, "not built (no compiler)")])
+    monkeypatch.setattr(kernel, "_SAID", set())
+    m, q, S = _problem("planar2r", K=4)
+    with caplog.at_level("INFO", logger="redcal.kernel"):
+        a = redundancy(m, q, m.nominal, S, kernel="auto")
+        redundancy(m, q, m.nominal, S, kernel="auto")
+    said = [r for r in caplog.records if r.name == "redcal.kernel"]
+    assert len(said) == 1 and said[0].levelname == "WARNING"
+    assert "kernel numpy (not built (no compiler))" in said[0].getMessage()
+    b = redundancy(m, q, m.nominal, S, kernel="numpy")
+    np.testing.assert_array_equal(a.delta_q, b.delta_q)
+    with pytest.raises(InputError, match="cannot be had: not built"):
+        redundancy(m, q, m.nominal, S, kernel="compiled")
