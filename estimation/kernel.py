@@ -112,18 +112,29 @@ def _chain(model: Mechanism):
     return model.kinematics if isinstance(model, SerialChain) else None
 
 
+_UNSUPPORTED: dict[tuple[str, type], str] = {}
+
+
 def unsupported(model: Mechanism) -> str:
-    """Why the compiled kernel cannot run this model ("" when it can): sympy-defined models
-    and URDF chains that measure points run on it."""
+    """Why the compiled kernel cannot run this model ("" when it can): models whose f_c and
+    f_s are closed-form sympy (compiled from them, whatever evaluator the class has, e.g. a
+    sensor subset's sliced parent) and URDF chains that measure points."""
+    key = (model.fingerprint, type(model))
+    if key not in _UNSUPPORTED:
+        _UNSUPPORTED[key] = _unsupported(model)
+    return _UNSUPPORTED[key]
+
+
+def _unsupported(model: Mechanism) -> str:
+    from sympy.core.function import AppliedUndef
+
     if _chain(model) is not None:
         if model.measure != "point":
             return f"URDF chain {model.name} measures a {model.measure} (points only compiled)"
         if 3 * len(model.kinematics.tool0) != model.n_s:
             return f"URDF chain {model.name} names {model.n_s} sensors for its measured points"
-    else:
-        evaluators = ("evaluate", "evaluate_param", "evaluate_all")
-        if any(getattr(type(model), f) is not getattr(Mechanism, f) for f in evaluators):
-            return f"model {model.name} evaluates its blocks numerically (not from sympy)"
+    elif model.f_c.atoms(AppliedUndef) or model.f_s.atoms(AppliedUndef):
+        return f"model {model.name} evaluates its blocks numerically (f_c, f_s not closed-form)"
     if model.n_fc < model.n_a + model.n_c:
         return f"model {model.name} has fewer loop closures than joints"
     return ""

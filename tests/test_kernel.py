@@ -4,12 +4,15 @@ for every built-in family, both forms, finite M_c, warm starts, per-pose g and w
 the switch (REDCAL_KERNEL, kernel=)."""
 
 import os
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
+import sympy as sp
 from redcal.estimation import kernel
 from redcal.estimation.errors import InputError
 from redcal.estimation.factors import PoseEvaluator
+from redcal.estimation.identifiability import sensor_subset, subset_covariance
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.mechanisms import get
 from redcal.estimation.redundancy import redundancy
@@ -189,16 +192,25 @@ def test_the_switch_names_bad_values(monkeypatch):
         redundancy(m, q, m.nominal, S, kernel="gpu")
 
 
+@dataclass
 class _Numerical(Mechanism):
-    """A model that evaluates its blocks itself (as a URDF chain does)."""
+    """A model that evaluates its blocks itself, its f_s undefined functions (as a URDF
+    chain's are): here planar2r's own evaluators."""
+
+    base: Mechanism | None = None
 
     def evaluate(self, p, q_a, q_c, g):
-        return super().evaluate(p, q_a, q_c, g)
+        return self.base.evaluate(p, q_a, q_c, g)
+
+    def evaluate_param(self, p, q_a, q_c, g):
+        return self.base.evaluate_param(p, q_a, q_c, g)
 
 
 def test_compiled_names_why_it_cannot_be_had(monkeypatch):
     base = get("planar2r")
-    m = _Numerical(**{f: getattr(base, f) for f in base.__dataclass_fields__ if f[0] != "_"})
+    kw = {f: getattr(base, f) for f in base.__dataclass_fields__ if f[0] != "_"}
+    kw["f_s"] = sp.Matrix([sp.Function(f"fk_{s}")(*base.p, *base.g) for s in base.sensor_names])
+    m = _Numerical(**kw, base=base)
     q = true_readings(base, random_settings(base, 3), base.nominal)
     S = reading_covariance(base, 1e-3, 1e-3)
     with pytest.raises(InputError, match="compiled kernel cannot be had: .*numerically"):
@@ -206,6 +218,19 @@ def test_compiled_names_why_it_cannot_be_had(monkeypatch):
     monkeypatch.setenv("REDCAL_KERNEL", "auto")  # auto falls back to numpy, same answer
     a, b = redundancy(m, q, m.nominal, S), redundancy(base, q, base.nominal, S, kernel="numpy")
     np.testing.assert_allclose(a.delta_q, b.delta_q, rtol=0, atol=1e-12)
+
+
+def test_a_sensor_subset_runs_compiled_from_its_own_f_s():
+    """A sensor subset slices its parent's evaluation; its sympy f_s is the kept rows, which
+    the kernel compiles: the same answers."""
+    m, q, S = _problem("tetra2dof", K=30, seed=6)
+    sub = sensor_subset(m, list(m.sensor_names[:2]))
+    keep = [*range(m.n_a), *(m.n_a + r for r in sub.rows)]
+    q_sub, S_sub = q[:, keep], subset_covariance(m, S, sub)
+    assert kernel.unsupported(sub) == ""
+    a = redundancy(sub, q_sub, m.nominal, S_sub, kernel="numpy")
+    b = redundancy(sub, q_sub, m.nominal, S_sub, kernel="compiled")
+    assert_same(a, b)
 
 
 def test_compiled_blocks_are_cached_privately_and_atomically(tmp_path, monkeypatch):
