@@ -27,6 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import sympy as sp
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 
@@ -112,17 +113,15 @@ def _chain(model: Mechanism):
     return model.kinematics if isinstance(model, SerialChain) else None
 
 
-_UNSUPPORTED: dict[tuple[str, type], str] = {}
-
-
 def unsupported(model: Mechanism) -> str:
     """Why the compiled kernel cannot run this model ("" when it can): models whose f_c and
     f_s are closed-form sympy (compiled from them, whatever evaluator the class has, e.g. a
-    sensor subset's sliced parent) and URDF chains that measure points."""
-    key = (model.fingerprint, type(model))
-    if key not in _UNSUPPORTED:
-        _UNSUPPORTED[key] = _unsupported(model)
-    return _UNSUPPORTED[key]
+    sensor subset's sliced parent) and URDF chains that measure points. Kept per model
+    object, as the compiled blocks and the plans are (``Mechanism._kernel``)."""
+    state = model._kernel
+    if "unsupported" not in state:
+        state["unsupported"] = _unsupported(model)
+    return state["unsupported"]
 
 
 def _unsupported(model: Mechanism) -> str:
@@ -177,9 +176,6 @@ class Blocks:
     pointers: tuple[int, int, int, int]  # core fn, param fn, core user data, param user data
 
 
-_BLOCKS: dict[str, Blocks] = {}
-
-
 def _cpu() -> str:
     """What LLVM compiled for: the machine, and the CPU's model and flags where known."""
     info = ""
@@ -212,7 +208,12 @@ def cache_dir() -> Path | None:
 def _cache_key(model: Mechanism) -> str:
     import symengine as se
 
-    text = f"{model.fingerprint}|{_cpu()}|symengine {se.__version__}|{platform.python_version()}"
+    # what the blocks are a function of: the arguments and f_c, f_s (not the cached
+    # fingerprint, which dataclasses.replace carries over to a changed model)
+    definition = "|".join(sp.srepr(e) for e in (model.p, model.q_a, model.q_c, model.g))
+    definition += f"|{sp.srepr(model.f_c)}|{sp.srepr(model.f_s)}"
+    versions = f"symengine {se.__version__}|python {platform.python_version()}"
+    text = f"{definition}|{_cpu()}|{versions}"
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -294,16 +295,17 @@ def _chain_blocks(model: Mechanism, kin) -> Blocks:
 
 
 def blocks(model: Mechanism) -> Blocks:
-    """The model's compiled blocks, once per process and model fingerprint."""
-    key = model.fingerprint
-    if key not in _BLOCKS and _chain(model) is not None:
-        _BLOCKS[key] = _chain_blocks(model, _chain(model))
-    if key not in _BLOCKS:
+    """The model's compiled blocks, once per model object (from the disk cache where it
+    holds them)."""
+    state = model._kernel
+    if "blocks" not in state and _chain(model) is not None:
+        state["blocks"] = _chain_blocks(model, _chain(model))
+    if "blocks" not in state:
         core, param = _load_or_compile(model)
         (cf, cu), (pf, pu) = core.as_ctypes(), param.as_ctypes()
         ptr = [ctypes.cast(a, ctypes.c_void_p).value for a in (cf, pf, cu, pu)]
-        _BLOCKS[key] = Blocks(core, param, tuple(ptr))
-    return _BLOCKS[key]
+        state["blocks"] = Blocks(core, param, tuple(ptr))
+    return state["blocks"]
 
 
 # one call --------------------------------------------------------------------------------
@@ -315,9 +317,6 @@ class Plan:
     spec: _Spec
     keep: tuple  # arrays the spec points into
     n_x: int
-
-
-_PLANS: dict[tuple, Plan] = {}
 
 
 def _ptr(a: np.ndarray | None) -> int | None:
@@ -340,8 +339,6 @@ def plan(
     Sigma_as = np.asarray(Sigma_as, float)
     M_c = None if M_c is None else np.asarray(M_c, float)
     key = (
-        model.fingerprint,
-        id(model),
         Sigma_as.tobytes(),
         Sigma_as.shape,
         form,
@@ -350,8 +347,9 @@ def plan(
         max_iter,
         xtol,
     )
-    if key in _PLANS:
-        return _PLANS[key]
+    plans = model._kernel.setdefault("plans", {})
+    if key in plans:
+        return plans[key]
     n_a, n_s, n_fc, n_q = model.n_a, model.n_s, model.n_fc, model.n_q
     W = whitener(Sigma_as, "Sigma_as")
     W_s = whitener(Sigma_as[n_a:, n_a:], "Sigma_s")
@@ -390,10 +388,10 @@ def plan(
         st[0],
         *(_ptr(a) for a in arrays[5:]),
     )
-    if len(_PLANS) > 64:
-        _PLANS.clear()
+    if len(plans) > 64:
+        plans.clear()
     out = Plan(spec, (arrays, b), model.n_p + model.n_c + (n_a if ml else 0))
-    _PLANS[key] = out
+    plans[key] = out
     return out
 
 

@@ -152,7 +152,9 @@ class Mechanism:
     _tool: Callable | None = field(default=None, repr=False)
     _fingerprint: str | None = field(default=None, repr=False)
     _start: tuple | None = field(default=None, repr=False)  # transforms.start's map
-    _symbolic: tuple | None = field(default=None, repr=False)  # symbolic_blocks, once
+    # derived from the definition, per object (init=False: dataclasses.replace starts afresh)
+    _symbolic: tuple | None = field(default=None, init=False, repr=False)  # symbolic_blocks
+    _kernel: dict = field(default_factory=dict, init=False, repr=False)  # kernel.py's state
 
     def __post_init__(self) -> None:
         self.actuator_ranges = np.asarray(self.actuator_ranges, float).reshape(-1, 2)

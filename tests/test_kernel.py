@@ -237,18 +237,17 @@ def test_compiled_blocks_are_cached_privately_and_atomically(tmp_path, monkeypat
     """First use compiles and writes one 0600 file into a 0700 folder; the next process (the
     in-process table emptied) loads it; a folder others can write is never used."""
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    monkeypatch.setattr(kernel, "_BLOCKS", {})
     m = get("planar2r")
+    m._kernel.clear()  # as a new process: nothing compiled yet
     kernel.blocks(m)
     folder = tmp_path / "redcal" / "kernel"
     files = list(folder.iterdir())
     assert len(files) == 1 and files[0].suffix == ".pickle"  # no temporary left behind
     assert folder.stat().st_mode & 0o777 == 0o700 and files[0].stat().st_mode & 0o077 == 0
-    monkeypatch.setattr(kernel, "_BLOCKS", {})
+    m._kernel.clear()
     monkeypatch.setattr(kernel, "_compile", lambda model: pytest.fail("compiled again"))
     b = kernel.blocks(m)  # from the cache
     _, q, S = _problem("planar2r", K=5)
-    monkeypatch.setattr(kernel, "_PLANS", {})
     np.testing.assert_allclose(
         redundancy(m, q, m.nominal, S, kernel="compiled").H,
         redundancy(m, q, m.nominal, S, kernel="numpy").H,
@@ -290,3 +289,25 @@ def test_auto_falls_back_to_numpy_with_one_warning(monkeypatch, caplog):
     np.testing.assert_array_equal(a.delta_q, b.delta_q)
     with pytest.raises(InputError, match="cannot be had: not built"):
         redundancy(m, q, m.nominal, S, kernel="compiled")
+
+
+def test_a_replaced_model_is_compiled_afresh():
+    """dataclasses.replace carries the cached fingerprint over; the kernel's blocks are keyed
+    by the definition itself, so the changed metrology is what runs."""
+    import dataclasses
+
+    m, q, S = _problem("tetra2dof", K=20, seed=8)
+    redundancy(m, q, m.nominal, S, kernel="compiled")  # m's blocks compiled and kept
+    fresh = dataclasses.replace(
+        m,
+        name="fresh",
+        f_s=m.f_s.extract([0, 2], [0]),
+        sensor_names=(m.sensor_names[0], m.sensor_names[2]),
+        groups=None,
+        reading_units=None,
+    )
+    fresh._compiled = None
+    q2, S2 = q[:, [0, 1, 2, 4]], S[np.ix_([0, 1, 2, 4], [0, 1, 2, 4])]
+    a = redundancy(fresh, q2, m.nominal, S2, kernel="numpy")
+    b = redundancy(fresh, q2, m.nominal, S2, kernel="compiled")
+    assert_same(a, b)
