@@ -124,6 +124,17 @@ def unsupported(model: Mechanism) -> str:
     return state["unsupported"]
 
 
+def _compiles(model: Mechanism) -> str:
+    """ "" where the model's blocks compile (they are then kept), else why not (e.g. a sympy
+    function that symengine's LLVM backend does not take); asked once per model."""
+    try:
+        blocks(model)
+    except (RuntimeError, NotImplementedError, TypeError, ValueError) as exc:
+        model._kernel["unsupported"] = f"symengine could not compile model {model.name}: {exc}"
+        return model._kernel["unsupported"]
+    return ""
+
+
 def _unsupported(model: Mechanism) -> str:
     from sympy.core.function import AppliedUndef
 
@@ -156,7 +167,7 @@ def use_compiled(model: Mechanism, kernel: str | None = None) -> bool:
         _say("redcal: kernel numpy (asked for)")
         return False
     missing = _library().reason  # not built here: worth a warning, once
-    reason = missing or unsupported(model)
+    reason = missing or unsupported(model) or _compiles(model)
     if reason:
         if kernel == "compiled":
             raise InputError(f"the compiled kernel cannot be had: {reason}")

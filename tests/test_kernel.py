@@ -3,6 +3,7 @@ convergence flags, Delta_q within 1e-9 of max |Delta_q| and H within 1e-12 relat
 for every built-in family, both forms, finite M_c, warm starts, per-pose g and weights; and
 the switch (REDCAL_KERNEL, kernel=)."""
 
+import dataclasses
 import os
 from dataclasses import dataclass
 
@@ -311,3 +312,15 @@ def test_a_replaced_model_is_compiled_afresh():
     a = redundancy(fresh, q2, m.nominal, S2, kernel="numpy")
     b = redundancy(fresh, q2, m.nominal, S2, kernel="compiled")
     assert_same(a, b)
+
+
+def test_a_model_symengine_cannot_compile_falls_back(monkeypatch):
+    def refuse(model):
+        raise NotImplementedError("no LLVM code for besselj")
+
+    m = dataclasses.replace(get("planar2r"), name="planar2r-copy")
+    monkeypatch.setattr(kernel, "_compile", refuse)
+    monkeypatch.setenv("XDG_CACHE_HOME", "/nonexistent/none")  # nothing cached either
+    assert not kernel.use_compiled(m, "auto")
+    with pytest.raises(InputError, match="symengine could not compile .*besselj"):
+        kernel.use_compiled(m, "compiled")
