@@ -295,8 +295,6 @@ def test_auto_falls_back_to_numpy_with_one_warning(monkeypatch, caplog):
 def test_a_replaced_model_is_compiled_afresh():
     """dataclasses.replace carries the cached fingerprint over; the kernel's blocks are keyed
     by the definition itself, so the changed metrology is what runs."""
-    import dataclasses
-
     m, q, S = _problem("tetra2dof", K=20, seed=8)
     redundancy(m, q, m.nominal, S, kernel="compiled")  # m's blocks compiled and kept
     fresh = dataclasses.replace(
