@@ -613,6 +613,7 @@ enum { EL_FIXED = 0, EL_REVOLUTE = 1, EL_PRISMATIC = 2 };
 
 typedef struct {
     int n_el, n_pts, n_a, n_g, which;
+    int pose; /* measure "pose": the (one) point, then the tip frame's rotation vector */
     /* per element: type, q column, offset column, xyz columns (3), rpy columns (3); -1: none */
     const int *el_int;   /* (n_el, 9) */
     const double *el;    /* (n_el, 9): xyz0, rpy0, axis */
@@ -661,9 +662,44 @@ static void twist_to_world(const double *R_pre, const double *t_pre, const doubl
     for (int i = 0; i < 3; i++) vW[i] -= c[i];
 }
 
+/* the rotation vector of R as scipy's Rotation.from_matrix(R).as_rotvec() computes it (the
+ * quaternion from the largest of the diagonal and the trace, then 2 atan2(|v|, w)) */
+static void rotvec(const double *R, double *phi) {
+    double dec[4] = {R[0], R[4], R[8], R[0] + R[4] + R[8]}, q[4];
+    int c = 0;
+    for (int i = 1; i < 4; i++)
+        if (dec[i] > dec[c]) c = i;
+    if (c != 3) {
+        int i = c, j = (i + 1) % 3, k = (j + 1) % 3;
+        q[i] = 1.0 - dec[3] + 2.0 * R[4 * i];
+        q[j] = R[3 * j + i] + R[3 * i + j];
+        q[k] = R[3 * k + i] + R[3 * i + k];
+        q[3] = R[3 * k + j] - R[3 * j + k];
+    } else {
+        q[0] = R[7] - R[5], q[1] = R[2] - R[6], q[2] = R[3] - R[1], q[3] = 1.0 + dec[3];
+    }
+    double norm = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    double sgn = q[3] < 0.0 ? -1.0 : 1.0;
+    for (int i = 0; i < 4; i++) q[i] *= sgn / norm;
+    double v = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2]);
+    double angle = 2.0 * atan2(v, q[3]), a2 = angle * angle;
+    double scale = angle <= 1e-3 ? 2.0 + a2 / 12.0 + 7.0 * a2 * a2 / 2880.0 : angle / sin(angle / 2.0);
+    for (int i = 0; i < 3; i++) phi[i] = scale * q[i];
+}
+
+/* J_l^-1(phi) = I - S/2 + coef S S, S = [phi]x (urdf._rotvec_inverse_jacobian) */
+static void rotvec_inverse_jacobian(const double *phi, double *J) {
+    double t = sqrt(phi[0] * phi[0] + phi[1] * phi[1] + phi[2] * phi[2]);
+    double S[9] = {0.0, -phi[2], phi[1], phi[2], 0.0, -phi[0], -phi[1], phi[0], 0.0}, SS[9];
+    mat3(S, S, SS);
+    double coef = t < 1e-6 ? 1.0 / 12.0 : 1.0 / (t * t) - (1.0 + cos(t)) / (2.0 * t * sin(t));
+    for (int i = 0; i < 9; i++) J[i] = (i % 4 == 0 ? 1.0 : 0.0) - 0.5 * S[i] + coef * SS[i];
+}
+
 void rc_chain_eval(double *out, const double *in, void *user) {
     const rc_chain *ch = (const rc_chain *)user;
-    int n_a = ch->n_a, n_g = ch->n_g, n_s = 3 * ch->n_pts, params = ch->which == 1;
+    int n_a = ch->n_a, n_g = ch->n_g, params = ch->which == 1;
+    int n_s = ch->pose ? 6 : 3 * ch->n_pts;
     const double *theta = in, *q_a = in + n_a, *g = in + 2 * n_a;
     /* on the stack (the kernel may run in several threads): per element R_pre, t_pre, R_o,
      * rpy, xyz; the twists of the joints (n_a, 3) and parameters (n_g, 3); the points */
@@ -752,6 +788,11 @@ void rc_chain_eval(double *out, const double *in, void *user) {
             }
         }
     }
+    double Jinv[9];
+    if (ch->pose) {
+        rotvec(R, pts + 3);
+        rotvec_inverse_jacobian(pts + 3, Jinv);
+    }
     /* the blocks */
     if (!params) {
         double *f_c = out, *f_s = out + n_a, *A_c = f_s + n_s, *B_a = A_c + n_a * n_a;
@@ -765,6 +806,11 @@ void rc_chain_eval(double *out, const double *in, void *user) {
                 double c[3];
                 cross3(w_q + 3 * i, pts + 3 * j, c);
                 for (int r = 0; r < 3; r++) A_s[(3 * j + r) * n_a + i] = c[r] + v_q[3 * i + r];
+            }
+        if (ch->pose)  /* d phi = J_l^-1 d omega */
+            for (int i = 0; i < n_a; i++) {
+                matvec3(Jinv, w_q + 3 * i, dt);
+                for (int r = 0; r < 3; r++) A_s[(3 + r) * n_a + i] = dt[r];
             }
         return;
     }
@@ -782,6 +828,11 @@ void rc_chain_eval(double *out, const double *in, void *user) {
                 for (int r = 0; r < 3; r++) L_s[(3 * j + r) * n_g + idx] = R[3 * r + b];
         }
     }
+    if (ch->pose)
+        for (int i = 0; i < n_g; i++) {
+            matvec3(Jinv, w_g + 3 * i, dt);
+            for (int r = 0; r < 3; r++) L_s[(3 + r) * n_g + i] = dt[r];
+        }
 }
 
 static struct PyModuleDef module = {

@@ -116,7 +116,7 @@ def _chain(model: Mechanism):
 def unsupported(model: Mechanism) -> str:
     """Why the compiled kernel cannot run this model ("" when it can): models whose f_c and
     f_s are closed-form sympy (compiled from them, whatever evaluator the class has, e.g. a
-    sensor subset's sliced parent) and URDF chains that measure points. Kept per model
+    sensor subset's sliced parent) and URDF chains (points or the tip pose measured). Kept per model
     object, as the compiled blocks and the plans are (``Mechanism._kernel``)."""
     state = model._kernel
     if "unsupported" not in state:
@@ -139,10 +139,9 @@ def _unsupported(model: Mechanism) -> str:
     from sympy.core.function import AppliedUndef
 
     if _chain(model) is not None:
-        if model.measure != "point":
-            return f"URDF chain {model.name} measures a {model.measure} (points only compiled)"
-        if 3 * len(model.kinematics.tool0) != model.n_s:
-            return f"URDF chain {model.name} names {model.n_s} sensors for its measured points"
+        n_pts = len(model.kinematics.tool0)
+        if (model.n_s, n_pts) != ((6, 1) if model.measure == "pose" else (3 * n_pts, n_pts)):
+            return f"URDF chain {model.name} names {model.n_s} sensors for its measurement"
     elif model.f_c.atoms(AppliedUndef) or model.f_s.atoms(AppliedUndef):
         return f"model {model.name} evaluates its blocks numerically (f_c, f_s not closed-form)"
     if model.n_fc < model.n_a + model.n_c:
@@ -270,7 +269,7 @@ class _Chain(ctypes.Structure):
     """rc_chain of _kernel.c: a URDF chain as the kernel's chain evaluator takes it."""
 
     _fields_ = [
-        *((n, ctypes.c_int) for n in ("n_el", "n_pts", "n_a", "n_g", "which")),
+        *((n, ctypes.c_int) for n in ("n_el", "n_pts", "n_a", "n_g", "which", "pose")),
         *((n, ctypes.c_void_p) for n in ("el_int", "el", "tool_idx", "tool0")),
     ]
 
@@ -299,7 +298,8 @@ def _chain_blocks(model: Mechanism, kin) -> Blocks:
     tool0 = np.ascontiguousarray(kin.tool0, float)
     arrays = (ints, dbl, tool_idx, tool0)
     n = (len(kin.elements), len(tool0), model.n_a, len(model.g))
-    chains = [_Chain(*n, which, *(a.ctypes.data for a in arrays)) for which in (0, 1)]
+    pose = int(model.measure == "pose")
+    chains = [_Chain(*n, which, pose, *(a.ctypes.data for a in arrays)) for which in (0, 1)]
     fn = ctypes.cast(_library().chain, ctypes.c_void_p).value
     user = [ctypes.addressof(c) for c in chains]
     return Blocks(chains, arrays, (fn, fn, *user))

@@ -140,11 +140,18 @@ def test_urdf_chains_compiled_equal_numpy(name, level, tool, form):
     assert_same(a, b)
 
 
-def test_urdf_pose_measurement_stays_on_numpy():
-    """A tip pose (rotation vector) is not compiled: ``compiled`` says so, ``auto`` runs."""
-    m = _arm("ur5", "joint_offset", [[0.0, 0.0, 0.05]], measure="pose")
-    assert "measures a pose" in kernel.unsupported(m)
-    assert not kernel.use_compiled(m, "auto")
+@pytest.mark.parametrize("form", ["ml", "paper"])
+def test_urdf_tip_pose_compiled_equals_numpy(form):
+    """A tip pose measured: the point and the rotation vector (scipy's) with its J_l^-1."""
+    m = _arm("ur5", "full", [[0.01, 0.02, 0.08]], measure="pose")
+    assert kernel.unsupported(m) == ""
+    S = reading_covariance(m, 1e-4, 1e-4)
+    rng = np.random.default_rng(12)
+    g = m.nominal + 0.5 * m.tolerances * rng.standard_normal(len(m.g))
+    q = simulate(m, random_settings(m, 40, seed=5), g, S, seed=6)
+    a = redundancy(m, q, m.nominal, S, form, kernel="numpy")
+    b = redundancy(m, q, m.nominal, S, form, kernel="compiled")
+    assert_same(a, b)
 
 
 def test_failure_masks_agree():
