@@ -603,7 +603,7 @@ int rc_redundancy(const rc_spec *s, long K, const double *q, const double *g, lo
     return 0;
 }
 
-/* URDF serial chains (urdf.SerialChain, measure "point") --------------------------------
+/* URDF serial chains (urdf.SerialChain: points, or the tip pose, measured) -------------
  * The model blocks of a chain evaluated numerically as urdf.Kinematics does: one pass along
  * the chain for the frames, then every joint's and parameter's twist (omega, v) in W, so
  * that a measured point x moves by omega x x + v. Called through the rc_eval signature with
