@@ -153,6 +153,9 @@ class Mechanism:
     _tool: Callable | None = field(default=None, repr=False)
     _fingerprint: str | None = field(default=None, repr=False)
     _start: tuple | None = field(default=None, repr=False)  # transforms.start's map
+    # derived from the definition, per object (init=False: dataclasses.replace starts afresh)
+    _symbolic: tuple | None = field(default=None, init=False, repr=False)  # symbolic_blocks
+    _kernel: dict = field(default_factory=dict, init=False, repr=False)  # kernel.py's state
 
     def __post_init__(self) -> None:
         self.actuator_ranges = np.asarray(self.actuator_ranges, float).reshape(-1, 2)
@@ -293,23 +296,32 @@ class Mechanism:
         return self._fingerprint
 
     # compiled model (eq. 1-2) ------------------------------------------------------
+    def symbolic_blocks(self) -> tuple[tuple[sp.Symbol, ...], list[sp.Matrix], list[sp.Matrix]]:
+        """The arguments (p, q_a, q_c, g) and the blocks of eq. 1-2 as sympy matrices: CORE
+        (f_c, f_s, A_c, B_a, B_c, A_s) and PARAM (L_c, L_s), in order (derived once: the
+        numpy evaluators and the compiled kernel's both start from them)."""
+        if self._symbolic is not None:
+            return self._symbolic
+
+        def jac(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
+            return f.jacobian(sp.Matrix(v)) if v else sp.zeros(f.shape[0], 0)
+
+        args = (*self.p, *self.q_a, *self.q_c, *self.g)
+        core = [
+            self.f_c,
+            self.f_s,
+            jac(self.f_c, self.p),
+            jac(self.f_c, self.q_a),
+            jac(self.f_c, self.q_c),
+            jac(self.f_s, self.p),
+        ]
+        self._symbolic = (args, core, [jac(self.f_c, self.g), jac(self.f_s, self.g)])
+        return self._symbolic
+
     @property
     def compiled(self) -> Compiled:
         if self._compiled is None:
-
-            def jac(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
-                return f.jacobian(sp.Matrix(v)) if v else sp.zeros(f.shape[0], 0)
-
-            args = (*self.p, *self.q_a, *self.q_c, *self.g)
-            core = [
-                self.f_c,
-                self.f_s,
-                jac(self.f_c, self.p),
-                jac(self.f_c, self.q_a),
-                jac(self.f_c, self.q_c),
-                jac(self.f_s, self.p),
-            ]
-            param = [jac(self.f_c, self.g), jac(self.f_s, self.g)]
+            args, core, param = self.symbolic_blocks()
             self._compiled = Compiled(_compile(args, core), _compile(args, param))
         return self._compiled
 

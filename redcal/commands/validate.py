@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 from redcal.commands.common import (
-    add_model_of_record,
     add_ignore_columns,
+    add_model_of_record,
     add_outputs,
     command,
     emit_json,

@@ -1,0 +1,331 @@
+"""The compiled per-pose kernel against the numpy path (the oracle): the same iterations and
+convergence flags, Delta_q within 1e-9 of max |Delta_q| and H within 1e-12 relative per pose,
+for every built-in family, both forms, finite M_c, warm starts, per-pose g and weights; and
+the switch (REDCAL_KERNEL, kernel=)."""
+
+import dataclasses
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import sympy as sp
+from redcal.estimation import kernel
+from redcal.estimation.errors import InputError
+from redcal.estimation.factors import PoseEvaluator
+from redcal.estimation.identifiability import sensor_subset, subset_covariance
+from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.mechanisms import get
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.simulate import random_settings, simulate, true_readings
+from redcal.estimation.transforms import reading_covariance
+from redcal.estimation.urdf import build_chain, read_chain
+
+from tests.robots import ROBOTS, robot_urdf
+
+FAMILIES = ("tetra2dof", "planar2r", "hexapod")
+
+
+def _problem(name, K=60, seed=0):
+    """Noisy readings of K random settings at a true geometry, evaluated at nominal."""
+    m = get(name)
+    sc = m.scenario
+    S = reading_covariance(m, sc["sigma_a"], sc["sigma_s"])
+    q = true_readings(m, random_settings(m, K, seed=seed), m.true_geometry())
+    q = q + np.random.default_rng(seed + 1).standard_normal(q.shape) * np.sqrt(np.diag(S))
+    return m, q, S
+
+
+def assert_same(a, b, jacobians=True):
+    """b (compiled) agrees with a (numpy) to the kernel's tolerances."""
+    np.testing.assert_array_equal(a.fwd.iterations, b.fwd.iterations)
+    np.testing.assert_array_equal(a.fwd.converged, b.fwd.converged)
+    np.testing.assert_array_equal(a.converged, b.converged)
+    ok = a.converged
+    assert ok.sum() >= len(ok) // 2  # the comparison covers most poses
+    scale = np.abs(a.delta_q[ok]).max()
+    assert scale > 0
+    assert np.abs(a.delta_q[ok] - b.delta_q[ok]).max() <= 1e-9 * scale
+    assert np.abs(a.fwd.x[ok] - b.fwd.x[ok]).max() <= 1e-9 * np.abs(a.fwd.x[ok]).max()
+    if not jacobians:
+        assert a.H is None and b.H is None
+        return
+    per_pose = np.abs(a.H - b.H).max(axis=(1, 2)) / np.abs(a.H).max(axis=(1, 2))
+    assert per_pose[ok].max() <= 1e-12
+    dx = np.abs(a.fwd.dx_dg - b.fwd.dx_dg)[ok].max()  # the warm start's sensitivity
+    assert dx <= 1e-11 * np.abs(a.fwd.dx_dg[ok]).max()  # (zero for a chain's paper form)
+
+
+def test_the_compiled_kernel_is_built_here():
+    """CI must run the compiled path, not fall back silently (unless asked for numpy)."""
+    if os.environ.get("REDCAL_KERNEL") == "numpy":
+        assert not kernel.use_compiled(get("tetra2dof"))
+    else:
+        assert kernel._library().reason == ""
+        assert kernel.use_compiled(get("tetra2dof"))
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+@pytest.mark.parametrize("form", ["ml", "paper"])
+@pytest.mark.parametrize("jacobians", [True, False])
+def test_compiled_equals_numpy(name, form, jacobians):
+    m, q, S = _problem(name)
+    g = m.nominal
+    a = redundancy(m, q, g, S, form, jacobians=jacobians, kernel="numpy")
+    b = redundancy(m, q, g, S, form, jacobians=jacobians, kernel="compiled")
+    assert_same(a, b, jacobians)
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+@pytest.mark.parametrize("form", ["ml", "paper"])
+def test_compiled_equals_numpy_with_finite_M_c(name, form):
+    m, q, S = _problem(name, seed=3)
+    # the closure weighted above the readings: a much weaker one leaves a fit so
+    # ill-conditioned that the numpy path's own one-pose and batched code differ by 1e-11
+    M_c = np.diag(np.linspace(1.0, 100.0, m.n_fc)) / np.diag(S).min()
+    a = redundancy(m, q, m.nominal, S, form, M_c=M_c, kernel="numpy")
+    b = redundancy(m, q, m.nominal, S, form, M_c=M_c, kernel="compiled")
+    assert_same(a, b)
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+def test_warm_starts_and_per_pose_geometry(name):
+    """The calibration loop's warm start (prediction along dx/dg) and one g per pose."""
+    m, q, S = _problem(name, K=40, seed=5)
+    g0 = m.nominal
+    rng = np.random.default_rng(7)
+    G = g0 + 1e-4 * rng.standard_normal((len(q), len(g0))) * m.tolerances
+    prev = {k: redundancy(m, q, g0, S, kernel=k) for k in ("numpy", "compiled")}
+    a = redundancy(m, q, G, S, warm=prev["numpy"], kernel="numpy")
+    b = redundancy(m, q, G, S, warm=prev["compiled"], kernel="compiled")
+    assert_same(a, b)
+    assert a.fwd.iterations.max() <= 2  # really warm
+
+
+def _arm(name, level, tool, measure="point"):
+    _, base_link, tip_link = ROBOTS[name]
+    path = robot_urdf(name)
+    return build_chain(
+        read_chain(path, base_link, tip_link),
+        level=level,
+        base=level == "full",
+        tool=np.array(tool, float),
+        measure=measure,
+        sensors=["x", "y", "z", "rx", "ry", "rz"]
+        if measure == "pose"
+        else [f"{a}{i + 1}" for i in range(len(tool)) for a in "xyz"],
+        urdf=path,
+        base_link=base_link,
+        tip_link=tip_link,
+    )
+
+
+@pytest.mark.parametrize(
+    "name, level, tool",
+    [
+        ("panda", "full", [[0.0, 0.0, 0.05]]),  # the scaling study's 58 parameters
+        ("ur5", "joint_offset", [[0.01, 0.02, 0.08], [-0.05, 0.0, 0.1]]),  # two points
+    ],
+)
+@pytest.mark.parametrize("form", ["ml", "paper"])
+def test_urdf_chains_compiled_equal_numpy(name, level, tool, form):
+    """The compiled chain evaluator (a URDF arm's blocks are numerical, not sympy)."""
+    m = _arm(name, level, tool)
+    S = reading_covariance(m, 1e-4, 1e-4)
+    rng = np.random.default_rng(11)
+    g = m.nominal + 0.5 * m.tolerances * rng.standard_normal(len(m.g))
+    q = simulate(m, random_settings(m, 40, seed=3), g, S, seed=4)
+    a = redundancy(m, q, m.nominal, S, form, kernel="numpy")
+    b = redundancy(m, q, m.nominal, S, form, kernel="compiled")
+    assert_same(a, b)
+
+
+@pytest.mark.parametrize("form", ["ml", "paper"])
+def test_urdf_tip_pose_compiled_equals_numpy(form):
+    """A tip pose measured: the point and the rotation vector (scipy's) with its J_l^-1."""
+    m = _arm("ur5", "full", [[0.01, 0.02, 0.08]], measure="pose")
+    assert kernel.unsupported(m) == ""
+    S = reading_covariance(m, 1e-4, 1e-4)
+    rng = np.random.default_rng(12)
+    g = m.nominal + 0.5 * m.tolerances * rng.standard_normal(len(m.g))
+    q = simulate(m, random_settings(m, 40, seed=5), g, S, seed=6)
+    a = redundancy(m, q, m.nominal, S, form, kernel="numpy")
+    b = redundancy(m, q, m.nominal, S, form, kernel="compiled")
+    assert_same(a, b)
+
+
+def test_failure_masks_agree():
+    """Unreachable and non-finite readings fail on both paths, at the same poses."""
+    m, q, S = _problem("tetra2dof", K=30, seed=9)
+    q[3] = np.nan
+    q[7, 0] = 1e6  # far outside the workspace
+    q[11, 2] = np.inf
+    a = redundancy(m, q, m.nominal, S, kernel="numpy")
+    b = redundancy(m, q, m.nominal, S, kernel="compiled")
+    assert not a.converged[[3, 7, 11]].any()
+    assert_same(a, b)
+
+
+def test_one_pose_equals_numpy():
+    """The online path: one pose per call."""
+    m, q, S = _problem("hexapod", K=3, seed=2)
+    for k in range(len(q)):
+        a = redundancy(m, q[k : k + 1], m.nominal, S, kernel="numpy")
+        b = redundancy(m, q[k : k + 1], m.nominal, S, kernel="compiled")
+        assert_same(a, b)
+
+
+def test_per_pose_weights_through_the_pose_evaluator(monkeypatch):
+    """The factors' whitened rows with known per-pose weights, chosen by REDCAL_KERNEL."""
+    m, q, S = _problem("tetra2dof", K=20, seed=4)
+    free = m.index(m.default_names[:6])
+    w = np.linspace(0.5, 2.0, len(q))
+    rows = np.arange(len(q))
+    out = {}
+    for k in ("numpy", "compiled"):
+        monkeypatch.setenv("REDCAL_KERNEL", k)
+        ev = PoseEvaluator(m, q, S, free, m.nominal, weights=w)
+        out[k] = ev.whitened(m.nominal[free], rows)
+    e, J = out["numpy"]
+    assert np.abs(out["compiled"][0] - e).max() <= 1e-9 * np.abs(e).max()
+    assert np.abs(out["compiled"][1] - J).max() <= 1e-12 * np.abs(J).max()
+
+
+def test_the_switch_names_bad_values(monkeypatch):
+    m, q, S = _problem("planar2r", K=2)
+    monkeypatch.setenv("REDCAL_KERNEL", "fast")
+    with pytest.raises(InputError, match="REDCAL_KERNEL='fast'"):
+        redundancy(m, q, m.nominal, S)
+    with pytest.raises(InputError, match="kernel='gpu'"):
+        redundancy(m, q, m.nominal, S, kernel="gpu")
+
+
+@dataclass
+class _Numerical(Mechanism):
+    """A model that evaluates its blocks itself, its f_s undefined functions (as a URDF
+    chain's are): here planar2r's own evaluators."""
+
+    base: Mechanism | None = None
+
+    def evaluate(self, p, q_a, q_c, g):
+        return self.base.evaluate(p, q_a, q_c, g)
+
+    def evaluate_param(self, p, q_a, q_c, g):
+        return self.base.evaluate_param(p, q_a, q_c, g)
+
+
+def test_compiled_names_why_it_cannot_be_had(monkeypatch):
+    base = get("planar2r")
+    kw = {f: getattr(base, f) for f in base.__dataclass_fields__ if f[0] != "_"}
+    kw["f_s"] = sp.Matrix([sp.Function(f"fk_{s}")(*base.p, *base.g) for s in base.sensor_names])
+    m = _Numerical(**kw, base=base)
+    q = true_readings(base, random_settings(base, 3), base.nominal)
+    S = reading_covariance(base, 1e-3, 1e-3)
+    with pytest.raises(InputError, match="compiled kernel cannot be had: .*numerically"):
+        redundancy(m, q, m.nominal, S, kernel="compiled")
+    monkeypatch.setenv("REDCAL_KERNEL", "auto")  # auto falls back to numpy, same answer
+    a, b = redundancy(m, q, m.nominal, S), redundancy(base, q, base.nominal, S, kernel="numpy")
+    np.testing.assert_allclose(a.delta_q, b.delta_q, rtol=0, atol=1e-12)
+
+
+def test_a_sensor_subset_runs_compiled_from_its_own_f_s():
+    """A sensor subset slices its parent's evaluation; its sympy f_s is the kept rows, which
+    the kernel compiles: the same answers."""
+    m, q, S = _problem("tetra2dof", K=30, seed=6)
+    sub = sensor_subset(m, list(m.sensor_names[:2]))
+    keep = [*range(m.n_a), *(m.n_a + r for r in sub.rows)]
+    q_sub, S_sub = q[:, keep], subset_covariance(m, S, sub)
+    assert kernel.unsupported(sub) == ""
+    a = redundancy(sub, q_sub, m.nominal, S_sub, kernel="numpy")
+    b = redundancy(sub, q_sub, m.nominal, S_sub, kernel="compiled")
+    assert_same(a, b)
+
+
+def test_compiled_blocks_are_cached_privately_and_atomically(tmp_path, monkeypatch):
+    """First use compiles and writes one 0600 file into a 0700 folder; the next process (the
+    in-process table emptied) loads it; a folder others can write is never used."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    m = get("planar2r")
+    m._kernel.clear()  # as a new process: nothing compiled yet
+    kernel.blocks(m)
+    folder = tmp_path / "redcal" / "kernel"
+    files = list(folder.iterdir())
+    assert len(files) == 1 and files[0].suffix == ".pickle"  # no temporary left behind
+    assert folder.stat().st_mode & 0o777 == 0o700 and files[0].stat().st_mode & 0o077 == 0
+    m._kernel.clear()
+    monkeypatch.setattr(kernel, "_compile", lambda model: pytest.fail("compiled again"))
+    b = kernel.blocks(m)  # from the cache
+    _, q, S = _problem("planar2r", K=5)
+    np.testing.assert_allclose(
+        redundancy(m, q, m.nominal, S, kernel="compiled").H,
+        redundancy(m, q, m.nominal, S, kernel="numpy").H,
+        rtol=1e-12,
+        atol=1e-12,
+    )
+    assert b.pointers[0]
+    folder.chmod(0o777)
+    assert kernel.cache_dir() is None
+
+
+def test_the_command_line_names_a_bad_kernel(tmp_path):
+    """REDCAL_KERNEL=fast: exit 2, one message naming it, no traceback."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, REDCAL_KERNEL="fast")
+    out = tmp_path / "meas.csv"
+    sim = [sys.executable, "-m", "redcal.cli", "simulate", "--model", "tetra2dof", "--out", out]
+    assert subprocess.run(sim, capture_output=True, timeout=600).returncode == 0
+    cmd = [sys.executable, "-m", "redcal.cli", "calibrate", out, "--fix", "l_post"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 2
+    assert "REDCAL_KERNEL='fast'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_auto_falls_back_to_numpy_with_one_warning(monkeypatch, caplog):
+    """Where the extension was not built: numpy, one WARNING naming why; compiled refuses."""
+    monkeypatch.setattr(kernel, "_LIB", [kernel._Library(None, "not built (no compiler)")])
+    monkeypatch.setattr(kernel, "_SAID", set())
+    m, q, S = _problem("planar2r", K=4)
+    with caplog.at_level("INFO", logger="redcal.kernel"):
+        a = redundancy(m, q, m.nominal, S, kernel="auto")
+        redundancy(m, q, m.nominal, S, kernel="auto")
+    said = [r for r in caplog.records if r.name == "redcal.kernel"]
+    assert len(said) == 1 and said[0].levelname == "WARNING"
+    assert "kernel numpy (not built (no compiler))" in said[0].getMessage()
+    b = redundancy(m, q, m.nominal, S, kernel="numpy")
+    np.testing.assert_array_equal(a.delta_q, b.delta_q)
+    with pytest.raises(InputError, match="cannot be had: not built"):
+        redundancy(m, q, m.nominal, S, kernel="compiled")
+
+
+def test_a_replaced_model_is_compiled_afresh():
+    """dataclasses.replace carries the cached fingerprint over; the kernel's blocks are keyed
+    by the definition itself, so the changed metrology is what runs."""
+    m, q, S = _problem("tetra2dof", K=20, seed=8)
+    redundancy(m, q, m.nominal, S, kernel="compiled")  # m's blocks compiled and kept
+    fresh = dataclasses.replace(
+        m,
+        name="fresh",
+        f_s=m.f_s.extract([0, 2], [0]),
+        sensor_names=(m.sensor_names[0], m.sensor_names[2]),
+        groups=None,
+        reading_units=None,
+    )
+    fresh._compiled = None
+    q2, S2 = q[:, [0, 1, 2, 4]], S[np.ix_([0, 1, 2, 4], [0, 1, 2, 4])]
+    a = redundancy(fresh, q2, m.nominal, S2, kernel="numpy")
+    b = redundancy(fresh, q2, m.nominal, S2, kernel="compiled")
+    assert_same(a, b)
+
+
+def test_a_model_symengine_cannot_compile_falls_back(monkeypatch):
+    def refuse(model):
+        raise NotImplementedError("no LLVM code for besselj")
+
+    m = dataclasses.replace(get("planar2r"), name="planar2r-copy")
+    monkeypatch.setattr(kernel, "_compile", refuse)
+    monkeypatch.setenv("XDG_CACHE_HOME", "/nonexistent/none")  # nothing cached either
+    assert not kernel.use_compiled(m, "auto")
+    with pytest.raises(InputError, match="symengine could not compile .*besselj"):
+        kernel.use_compiled(m, "compiled")
