@@ -38,6 +38,7 @@ from redcal.estimation.mechanisms import BUILTIN, get
 GROUP = "redcal.mechanisms"  # the entry-point group of plugins
 FAMILIES = {
     "hexapod": "redcal.estimation.hexapod:from_config",
+    "delta": "redcal.estimation.delta:from_config",
     "urdf": "redcal.estimation.urdf:from_config",
 }
 _CACHE: dict[tuple, Mechanism] = {}

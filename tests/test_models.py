@@ -197,8 +197,11 @@ def test_bad_python_files_through_the_cli(tmp_path, monkeypatch, capsys, name):
 
 BAD_TOML = {
     "syntax.toml": ('kind = "hexapod"\nlegs = = 2\n', r"not valid TOML \(.*line \d+, column \d+"),
-    "nokind.toml": ("x = 1\n", r"missing key 'kind' \(one of hexapod, urdf\)"),
-    "kind.toml": ('kind = "delta"\n', r"unknown kind 'delta' \(known kinds: hexapod, urdf\)"),
+    "nokind.toml": ("x = 1\n", r"missing key 'kind' \(one of hexapod, delta, urdf\)"),
+    "kind.toml": (
+        'kind = "octopod"\n',
+        r"unknown kind 'octopod' \(known kinds: hexapod, delta, urdf\)",
+    ),
 }
 
 

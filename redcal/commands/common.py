@@ -15,6 +15,7 @@ BUILTIN = (
     "tetra2dof",
     "planar2r",
     "hexapod",
+    "delta",
 )  # listed in --help; redcal.estimation.mechanisms.BUILTIN is the registry
 
 
