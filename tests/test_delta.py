@@ -185,7 +185,7 @@ def test_bad_model_files_through_the_cli(tmp_path, monkeypatch, capsys, text, ex
         load_model(str(path))
 
 
-def _monte_carlo(model, K, trials, seed):
+def _monte_carlo(model, K, trials, seed, prior=None):
     """NEES and std ratios of the 24 gauge-free parameters (gauge fix held at the truth)."""
     from redcal.estimation.montecarlo import monte_carlo
 
@@ -194,10 +194,10 @@ def _monte_carlo(model, K, trials, seed):
     names = [n for n in model.parameter_names if n not in GAUGE_FIX]
     idx = model.index(names)
     q_a = workspace_settings(model, K, seed, g)
-    est, ok = monte_carlo(model, q_a, g, Sigma, names, trials=trials, seed=seed + 1)
+    est, ok = monte_carlo(model, q_a, g, Sigma, names, trials=trials, seed=seed + 1, prior=prior)
     assert ok.all()
     J = _whitened_H(model, q_a, g, Sigma)[:, idx] / model.tolerances[idx]
-    info = J.T @ J
+    info = J.T @ J + (np.diag(model.tolerances[idx] ** -2.0) if prior else 0.0)
     d = est - g[idx]
     nees = float(np.mean(np.einsum("ti,ij,tj->t", d, info, d)))
     band = stats.chi2.ppf([0.025, 0.975], trials * len(idx)) / trials
@@ -214,7 +214,17 @@ def test_monte_carlo_in_the_reference_workspace(delta):
 
 
 @pytest.mark.slow
-def test_monte_carlo_long(delta):
-    """500 trials: NEES in its band, the std ratios within [0.85, 1.15]."""
+def test_monte_carlo_long_and_a_small_workspace(delta):
+    """The default workspace, 60 positions, 500 trials: NEES in its band, the std ratios
+    within [0.85, 1.15]. A small workspace (±50 mm) leaves the base joints, axis azimuths and
+    forearm lengths barely identifiable (std up to 50 tolerances with 40 positions); the
+    second-order error of those directions then dominates
+    the best-determined combinations and the NEES is far above its band, while the tolerance
+    prior brings it back (as for the hexapod)."""
     nees, (lo, hi), ratio = _monte_carlo(delta, K=60, trials=500, seed=7)
+    assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
+    small = from_config(dict(DEFAULT, workspace=[[-50, 50]] * 3, name="delta_small"), "small")
+    nees, (lo, hi), _ = _monte_carlo(small, K=40, trials=200, seed=5)
+    assert nees > 3 * hi, (nees, hi)
+    nees, (lo, hi), ratio = _monte_carlo(small, K=40, trials=200, seed=5, prior="tolerances")
     assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
