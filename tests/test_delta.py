@@ -228,3 +228,19 @@ def test_monte_carlo_long_and_a_small_workspace(delta):
     assert nees > 3 * hi, (nees, hi)
     nees, (lo, hi), ratio = _monte_carlo(small, K=40, trials=200, seed=5, prior="tolerances")
     assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
+
+
+def test_readme_model_file_is_the_built_in(delta, tmp_path):
+    import re
+
+    from .readme_examples import section
+
+    toml = re.search(r"```toml\n(.*?)```", section("A model file: the delta robot"), re.S).group(1)
+    (tmp_path / "delta.toml").write_text(toml)
+    assert load_model(str(tmp_path / "delta.toml")).fingerprint == delta.fingerprint
+
+
+def test_readme_worked_example(capsys, monkeypatch, tmp_path):
+    from .readme_examples import run_worked_example
+
+    run_worked_example("A model file: the delta robot", capsys, monkeypatch, tmp_path)
