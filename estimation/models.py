@@ -2,7 +2,7 @@
 
 A spec is one of:
 
-- a built-in name (``tetra2dof``, ``planar2r``, ``hexapod``: the registry
+- a built-in name (``tetra2dof``, ``planar2r``, ``hexapod``, ``delta``, ``ur5dh``: the registry
   ``redcal.estimation.mechanisms``);
 - a Python file ``path/to/mech.py`` defining ``build() -> Mechanism`` (the user's own code,
   run as a module loaded from that path);
@@ -39,6 +39,7 @@ GROUP = "redcal.mechanisms"  # the entry-point group of plugins
 FAMILIES = {
     "hexapod": "redcal.estimation.hexapod:from_config",
     "delta": "redcal.estimation.delta:from_config",
+    "dh": "redcal.estimation.dh:from_config",
     "urdf": "redcal.estimation.urdf:from_config",
 }
 _CACHE: dict[tuple, Mechanism] = {}

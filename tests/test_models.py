@@ -197,10 +197,10 @@ def test_bad_python_files_through_the_cli(tmp_path, monkeypatch, capsys, name):
 
 BAD_TOML = {
     "syntax.toml": ('kind = "hexapod"\nlegs = = 2\n', r"not valid TOML \(.*line \d+, column \d+"),
-    "nokind.toml": ("x = 1\n", r"missing key 'kind' \(one of hexapod, delta, urdf\)"),
+    "nokind.toml": ("x = 1\n", r"missing key 'kind' \(one of hexapod, delta, dh, urdf\)"),
     "kind.toml": (
         'kind = "octopod"\n',
-        r"unknown kind 'octopod' \(known kinds: hexapod, delta, urdf\)",
+        r"unknown kind 'octopod' \(known kinds: hexapod, delta, dh, urdf\)",
     ),
 }
 

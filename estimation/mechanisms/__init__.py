@@ -5,7 +5,7 @@ from importlib import import_module
 
 from redcal.estimation.mechanism import Mechanism
 
-BUILTIN = ("tetra2dof", "planar2r", "hexapod", "delta")
+BUILTIN = ("tetra2dof", "planar2r", "hexapod", "delta", "ur5dh")
 
 
 @cache

@@ -54,14 +54,10 @@ def _strings(value, what: str, source) -> list[str]:
     return list(value)
 
 
-def from_config(config: dict, source: Path) -> SerialChain:
-    """The SerialChain a ``kind = "urdf"`` model file describes (keys in the module
-    docstring and the README); relative paths are relative to the file's folder."""
-    source = Path(source)
-    check_keys(config, KEYS_REQUIRED, KEYS_OPTIONAL, source)
-    for key in ("urdf", "base_link", "tip_link"):
-        if not isinstance(config[key], str) or not config[key]:
-            raise InputError(f"{source}: {key} must be a non-empty string")
+def chain_options(config: dict, source: Path) -> dict:
+    """The ``build_chain`` options a model file of a serial chain gives (``level``,
+    ``measure``, ``base``, ``base_guess``, ``tool``, ``sensors``, ``sigma_a``, ``sigma_s``,
+    ``tolerances``), checked; shared by ``kind = "urdf"`` and ``kind = "dh"``."""
     level = config.get("level", "joint_offset")
     if level not in LEVELS:
         raise InputError(f"{source}: level {level!r} is not one of {', '.join(LEVELS)}")
@@ -79,14 +75,13 @@ def from_config(config: dict, source: Path) -> SerialChain:
     tool = _points(config.get("tool", [0.0, 0.0, 0.0]), source)
     if measure == "pose" and len(tool) != 1:
         raise InputError(f'{source}: measure = "pose" takes one tool point, got {len(tool)}')
-    urdf = relative_path(config["urdf"], source, "urdf")
-    joints = read_chain(urdf, config["base_link"], config["tip_link"])
-    moving = [j for j in joints if j.type in MOVING]
-    if not moving:
-        raise InputError(
-            f"{urdf}: the chain from {config['base_link']!r} to {config['tip_link']!r} "
-            "has no moving joint"
-        )
+    return dict(level=level, measure=measure, base=base, base_guess=guess, tool=tool)
+
+
+def sensor_options(config: dict, source: Path, options: dict, joint_names: list[str]) -> dict:
+    """``sensors`` (checked against the measurement and the joint names), ``sigma_a``,
+    ``sigma_s`` and ``tolerances`` of a serial chain's model file."""
+    measure, tool = options["measure"], options["tool"]
     n_s = 6 if measure == "pose" else 3 * len(tool)
     if "sensors" in config:
         sensors = _strings(config["sensors"], "sensors", source)
@@ -103,7 +98,7 @@ def from_config(config: dict, source: Path) -> SerialChain:
             f"{source}: sensors names {len(sensors)} columns, the measurement has {n_s} "
             f"({'position and rotation vector' if measure == 'pose' else '3 per tool point'})"
         )
-    names = [j.name for j in moving] + sensors
+    names = [*joint_names, *sensors]
     if len(set(names)) != len(names):
         dup = next(n for n in names if names.count(n) > 1)
         raise InputError(f"{source}: reading name {dup!r} appears twice (joints and sensors)")
@@ -112,17 +107,35 @@ def from_config(config: dict, source: Path) -> SerialChain:
     tolerances = config.get("tolerances", {})
     if not isinstance(tolerances, dict):
         raise InputError(f"{source}: tolerances must be a table (kind or parameter = std)")
-    return build_chain(
-        joints,
-        level=level,
-        base=base,
-        base_guess=guess,
-        tool=tool,
-        measure=measure,
+    return dict(
         sensors=sensors,
         sigma_a=sigma_a,
         sigma_s=sigma_s,
         tolerances={k: _number(v, f"tolerances.{k}", source, True) for k, v in tolerances.items()},
+    )
+
+
+def from_config(config: dict, source: Path) -> SerialChain:
+    """The SerialChain a ``kind = "urdf"`` model file describes (keys in the module
+    docstring and the README); relative paths are relative to the file's folder."""
+    source = Path(source)
+    check_keys(config, KEYS_REQUIRED, KEYS_OPTIONAL, source)
+    for key in ("urdf", "base_link", "tip_link"):
+        if not isinstance(config[key], str) or not config[key]:
+            raise InputError(f"{source}: {key} must be a non-empty string")
+    options = chain_options(config, source)
+    urdf = relative_path(config["urdf"], source, "urdf")
+    joints = read_chain(urdf, config["base_link"], config["tip_link"])
+    moving = [j for j in joints if j.type in MOVING]
+    if not moving:
+        raise InputError(
+            f"{urdf}: the chain from {config['base_link']!r} to {config['tip_link']!r} "
+            "has no moving joint"
+        )
+    return build_chain(
+        joints,
+        **options,
+        **sensor_options(config, source, options, [j.name for j in moving]),
         name=source.stem,
         urdf=urdf,
         base_link=config["base_link"],

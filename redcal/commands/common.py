@@ -16,6 +16,7 @@ BUILTIN = (
     "planar2r",
     "hexapod",
     "delta",
+    "ur5dh",
 )  # listed in --help; redcal.estimation.mechanisms.BUILTIN is the registry
 
 
