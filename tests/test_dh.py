@@ -299,3 +299,18 @@ def test_monte_carlo_ur5_long_and_full(ur5, tmp_path):
     full = _load(tmp_path, 'kind = "dh"\nname = "ur5dh_full"\nlevel = "full"\n')
     nees, (lo, hi), ratio = _monte_carlo(full, K=60, trials=300, seed=8)
     assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
+
+
+def test_readme_model_file_is_the_built_in(ur5, tmp_path):
+    import re
+
+    from .readme_examples import section
+
+    toml = re.search(r"```toml\n(.*?)```", section("A DH table"), re.S).group(1)
+    assert _load(tmp_path, toml, "arm").fingerprint == ur5.fingerprint
+
+
+def test_readme_worked_example(capsys, monkeypatch, tmp_path):
+    from .readme_examples import run_worked_example
+
+    run_worked_example("A DH table", capsys, monkeypatch, tmp_path)
