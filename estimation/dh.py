@@ -2,7 +2,9 @@
 joint type, in the standard (distal) or modified (proximal, Craig) convention, turned into
 the chain of URDF joints that the URDF family evaluates (``urdf.build_chain``): the same
 levels (``joint_offset``, ``full``), base, tools, point or pose measurement, registration
-start and gauges, and the same calibrated URDF on export.
+start and gauges, and the same calibrated URDF on export (``urdf.export_urdf``, or
+``redcal export``: the chain's own URDF, ``urdf.chain_urdf``, with g's joint origins,
+offsets, base and tool points).
 
 Row i of the table (joint variable q_i, reading plus zero offset):
 
@@ -23,7 +25,6 @@ UR5's standard DH table, the built-in ``ur5dh``.
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +32,7 @@ from redcal.estimation.config import check_keys
 from redcal.estimation.errors import InputError
 from redcal.estimation.rotations import rpy_of
 from redcal.estimation.simulate import random_settings
-from redcal.estimation.urdf import Joint, SerialChain, build_chain, export_urdf
+from redcal.estimation.urdf import Joint, SerialChain, build_chain
 from redcal.estimation.urdf.modelfile import chain_options, sensor_options
 
 # The UR5 (Universal Robots' published DH parameters): a [m], alpha [deg], d [m], theta
@@ -161,7 +162,7 @@ def joints_of_table(
     return tuple(joints)
 
 
-def _table(config: dict, source) -> tuple[np.ndarray, list[str]]:
+def parse_table(config: dict, source) -> tuple[np.ndarray, list[str]]:
     """The ``table`` key: rows [a, alpha, d, theta offset, type] -> (n, 4) in m and rad."""
     rows = config["table"]
     if not isinstance(rows, list) or not rows:
@@ -229,7 +230,7 @@ def from_config(config: dict, source: Path) -> SerialChain:
             f"{source}: key 'convention' must be one of {', '.join(CONVENTIONS)}, "
             f"got {convention!r}"
         )
-    table, kinds = _table(cfg, source)
+    table, kinds = parse_table(cfg, source)
     names = cfg.get("joint_names", [f"joint{i}" for i in range(1, len(table) + 1)])
     if not (
         isinstance(names, list)
@@ -250,37 +251,6 @@ def from_config(config: dict, source: Path) -> SerialChain:
         tip_link="flange",
         source=source,
     )
-
-
-def urdf_text(model: SerialChain) -> str:
-    """The URDF of a chain's nominal joints (links without geometry): what ``export`` starts
-    from, and a DH table's kinematics for any URDF tool."""
-    links = [model.joints[0].parent, *(j.child for j in model.joints)]
-    lines = [f'<robot name="{model.name}">']
-    lines += [f'  <link name="{link}"/>' for link in links]
-    for j in model.joints:
-        lines.append(f'  <joint name="{j.name}" type="{j.type}">')
-        lines.append(f'    <parent link="{j.parent}"/>')
-        lines.append(f'    <child link="{j.child}"/>')
-        xyz, rpy = (" ".join(repr(float(v)) for v in vals) for vals in (j.xyz, j.rpy))
-        lines.append(f'    <origin xyz="{xyz}" rpy="{rpy}"/>')
-        if j.type != "fixed":
-            lines.append(f'    <axis xyz="{" ".join(repr(float(v)) for v in j.axis)}"/>')
-            lines.append(
-                f'    <limit lower="{j.lower!r}" upper="{j.upper!r}" effort="0" velocity="0"/>'
-            )
-        lines.append("  </joint>")
-    lines.append("</robot>")
-    return "\n".join(lines) + "\n"
-
-
-def export(model: SerialChain, g: np.ndarray, out: str | Path) -> Path:
-    """Write the URDF of a DH model at geometry g (e.g. the calibrated one) to ``out``: the
-    nominal chain (``urdf_text``) with the joint origins, zero offsets, base and tool points
-    of g as ``urdf.export_urdf`` writes them."""
-    out = Path(out)
-    out.write_text(urdf_text(model))
-    return export_urdf(dataclasses.replace(model, urdf=out), g, out)
 
 
 def workspace_settings(model: SerialChain, K: int, seed: int | None = 0) -> np.ndarray:

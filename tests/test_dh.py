@@ -125,7 +125,7 @@ def test_chain_against_the_dh_product(ur5, tmp_path, which, convention):
     the DH matrices to 1e-12 m."""
     if which == "ur5":
         model, text = ur5, None
-        table, kinds = dh._table(dh.DEFAULT, "ur5")
+        table, kinds = dh.parse_table(dh.DEFAULT, "ur5")
     else:
         text = (
             PUMA
@@ -135,7 +135,7 @@ def test_chain_against_the_dh_product(ur5, tmp_path, which, convention):
         model = _load(tmp_path, text)
         import tomllib
 
-        table, kinds = dh._table(tomllib.loads(text), "table")
+        table, kinds = dh.parse_table(tomllib.loads(text), "table")
     g = _truth(model)
     q = _settings(model)
     x = _flange_points(model, table, kinds, convention, q, g)
@@ -151,7 +151,7 @@ def test_exported_urdf_reads_back_to_the_same_kinematics(tmp_path, convention):
     model = _load(tmp_path, CYLINDER.format(convention=convention, level="full"))
     g = _truth(model)
     q = _settings(model)
-    out = dh.export(model, g, tmp_path / "calibrated.urdf")
+    out = urdf.export_urdf(model, g, tmp_path / "calibrated.urdf")
     pm = pin.buildModelFromUrdf(str(out))
     data = pm.createData()
     frames = pm.getFrameId("redcal_measurement"), pm.getFrameId("redcal_tool")
@@ -165,7 +165,7 @@ def test_exported_urdf_reads_back_to_the_same_kinematics(tmp_path, convention):
     assert np.abs(np.array(points) - model.points(q, g)[:, 0]).max() < 1e-12
     # the nominal chain as URDF, read by the URDF family and by pinocchio
     nominal = tmp_path / "nominal.urdf"
-    nominal.write_text(dh.urdf_text(model))
+    nominal.write_text(urdf.chain_urdf(model))
     joints = urdf.read_chain(nominal, "base_link", "flange")
     back = urdf.build_chain(joints, level="full", base=True, tool=[0.01, 0.02, 0.05])
     assert back.parameter_names == model.parameter_names

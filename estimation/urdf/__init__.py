@@ -41,7 +41,7 @@ calibrated URDF). The names below are the family's public face.
 
 from redcal.estimation.urdf.chain import SerialChain, build_chain, registration
 from redcal.estimation.urdf.description import Joint, read_chain
-from redcal.estimation.urdf.export import calibrated_origins, export_urdf
+from redcal.estimation.urdf.export import calibrated_origins, chain_urdf, export_urdf
 from redcal.estimation.urdf.modelfile import from_config
 
 __all__ = [
@@ -49,6 +49,7 @@ __all__ = [
     "SerialChain",
     "build_chain",
     "calibrated_origins",
+    "chain_urdf",
     "export_urdf",
     "from_config",
     "read_chain",

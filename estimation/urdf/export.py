@@ -39,6 +39,30 @@ def calibrated_origins(model: SerialChain, g: np.ndarray) -> dict[str, tuple[np.
     return out
 
 
+def chain_urdf(model: SerialChain) -> str:
+    """The URDF of a chain's nominal joints (links without geometry), for a chain built from
+    no URDF file (a DH table): what ``export_urdf`` edits, readable by any URDF tool."""
+    links = [model.joints[0].parent, *(j.child for j in model.joints)]
+    lines = [f'<robot name="{model.name}">']
+    lines += [f'  <link name="{link}"/>' for link in links]
+    for j in model.joints:
+        xyz, rpy = (" ".join(repr(float(v)) for v in vals) for vals in (j.xyz, j.rpy))
+        lines += [
+            f'  <joint name="{j.name}" type="{j.type}">',
+            f'    <parent link="{j.parent}"/>',
+            f'    <child link="{j.child}"/>',
+            f'    <origin xyz="{xyz}" rpy="{rpy}"/>',
+        ]
+        if j.type != "fixed":
+            lines.append(f'    <axis xyz="{" ".join(repr(float(v)) for v in j.axis)}"/>')
+        if j.lower is not None and j.upper is not None:
+            lines.append(
+                f'    <limit lower="{j.lower!r}" upper="{j.upper!r}" effort="0" velocity="0"/>'
+            )
+        lines.append("  </joint>")
+    return "\n".join([*lines, "</robot>"]) + "\n"
+
+
 def export_urdf(model: SerialChain, g: np.ndarray, out: str | Path) -> Path:
     """Write the calibrated URDF of ``model`` at geometry g to ``out`` (atomically).
 
@@ -48,14 +72,18 @@ def export_urdf(model: SerialChain, g: np.ndarray, out: str | Path) -> Path:
     hangs a link ``redcal_measurement`` (the measurement frame) below ``base_link``, at the
     inverse of the base pose, so the tree keeps its root; each measured point becomes a link
     ``redcal_tool`` (``redcal_tool1``, ...) on a fixed joint below ``tip_link``. Joint limits
-    stay: they apply to the joint variable, which is the reading."""
+    stay: they apply to the joint variable, which is the reading. A chain that came from no
+    URDF file (a DH table) starts from its own nominal joints (``chain_urdf``)."""
     from lxml import etree
     from redcal.estimation.io import atomic_write
 
     g = np.asarray(g, float)
-    if model.urdf is None or not Path(model.urdf).is_file():
+    if model.urdf is None:  # a chain from a table (kind = "dh"): its own URDF
+        tree = etree.ElementTree(etree.fromstring(chain_urdf(model).encode()))
+    elif not Path(model.urdf).is_file():
         raise InputError(f"{model.urdf}: URDF file not found (the model's source, to edit)")
-    tree = etree.parse(str(model.urdf))
+    else:
+        tree = etree.parse(str(model.urdf))
     root = tree.getroot()
     origins = calibrated_origins(model, g)
     for joint in root.findall("joint"):  # the robot's joints (not a transmission's)
