@@ -48,3 +48,19 @@ def relative_path(value: object, source: str | Path, key: str) -> Path:
         raise InputError(f"{source}: key {key!r} must be a file path (a string)")
     path = Path(value).expanduser()
     return path if path.is_absolute() else Path(source).resolve().parent / path
+
+
+def sensor_names(config: dict, default: tuple[str, ...], source: str | Path) -> tuple[str, ...]:
+    """The ``sensors`` key (the CSV columns of the sensor readings), checked to list as many
+    distinct names as ``default``, which it replaces; ``default`` when not given."""
+    if "sensors" not in config:
+        return tuple(default)
+    named = config["sensors"]
+    if not (
+        isinstance(named, list)
+        and len(named) == len(default)
+        and all(isinstance(s, str) for s in named)
+        and len(set(named)) == len(named)
+    ):
+        raise InputError(f"{source}: key 'sensors' must list {len(default)} distinct column names")
+    return tuple(named)

@@ -40,9 +40,9 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
-from redcal.estimation.config import check_keys
+from redcal.estimation.config import check_keys, sensor_names
 from redcal.estimation.errors import InputError
-from redcal.estimation.hexapod import _array, _number
+from redcal.estimation.hexapod import _array, _corners, _number
 from redcal.estimation.mechanism import Mechanism, Parameter
 
 # The default delta: base joints on a 100 mm circle at 0, 120, 240 deg (actuator axes
@@ -80,11 +80,6 @@ OPTIONAL = (*(k for k in DEFAULT if k != "kind"), "sensors", "description")
 TOLERANCE_KEYS = tuple(DEFAULT["tolerance"])
 GAUGE_FIX = (*(f"p{i}_{a}" for i in (1, 2, 3) for a in "xyz"), "c_x", "c_y", "c_z")
 ARM = ("b{i}_x", "b{i}_y", "b{i}_z", "az_{i}", "el_{i}", "theta0_{i}", "arm_{i}", "forearm_{i}")
-
-
-def _corners(box: np.ndarray) -> np.ndarray:
-    """The 8 corners (8, 3) of a position box (3, 2)."""
-    return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, 3)
 
 
 def _split(g: np.ndarray) -> dict[str, np.ndarray]:
@@ -194,17 +189,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         forearm = t + sp.Matrix(g[24 + 3 * i : 27 + 3 * i]) - elbow
         f_c.append(sp.sqrt(forearm.dot(forearm)) - Lf)
     tracked = t + sp.Matrix(g[33:36])
-    sensors = ("x", "y", "z")
-    if "sensors" in config:
-        named = config["sensors"]
-        if not (
-            isinstance(named, list)
-            and len(named) == 3
-            and all(isinstance(s, str) for s in named)
-            and len(set(named)) == 3
-        ):
-            raise InputError(f"{source}: key 'sensors' must list 3 distinct column names")
-        sensors = tuple(named)
+    sensors = sensor_names(config, ("x", "y", "z"), source)
     actuators = ("motor1", "motor2", "motor3")
 
     # the workspace box must be reachable within the travel (checked on a 5^3 grid of it at
