@@ -109,9 +109,9 @@ CASES = [
     ),
     (
         "model-toml-unknown-kind",
-        {"m.toml": 'kind = "delta"\n'},
+        {"m.toml": 'kind = "octopod"\n'},
         ["identify", "--model", "m.toml"],
-        "delta",
+        "octopod",
     ),
     ("model-toml-syntax", {"m.toml": "kind = \n"}, ["identify", "--model", "m.toml"], "m.toml"),
     ("model-module-missing", {}, ["identify", "--model", "nosuchpkg.mech:build"], "nosuchpkg"),
