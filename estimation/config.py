@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from pathlib import Path
 
+import numpy as np
 from redcal.estimation.errors import InputError
 
 
@@ -50,11 +51,33 @@ def relative_path(value: object, source: str | Path, key: str) -> Path:
     return path if path.is_absolute() else Path(source).resolve().parent / path
 
 
-def sensor_names(config: dict, default: tuple[str, ...], source: str | Path) -> tuple[str, ...]:
-    """The ``sensors`` key (the CSV columns of the sensor readings), checked to list as many
-    distinct names as ``default``, which it replaces; ``default`` when not given."""
+def array_key(config: dict, key: str, shape: tuple, source) -> np.ndarray:
+    """The array under ``key`` of the given shape (-1: any length), finite; InputError naming
+    the file and the key otherwise."""
+    try:
+        a = np.asarray(config[key], float)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or (shape[0] != -1 and a.shape != shape) or a.shape[1:] != shape[1:]:
+        want = " x ".join("n" if s == -1 else str(s) for s in shape)
+        raise InputError(f"{source}: key {key!r} must be an array of {want} numbers")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{source}: key {key!r} must hold finite numbers")
+    return a
+
+
+def number_key(config: dict, key: str, source) -> float:
+    """The positive finite number under ``key``; InputError naming the file and the key."""
+    v = config[key]
+    if isinstance(v, bool) or not isinstance(v, int | float) or not v > 0 or not np.isfinite(v):
+        raise InputError(f"{source}: key {key!r} must be a positive number, got {v!r}")
+    return float(v)
+
+
+def sensor_names_key(config: dict, default: tuple[str, ...], source) -> tuple[str, ...]:
+    """The ``sensors`` key (the CSV columns of the sensor readings) or ``default``."""
     if "sensors" not in config:
-        return tuple(default)
+        return default
     named = config["sensors"]
     if not (
         isinstance(named, list)

@@ -36,13 +36,13 @@ default geometry of the built-in ``delta``. Angles in model files are in degrees
 
 from __future__ import annotations
 
+from itertools import product
 from pathlib import Path
 
 import numpy as np
 import sympy as sp
-from redcal.estimation.config import check_keys, sensor_names
+from redcal.estimation.config import array_key, check_keys, number_key, sensor_names_key
 from redcal.estimation.errors import InputError
-from redcal.estimation.hexapod import _array, _corners, _number
 from redcal.estimation.mechanism import Mechanism, Parameter
 
 # The default delta: base joints on a 100 mm circle at 0, 120, 240 deg (actuator axes
@@ -80,6 +80,11 @@ OPTIONAL = (*(k for k in DEFAULT if k != "kind"), "sensors", "description")
 TOLERANCE_KEYS = tuple(DEFAULT["tolerance"])
 GAUGE_FIX = (*(f"p{i}_{a}" for i in (1, 2, 3) for a in "xyz"), "c_x", "c_y", "c_z")
 ARM = ("b{i}_x", "b{i}_y", "b{i}_z", "az_{i}", "el_{i}", "theta0_{i}", "arm_{i}", "forearm_{i}")
+
+
+def _corners(box: np.ndarray) -> np.ndarray:
+    """The 8 corners (8, 3) of a position box (3, 2)."""
+    return np.array(list(product(*box)))
 
 
 def _split(g: np.ndarray) -> dict[str, np.ndarray]:
@@ -126,23 +131,23 @@ def from_config(config: dict, source: Path) -> Mechanism:
     if "tolerance" in config:
         check_keys(config["tolerance"], (), TOLERANCE_KEYS, source, section="tolerance")
         cfg["tolerance"] = {**DEFAULT["tolerance"], **config["tolerance"]}
-    base = _array(cfg, "base", (3, 3), source)
-    axes = np.radians(_array(cfg, "axes", (3, 2), source))
-    zero = np.radians(_array(cfg, "zero", (3,), source))
-    arms = _array(cfg, "arms", (3,), source)
-    forearms = _array(cfg, "forearms", (3,), source)
-    platform = _array(cfg, "platform", (3, 3), source)
-    point = _array(cfg, "point", (3,), source)
-    home = _array(cfg, "home", (3,), source)
-    box = _array(cfg, "workspace", (3, 2), source)
-    travel = np.radians(_array(cfg, "travel", (2,), source))
+    base = array_key(cfg, "base", (3, 3), source)
+    axes = np.radians(array_key(cfg, "axes", (3, 2), source))
+    zero = np.radians(array_key(cfg, "zero", (3,), source))
+    arms = array_key(cfg, "arms", (3,), source)
+    forearms = array_key(cfg, "forearms", (3,), source)
+    platform = array_key(cfg, "platform", (3, 3), source)
+    point = array_key(cfg, "point", (3,), source)
+    home = array_key(cfg, "home", (3,), source)
+    box = array_key(cfg, "workspace", (3, 2), source)
+    travel = np.radians(array_key(cfg, "travel", (2,), source))
     if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
         raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
     if np.any(arms <= 0) or np.any(forearms <= 0):
         raise InputError(f"{source}: keys 'arms' and 'forearms' must be positive lengths")
-    tol = {k: _number(cfg["tolerance"], k, f"{source}: [tolerance]") for k in TOLERANCE_KEYS}
+    tol = {k: number_key(cfg["tolerance"], k, f"{source}: [tolerance]") for k in TOLERANCE_KEYS}
     sigma_motors, sigma_tracker = (
-        _number(cfg, k, source) for k in ("sigma_motors", "sigma_tracker")
+        number_key(cfg, k, source) for k in ("sigma_motors", "sigma_tracker")
     )
 
     pars = []
@@ -189,7 +194,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         forearm = t + sp.Matrix(g[24 + 3 * i : 27 + 3 * i]) - elbow
         f_c.append(sp.sqrt(forearm.dot(forearm)) - Lf)
     tracked = t + sp.Matrix(g[33:36])
-    sensors = sensor_names(config, ("x", "y", "z"), source)
+    sensors = sensor_names_key(config, ("x", "y", "z"), source)
     actuators = ("motor1", "motor2", "motor3")
 
     # the workspace box must be reachable within the travel (checked on a 5^3 grid of it at

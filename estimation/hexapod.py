@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
-from redcal.estimation.config import check_keys, sensor_names
+from redcal.estimation.config import check_keys
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
@@ -100,8 +100,8 @@ GAUGE_FIX = ("a1_x", "a1_y", "a1_z", "a2_x", "a2_z", "a3_z")  # a minimal platfo
 
 
 def _corners(box: np.ndarray) -> np.ndarray:
-    """The 2^n corners (2^n, n) of a box (n, 2): 64 for a pose box."""
-    return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, len(box))
+    """The 64 corners (64, 6) of a pose box (6, 2)."""
+    return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, 6)
 
 
 def _array(config: dict, key: str, shape: tuple, source) -> np.ndarray:
@@ -209,7 +209,18 @@ def from_config(config: dict, source: Path) -> Mechanism:
     else:
         f_s = sp.Matrix([e for pt in tracked for e in pt])
         sensors = tuple(f"{axis}{tag}" for tag in tags for axis in "xyz")
-    sensors = sensor_names(config, sensors, source)
+    if "sensors" in config:
+        named = config["sensors"]
+        if not (
+            isinstance(named, list)
+            and len(named) == len(sensors)
+            and all(isinstance(s, str) for s in named)
+            and len(set(named)) == len(named)
+        ):
+            raise InputError(
+                f"{source}: key 'sensors' must list {len(sensors)} distinct column names"
+            )
+        sensors = tuple(named)
     actuators = tuple(f"leg{i}" for i in range(1, 7))
 
     # the workspace box must stay inside the leg travel (checked at its 64 corners, at the
