@@ -58,10 +58,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
-from redcal.estimation import (
-    kernel,  # noqa: E402
-    records,  # noqa: E402
-)
+from redcal.estimation import kernel, records  # noqa: E402
 from redcal.estimation.calibrate import Calibrator  # noqa: E402
 from redcal.estimation.checks.joint import solve_joint_gtsam, solve_joint_scipy  # noqa: E402
 from redcal.estimation.io import write_table  # noqa: E402

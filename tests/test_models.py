@@ -199,10 +199,13 @@ def test_bad_python_files_through_the_cli(tmp_path, monkeypatch, capsys, name):
 
 BAD_TOML = {
     "syntax.toml": ('kind = "hexapod"\nlegs = = 2\n', r"not valid TOML \(.*line \d+, column \d+"),
-    "nokind.toml": ("x = 1\n", r"missing key 'kind' \(one of hexapod, tripod, fivebar, urdf\)"),
+    "nokind.toml": (
+        "x = 1\n",
+        r"missing key 'kind' \(one of hexapod, tripod, fivebar, delta, dh, urdf\)",
+    ),
     "kind.toml": (
-        'kind = "delta"\n',
-        r"unknown kind 'delta' \(known kinds: hexapod, tripod, fivebar, urdf\)",
+        'kind = "octopod"\n',
+        r"unknown kind 'octopod' \(known kinds: hexapod, tripod, fivebar, delta, dh, urdf\)",
     ),
 }
 

@@ -6,7 +6,7 @@ from importlib import import_module
 from redcal.estimation.errors import UnknownNameError
 from redcal.estimation.mechanism import Mechanism
 
-BUILTIN = ("tetra2dof", "planar2r", "hexapod", "tripod", "fivebar")
+BUILTIN = ("tetra2dof", "planar2r", "hexapod", "tripod", "fivebar", "delta", "ur5dh")
 
 
 @cache

@@ -18,6 +18,8 @@ BUILTIN = (
     "hexapod",
     "tripod",
     "fivebar",
+    "delta",
+    "ur5dh",
 )  # listed in --help; redcal.estimation.mechanisms.BUILTIN is the registry
 
 
