@@ -546,3 +546,28 @@ def test_one_run_per_state(stream, tmp_path):
     _, err = p.communicate("".join(lines[11:]).encode(), timeout=300)
     assert p.returncode == 0, err.decode()
     assert OnlineCalibrator.read_header(state)["poses"] == K and not lock.exists()
+
+
+def test_a_weighted_stream_gives_the_weighted_batch_fit(stream, tmp_path):
+    """The w column online, from a stream: the same estimate and chi-square as calibrate on
+    the same rows (not the unweighted fit it gave when w was ignored)."""
+    from redcal.cli import main
+
+    m, S, q, lines = stream
+    w = np.random.default_rng(3).uniform(0.25, 4.0, len(lines) - 1)
+    text = (
+        lines[0].rstrip("\n")
+        + ",w\n"
+        + "".join(line.rstrip("\n") + f",{wk:.6g}\n" for line, wk in zip(lines[1:], w, strict=True))
+    )
+    data = tmp_path / "w.csv"
+    data.write_text(text)
+    sig = ["--sigma-a", str(np.sqrt(S[0, 0])), "--sigma-s", str(np.sqrt(S[-1, -1]))]
+    p = start("-", *FIX, *sig, "--json", tmp_path / "o.json", cwd=tmp_path)
+    _, err = p.communicate(text.encode(), timeout=600)
+    assert p.returncode == 0, err.decode()
+    assert main(["calibrate", str(data), *FIX, *sig, "--json", str(tmp_path / "b.json")]) == 0
+    on, est_on, _ = result_of(tmp_path / "o.json")
+    ba, est_ba, _ = result_of(tmp_path / "b.json")
+    assert rel(est_on, est_ba) < 1e-9
+    assert on["chi2"] == pytest.approx(ba["chi2"], rel=1e-6)

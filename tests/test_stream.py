@@ -25,7 +25,7 @@ def tetra():
 @pytest.mark.parametrize(
     "line, problem",
     [
-        (b"p1,9.5,9.5,0.0,0.0,nan,2.5", RowProblem.EMPTY_VALUE),
+        (b"p1,9.5,9.5,0.0,0.0,nan,2.5", RowProblem.NOT_FINITE),  # nan is a value, not an empty cell
         (b"p1,9.5,9.5,0.0,0.0,,2.5", RowProblem.EMPTY_VALUE),
         (b"p1,9.5,9.5,0.0,abc,140.0,2.5", RowProblem.NOT_FINITE),
         (b"p1,9.5,9.5,0.0,0.0,-inf,2.5", RowProblem.NOT_FINITE),
@@ -48,6 +48,18 @@ def test_each_bad_line_is_skipped_with_its_problem(tetra, line, problem):
     # the line after a bad one is read as usual
     nxt = parser.parse(f"p2,{GOOD},3\r".encode())
     assert isinstance(nxt, Pose) and nxt.pose == "p2" and nxt.line == 4
+
+
+@pytest.mark.parametrize("w", ["0", "-1", "nan", "abc", "1e308", ""])
+def test_a_stream_weight_is_read_and_checked_as_a_file_weight(tetra, w):
+    """The w column of a stream: a pose's weight, refused where calibrate refuses it."""
+    parser = LineParser(tetra, "s.csv")
+    assert parser.parse(b"pose,qx,qy,sx,sy,sz,w") is None
+    first = parser.parse(f"p0,{GOOD},2.5".encode())
+    assert isinstance(first, Pose) and first.w == 2.5
+    got = parser.parse(f"p1,{GOOD},{w}".encode())
+    assert isinstance(got, Skipped) and "column 'w'" in got.reason
+    assert got.problem in (RowProblem.BAD_WEIGHT, RowProblem.NOT_FINITE, RowProblem.EMPTY_VALUE)
 
 
 def test_file_rows_carry_the_same_problems(tetra):
