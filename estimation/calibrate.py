@@ -5,8 +5,10 @@ free geometry parameters, with marginal covariance, robust losses and rank check
     result = cal.fit(q)          # q: (K, n_q) readings, q_a then q_s
     print(result.summary())
 
-One variable g (its free part) and one factor per pose (or per block of poses): the
-estimation problem of eq. 17-19 in a dozen lines of graph.
+One variable g (its free part): by default every linearisation of all poses is one
+HessianFactor and redcal runs the nonlinear loop (redcal.estimation.solver), GTSAM the linear
+steps; or a GTSAM graph of one factor per pose (or per block of poses): the estimation
+problem of eq. 17-19.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from collections.abc import Sequence
 
 import gtsam
 import numpy as np
-from redcal.estimation import OPTIMIZERS, ROBUST, factors
+from redcal.estimation import OPTIMIZERS, ROBUST, factors, solver
 from redcal.estimation.errors import CalibrationError, RankDeficientError
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import (
@@ -31,7 +33,8 @@ from redcal.estimation.problem import Prior, Problem, pose_weights
 from redcal.estimation.results import CalibrationResult
 from scipy import stats
 
-G = gtsam.symbol("g", 0)
+G = solver.KEY
+LAYOUTS = ("hessian", "block", "pose")
 NOISE_FLOOR = 1e-6  # smallest variance factor on the configured noise (sigma >= 1e-3 x)
 
 
@@ -76,7 +79,9 @@ class Calibrator:
     Solver settings:
     robust: None or ``huber``, ``cauchy``, ``tukey`` (threshold ``robust_k``).
     optimizer: ``lm`` (Levenberg-Marquardt) or ``gn`` (Gauss-Newton).
-    factors: ``block`` (vectorised, ``block_size`` poses each) or ``pose`` (one per pose).
+    factors: ``hessian`` (one HessianFactor of all poses per linearisation, redcal's own
+        LM/GN loop matching GTSAM's), ``block`` (GTSAM graph of vectorised factors of
+        ``block_size`` poses each) or ``pose`` (one per pose, GTSAM's robust noise models).
     max_iter: optimizer iterations; check_rank: refuse unidentifiable free sets.
     estimate_noise: estimate the reading noise per reading group (``model.reading_groups``)
         by iterative variance-component estimation (redcal.estimation.noise, Förstner 1979)
@@ -92,7 +97,7 @@ class Calibrator:
         robust: str | None = None,
         robust_k: float | None = None,
         optimizer: str = "lm",
-        factors: str = "block",
+        factors: str = "hessian",
         block_size: int = 256,
         max_iter: int = 100,
         check_rank: bool = True,
@@ -106,8 +111,10 @@ class Calibrator:
             raise ValueError(
                 f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}"
             )
-        if factors not in ("block", "pose"):
-            raise ValueError(f"unknown factor layout {factors!r}; choose block or pose")
+        if factors not in LAYOUTS:
+            raise ValueError(
+                f"unknown factor layout {factors!r}; choose one of {', '.join(LAYOUTS)}"
+            )
         if robust is not None and robust not in ROBUST:
             raise ValueError(f"unknown robust loss {robust!r}; choose one of {', '.join(ROBUST)}")
         if estimate_noise:
@@ -166,9 +173,12 @@ class Calibrator:
     # ------------------------------------------------------------------------------
     def _graph(
         self, problem: Problem, ev: factors.PoseEvaluator, rows: np.ndarray, sqrt_w, loss
-    ) -> gtsam.NonlinearFactorGraph:
+    ) -> gtsam.NonlinearFactorGraph | solver.Batch:
         """The factor graph: one factor per pose (robust ``loss`` in the noise model) or per
-        block of poses (per-pose weights sqrt_w), plus the problem's prior."""
+        block of poses (per-pose weights sqrt_w), plus the problem's prior; for the hessian
+        layout the poses and prior that redcal's loop linearises (weights sqrt_w)."""
+        if self.factors == "hessian":
+            return solver.Batch(ev, rows, sqrt_w, problem.prior_parts())
         graph = gtsam.NonlinearFactorGraph()
         if self.factors == "pose":
             robust = m_estimator(loss, self.robust_k) if loss else None
@@ -183,8 +193,23 @@ class Calibrator:
         return graph
 
     def _optimize(
-        self, graph: gtsam.NonlinearFactorGraph, x0: np.ndarray
+        self, graph: gtsam.NonlinearFactorGraph | solver.Batch, x0: np.ndarray
     ) -> tuple[np.ndarray, int, bool]:
+        try:
+            if isinstance(graph, solver.Batch):
+                x, it = solver.optimize(graph, x0, self.optimizer, self.max_iter)
+            else:
+                x, it = self._optimize_graph(graph, x0)
+        except RuntimeError as exc:  # IndeterminantLinearSystemException and kin
+            raise CalibrationError(
+                f"GTSAM could not solve the linear system ({str(exc).splitlines()[0]}); "
+                "the free parameters are not identifiable from these poses: "
+                "fix some or give a prior"
+            ) from None
+        return x, it, it < self.max_iter
+
+    def _optimize_graph(self, graph: gtsam.NonlinearFactorGraph, x0: np.ndarray):
+        """GTSAM's own LM or GN on a nonlinear graph: (estimate, iterations)."""
         values = gtsam.Values()
         values.insert(G, x0)
         if self.optimizer == "lm":
@@ -198,16 +223,8 @@ class Calibrator:
         params.setRelativeErrorTol(1e-10)  # chi2 to 1e-10: the step is then ~1e-5 std
         params.setAbsoluteErrorTol(0.0)
         opt = make(graph, values, params)
-        try:
-            result = opt.optimize()
-        except RuntimeError as exc:  # IndeterminantLinearSystemException and kin
-            raise CalibrationError(
-                f"GTSAM could not solve the linear system ({str(exc).splitlines()[0]}); "
-                "the free parameters are not identifiable from these poses: "
-                "fix some or give a prior"
-            ) from None
-        it = opt.iterations()
-        return result.atVector(G), it, it < self.max_iter
+        result = opt.optimize()
+        return result.atVector(G), opt.iterations()
 
     def _weights(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray, loss: str):
         """Per-pose IRLS weights of a robust loss at the estimate x."""
@@ -216,8 +233,8 @@ class Calibrator:
 
     def _robust_fit(self, problem, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray):
         """Least squares, then Huber, then the chosen loss: redescending losses (Tukey) need a
-        good start. Per-pose factors use GTSAM's robust noise model; block factors reweight
-        their poses from inside (IRLS) until the weights settle."""
+        good start. Per-pose factors use GTSAM's robust noise model; the block and hessian
+        layouts reweight their poses (IRLS) until the weights settle."""
         sqrt_w = np.zeros(len(ev.q))
         sqrt_w[rows] = 1.0
         x, total, ok = self._optimize(self._graph(problem, ev, rows, sqrt_w, None), x)

@@ -1,0 +1,172 @@
+"""redcal's own nonlinear loop for batch calibration: Levenberg-Marquardt or Gauss-Newton on
+one quadratic model of all poses, GTSAM solving the linear steps.
+
+g (its free part x) is the only variable, so one linearisation of every pose is one
+``HessianFactor``: Lambda = J^T J, eta = -J^T e, f = e^T e of the stacked whitened Jacobian J
+(W H_k, eq. 20) and discrepancies e (W Delta_q_k, eq. 16), the IRLS and known per-pose
+weights applied per pose. With the prior as a linear factor this is the Gauss-Newton model of
+eq. 17-19. The loop follows GTSAM's LevenbergMarquardtOptimizer and GaussNewtonOptimizer step
+for step (damping lambda I as a prior on x, lambda times or divided by 10, model fidelity
+above 1e-3, the same relative and absolute error stopping rules), so that it takes the same
+iterations as GTSAM did on the block factors, without a Python callback per block.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from redcal.estimation.factors import PoseEvaluator
+from redcal.estimation.linalg import whitener
+
+KEY = gtsam.symbol("g", 0)
+
+# GTSAM's LevenbergMarquardtParams defaults (lambdaInitial is the calibrator's 1e-6)
+LAMBDA_FACTOR = 10.0
+LAMBDA_UPPER = 1e5
+MIN_MODEL_FIDELITY = 1e-3
+
+
+@dataclass
+class Batch:
+    """The poses ``rows`` of ``ev`` (per-pose IRLS factor ``sqrt_w`` on their whitened rows,
+    None for least squares) and the prior ``(pos, mean, cov)`` on x[pos] (None: none)."""
+
+    ev: PoseEvaluator
+    rows: np.ndarray
+    sqrt_w: np.ndarray | None = None
+    prior: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def __post_init__(self):
+        if self.prior is not None:
+            pos, mean, cov = self.prior
+            self._pos, self._mean = np.asarray(pos, int), np.asarray(mean, float)
+            self._W = whitener(cov, "prior covariance")
+
+    def error(self, x: np.ndarray) -> float:
+        """The cost 0.5 (sum_k w_k |W Delta_q_k|^2 + prior's Mahalanobis square) at x: what
+        GTSAM's graph.error of the block factors and the prior factor is."""
+        e, _ = self.ev.whitened(x, self.rows, self.sqrt_w, jacobians=False)
+        cost = e @ e
+        if self.prior is not None:
+            d = self._W @ (x[self._pos] - self._mean)
+            cost += d @ d
+        return 0.5 * float(cost)
+
+    def linearize(self, x: np.ndarray) -> gtsam.GaussianFactorGraph:
+        """The quadratic model at x in delta: one HessianFactor of all poses (J^T J one
+        syrk) and the whitened prior as a JacobianFactor."""
+        e, J = self.ev.whitened(x, self.rows, self.sqrt_w)
+        graph = gtsam.GaussianFactorGraph()
+        graph.add(gtsam.HessianFactor(KEY, J.T @ J, -(J.T @ e), float(e @ e)))
+        if self.prior is not None:
+            S = np.zeros((len(self._pos), len(x)))
+            S[np.arange(len(self._pos)), self._pos] = 1.0
+            b = self._W @ (self._mean - x[self._pos])
+            unit = gtsam.noiseModel.Unit.Create(len(b))
+            graph.add(gtsam.JacobianFactor(KEY, self._W @ S, b, unit))
+        return graph
+
+
+def _values(delta: np.ndarray) -> gtsam.VectorValues:
+    v = gtsam.VectorValues()
+    v.insert(KEY, delta)
+    return v
+
+
+def _damped(linear: gtsam.GaussianFactorGraph, n: int, lam: float) -> gtsam.GaussianFactorGraph:
+    """GTSAM's LM damping: a prior N(0, I / lambda) on delta."""
+    damped = gtsam.GaussianFactorGraph()
+    for i in range(linear.size()):
+        damped.add(linear.at(i))
+    noise = gtsam.noiseModel.Isotropic.Sigma(n, 1.0 / np.sqrt(lam))
+    damped.add(gtsam.JacobianFactor(KEY, np.eye(n), np.zeros(n), noise))
+    return damped
+
+
+def converged(rel_tol: float, abs_tol: float, current: float, new: float) -> bool:
+    """GTSAM's checkConvergence (error threshold 0)."""
+    if new <= 0.0:
+        return True
+    decrease = current - new
+    return bool((rel_tol and decrease / current <= rel_tol) or decrease <= abs_tol)
+
+
+def levenberg_marquardt(
+    batch: Batch,
+    x0: np.ndarray,
+    max_iter: int,
+    lambda_initial: float = 1e-6,
+    rel_tol: float = 1e-10,
+    abs_tol: float = 0.0,
+) -> tuple[np.ndarray, int]:
+    """GTSAM's Levenberg-Marquardt (fixed lambda factor, no diagonal damping) on ``batch``
+    from x0: (estimate, accepted iterations). An indeterminate damped system raises lambda,
+    as in GTSAM; lambda reaching 1e5 ends the search."""
+    x = np.asarray(x0, float).copy()
+    error, lam, it = batch.error(x), lambda_initial, 0
+    if error <= 0.0 or max_iter <= 0:
+        return x, it
+    zero = _values(np.zeros(len(x)))
+    while True:
+        current = error
+        linear = batch.linearize(x)
+        while True:  # GTSAM's tryLambda until a step is taken or the search stops
+            success = stop = False
+            try:
+                delta = _damped(linear, len(x), lam).optimize().at(KEY)
+            except RuntimeError:  # IndeterminantLinearSystemException: more damping
+                delta = None
+            if delta is not None:
+                old = linear.error(zero)
+                lin_change = old - linear.error(_values(delta))
+                if lin_change >= 0.0:
+                    x_new = x + delta
+                    new_error = batch.error(x_new)
+                    change = error - new_error
+                    if lin_change > np.finfo(float).eps * old:
+                        success = change / lin_change > MIN_MODEL_FIDELITY
+                    stop = abs(change) < rel_tol * error
+            if success:
+                x, error, lam, it = x_new, new_error, lam / LAMBDA_FACTOR, it + 1
+                break
+            if stop:
+                break
+            lam *= LAMBDA_FACTOR
+            if lam >= LAMBDA_UPPER:
+                break
+        if (
+            it >= max_iter
+            or converged(rel_tol, abs_tol, current, error)
+            or not np.isfinite(current)
+        ):
+            return x, it
+
+
+def gauss_newton(
+    batch: Batch, x0: np.ndarray, max_iter: int, rel_tol: float = 1e-10, abs_tol: float = 0.0
+) -> tuple[np.ndarray, int]:
+    """GTSAM's Gauss-Newton on ``batch`` from x0: (estimate, iterations). An indeterminate
+    system raises GTSAM's RuntimeError."""
+    x = np.asarray(x0, float).copy()
+    error, it = batch.error(x), 0
+    if error <= 0.0 or max_iter <= 0:
+        return x, it
+    while True:
+        current = error
+        x = x + batch.linearize(x).optimize().at(KEY)
+        error, it = batch.error(x), it + 1
+        if (
+            it >= max_iter
+            or converged(rel_tol, abs_tol, current, error)
+            or not np.isfinite(current)
+        ):
+            return x, it
+
+
+def optimize(batch: Batch, x0: np.ndarray, optimizer: str, max_iter: int) -> tuple[np.ndarray, int]:
+    """``lm`` or ``gn`` on ``batch``: (estimate, iterations)."""
+    if optimizer == "lm":
+        return levenberg_marquardt(batch, x0, max_iter)
+    return gauss_newton(batch, x0, max_iter)
