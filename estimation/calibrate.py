@@ -201,8 +201,9 @@ class Calibrator:
             else:
                 x, it = self._optimize_graph(graph, x0)
         except RuntimeError as exc:  # IndeterminantLinearSystemException and kin
+            reason = next((ln for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
             raise CalibrationError(
-                f"GTSAM could not solve the linear system ({str(exc).splitlines()[0]}); "
+                f"GTSAM could not solve the linear system ({reason}); "
                 "the free parameters are not identifiable from these poses: "
                 "fix some or give a prior"
             ) from None

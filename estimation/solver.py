@@ -103,7 +103,9 @@ def levenberg_marquardt(
 ) -> tuple[np.ndarray, int]:
     """GTSAM's Levenberg-Marquardt (fixed lambda factor, no diagonal damping) on ``batch``
     from x0: (estimate, accepted iterations). An indeterminate damped system raises lambda,
-    as in GTSAM; lambda reaching 1e5 ends the search."""
+    as in GTSAM; lambda reaching 1e5 ends the search. Unlike GTSAM, which then returns the
+    start as if converged, a search in which no damped system could be solved at all raises
+    RuntimeError (the calibrator's clear error)."""
     x = np.asarray(x0, float).copy()
     error, lam, it = batch.error(x), lambda_initial, 0
     if error <= 0.0 or max_iter <= 0:
@@ -112,6 +114,7 @@ def levenberg_marquardt(
     while True:
         current = error
         linear = batch.linearize(x)
+        solved = False
         while True:  # GTSAM's tryLambda until a step is taken or the search stops
             success = stop = False
             try:
@@ -119,6 +122,7 @@ def levenberg_marquardt(
             except RuntimeError:  # IndeterminantLinearSystemException: more damping
                 delta = None
             if delta is not None:
+                solved = True
                 old = linear.error(zero)
                 lin_change = old - linear.error(_values(delta))
                 if lin_change >= 0.0:
@@ -135,6 +139,10 @@ def levenberg_marquardt(
                 break
             lam *= LAMBDA_FACTOR
             if lam >= LAMBDA_UPPER:
+                if not solved:
+                    raise RuntimeError(
+                        f"indeterminate linear system at every damping up to lambda {lam:g}"
+                    )
                 break
         if (
             it >= max_iter

@@ -1,0 +1,186 @@
+"""redcal's batch LM/GN loop on one HessianFactor (``factors="hessian"``) against GTSAM's own
+optimiser on the block factors: the same quadratic model, the same estimate, chi^2 and
+iterations on tetra2dof (both forms, prior, pose weights, robust losses), the hexapod and a
+URDF arm; an indeterminate system is the calibrator's clear error."""
+
+import gtsam
+import numpy as np
+import pytest
+from redcal.estimation import factors, solver
+from redcal.estimation.calibrate import Calibrator, G
+from redcal.estimation.errors import CalibrationError
+from redcal.estimation.hexapod import GAUGE_FIX, workspace_settings
+from redcal.estimation.models import load_model
+from redcal.estimation.problem import Prior
+from redcal.estimation.simulate import random_settings, simulate, true_readings
+from redcal.estimation.transforms import reading_covariance
+
+from .conftest import rel, scenario
+
+
+def _std_diff(a, b) -> float:
+    return float(np.abs((a.g - b.g)[a.free] / a.bse.to_numpy()).max())
+
+
+def _layouts(model, q, weights=None, **options):
+    """The block (GTSAM's optimiser, the layout before hessian) and hessian (redcal's loop)
+    fits of the same problem, and how far today's own layouts (block factors of 7 poses,
+    per-pose factors) are from the block fit, in std: the floor any two layouts can agree
+    to. Rounding alone (the forward transforms converge to ~1e-10 of Delta_q, J^T J) moves
+    the estimate by ~1e-10..1e-8 std, and where a last tiny LM step is taken or not on the
+    cost's rounding by 1e-5..1e-4 std (GTSAM's relative error tolerance 1e-10)."""
+    fit = {
+        (layout, size): Calibrator(model, factors=layout, block_size=size, **options).fit(
+            q, weights=weights
+        )
+        for layout, size in (("block", 256), ("hessian", 256), ("block", 7), ("pose", 256))
+    }
+    block = fit["block", 256]
+    spread = max(_std_diff(block, fit["block", 7]), _std_diff(block, fit["pose", 256]))
+    return block, fit["hessian", 256], spread
+
+
+def _assert_same(block, hessian, spread: float):
+    """The same estimate as the block factors' to 1e-8 std or today's own spread, the same
+    chi^2 and covariance, no more iterations."""
+    assert block.converged and hessian.converged
+    assert _std_diff(block, hessian) <= max(1e-8, 2.0 * spread)
+    assert abs(block.chi2 - hessian.chi2) < 1e-9 * block.chi2
+    assert rel(block.covariance, hessian.covariance) < 1e-8
+    assert hessian.iterations <= block.iterations
+
+
+@pytest.fixture(scope="module")
+def noisy(tetra):
+    g, S, _, _ = scenario(tetra)
+    q = simulate(tetra, random_settings(tetra, 120, seed=21), g, S, seed=22)
+    return q, S
+
+
+def test_quadratic_model_is_the_block_factors_linearisation(tetra, noisy):
+    """Lambda, eta, f of the HessianFactor and the whitened prior factor equal GTSAM's
+    linearisation of block factors plus prior factor; the cost equals graph.error."""
+    q, S = noisy
+    cal = Calibrator(tetra, Sigma_as=S, prior="tolerances")
+    w = np.random.default_rng(1).uniform(0.5, 2.0, len(q))
+    ev = factors.PoseEvaluator(tetra, q, S, cal.free, tetra.nominal, weights=w)
+    rows = np.arange(3, len(q))
+    sqrt_w = np.sqrt(np.random.default_rng(2).uniform(0.1, 1.0, len(q)))
+    parts = cal.problem.prior_parts()
+    x = tetra.nominal[cal.free] + 1e-3
+    graph = gtsam.NonlinearFactorGraph()
+    for block in factors.blocks(len(rows), 50):
+        graph.add(factors.block_factor(ev, rows[block], G, sqrt_w))
+    graph.add(factors.prior_factor(G, *parts))
+    values = gtsam.Values()
+    values.insert(G, x)
+    batch = solver.Batch(ev, rows, sqrt_w, parts)
+    Lam_ref, eta_ref = graph.linearize(values).hessian()
+    Lam, eta = batch.linearize(x).hessian()
+    assert rel(Lam, Lam_ref) < 1e-10 and rel(eta, eta_ref) < 1e-10
+    assert abs(batch.error(x) - graph.error(values)) < 1e-10 * graph.error(values)
+    zero = gtsam.VectorValues()
+    zero.insert(G, np.zeros(len(x)))
+    assert abs(batch.linearize(x).error(zero) - graph.error(values)) < 1e-10 * batch.error(x)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        dict(),
+        dict(optimizer="gn"),
+        dict(form="paper"),
+        dict(form="paper", optimizer="gn"),
+        dict(prior=Prior(["l_post"], np.array([100.0]), np.array([[0.05**2]])), fix=[]),
+        dict(g0="distant"),
+    ],
+    ids=["lm", "gn", "paper-lm", "paper-gn", "prior", "distant"],
+)
+@pytest.mark.parametrize("weighted", [False, True], ids=["unweighted", "weighted"])
+def test_tetra_same_as_block_factors(tetra, noisy, options, weighted):
+    q, S = noisy
+    options = {"fix": ["l_post"], "Sigma_as": S, **options}
+    if options.get("g0") == "distant":
+        far = tetra.nominal.copy()
+        far[tetra.index(["a_base", "z_push_x", "off_qx"])] += [-5.0, 2.0, 1.0]
+        options["g0"] = far
+    w = np.random.default_rng(3).uniform(0.5, 2.0, len(q)) if weighted else None
+    block, hessian, spread = _layouts(tetra, q, w, **options)
+    _assert_same(block, hessian, spread)
+    assert hessian.settings["factors"] == "hessian"
+
+
+@pytest.mark.parametrize("loss", ["huber", "tukey"])
+@pytest.mark.parametrize("weighted", [False, True], ids=["unweighted", "weighted"])
+def test_tetra_robust_same_as_block_factors(tetra, noisy, loss, weighted):
+    """Robust losses by IRLS in both layouts. The later IRLS rounds move x so little that
+    their LM steps are accepted or not on the cost's rounding (~1e-12 of it), so iteration
+    counts differ either way and the estimates agree to the LM tolerance (1e-4 std) or
+    today's own spread; every pose is weighted the same."""
+    q, S = noisy
+    bad = q.copy()
+    rows = np.random.default_rng(4).choice(len(q), 12, replace=False)
+    bad[rows] += 100 * np.sqrt(np.diag(S)) * np.random.default_rng(5).choice([-1, 1], (12, 5))
+    w = np.random.default_rng(3).uniform(0.5, 2.0, len(q)) if weighted else None
+    block, hessian, spread = _layouts(tetra, bad, w, fix=["l_post"], Sigma_as=S, robust=loss)
+    assert block.converged and hessian.converged
+    assert _std_diff(block, hessian) <= max(1e-4, 2.0 * spread), spread
+    assert abs(block.chi2 - hessian.chi2) < 1e-6 * block.chi2
+    assert np.abs(block.weights - hessian.weights).max() < 1e-4
+    assert set(hessian.downweighted) == set(block.downweighted) >= set(map(str, rows))
+
+
+def test_hexapod_same_as_block_factors():
+    hexa = load_model("hexapod")
+    S = reading_covariance(hexa, hexa.scenario["sigma_a"], hexa.scenario["sigma_s"])
+    g = hexa.true_geometry()
+    q_a = workspace_settings(hexa, 80, 3, g)
+    q = true_readings(hexa, q_a, g)
+    q = q + np.random.default_rng(6).standard_normal(q.shape) @ np.linalg.cholesky(S).T
+    for options in (dict(), dict(optimizer="gn")):
+        _assert_same(*_layouts(hexa, q, fix=list(GAUGE_FIX), Sigma_as=S, **options))
+
+
+def test_urdf_arm_same_as_block_factors(tmp_path):
+    from .test_urdf import chain, dependent_and_start, readings, truth
+
+    arm = chain("ur5", "joint_offset", "point")
+    g_true = truth(arm)
+    S = reading_covariance(arm, 1e-4, 1e-4)
+    q = readings(arm, g_true, 60, tmp_path)
+    q = q + np.random.default_rng(7).standard_normal(q.shape) @ np.linalg.cholesky(S).T
+    dependent, g0 = dependent_and_start(arm, q, g_true, S)
+    _assert_same(*_layouts(arm, q, fix=dependent, Sigma_as=S, g0=g0))
+
+
+def test_indeterminate_system_is_a_calibration_error(tetra, noisy):
+    """l_post free without a prior and the rank check off: Gauss-Newton's undamped system is
+    singular, GTSAM refuses it, and the calibrator says what to do; LM's damping solves it."""
+    q, S = noisy
+    with pytest.raises(CalibrationError, match="not identifiable.*fix some or give a prior"):
+        Calibrator(tetra, Sigma_as=S, check_rank=False, optimizer="gn").fit(q)
+    with pytest.raises(CalibrationError, match=r"\(Indeterminate linear system"):
+        Calibrator(tetra, Sigma_as=S, check_rank=False, optimizer="gn").fit(q)
+
+
+def test_lm_that_solves_no_damped_system_is_an_error_not_the_start():
+    """A quadratic model GTSAM refuses at every damping: GTSAM's LM would return the start
+    as converged; redcal's loop raises, and the calibrator turns it into its clear error."""
+
+    class Singular:
+        def error(self, x):
+            return 1.0 + float(x @ x)
+
+        def linearize(self, x):
+            graph = gtsam.GaussianFactorGraph()
+            Lam = 1e30 * np.ones((2, 2))  # singular beyond any damping up to lambda 1e5
+            graph.add(gtsam.HessianFactor(solver.KEY, Lam, np.ones(2), 2.0))
+            return graph
+
+    with pytest.raises(RuntimeError, match="indeterminate linear system at every damping"):
+        solver.levenberg_marquardt(Singular(), np.zeros(2), 10)
+
+
+def test_unknown_layout_is_named():
+    with pytest.raises(ValueError, match="unknown factor layout 'blocks'.*hessian, block, pose"):
+        Calibrator(load_model("tetra2dof"), fix=["l_post"], factors="blocks")
