@@ -6,7 +6,8 @@ settings).
                                      [--hexapod]
 
 ``--hexapod`` adds the built-in hexapod (random workspace poses, gauge fixed): Delta_q + H
-cold and warm, and batch calibration, at K = 1,000 and 10,000 (``run_hexapod``).
+cold and warm, and batch calibration, at K = 1,000 and 10,000, and ``batch_block`` at 10,000
+(``run_hexapod``).
 
 Measured, as wall-clock medians of up to R repeats in one process (fewer when a case's repeats
 pass a time budget), after a warm-up that compiles the model:
@@ -16,7 +17,12 @@ pass a time budget), after a warm-up that compiles the model:
   the readings, the slowest case), us/pose;
 - ``H_warm``: the same at the true geometry, warm-started from an evaluation at a geometry
   1e-4 mm away (what every iteration of a calibration does), us/pose;
-- ``batch``: Calibrator(fix=["l_post"]).fit from nominal (GTSAM, block factors), seconds;
+- ``batch``: Calibrator(fix=["l_post"]).fit from nominal (the default layout: one
+  HessianFactor of all poses per linearisation, redcal's LM loop), seconds;
+- ``batch_block``: the same fit on GTSAM block factors (the layout before), timed alternately
+  with the default one in the same run: ``hessian_s`` its median there, ``speedup`` the
+  same-run ratio block / hessian, ``vs_batch_std`` the two estimates' largest difference in
+  std;
 - ``joint_gtsam`` / ``joint_scipy``: the full joint problem (redcal.estimation.checks.joint),
   seconds, and the largest difference of its estimate from the batch estimate, in predicted std;
 - ``online``: one single-pose OnlineCalibrator.update after K poses, ms (median over the
@@ -73,6 +79,7 @@ SIZES = {
         H=[100, 1_000, 10_000, 100_000],
         H_warm=[100, 1_000, 10_000, 100_000],
         batch=[100, 300, 1_000, 2_000, 10_000, 100_000],
+        batch_block=[10_000, 100_000],
         online=[100, 1_000, 10_000, 100_000],
         online_nockpt=[100, 1_000, 10_000, 100_000],
         stream=[10_000],
@@ -85,6 +92,7 @@ SIZES = {
         H=[100, 1_000, 10_000],
         H_warm=[100, 1_000, 10_000],
         batch=[100, 1_000, 10_000],
+        batch_block=[10_000],
         online=[100, 1_000, 10_000],
         online_nockpt=[100, 1_000, 10_000],
         stream=[2_000],
@@ -161,6 +169,37 @@ def bench_batch(data: Data, K: int, repeats: int, cache: dict) -> dict:
         Calibrator(data.model, fix=FIX, Sigma_as=data.Sigma), data.q[:K], repeats
     )
     return row
+
+
+def bench_layouts(model, fix, Sigma: np.ndarray, q: np.ndarray, repeats: int) -> dict:
+    """The block-factor fit (GTSAM's optimiser) and the default hessian fit of the same
+    readings, alternating so that both see the same load: the block row with the hessian
+    median and their same-run ratio."""
+    times: dict[str, list[float]] = dict(block=[], hessian=[])
+    fits = {}
+    for _ in range(repeats):
+        for layout in ("block", "hessian"):
+            cal = Calibrator(model, fix=fix, Sigma_as=Sigma, factors=layout)
+            t = time.perf_counter()
+            fits[layout] = cal.fit(q)
+            times[layout].append(time.perf_counter() - t)
+    block, hessian = fits["block"], fits["hessian"]
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    return dict(
+        median_s=med["block"],
+        min_s=float(min(times["block"])),
+        repeats=repeats,
+        iterations=int(block.iterations),
+        converged=bool(block.converged),
+        n_free=len(block.free),
+        us_per_pose=1e6 * med["block"] / len(q),
+        hessian_s=med["hessian"],
+        hessian_iterations=int(hessian.iterations),
+        speedup=med["block"] / med["hessian"],
+        vs_batch_std=float(
+            np.abs((block.g - hessian.g)[block.free] / hessian.bse.to_numpy()).max()
+        ),
+    )
 
 
 def bench_joint(data: Data, K: int, repeats: int, solver, batch: dict) -> dict:
@@ -368,6 +407,9 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=No
             add("H_warm", K, bench_H_warm(data, K, repeats))
         for K in sizes.get("batch", []):
             add("batch", K, bench_batch(data, K, repeats if K < 100_000 else 1, batch))
+        for K in sizes.get("batch_block", []):
+            reps = repeats if K < 100_000 else min(repeats, 2)
+            add("batch_block", K, bench_layouts(data.model, FIX, data.Sigma, data.q[:K], reps))
         for K in sizes.get("joint_gtsam", []):
             add("joint_gtsam", K, bench_joint(data, K, repeats, solve_joint_gtsam, batch))
         for K in sizes.get("joint_scipy", []):
@@ -402,7 +444,9 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=No
 
 
 # the hexapod (issue 8: Delta_q + H at most 40 us/pose, a batch of 1e4 poses at most 3 s)
-HEXAPOD_SIZES = dict(H=[1_000, 10_000], H_warm=[1_000, 10_000], batch=[1_000, 10_000])
+HEXAPOD_SIZES = dict(
+    H=[1_000, 10_000], H_warm=[1_000, 10_000], batch=[1_000, 10_000], batch_block=[10_000]
+)
 
 
 class HexapodData(Data):
@@ -441,10 +485,14 @@ def run_hexapod(seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
         for K in sizes.get("batch", []):
             cal = Calibrator(data.model, fix=data.fix, Sigma_as=data.Sigma)
             rows.append(dict(method="batch", K=K, **time_fit(cal, data.q[:K], repeats)[0]))
+        for K in sizes.get("batch_block", []):
+            row = bench_layouts(data.model, data.fix, data.Sigma, data.q[:K], repeats)
+            rows.append(dict(method="batch_block", K=K, **row))
     for r in rows:
+        extra = f", {_layout_note(r)}" if "speedup" in r else ""
         log(
-            f"  hexapod {r['method']:<7} K={r['K']:>6}: {r['median_s']:.4g} s, "
-            f"{r['us_per_pose']:.1f} us/pose ({r['repeats']} runs)"
+            f"  hexapod {r['method']:<11} K={r['K']:>6}: {r['median_s']:.4g} s, "
+            f"{r['us_per_pose']:.1f} us/pose ({r['repeats']} runs){extra}"
         )
     return dict(
         model="hexapod",
@@ -457,7 +505,16 @@ def run_hexapod(seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
             H_us_per_pose_K10000=_value(rows, "H", 10_000, "us_per_pose"),
             H_warm_us_per_pose_K10000=_value(rows, "H_warm", 10_000, "us_per_pose"),
             batch_s_K10000=_value(rows, "batch", 10_000),
+            batch_block_s_K10000=_value(rows, "batch_block", 10_000),
+            batch_block_speedup_K10000=_value(rows, "batch_block", 10_000, "speedup"),
         ),
+    )
+
+
+def _layout_note(r: dict) -> str:
+    return (
+        f"hessian {r['hessian_s']:.4g} s in the same run ({r['speedup']:.2f}x), "
+        f"iterations {int(r['iterations'])} / {int(r['hessian_iterations'])}"
     )
 
 
@@ -476,6 +533,10 @@ def headline(rows: list[dict]) -> dict:
         for K in (1_000, 10_000, 100_000)
     }
     out.update({f"batch_s_K{K}": _value(rows, "batch", K) for K in (1_000, 10_000, 100_000)})
+    for K in (10_000, 100_000):
+        out[f"batch_block_s_K{K}"] = _value(rows, "batch_block", K)
+        out[f"batch_block_hessian_s_K{K}"] = _value(rows, "batch_block", K, "hessian_s")
+        out[f"batch_block_speedup_K{K}"] = _value(rows, "batch_block", K, "speedup")
     b = _value(rows, "batch", 1_000)
     for method in ("joint_gtsam", "joint_scipy"):
         j = _value(rows, method, 1_000)
@@ -518,6 +579,8 @@ def table(summary: dict) -> str:
                 f"redcal online -: {r['poses_per_s']:.0f} poses/s overall, "
                 f"{r['stream_poses_per_s']:.0f} while streaming, {int(r['updates'])} updates"
             )
+        if pd.notna(r.get("speedup")):
+            notes.append(_layout_note(r))
         if "vs_batch_std" in r and pd.notna(r.get("vs_batch_std")):
             notes.append(f"{r['vs_batch_std']:.1e} std from batch")
         if "violation" in r and pd.notna(r.get("violation")):
@@ -528,9 +591,10 @@ def table(summary: dict) -> str:
             f"{per_pose} {int(r['repeats']):>4}  {'; '.join(notes)}"
         )
     for r in summary.get("hexapod", {}).get("rows", []):
+        note = f"  {_layout_note(r)}" if "speedup" in r else ""
         lines.append(
             f"{'hexapod ' + r['method']:<12} {int(r['K']):>7} {r['median_s']:>10.4g} "
-            f"{r['us_per_pose']:>9.3g} {int(r['repeats']):>4}"
+            f"{r['us_per_pose']:>9.3g} {int(r['repeats']):>4}{note}"
         )
     h = summary["headline"]
     ratio = h.get("joint_scipy_over_batch_K1000")
@@ -554,6 +618,7 @@ def plot(summary: dict, path: Path) -> None:
         H="Delta_q + H (cold, nominal)",
         H_warm="Delta_q + H (warm)",
         batch="batch calibration",
+        batch_block="batch calibration, GTSAM block factors",
         joint_gtsam="joint (GTSAM)",
         joint_scipy="joint (scipy)",
         urdf_H="URDF Panda full: Delta_q + H",
