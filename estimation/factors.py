@@ -51,6 +51,7 @@ class PoseEvaluator:
         self.evaluations = 0
         self._x: np.ndarray | None = None
         self._red: Redundancy | None = None
+        self._prev: tuple[np.ndarray, Redundancy] | None = None
         self._warm: Redundancy | None = None
 
     def set_free(self, free: np.ndarray) -> None:
@@ -61,6 +62,7 @@ class PoseEvaluator:
         self.free = np.asarray(free, int)
         if self._x is not None:
             self._x = self.g_base[self.free]
+        self._prev = None
 
     def g(self, x: np.ndarray) -> np.ndarray:
         g = self.g_base.copy()
@@ -70,9 +72,13 @@ class PoseEvaluator:
     def __call__(self, x: np.ndarray) -> Redundancy:
         """The poses at g(x), with H always: GTSAM asks for the error at a trial point and,
         once it accepts it (nearly always, with LM's small damping), linearises there next;
-        computing H with the error costs less than fitting every pose twice."""
+        computing H with the error costs less than fitting every pose twice. The evaluation
+        before the last is kept too: a rejected last trial leaves the estimate at the point
+        before it, which the result then asks for again."""
         x = np.asarray(x, float)
-        if self._x is None or not np.array_equal(x, self._x):
+        if self._prev is not None and np.array_equal(x, self._prev[0]):
+            self._prev, (self._x, self._red) = (self._x, self._red), self._prev
+        elif self._x is None or not np.array_equal(x, self._x):
             red = redundancy(
                 self.model, self.q, self.g(x), self.Sigma_as, self.form, self.M_c, warm=self._warm
             )
@@ -84,6 +90,8 @@ class PoseEvaluator:
                     red.H[bad] = 0.0
             else:
                 self._warm = red
+            if self._x is not None:
+                self._prev = (self._x, self._red)
             self._x, self._red = x.copy(), red
             self.evaluations += 1
         return self._red
