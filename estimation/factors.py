@@ -123,6 +123,31 @@ class PoseEvaluator:
             J = J * sqrt_w[rows, None, None]
         return e.reshape(-1), J.reshape(-1, len(self.free))
 
+    def normal_equations(
+        self, x: np.ndarray, rows: np.ndarray, sqrt_w: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """Lambda = J^T J, eta = -J^T e and f = e^T e of ``whitened(x, rows, sqrt_w)`` without
+        its copies: every column of H is whitened (one broadcast matmul, no copy of the rows
+        when they are all the poses) and the free ones are taken from the (n_g, n_g) product,
+        which costs less than copying the free columns of every pose's H first."""
+        red = self(x)
+        scale = self.pose_scale(rows, sqrt_w)
+        every = len(rows) == len(self.q) and np.array_equal(rows, np.arange(len(self.q)))
+        H = red.H if every else red.H[rows]
+        dq = red.delta_q if every else red.delta_q[rows]
+        d = np.diag(self.W)
+        if np.array_equal(self.W, np.diag(d)):  # uncorrelated readings: one product each
+            c = d if scale is None else scale[rows, None] * d
+            J, e = H * c[..., None], dq * c
+        else:
+            J, e = left(self.W, H), dq @ self.W.T
+            if scale is not None:
+                J *= scale[rows, None, None]
+                e *= scale[rows, None]
+        J, e = J.reshape(-1, J.shape[-1]), e.reshape(-1)
+        Lam = (J.T @ J)[np.ix_(self.free, self.free)]
+        return Lam, -(e @ J)[self.free], float(e @ e)
+
 
 def _pose_error(ev: PoseEvaluator, k: int, this: gtsam.CustomFactor, values: gtsam.Values, H):
     red = ev(values.atVector(this.keys()[0]))

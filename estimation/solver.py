@@ -60,11 +60,10 @@ class Batch:
         return 0.5 * float(cost)
 
     def linearize(self, x: np.ndarray) -> gtsam.GaussianFactorGraph:
-        """The quadratic model at x in delta: one HessianFactor of all poses (J^T J one
+        """The quadratic model at x in delta: one HessianFactor of all poses (Lambda one
         syrk) and the whitened prior as a JacobianFactor."""
-        e, J = self.ev.whitened(x, self.rows, self.sqrt_w)
         graph = gtsam.GaussianFactorGraph()
-        graph.add(gtsam.HessianFactor(KEY, J.T @ J, -(J.T @ e), float(e @ e)))
+        graph.add(gtsam.HessianFactor(KEY, *self.ev.normal_equations(x, self.rows, self.sqrt_w)))
         if self.prior is not None:
             S = np.zeros((len(self._pos), len(x)))
             S[np.arange(len(self._pos)), self._pos] = 1.0

@@ -57,10 +57,15 @@ def noisy(tetra):
     return q, S
 
 
-def test_quadratic_model_is_the_block_factors_linearisation(tetra, noisy):
+@pytest.mark.parametrize("correlated", [False, True], ids=["diagonal", "correlated"])
+def test_quadratic_model_is_the_block_factors_linearisation(tetra, noisy, correlated):
     """Lambda, eta, f of the HessianFactor and the whitened prior factor equal GTSAM's
-    linearisation of block factors plus prior factor; the cost equals graph.error."""
+    linearisation of block factors plus prior factor; the cost equals graph.error. Both
+    whitenings: diagonal W (uncorrelated readings) and a full one."""
     q, S = noisy
+    if correlated:
+        A = np.random.default_rng(3).standard_normal((5, 5)) * 1e-5
+        S = A @ A.T + S
     cal = Calibrator(tetra, Sigma_as=S, prior="tolerances")
     w = np.random.default_rng(1).uniform(0.5, 2.0, len(q))
     ev = factors.PoseEvaluator(tetra, q, S, cal.free, tetra.nominal, weights=w)
