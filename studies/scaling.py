@@ -22,7 +22,8 @@ pass a time budget), after a warm-up that compiles the model:
 - ``batch_block``: the same fit on GTSAM block factors (the layout before), timed alternately
   with the default one in the same run: ``hessian_s`` its median there, ``speedup`` the
   same-run ratio block / hessian, ``vs_batch_std`` the two estimates' largest difference in
-  std;
+  std, ``linearise_block_us`` / ``linearise_hessian_us`` what an iteration costs besides
+  evaluating the poses (cost, linearisation, elimination at a cached evaluation), us/pose;
 - ``joint_gtsam`` / ``joint_scipy``: the full joint problem (redcal.estimation.checks.joint),
   seconds, and the largest difference of its estimate from the batch estimate, in predicted std;
 - ``online``: one single-pose OnlineCalibrator.update after K poses, ms (median over the
@@ -62,9 +63,11 @@ import warnings  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+import gtsam  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
-from redcal.estimation.calibrate import Calibrator  # noqa: E402
+from redcal.estimation import factors  # noqa: E402
+from redcal.estimation.calibrate import Calibrator, G  # noqa: E402
 from redcal.estimation.checks.joint import solve_joint_gtsam, solve_joint_scipy  # noqa: E402
 from redcal.estimation.io import write_json, write_table  # noqa: E402
 from redcal.estimation.mechanisms import get  # noqa: E402
@@ -171,10 +174,39 @@ def bench_batch(data: Data, K: int, repeats: int, cache: dict) -> dict:
     return row
 
 
+def time_linearisation(cal: Calibrator, q: np.ndarray, repeats: int) -> dict:
+    """What one LM iteration costs besides evaluating the poses: the cost, linearisation and
+    elimination of every pose at a cached evaluation (the start), block factors and the
+    hessian layout alternately, us/pose."""
+    g0 = cal.problem.start_geometry(q)
+    ev = factors.PoseEvaluator(cal.model, q, cal.Sigma_as, cal.free, g0)
+    x, rows = g0[cal.free], np.arange(len(q))
+    ev(x)
+    values = gtsam.Values()
+    values.insert(G, x)
+    graphs = {}
+    for layout in ("block", "hessian"):
+        cal.factors = layout
+        graphs[layout] = cal._graph(cal.problem, ev, rows, None, None)
+    block, batch = graphs["block"], graphs["hessian"]
+    steps = dict(
+        block=lambda: (block.error(values), block.linearize(values).eliminateMultifrontal()),
+        hessian=lambda: (batch.error(x), batch.linearize(x).eliminateMultifrontal()),
+    )
+    times: dict[str, list[float]] = dict(block=[], hessian=[])
+    for _ in range(repeats):
+        for layout, step in steps.items():
+            t = time.perf_counter()
+            step()
+            times[layout].append(time.perf_counter() - t)
+    return {f"linearise_{k}_us": 1e6 * float(np.median(v)) / len(q) for k, v in times.items()}
+
+
 def bench_layouts(model, fix, Sigma: np.ndarray, q: np.ndarray, repeats: int) -> dict:
     """The block-factor fit (GTSAM's optimiser) and the default hessian fit of the same
     readings, alternating so that both see the same load: the block row with the hessian
-    median and their same-run ratio."""
+    median and their same-run ratio, and the part of an iteration besides the evaluation of
+    the poses (``time_linearisation``)."""
     times: dict[str, list[float]] = dict(block=[], hessian=[])
     fits = {}
     for _ in range(repeats):
@@ -199,6 +231,7 @@ def bench_layouts(model, fix, Sigma: np.ndarray, q: np.ndarray, repeats: int) ->
         vs_batch_std=float(
             np.abs((block.g - hessian.g)[block.free] / hessian.bse.to_numpy()).max()
         ),
+        **time_linearisation(Calibrator(model, fix=fix, Sigma_as=Sigma), q, max(repeats, 5)),
     )
 
 
@@ -514,7 +547,8 @@ def run_hexapod(seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
 def _layout_note(r: dict) -> str:
     return (
         f"hessian {r['hessian_s']:.4g} s in the same run ({r['speedup']:.2f}x), "
-        f"iterations {int(r['iterations'])} / {int(r['hessian_iterations'])}"
+        f"iterations {int(r['iterations'])} / {int(r['hessian_iterations'])}; besides the "
+        f"evaluation {r['linearise_block_us']:.2g} / {r['linearise_hessian_us']:.2g} us/pose"
     )
 
 

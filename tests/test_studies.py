@@ -304,3 +304,16 @@ def test_scaling_hexapod_case_runs():
     out = run_hexapod(sizes=dict(H=[40], H_warm=[40], batch=[80]), repeats=1, log=lambda *a: None)
     assert [r["method"] for r in out["rows"]] == ["H", "H_warm", "batch"]
     assert out["rows"][-1]["converged"] and all(r["us_per_pose"] > 0 for r in out["rows"])
+
+
+def test_scaling_layouts_row_compares_block_and_hessian():
+    from redcal.studies.scaling import run_hexapod, table
+
+    out = run_hexapod(sizes=dict(batch_block=[60]), repeats=1, log=lambda *a: None)
+    (row,) = out["rows"]
+    assert row["method"] == "batch_block" and row["converged"]
+    assert row["speedup"] == pytest.approx(row["median_s"] / row["hessian_s"])
+    assert row["vs_batch_std"] < 1e-3 and row["hessian_iterations"] <= row["iterations"]
+    assert row["linearise_block_us"] > 0 and row["linearise_hessian_us"] > 0
+    summary = dict(model="tetra2dof", total_s=1.0, rows=[], headline={}, hexapod=out)
+    assert "hessian" in table(summary)
