@@ -6,7 +6,7 @@ g (its free part x) is the only variable, so one linearisation of every pose is 
 (W H_k, eq. 20) and discrepancies e (W Delta_q_k, eq. 16), the IRLS and known per-pose
 weights applied per pose. With the prior as a linear factor this is the Gauss-Newton model of
 eq. 17-19. The loop follows GTSAM's LevenbergMarquardtOptimizer and GaussNewtonOptimizer step
-for step (damping lambda I as a prior on x, lambda times or divided by 10, model fidelity
+for step (damping lambda I as a prior on the step, lambda times or divided by 10, fidelity
 above 1e-3, the same relative and absolute error stopping rules), so that it takes the same
 iterations as GTSAM did on the block factors, without a Python callback per block.
 """
