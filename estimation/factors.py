@@ -51,6 +51,7 @@ class PoseEvaluator:
         self.evaluations = 0
         self._x: np.ndarray | None = None
         self._red: Redundancy | None = None
+        self._prev: tuple[np.ndarray, Redundancy] | None = None
         self._warm: Redundancy | None = None
 
     def set_free(self, free: np.ndarray) -> None:
@@ -61,6 +62,7 @@ class PoseEvaluator:
         self.free = np.asarray(free, int)
         if self._x is not None:
             self._x = self.g_base[self.free]
+        self._prev = None
 
     def g(self, x: np.ndarray) -> np.ndarray:
         g = self.g_base.copy()
@@ -70,9 +72,13 @@ class PoseEvaluator:
     def __call__(self, x: np.ndarray) -> Redundancy:
         """The poses at g(x), with H always: GTSAM asks for the error at a trial point and,
         once it accepts it (nearly always, with LM's small damping), linearises there next;
-        computing H with the error costs less than fitting every pose twice."""
+        computing H with the error costs less than fitting every pose twice. The evaluation
+        before the last is kept too: a rejected last trial leaves the estimate at the point
+        before it, which the result then asks for again."""
         x = np.asarray(x, float)
-        if self._x is None or not np.array_equal(x, self._x):
+        if self._prev is not None and np.array_equal(x, self._prev[0]):
+            self._prev, (self._x, self._red) = (self._x, self._red), self._prev
+        elif self._x is None or not np.array_equal(x, self._x):
             red = redundancy(
                 self.model, self.q, self.g(x), self.Sigma_as, self.form, self.M_c, warm=self._warm
             )
@@ -84,6 +90,8 @@ class PoseEvaluator:
                     red.H[bad] = 0.0
             else:
                 self._warm = red
+            if self._x is not None:
+                self._prev = (self._x, self._red)
             self._x, self._red = x.copy(), red
             self.evaluations += 1
         return self._red
@@ -114,6 +122,31 @@ class PoseEvaluator:
         if sqrt_w is not None:
             J = J * sqrt_w[rows, None, None]
         return e.reshape(-1), J.reshape(-1, len(self.free))
+
+    def normal_equations(
+        self, x: np.ndarray, rows: np.ndarray, sqrt_w: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """Lambda = J^T J, eta = -J^T e and f = e^T e of ``whitened(x, rows, sqrt_w)`` without
+        its copies: every column of H is whitened (one broadcast matmul, no copy of the rows
+        when they are all the poses) and the free ones are taken from the (n_g, n_g) product,
+        which costs less than copying the free columns of every pose's H first."""
+        red = self(x)
+        scale = self.pose_scale(rows, sqrt_w)
+        every = len(rows) == len(self.q) and np.array_equal(rows, np.arange(len(self.q)))
+        H = red.H if every else red.H[rows]
+        dq = red.delta_q if every else red.delta_q[rows]
+        d = np.diag(self.W)
+        if np.array_equal(self.W, np.diag(d)):  # uncorrelated readings: one product each
+            c = d if scale is None else scale[rows, None] * d
+            J, e = H * c[..., None], dq * c
+        else:
+            J, e = left(self.W, H), dq @ self.W.T
+            if scale is not None:
+                J *= scale[rows, None, None]
+                e *= scale[rows, None]
+        J, e = J.reshape(-1, J.shape[-1]), e.reshape(-1)
+        Lam = (J.T @ J)[np.ix_(self.free, self.free)]
+        return Lam, -(e @ J)[self.free], float(e @ e)
 
 
 def _pose_error(ev: PoseEvaluator, k: int, this: gtsam.CustomFactor, values: gtsam.Values, H):

@@ -307,3 +307,16 @@ def test_scaling_hexapod_case_runs():
     for r in out["rows"][:2]:  # Delta_q + H on both kernels, side by side
         assert r["kernel"] == "compiled" and r["numpy_us_per_pose"] > 0
         assert r["kernel_speedup"] == pytest.approx(r["numpy_us_per_pose"] / r["us_per_pose"])
+
+
+def test_scaling_layouts_row_compares_block_and_hessian():
+    from redcal.studies.scaling import run_hexapod, table
+
+    out = run_hexapod(sizes=dict(batch_block=[60]), repeats=1, log=lambda *a: None)
+    (row,) = out["rows"]
+    assert row["method"] == "batch_block" and row["converged"]
+    assert row["speedup"] == pytest.approx(row["median_s"] / row["hessian_s"])
+    assert row["vs_batch_std"] < 1e-3 and row["hessian_iterations"] <= row["iterations"]
+    assert row["linearise_block_us"] > 0 and row["linearise_hessian_us"] > 0
+    summary = dict(model="tetra2dof", total_s=1.0, rows=[], headline={}, hexapod=out)
+    assert "hessian" in table(summary)
