@@ -17,6 +17,7 @@ not built or symengine has no LLVM (then everything runs on numpy).
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import logging
 import os
@@ -223,8 +224,20 @@ def _cache_key(model: Mechanism) -> str:
     definition = "|".join(sp.srepr(e) for e in (model.p, model.q_a, model.q_c, model.g))
     definition += f"|{sp.srepr(model.f_c)}|{sp.srepr(model.f_s)}"
     versions = f"symengine {se.__version__}|python {platform.python_version()}"
-    text = f"{definition}|{_cpu()}|{versions}"
+    text = f"{definition}|{_cpu()}|{versions}|{_code()}"
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+@functools.cache
+def _code() -> str:
+    """A hash of the code that lays the blocks out (this module and ``symbolic_blocks``):
+    another redcal's entry for the same model is not this one's."""
+    from redcal.estimation import mechanism
+
+    h = hashlib.sha256()
+    for module in (__file__, mechanism.__file__):
+        h.update(Path(module).read_bytes())
+    return h.hexdigest()
 
 
 def _compile(model: Mechanism) -> tuple[object, object]:
