@@ -36,12 +36,15 @@ def stream():
     return m, S, q, lines  # lines[0] is the header
 
 
-def start(*args, cwd=None):
+def start(*args, cwd=None, quiet=False):
+    """``redcal online ARGS`` fed through a pipe; ``quiet``: what it prints goes nowhere (a
+    long stream's table would fill an unread pipe and block it)."""
+    sink = subprocess.DEVNULL if quiet else subprocess.PIPE
     return subprocess.Popen(
         [sys.executable, "-m", "redcal.cli", "online", *map(str, args)],
         stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        stdout=sink,
+        stderr=sink,
         cwd=cwd,
     )
 
@@ -114,7 +117,7 @@ def kill_and_resume(lines, ref, tmp_path, seed):
         tmp_path / f"r{seed}.json",
     )
     kill_after = int(rng.integers(5, n - 20))  # poses seen folded in on the output
-    p = start("-", *FIX, "--state", state, "--jsonl", "--out", out)
+    p = start("-", *FIX, "--state", state, "--jsonl", "--out", out, quiet=True)
     p.stdin.write("".join(lines[:3]).encode())  # header and two poses: wait for start-up
     p.stdin.flush()
     deadline = time.monotonic() + 60
