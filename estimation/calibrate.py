@@ -34,7 +34,6 @@ from redcal.estimation.noise import (
 )
 from redcal.estimation.problem import Prior, Problem, pose_weights
 from redcal.estimation.results import CalibrationResult
-from scipy import stats
 
 G = gtsam.symbol("g", 0)
 NOISE_FLOOR = 1e-6  # smallest variance factor on the configured noise (sigma >= 1e-3 x)
@@ -43,6 +42,8 @@ NOISE_FLOOR = 1e-6  # smallest variance factor on the configured noise (sigma >=
 def robust_threshold(loss: str, redundancy_per_pose: int) -> float:
     """Default M-estimator threshold on the whitened residual norm of one pose: the 95%
     (Huber, Cauchy) or 99.9% (Tukey) point of the chi distribution with r dof."""
+    from scipy import stats  # ~0.6 s to import: only when a robust loss is used
+
     p = 0.999 if loss == "tukey" else 0.95
     return float(np.sqrt(stats.chi2.ppf(p, redundancy_per_pose)))
 

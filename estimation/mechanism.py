@@ -15,10 +15,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import sympy as sp
 from redcal.estimation.errors import InputError, UnknownNameError
+
+if TYPE_CHECKING:  # sympy is imported where a model is built or compiled, not with this module
+    import sympy as sp
 
 
 @dataclass(frozen=True)
@@ -53,6 +56,8 @@ def _compile(
     args: Sequence[sp.Symbol], blocks: Sequence[sp.Matrix]
 ) -> Callable[..., list[np.ndarray]]:
     """Lambdify a list of matrices with common subexpressions shared, broadcast over poses."""
+    import sympy as sp
+
     flat = [sp.sympify(e) for b in blocks for e in b]
     varying = [j for j, e in enumerate(flat) if not e.is_number]
     template = np.array([float(e) if e.is_number else 0.0 for e in flat])
@@ -277,6 +282,8 @@ class Mechanism:
         if self._fingerprint is None:
             import hashlib
 
+            import sympy as sp
+
             parts = [
                 self.name,
                 *(sp.srepr(s) for s in (*self.p, *self.q_a, *self.q_c, *self.g)),
@@ -296,6 +303,7 @@ class Mechanism:
     @property
     def compiled(self) -> Compiled:
         if self._compiled is None:
+            import sympy as sp
 
             def jac(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
                 return f.jacobian(sp.Matrix(v)) if v else sp.zeros(f.shape[0], 0)
@@ -353,6 +361,8 @@ class Mechanism:
         if self.tool is None:
             raise InputError(f"model {self.name} declares no tool point")
         if self._tool is None:
+            import sympy as sp
+
             t = self.tool
             blocks = [t, t.jacobian(sp.Matrix(self.p)), t.jacobian(sp.Matrix(self.g))]
             self._tool = _compile((*self.p, *self.q_a, *self.q_c, *self.g), blocks)

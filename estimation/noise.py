@@ -40,7 +40,6 @@ from dataclasses import dataclass
 import numpy as np
 from redcal.estimation.errors import ConvergenceWarning, InputError, NoiseEstimateWarning
 from redcal.estimation.mechanism import Mechanism
-from scipy import stats
 
 SEPARABLE_CORRELATION = 0.9  # |corr| of two groups' estimates above which they are confounded
 SEPARABLE_DOF = 5.0  # effective dof below which a group's sigma is barely determined
@@ -172,6 +171,8 @@ class NoiseEstimate:
     @property
     def ci(self) -> np.ndarray:
         """(G, 2) confidence interval of each group's sigma at ``level``."""
+        from scipy import stats
+
         a = 1.0 - self.level
         nu = self.dof
         with np.errstate(divide="ignore", invalid="ignore"):  # nu -> 0: [0, inf]

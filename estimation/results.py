@@ -7,13 +7,15 @@ information matrix when asked, never stored twice.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import NoiseEstimate
 from redcal.estimation.problem import Prior, Problem
-from scipy import stats
+
+if TYPE_CHECKING:  # pandas is imported only when a Series or DataFrame is asked for
+    import pandas as pd
 
 
 @dataclass
@@ -93,9 +95,13 @@ class CalibrationResult:
     # statsmodels-like accessors --------------------------------------------------
     @property
     def params(self) -> pd.Series:
+        import pandas as pd
+
         return pd.Series(self.g[self.free], index=self.names, name="estimate")
 
     def cov_params(self) -> pd.DataFrame:
+        import pandas as pd
+
         return pd.DataFrame(np.linalg.inv(self.information), index=self.names, columns=self.names)
 
     @property
@@ -104,16 +110,23 @@ class CalibrationResult:
 
     @property
     def bse(self) -> pd.Series:
+        import pandas as pd
+
         return pd.Series(np.sqrt(np.diag(self.covariance)), index=self.names, name="std")
 
     std = bse
 
     def correlation(self) -> pd.DataFrame:
+        import pandas as pd
+
         C = self.covariance
         d = np.sqrt(np.diag(C))
         return pd.DataFrame(C / np.outer(d, d), index=self.names, columns=self.names)
 
     def conf_int(self, alpha: float = 0.05) -> pd.DataFrame:
+        import pandas as pd
+        from scipy import stats
+
         z = stats.norm.ppf(1 - alpha / 2)
         est, s = self.params.to_numpy(), self.bse.to_numpy()
         return pd.DataFrame({"lower": est - z * s, "upper": est + z * s}, index=self.names)
@@ -147,6 +160,8 @@ class CalibrationResult:
 
     @property
     def pvalue(self) -> float:
+        from scipy import stats
+
         return float(stats.chi2.sf(self.chi2, self.dof)) if self.dof > 0 else float("nan")
 
     @property
@@ -163,6 +178,8 @@ class CalibrationResult:
 
     # presentation ----------------------------------------------------------------
     def table(self, truth: np.ndarray | None = None) -> pd.DataFrame:
+        import pandas as pd
+
         m = self.model
         rows = []
         cov = self.covariance
