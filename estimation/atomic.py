@@ -10,15 +10,17 @@ from pathlib import Path
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | Path) -> Iterator[Path]:
+def atomic_write(path: str | Path, mode: int | None = None) -> Iterator[Path]:
     """Write ``path`` all at once: yields a temporary path in the same folder, which is
     fsynced and renamed onto ``path`` (``os.replace``, atomic on POSIX) when the block ends
     without an exception, and removed otherwise. An interrupted write leaves either the old
-    file or the complete new one, never a torn one."""
+    file or the complete new one, never a torn one. ``mode``: the file's permissions (default
+    0666 less the umask)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.fchmod(fd, 0o666 & ~_umask())  # mkstemp's 0600 would hide results from the user's group
+    # mkstemp's 0600 would hide results from the user's group; a private cache asks for it
+    os.fchmod(fd, 0o666 & ~_umask() if mode is None else mode)
     os.close(fd)
     tmp = Path(name)
     try:

@@ -4,19 +4,28 @@ parsed by yourdfpy (without meshes), with their origins, axes, types and limits.
 These are the nominal geometry g0 of the serial chain's forward kinematics, the sensor model
 f_s of eq. 1 (``chain``); a joint's origin ``Trans(xyz) Rz(yaw) Ry(pitch) Rx(roll)`` is read
 back into rpy by ``rotations.rpy_of``.
+
+A chain read once is kept in the user's private cache (``cache``), keyed by the URDF's SHA-256,
+the two links and redcal's version: a second run skips yourdfpy (~1 s of imports).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from redcal.estimation import cache
 from redcal.estimation.errors import InputError
 from redcal.estimation.rotations import rpy_of
 
+from redcal import __version__
+
 MOVING = ("revolute", "continuous", "prismatic")
 JOINT_TYPES = (*MOVING, "fixed")
+CACHE_FORMAT = "urdf-chain 1"  # bump when Joint or the parse changes what a chain holds
 
 
 @dataclass(frozen=True)
@@ -41,12 +50,41 @@ def read_chain(path: str | Path, base_link: str, tip_link: str) -> tuple[Joint, 
     InputError naming the file for a URDF that does not parse, the links when they are not
     in the file or do not connect, and the joint and its type for a joint of the chain that
     is not revolute, continuous, prismatic or fixed."""
-    import yourdfpy
-    from lxml import etree
-
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: URDF file not found")
+    try:
+        text = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"{path}: URDF file cannot be read ({exc.strerror})") from None
+    entry = cache.key(CACHE_FORMAT, __version__, text, base_link, tip_link) + ".json"
+    cached = _from_json(cache.read("urdf", entry))
+    if cached is not None:
+        return cached
+    chain = _parse(path, base_link, tip_link)
+    cache.write("urdf", entry, json.dumps([dataclasses.asdict(j) for j in chain]).encode())
+    return chain
+
+
+def _from_json(data: bytes | None) -> tuple[Joint, ...] | None:
+    """The joints of a cache entry, or None where there is none or it does not read as one."""
+    if data is None:
+        return None
+    try:
+        joints = tuple(
+            Joint(**{k: tuple(v) if isinstance(v, list) else v for k, v in j.items()})
+            for j in json.loads(data)
+        )
+    except (ValueError, TypeError, AttributeError):
+        return None
+    return joints if all(j.type in JOINT_TYPES for j in joints) else None
+
+
+def _parse(path: Path, base_link: str, tip_link: str) -> tuple[Joint, ...]:
+    """``read_chain`` without the cache: the URDF parsed by yourdfpy."""
+    import yourdfpy
+    from lxml import etree
+
     try:
         etree.parse(str(path), etree.XMLParser(remove_blank_text=True))
         robot = yourdfpy.URDF.load(

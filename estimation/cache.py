@@ -1,0 +1,78 @@
+"""The user's private cache: files derived from inputs (a URDF's parsed chain), kept between
+runs so that a second run of the same model skips the work, keyed by a hash of everything the
+file depends on.
+
+The folder is ``$XDG_CACHE_HOME/redcal/<name>`` (else ``~/.cache/redcal/<name>``), made 0700
+and used only while it is the user's own and nobody else can write it: a cache entry is read
+back as data (JSON), never run, yet a folder others could write could still feed a run a
+wrong geometry. Entries are written atomically; a stale or unreadable entry is a miss.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+from redcal.estimation.atomic import atomic_write
+
+
+def cache_dir(name: str) -> Path | None:
+    """The private folder ``redcal/<name>`` of the user's cache, or None where it cannot be
+    made, is not the user's or others can write it (then nothing is cached)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    root = Path(base) / "redcal"
+    folder = root / name
+    try:
+        root.parent.mkdir(parents=True, exist_ok=True)
+        for d in (root, folder):
+            d.mkdir(exist_ok=True, mode=0o700)
+        return folder if _private(root) and _private(folder) else None
+    except OSError:
+        return None
+
+
+def key(*parts: str | bytes) -> str:
+    """SHA-256 of ``parts`` (each length-prefixed, so that no two lists of parts collide)."""
+    h = hashlib.sha256()
+    for part in parts:
+        data = part.encode() if isinstance(part, str) else part
+        h.update(len(data).to_bytes(8, "little"))
+        h.update(data)
+    return h.hexdigest()
+
+
+def read(name: str, entry: str) -> bytes | None:
+    """The bytes of cache entry ``entry`` of folder ``name``, or None (a miss) where there is
+    none or it is not the user's own file in the user's private folder."""
+    folder = cache_dir(name)
+    if folder is None:
+        return None
+    path = folder / entry
+    try:
+        if not _private(path):
+            return None
+        return path.read_bytes()
+    except OSError:
+        return None
+
+
+def write(name: str, entry: str, data: bytes) -> None:
+    """Store ``data`` as cache entry ``entry`` of folder ``name`` (0600, atomically); a cache
+    that cannot be written is skipped silently, as it only saves time."""
+    folder = cache_dir(name)
+    if folder is None:
+        return
+    try:
+        with atomic_write(folder / entry, mode=0o600) as tmp:
+            tmp.write_bytes(data)
+    except OSError:
+        pass
+
+
+def _private(path: Path) -> bool:
+    """Owned by this user and neither group- nor world-writable (a folder: not even
+    enterable by others)."""
+    st = path.stat()
+    others = 0o077 if path.is_dir() else 0o022
+    return st.st_uid == os.getuid() and not st.st_mode & others
