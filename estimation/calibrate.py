@@ -42,10 +42,10 @@ NOISE_FLOOR = 1e-6  # smallest variance factor on the configured noise (sigma >=
 def robust_threshold(loss: str, redundancy_per_pose: int) -> float:
     """Default M-estimator threshold on the whitened residual norm of one pose: the 95%
     (Huber, Cauchy) or 99.9% (Tukey) point of the chi distribution with r dof."""
-    from scipy import stats  # ~0.6 s to import: only when a robust loss is used
+    from redcal.estimation.distributions import chi2_ppf
 
     p = 0.999 if loss == "tukey" else 0.95
-    return float(np.sqrt(stats.chi2.ppf(p, redundancy_per_pose)))
+    return float(np.sqrt(chi2_ppf(p, redundancy_per_pose)))
 
 
 def robust_weight(loss: str, k: float, r: np.ndarray) -> np.ndarray:

@@ -171,13 +171,13 @@ class NoiseEstimate:
     @property
     def ci(self) -> np.ndarray:
         """(G, 2) confidence interval of each group's sigma at ``level``."""
-        from scipy import stats
+        from redcal.estimation.distributions import chi2_ppf
 
         a = 1.0 - self.level
         nu = self.dof
         with np.errstate(divide="ignore", invalid="ignore"):  # nu -> 0: [0, inf]
-            lo = nu * self.factor / stats.chi2.ppf(1 - a / 2, nu)
-            hi = np.where(nu > 0, nu * self.factor / stats.chi2.ppf(a / 2, nu), np.inf)
+            lo = nu * self.factor / chi2_ppf(1 - a / 2, nu)
+            hi = np.where(nu > 0, nu * self.factor / chi2_ppf(a / 2, nu), np.inf)
         lo = np.nan_to_num(lo, nan=0.0)
         base = (self.sigma / np.sqrt(self.factor))[:, None]
         return base * np.sqrt(np.column_stack([lo, hi]))

@@ -125,9 +125,9 @@ class CalibrationResult:
 
     def conf_int(self, alpha: float = 0.05) -> pd.DataFrame:
         import pandas as pd
-        from scipy import stats
+        from redcal.estimation.distributions import norm_ppf
 
-        z = stats.norm.ppf(1 - alpha / 2)
+        z = norm_ppf(1 - alpha / 2)
         est, s = self.params.to_numpy(), self.bse.to_numpy()
         return pd.DataFrame({"lower": est - z * s, "upper": est + z * s}, index=self.names)
 
@@ -160,9 +160,9 @@ class CalibrationResult:
 
     @property
     def pvalue(self) -> float:
-        from scipy import stats
+        from redcal.estimation.distributions import chi2_sf
 
-        return float(stats.chi2.sf(self.chi2, self.dof)) if self.dof > 0 else float("nan")
+        return float(chi2_sf(self.chi2, self.dof)) if self.dof > 0 else float("nan")
 
     @property
     def pose_chi2(self) -> np.ndarray:

@@ -1,0 +1,32 @@
+"""Chi-square and normal quantiles and tail probabilities, from the scipy.special functions that
+scipy.stats evaluates them with (``chi2._ppf``, ``chi2._sf``, ``norm._ppf``): the same numbers
+without importing scipy.stats, which costs a command ~0.6-1 s of start-up."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import special
+
+
+def chi2_ppf(q: float | np.ndarray, df: float | np.ndarray) -> np.ndarray:
+    """Quantile of the chi-square distribution with ``df`` degrees of freedom (nan where
+    df <= 0 or q is outside [0, 1]), as ``scipy.stats.chi2.ppf``."""
+    q, df = np.broadcast_arrays(np.asarray(q, float), np.asarray(df, float))
+    with np.errstate(invalid="ignore"):
+        out = 2.0 * special.gammaincinv(df / 2.0, q)
+    return np.where((df > 0) & (q >= 0) & (q <= 1), out, np.nan)[()]
+
+
+def chi2_sf(x: float | np.ndarray, df: float | np.ndarray) -> np.ndarray:
+    """Upper tail P(X > x) of the chi-square distribution (nan where df <= 0), as
+    ``scipy.stats.chi2.sf``."""
+    x, df = np.broadcast_arrays(np.asarray(x, float), np.asarray(df, float))
+    with np.errstate(invalid="ignore"):
+        out = special.chdtrc(df, np.maximum(x, 0.0))
+    return np.where(df > 0, out, np.nan)[()]
+
+
+def norm_ppf(q: float | np.ndarray) -> np.ndarray:
+    """Quantile of the standard normal distribution, as ``scipy.stats.norm.ppf``."""
+    q = np.asarray(q, float)
+    return np.where((q >= 0) & (q <= 1), special.ndtri(q), np.nan)[()]
