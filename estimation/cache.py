@@ -1,6 +1,6 @@
 """The user's private cache: files derived from inputs (a URDF's parsed chain), kept between
 runs so that a second run of the same model skips the work, keyed by a hash of everything the
-file depends on.
+file depends on and redcal's version.
 
 The folder is ``$XDG_CACHE_HOME/redcal/<name>`` (else ``~/.cache/redcal/<name>``), made 0700
 and used only while it is the user's own and nobody else can write it: a cache entry is read
@@ -33,9 +33,16 @@ def cache_dir(name: str) -> Path | None:
 
 
 def key(*parts: str | bytes) -> str:
-    """SHA-256 of ``parts`` (each length-prefixed, so that no two lists of parts collide)."""
+    """SHA-256 of ``parts`` and redcal's version (each length-prefixed, so that no two lists
+    of parts collide): an upgrade of redcal starts a fresh cache."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:  # the library does not import the package root (that is the command line's)
+        ours = version("redcal")
+    except PackageNotFoundError:
+        ours = "source"
     h = hashlib.sha256()
-    for part in parts:
+    for part in (ours, *parts):
         data = part.encode() if isinstance(part, str) else part
         h.update(len(data).to_bytes(8, "little"))
         h.update(data)

@@ -21,8 +21,6 @@ from redcal.estimation import cache
 from redcal.estimation.errors import InputError
 from redcal.estimation.rotations import rpy_of
 
-from redcal import __version__
-
 MOVING = ("revolute", "continuous", "prismatic")
 JOINT_TYPES = (*MOVING, "fixed")
 CACHE_FORMAT = "urdf-chain 1"  # bump when Joint or the parse changes what a chain holds
@@ -57,7 +55,7 @@ def read_chain(path: str | Path, base_link: str, tip_link: str) -> tuple[Joint, 
         text = path.read_bytes()
     except OSError as exc:
         raise InputError(f"{path}: URDF file cannot be read ({exc.strerror})") from None
-    entry = cache.key(CACHE_FORMAT, __version__, text, base_link, tip_link) + ".json"
+    entry = cache.key(CACHE_FORMAT, text, base_link, tip_link) + ".json"
     cached = _from_json(cache.read("urdf", entry))
     if cached is not None:
         return cached
