@@ -39,7 +39,6 @@ from redcal.estimation.noise import (
 )
 from redcal.estimation.problem import Prior, Problem, pose_weights
 from redcal.estimation.results import CalibrationResult
-from scipy import stats
 
 G = solver.KEY
 LAYOUTS = ("hessian", "block", "pose")
@@ -48,8 +47,10 @@ LAYOUTS = ("hessian", "block", "pose")
 def robust_threshold(loss: str, redundancy_per_pose: int) -> float:
     """Default M-estimator threshold on the whitened residual norm of one pose: the 95%
     (Huber, Cauchy) or 99.9% (Tukey) point of the chi distribution with r dof."""
+    from redcal.estimation.distributions import chi2_ppf
+
     p = 0.999 if loss == "tukey" else 0.95
-    return float(np.sqrt(stats.chi2.ppf(p, redundancy_per_pose)))
+    return float(np.sqrt(chi2_ppf(p, redundancy_per_pose)))
 
 
 def robust_weight(loss: str, k: float, r: np.ndarray) -> np.ndarray:

@@ -63,9 +63,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from redcal.estimation.distributions import chi2_isf, chi2_ppf
 from redcal.estimation.errors import ConvergenceWarning, InputError, NoiseEstimateWarning
 from redcal.estimation.mechanism import Mechanism
-from scipy import stats
 
 SEPARABLE_CORRELATION = 0.9  # |corr| of two groups' estimates above which they are confounded
 SEPARABLE_DOF = 5.0  # effective dof below which a group's sigma is barely determined
@@ -227,8 +227,8 @@ class NoiseEstimate:
         """(G, 2) confidence interval of each group's sigma at ``level`` (NaN where held)."""
         a = 1.0 - self.level
         nu = np.where(self.held, 1.0, self.dof)
-        lo = nu * self.factor / stats.chi2.ppf(1 - a / 2, nu)
-        hi = nu * self.factor / stats.chi2.ppf(a / 2, nu)
+        lo = nu * self.factor / chi2_ppf(1 - a / 2, nu)
+        hi = nu * self.factor / chi2_ppf(a / 2, nu)
         base = (self.sigma / np.sqrt(self.factor))[:, None]
         ci = base * np.sqrt(np.column_stack([lo, hi]))
         ci[self.held] = np.nan
@@ -373,12 +373,12 @@ class ComponentFit:
 def robust_scale(e: np.ndarray, redundancy_per_pose: int) -> float:
     """Common variance factor that makes the median squared whitened norm of the poses
     chi2(r)'s median: a start that outliers (under half the poses) do not move."""
-    return float(np.median(np.sum(e**2, axis=1)) / stats.chi2.ppf(0.5, redundancy_per_pose))
+    return float(np.median(np.sum(e**2, axis=1)) / chi2_ppf(0.5, redundancy_per_pose))
 
 
 def inlier_cut(e: np.ndarray, redundancy_per_pose: int) -> np.ndarray:
     """(K,) poses whose squared whitened norm is below chi2(r)'s upper INLIER_TAIL point."""
-    return np.sum(e**2, axis=1) <= stats.chi2.isf(INLIER_TAIL, redundancy_per_pose)
+    return np.sum(e**2, axis=1) <= chi2_isf(INLIER_TAIL, redundancy_per_pose)
 
 
 def _hold_candidate(st: ComponentStatistics, free: np.ndarray) -> tuple[int, str] | None:
