@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import sympy as sp
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 
@@ -221,6 +220,8 @@ def _cache_key(model: Mechanism) -> str:
 
     # what the blocks are a function of: the arguments and f_c, f_s (not the cached
     # fingerprint, which dataclasses.replace carries over to a changed model)
+    import sympy as sp
+
     definition = "|".join(sp.srepr(e) for e in (model.p, model.q_a, model.q_c, model.g))
     definition += f"|{sp.srepr(model.f_c)}|{sp.srepr(model.f_s)}"
     versions = f"symengine {se.__version__}|python {platform.python_version()}"
