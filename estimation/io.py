@@ -16,6 +16,7 @@ from __future__ import annotations
 import difflib
 import hashlib
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -313,16 +314,27 @@ def check_rows(
 
 
 def read_measurements(
-    path: str | Path, model: Mechanism, length_unit: str | None = None, reachable: bool = False
+    path: str | Path,
+    model: Mechanism,
+    length_unit: str | None = None,
+    reachable: bool = False,
+    ignore: Sequence[str] = (),
 ) -> Measurements:
     """Load and validate a measurement table for ``model`` (CSV, or Parquet by suffix).
     ``length_unit``: the file's unit of lengths when it is not the model's (converted); with
-    ``reachable``, actuator readings outside the travel are refused too (check_rows)."""
+    ``reachable``, actuator readings outside the travel are refused too (check_rows).
+    ``ignore``: columns dropped unread where present (a file's bookkeeping or other markers;
+    every other column the model does not name is still refused)."""
     path = Path(path)
     factor = unit_factor(model, length_unit)
+    named = [c for c in ignore if c in (*model.reading_names, *OPTIONAL)]
+    if named:
+        raise InputError(f"cannot ignore column(s) {', '.join(named)}: the model reads them")
     frame = _read_table(path)
     if frame.shape[0] == 0:
         raise InputError(f"{path}: the file has a header but no data rows")
+    frame.columns = [str(c).strip() for c in frame.columns]
+    frame = frame.drop(columns=[c for c in frame.columns if c in set(ignore)])
     _columns(path, frame, model.reading_names)
     columns = list(frame.columns)
     rows = check_rows(

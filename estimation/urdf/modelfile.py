@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from redcal.estimation.config import check_keys, relative_path
+from redcal.estimation.config import check_keys, model_file_path
 from redcal.estimation.errors import InputError
 from redcal.estimation.urdf.chain import LEVELS, MEASURES, SerialChain, build_chain
 from redcal.estimation.urdf.description import MOVING, read_chain
@@ -56,10 +56,11 @@ def _strings(value, what: str, source) -> list[str]:
 
 def from_config(config: dict, source: Path) -> SerialChain:
     """The SerialChain a ``kind = "urdf"`` model file describes (keys in the module
-    docstring and the README); relative paths are relative to the file's folder."""
+    docstring and the README); relative paths are relative to the file's folder, and
+    ``urdf = { package = ..., path = ... }`` names a file an installed package ships."""
     source = Path(source)
     check_keys(config, KEYS_REQUIRED, KEYS_OPTIONAL, source)
-    for key in ("urdf", "base_link", "tip_link"):
+    for key in ("base_link", "tip_link"):
         if not isinstance(config[key], str) or not config[key]:
             raise InputError(f"{source}: {key} must be a non-empty string")
     level = config.get("level", "joint_offset")
@@ -79,7 +80,7 @@ def from_config(config: dict, source: Path) -> SerialChain:
     tool = _points(config.get("tool", [0.0, 0.0, 0.0]), source)
     if measure == "pose" and len(tool) != 1:
         raise InputError(f'{source}: measure = "pose" takes one tool point, got {len(tool)}')
-    urdf = relative_path(config["urdf"], source, "urdf")
+    urdf = model_file_path(config["urdf"], source, "urdf")
     joints = read_chain(urdf, config["base_link"], config["tip_link"])
     moving = [j for j in joints if j.type in MOVING]
     if not moving:

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from redcal.commands.common import (
+    add_ignore_columns,
     add_measurements,
     add_outputs,
     command,
@@ -64,6 +65,7 @@ def add_real_data(p) -> None:
         help="length unit of the measurement file when it is not the model's (converted on "
         "load; angles stay rad)",
     )
+    add_ignore_columns(p)
     p.add_argument(
         "--uncertainty",
         choices=("linear", "bootstrap", "profile"),
@@ -152,7 +154,7 @@ def run(args) -> int:
     guard_outputs(
         args, [args.file, args.geometry, args.truth, args.prior], [args.json], [args.report]
     )
-    meas = load_readings(args.file, model, args.units)
+    meas = load_readings(args.file, model, args.units, args.ignore_columns)
     problem = problem_from_args(args, model)
     settings = solver_settings(args, meas)
     truth = None if args.truth is None else read_geometry(args.truth, model)

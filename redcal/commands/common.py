@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -231,12 +232,25 @@ def emit_json(data: dict, path: Path | None, kind: str) -> None:
         print(f"wrote {path}", file=sys.stderr)
 
 
-def load_readings(path: Path, model: Mechanism, length_unit: str | None = None):
+def add_ignore_columns(p) -> None:
+    p.add_argument(
+        "--ignore-columns",
+        nargs="+",
+        default=(),
+        metavar="NAME",
+        help="columns of the measurement file to drop unread where present (e.g. other "
+        "markers, bookkeeping); any other column the model does not name is refused",
+    )
+
+
+def load_readings(
+    path: Path, model: Mechanism, length_unit: str | None = None, ignore: Sequence[str] = ()
+):
     """Measurements of ``model`` from ``path`` (lengths in ``length_unit``, default the
-    model's), with actuator readings checked reachable."""
+    model's; the columns ``ignore`` dropped), with actuator readings checked reachable."""
     from redcal.estimation.io import read_measurements
 
-    return read_measurements(path, model, length_unit, reachable=True)
+    return read_measurements(path, model, length_unit, reachable=True, ignore=ignore)
 
 
 def problem_from_args(args, model: Mechanism) -> Problem:

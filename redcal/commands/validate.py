@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from redcal.commands.common import (
+    add_ignore_columns,
     add_model_of_record,
     add_outputs,
     command,
@@ -31,6 +32,7 @@ def register(sub) -> None:
         "file", type=Path, help="held-out measurement file of the same model (.csv or .parquet)"
     )
     add_model_of_record(p)
+    add_ignore_columns(p)
     add_outputs(p)
     p.set_defaults(run=run)
 
@@ -43,7 +45,7 @@ def run(args) -> int:
     guard_outputs(args, [args.result, args.file], [args.json], [args.report])
     result = read_result(args.result, model_arg(args))
     model = result.model
-    meas = read_measurements(args.file, model)
+    meas = read_measurements(args.file, model, ignore=args.ignore_columns)
     try:
         val = validate(result, meas.q, meas.pose, weights=getattr(meas, "w", None))
     except InputError as exc:
