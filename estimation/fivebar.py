@@ -240,6 +240,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         ),
         reading_units=("rad", "rad", "mm", "mm"),
         groups={"encoders": ("q1", "q2"), "camera": sensors},
+        tracked_points={"P": sensors},  # the end point P in the plane
         gauges={"base frame": _base_frame} if camera else None,
         parameter_sets={"gauge fixed": tuple(p.name for p in pars if p.name not in GAUGE_FIX)},
     )

@@ -32,6 +32,7 @@ import sympy as sp
 from redcal.estimation.config import array_key, check_keys, number_key
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism, Parameter
+from redcal.estimation.pointerror import consecutive
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
 
 # The default hexapod: base joints in three pairs on a 150 mm circle (120 k ± 12 deg),
@@ -272,6 +273,9 @@ def from_config(config: dict, source: Path) -> Mechanism:
             seed=int(cfg["deviation_seed"]),
         ),
         groups={"legs": actuators, "tracker": sensors},
+        tracked_points=consecutive(
+            sensors, [f"point{t}" for t in tags[: 1 if measure == "pose" else None]]
+        ),
         gauges={"platform frame": platform_frame},
         parameter_sets={
             "gauge fixed": tuple(n for n in (p.name for p in pars) if n not in GAUGE_FIX)

@@ -111,6 +111,9 @@ class Mechanism:
         declared, it lets a measurement file in another length unit be converted on load.
     groups: reading groups of the noise model, name -> reading names (variance components,
         one sigma each); default: ``actuators`` and ``sensors``.
+    tracked_points: name -> the 2 or 3 sensor readings that are one point's
+        coordinates (a tracker's target, a marker, a camera's image point): their errors are
+        reported as distances (``redcal.estimation.pointerror``); default none.
     spec: how the model was loaded (``load_model``), so that a result file can re-open it.
     gauges: name -> function of g giving an (n_g, k) basis of parameter directions that no
         reading can see because they only re-choose a frame (e.g. the hexapod's platform
@@ -144,6 +147,7 @@ class Mechanism:
     length_unit: str = "mm"
     reading_units: tuple[str, ...] | None = None
     groups: dict[str, tuple[str, ...]] | None = None
+    tracked_points: dict[str, tuple[str, ...]] | None = None
     spec: str | None = None
     gauges: dict[str, Callable[[np.ndarray], np.ndarray]] | None = None
     parameter_sets: dict[str, tuple[str, ...]] | None = None
@@ -183,6 +187,12 @@ class Mechanism:
             if sorted(named) != sorted(self.reading_names):
                 raise InputError(
                     f"mechanism {self.name}: groups must name every reading once, got {named}"
+                )
+        for point, names in (self.tracked_points or {}).items():
+            if len(names) not in (2, 3) or not set(names) <= set(self.sensor_names):
+                raise InputError(
+                    f"mechanism {self.name}: point {point} must name 2 or 3 of the sensor "
+                    f"readings ({', '.join(self.sensor_names)}), got {list(names)}"
                 )
         if self.n_fc < self.n_p + self.n_c:
             raise InputError(
@@ -240,6 +250,12 @@ class Mechanism:
         if self.groups is not None:
             return {k: tuple(v) for k, v in self.groups.items()}
         return {"actuators": self.actuator_names, "sensors": self.sensor_names}
+
+    @property
+    def point_columns(self) -> dict[str, np.ndarray]:
+        """Tracked points (``tracked_points``), name -> the indices of their readings in q_s."""
+        index = {s: i for i, s in enumerate(self.sensor_names)}
+        return {k: np.array([index[s] for s in v]) for k, v in (self.tracked_points or {}).items()}
 
     @property
     def parameter_names(self) -> tuple[str, ...]:

@@ -54,6 +54,7 @@ import sympy as sp
 from redcal.estimation.config import array_key, check_keys, number_key, sensor_names_key
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism, Parameter
+from redcal.estimation.pointerror import consecutive
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
 
 # The default tripod: three vertical rails on a 150 mm circle at 90, 210, 330 deg, the
@@ -395,6 +396,9 @@ def from_config(config: dict, source: Path) -> Mechanism:
         if measure == "pose"
         else ("mm",) * (3 + len(sensors)),
         groups={"sliders": actuators, "sensors": sensors},
+        tracked_points=None  # dial probes read one coordinate each: no point
+        if measure == "probes"
+        else consecutive(sensors, [f"point{t}" for t in tags[: 1 if measure == "pose" else None]]),
         gauges={"platform frame": _platform_frame(measure, n_legpars, len(pars))}
         | ({"base frame": _base_frame(n_legpars, len(pars))} if measure == "probes" else {}),
         parameter_sets={

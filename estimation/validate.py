@@ -31,20 +31,46 @@ Arrays over poses have the pose axis first: (K, n) and (K, rows, cols).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from redcal.estimation.errors import InputError
+from redcal.estimation.errors import CalibrationError, InputError
 from redcal.estimation.linalg import lstsq, whitener
 from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.pointerror import point_figures
+from redcal.estimation.problem import Problem
 from redcal.estimation.results import CalibrationResult
 from redcal.estimation.simulate import UnreachableError, check_reachable
 from redcal.estimation.transforms import kinematics
 from scipy import stats
 
 COVERAGE_LEVEL = 0.95
+REGISTRATION = "registration"  # the parameter set of a model's base / measurement frame and tool
+
+
+def baseline(problem: Problem, q: np.ndarray) -> tuple[str, np.ndarray]:
+    """The geometry the uncalibrated machine is compared at, and its row's name. For a model
+    whose ``parameter_sets`` declare a ``registration`` set (an estimated base or
+    measurement frame and tool), those parameters fitted to the readings q (K, n_q) at the
+    problem's noise, every other parameter nominal: "registration only", what the robot
+    gives once registered to the measuring system (the identity frame of the bare nominal
+    geometry is no robot's error). Otherwise the nominal geometry, "nominal"."""
+    model = problem.model
+    names = (model.parameter_sets or {}).get(REGISTRATION)
+    if not names:
+        return "nominal", model.nominal.copy()
+    from redcal.estimation.calibrate import Calibrator
+
+    fit = problem.replace(names=tuple(names), auto=True, g0=None, prior=None)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # its chi-square is the robot's error, not news
+            return "registration only", Calibrator(fit).fit(np.asarray(q, float)).g
+    except (CalibrationError, InputError):  # too few poses to register: the bare geometry
+        return "nominal", model.nominal.copy()
 
 
 @dataclass
@@ -99,9 +125,12 @@ def reading_terms(S: np.ndarray, Sigma_as: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Validation:
-    """Held-out errors of a calibrated geometry, and of the nominal one, with what the
-    calibration predicted for them. Errors are measured minus predicted, in the units of
-    the readings (``units``); ``C`` (K, n_s, n_s) is each pose's predicted error covariance."""
+    """Held-out errors of a calibrated geometry, and of the baseline one (``baseline``: the
+    nominal geometry, or registration only, see ``baseline()``; the ``nominal_*`` figures are
+    its), with what the calibration predicted for them. Errors are measured minus predicted,
+    in the units of the readings (``units``); ``C`` (K, n_s, n_s) is each pose's predicted
+    error covariance. ``points`` / ``nominal_points``: per tracked point, the RMSE and max of
+    the error norm (``redcal.estimation.pointerror``)."""
 
     model: Mechanism
     pose_ids: np.ndarray
@@ -112,6 +141,7 @@ class Validation:
     chi2: float  # joint chi-square of all errors (module docstring)
     n_free: int
     units: list[str]
+    baseline: str = "nominal"
 
     @property
     def errors(self) -> np.ndarray:
@@ -147,6 +177,14 @@ class Validation:
     @property
     def nominal_max(self) -> float:
         return float(np.max(np.abs(self.nominal_errors)))
+
+    @property
+    def points(self) -> dict[str, dict[str, float]]:
+        return point_figures(self.model, self.errors)
+
+    @property
+    def nominal_points(self) -> dict[str, dict[str, float]]:
+        return point_figures(self.model, self.nominal_errors)
 
     @property
     def mahalanobis2(self) -> np.ndarray:
@@ -202,17 +240,28 @@ class Validation:
         unit = self.units[0] if len(set(self.units)) == 1 else "reading units"
         head = f"held-out validation of {self.model.name}: {self.n_poses} poses"
         lo, hi = stats.chi2.ppf([0.025, 0.975], self.dof)
+        base = self.baseline
+        w = max(12, len(base) + 6)
         lines = [
             head,
             "=" * len(head),
-            f"{'':<12} {'rmse':>12} {'max':>12}   [{unit}]",
-            f"{'calibrated':<12} {self.rmse:>12.4e} {self.max:>12.4e}",
-            f"{'nominal':<12} {self.nominal_rmse:>12.4e} {self.nominal_max:>12.4e}",
-            f"{'sensor':<12} {'rmse':>12} {'max':>12} {'pred. std':>12} {'nominal rmse':>13}",
+            f"{'readings':<{w}} {'rmse':>12} {'max':>12}   [{unit}]",
+            f"{'calibrated':<{w}} {self.rmse:>12.4e} {self.max:>12.4e}",
+            f"{base:<{w}} {self.nominal_rmse:>12.4e} {self.nominal_max:>12.4e}",
         ]
+        for name, cal in self.points.items():
+            nom = self.nominal_points[name]
+            lines += [
+                f"{'point ' + name:<{w}} {'rmse':>12} {'max':>12}   [{unit}, error norm]",
+                f"{'  calibrated':<{w}} {cal['rmse']:>12.4e} {cal['max']:>12.4e}",
+                f"{'  ' + base:<{w}} {nom['rmse']:>12.4e} {nom['max']:>12.4e}",
+            ]
+        lines.append(
+            f"{'sensor':<{w}} {'rmse':>12} {'max':>12} {'pred. std':>12} {base + ' rmse':>13}"
+        )
         for _, r in self.per_axis().iterrows():
             lines.append(
-                f"{r['sensor']:<12} {r['rmse']:>12.4e} {r['max']:>12.4e} "
+                f"{r['sensor']:<{w}} {r['rmse']:>12.4e} {r['max']:>12.4e} "
                 f"{r['predicted_std']:>12.4e} {r['nominal_rmse']:>13.4e}"
             )
         lines.append(
@@ -241,8 +290,11 @@ class Validation:
             units=self.units,
             rmse=self.rmse,
             max=self.max,
+            baseline=self.baseline,
             nominal_rmse=self.nominal_rmse,
             nominal_max=self.nominal_max,
+            points=self.points,
+            nominal_points=self.nominal_points,
             per_axis={
                 r["sensor"]: {k: (r[k] if k == "unit" else float(r[k])) for k in axis.columns[1:]}
                 for _, r in axis.iterrows()
@@ -304,8 +356,9 @@ def validate(
     except UnreachableError as exc:
         raise InputError(f"held-out poses: {exc}") from None
     cal = predict(model, q_a, result.g)
-    nom = predict(model, q_a, model.nominal, jacobians=False)
-    for what, pr in (("calibrated", cal), ("nominal", nom)):
+    label, g_base = baseline(result.problem, q)
+    nom = predict(model, q_a, g_base, jacobians=False)
+    for what, pr in (("calibrated", cal), (label, nom)):
         bad = np.flatnonzero(~pr.converged)
         if len(bad):
             raise InputError(
@@ -332,4 +385,5 @@ def validate(
         chi2=joint_chi2(e, B, D, result.information),
         n_free=len(result.free),
         units=list(units) if units is not None else [model.length_unit] * model.n_s,
+        baseline=label,
     )

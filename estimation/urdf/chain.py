@@ -16,6 +16,7 @@ import numpy as np
 import sympy as sp
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import CORE, PARAM, Compiled, Mechanism, Parameter
+from redcal.estimation.pointerror import consecutive
 from redcal.estimation.rotations import rotvec_inverse_jacobian
 from redcal.estimation.urdf.description import MOVING, Joint
 from redcal.estimation.urdf.kinematics import Element, Kinematics
@@ -268,6 +269,10 @@ def build_chain(
     sets = {"joint_offset": tuple(n for n in names if kinds[n] not in ("origin_xyz", "origin_rpy"))}
     if level == "full":
         sets["full"] = tuple(names)
+    if base:  # the frames a metrologist fits first: base and tool, the robot left nominal
+        sets["registration"] = tuple(
+            n for n in names if kinds[n] in ("base_xyz", "base_rpy", "tool")
+        )
     model = SerialChain(
         name=name,
         p=p,
@@ -296,6 +301,7 @@ def build_chain(
         ),
         length_unit="m",
         groups={"joints": tuple(j.name for j in moving), "tool": tuple(sensors)},
+        tracked_points=consecutive(sensors, labels[: 1 if measure == "pose" else None]),
         parameter_sets=sets,
         pose_start=_joints_as_pose,
         kinematics=kin,
