@@ -12,6 +12,7 @@ import numpy as np
 import pandas as pd
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import NoiseEstimate
+from redcal.estimation.pointerror import point_figures, point_lines
 from redcal.estimation.problem import Prior, Problem
 from scipy import stats
 
@@ -161,6 +162,32 @@ class CalibrationResult:
         ids = self.pose_ids if self.pose_ids is not None else np.arange(len(self.weights))
         return {str(ids[i]): float(self.weights[i]) for i in np.flatnonzero(self.weights < 0.5)}
 
+    @property
+    def training_errors(self) -> np.ndarray | None:
+        """Measured minus predicted sensor readings (K, n_s) of the poses fitted, predicted
+        from their measured actuators at g (``validate.predict``), as FIGAROH and a
+        metrologist count the training error; None without the readings, where the
+        actuators do not fix the pose, or where a pose's kinematics do not converge."""
+        if self.q is None or self.model.dof != self.model.n_a or len(self.q) == 0:
+            return None
+        from redcal.estimation.validate import predict
+
+        m = self.model
+        pr = predict(m, self.q[:, : m.n_a], self.g, jacobians=False)
+        return self.q[:, m.n_a :] - pr.s if pr.converged.all() else None
+
+    def training(self) -> dict | None:
+        """RMSE and max of the training errors over all readings, and per tracked point of
+        the error norm (``pointerror``); None where ``training_errors`` is."""
+        e = self.training_errors
+        if e is None:
+            return None
+        return dict(
+            rmse=float(np.sqrt(np.mean(e**2))),
+            max=float(np.max(np.abs(e))),
+            points=point_figures(self.model, e),
+        )
+
     # presentation ----------------------------------------------------------------
     def table(self, truth: np.ndarray | None = None) -> pd.DataFrame:
         m = self.model
@@ -226,6 +253,14 @@ class CalibrationResult:
             f"poses {K}, chi2 {self.chi2:.2f} on {self.dof} dof (p = {self.pvalue:.3f}), "
             f"iterations {self.iterations}, converged {self.converged}"
         )
+        train, e = self.training(), self.training_errors
+        if train is not None:
+            unit = self.model.length_unit
+            lines.append(
+                f"training RMSE {train['rmse']:.4e} {unit}, max {train['max']:.4e} {unit} "
+                "(readings, predicted from the measured actuators)"
+            )
+            lines += point_lines(self.model, e, "training")
         if self.excluded:
             lines.append(
                 f"excluded poses (transforms did not converge): {', '.join(self.excluded)}"
@@ -337,6 +372,7 @@ class CalibrationResult:
                 pose_weights=None if self.pose_weights is None else self.pose_weights.tolist(),
             ),
             downweighted=self.downweighted,
+            training=self.training(),
             noise=None if self.noise is None else self.noise.to_dict(),
             uncertainty=self.uncertainty,
             readings=None

@@ -38,6 +38,7 @@ import pandas as pd
 from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.errors import CalibrationError, InputError
 from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.pointerror import point_figures, point_lines
 from redcal.estimation.problem import BUILD_KEYWORDS, Problem
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.results import CalibrationResult
@@ -82,14 +83,22 @@ class CrossValidation:
     def axis_rmse(self) -> np.ndarray:
         return np.sqrt(np.mean(self.errors**2, axis=0))
 
+    @property
+    def points(self) -> dict[str, dict[str, float]]:
+        """Per tracked point, the RMSE and max of the out-of-sample error norm."""
+        return point_figures(self.model, self.errors)
+
     def summary(self) -> str:
         unit = self.model.length_unit
         per = ", ".join(
             f"{n} {v:.4e}" for n, v in zip(self.model.sensor_names, self.axis_rmse(), strict=True)
         )
-        return (
-            f"cross-validated RMSE ({self.k} folds by pose, seed {self.seed}): "
-            f"{self.rmse:.4e} {unit} (per sensor: {per})"
+        return "\n".join(
+            [
+                f"cross-validated RMSE ({self.k} folds by pose, seed {self.seed}): "
+                f"{self.rmse:.4e} {unit} (per sensor: {per})"
+            ]
+            + point_lines(self.model, self.errors, "cross-validated")
         )
 
     def to_dict(self) -> dict:
@@ -97,6 +106,7 @@ class CrossValidation:
             folds=self.k,
             seed=self.seed,
             rmse=self.rmse,
+            points=self.points,
             fold_rmse=self.fold_rmse().tolist(),
             per_axis={
                 n: float(v) for n, v in zip(self.model.sensor_names, self.axis_rmse(), strict=True)
@@ -369,6 +379,9 @@ class Comparison:
             if self.cv_folds
             else "no cross-validation"
         )
+        for c in self.candidates:
+            if c.cv is not None:
+                lines += point_lines(self.model, c.cv.errors, f"{c.name[:22]:<22} cv")
         lines.append(
             f"AIC = chi2 + 2k, BIC = chi2 + k ln K (K poses); rank and cond: of the "
             f"identification matrix at the start geometry (tolerance units); {cv}"
