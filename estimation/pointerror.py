@@ -23,9 +23,11 @@ from redcal.estimation.mechanism import Mechanism
 def consecutive(
     sensors: Sequence[str], labels: Sequence[str], size: int = 3
 ) -> dict[str, tuple[str, ...]]:
-    """Points of a model whose sensor readings start with ``len(labels)`` blocks of ``size``
-    coordinates (x, y, z of each tracked point, in order): label -> its reading names."""
-    return {lab: tuple(sensors[size * i : size * i + size]) for i, lab in enumerate(labels)}
+    """Points of a model whose sensor readings start with blocks of ``size`` coordinates
+    (x, y, z of each tracked point, in order): label -> its reading names, for as many of
+    ``labels`` as there are whole blocks."""
+    n = min(len(labels), len(sensors) // size)
+    return {labels[i]: tuple(sensors[size * i : size * i + size]) for i in range(n)}
 
 
 def point_figures(model: Mechanism, errors: np.ndarray) -> dict[str, dict[str, float]]:
