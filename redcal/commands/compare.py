@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from redcal.commands.common import (
+    add_ignore_columns,
     add_model,
     add_noise,
     add_outputs,
@@ -75,6 +76,7 @@ def register(sub) -> None:
         "--cv", type=int, default=5, metavar="K", help="folds of the cross-validation (0: none)"
     )
     p.add_argument("--cv-seed", type=int, default=0, help="seed of the fold assignment")
+    add_ignore_columns(p)
     add_outputs(p)
     p.set_defaults(run=run)
 
@@ -93,7 +95,7 @@ def run(args) -> int:
     if args.cv == 1 or args.cv < 0:
         raise InputError(f"--cv must be 0 (none) or at least 2 folds, got {args.cv}")
     cands = candidate_sets(model, [*args.sets, *args.specs], args.fix)
-    meas = load_readings(args.file, model)
+    meas = load_readings(args.file, model, ignore=args.ignore_columns)
     if args.cv > len(meas.q):
         raise InputError(f"--cv {args.cv}: more folds than the {len(meas.q)} poses of {args.file}")
     S = reading_covariance(model, *sigmas(args, model))
