@@ -1033,14 +1033,33 @@ def _validation(rep: Report, val: dict) -> None:
         f'<span class="{"ok" if inside else "bad"}">{"inside" if inside else "outside"}</span>.'
         "</p>"
     )
+    base = val.get("baseline", "nominal")  # files before the baseline was named: nominal
     summary = pd.DataFrame(
         [
             ("calibrated", val["rmse"], val["max"]),
-            ("nominal", val["nominal_rmse"], val.get("nominal_max")),
+            (base, val["nominal_rmse"], val.get("nominal_max")),
         ],
         columns=["geometry", f"rmse [{unit}]", f"max [{unit}]"],
     )
     rep.table("validation_summary", summary, formats={c: ".4e" for c in summary.columns[1:]})
+    points = val.get("points") or {}
+    if points:
+        nominal = val.get("nominal_points") or {}
+        frame = pd.DataFrame(
+            [
+                (name, geometry, f["rmse"], f["max"])
+                for name in points
+                for geometry, f in (("calibrated", points[name]), (base, nominal.get(name)))
+                if f is not None
+            ],
+            columns=["point", "geometry", f"rmse [{unit}]", f"max [{unit}]"],
+        )
+        rep.table(
+            "validation_points",
+            frame,
+            caption="Per tracked point: RMSE and max of the error norm (the distance)",
+            formats={c: ".4e" for c in frame.columns[2:]},
+        )
     axis = val.get("per_axis")
     if isinstance(axis, dict) and axis:
         frame = pd.DataFrame([dict(sensor=k, **v) for k, v in axis.items()])

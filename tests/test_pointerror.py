@@ -139,8 +139,10 @@ def test_command_line_writes_the_point_figures(tmp_path):
     assert r.returncode == 0, r.stderr
     training = json.loads(res.read_text())["training"]
     assert 0.9 * FIGAROH_RMSE_37 < training["points"]["tool"]["rmse"] < FIGAROH_RMSE_37
-    r = redcal("validate", res, LONG, *ign, "--json", val)
+    r = redcal("validate", res, LONG, *ign, "--json", val, "--report", tmp_path / "rep")
     assert r.returncode == 0, r.stderr
+    table = (tmp_path / "rep" / "validation_points.csv").read_text()
+    assert "registration only" in table and "tool" in table
     v = json.loads(val.read_text())
     assert v["baseline"] == "registration only"
     assert set(v["points"]) == set(v["nominal_points"]) == {"tool"}
