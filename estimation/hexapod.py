@@ -274,7 +274,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         ),
         groups={"legs": actuators, "tracker": sensors},
         tracked_points=consecutive(
-            sensors, [f"point{t}" for t in tags[: 1 if measure == "pose" else None]]
+            sensors, [f"c{t}" for t in tags[: 1 if measure == "pose" else None]]
         ),
         gauges={"platform frame": platform_frame},
         parameter_sets={

@@ -398,7 +398,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         groups={"sliders": actuators, "sensors": sensors},
         tracked_points=None  # dial probes read one coordinate each: no point
         if measure == "probes"
-        else consecutive(sensors, [f"point{t}" for t in tags[: 1 if measure == "pose" else None]]),
+        else consecutive(sensors, [f"c{t}" for t in tags[: 1 if measure == "pose" else None]]),
         gauges={"platform frame": _platform_frame(measure, n_legpars, len(pars))}
         | ({"base frame": _base_frame(n_legpars, len(pars))} if measure == "probes" else {}),
         parameter_sets={

@@ -52,10 +52,10 @@ def test_point_figures_by_hand_in_the_plane():
 
 def test_point_figures_by_hand_in_space():
     m = load_model("hexapod")
-    assert m.tracked_points == {"point": ("x", "y", "z")}
+    assert m.tracked_points == {"c": ("x", "y", "z")}  # the tracked point c
     e = np.array([[1.0, 2.0, 2.0], [0.0, 0.0, -4.0]])  # norms 3, 4
     f = point_figures(m, e)
-    assert f["point"] == pytest.approx(dict(rmse=np.sqrt((9 + 16) / 2), max=4.0), rel=1e-12)
+    assert f["c"] == pytest.approx(dict(rmse=np.sqrt((9 + 16) / 2), max=4.0), rel=1e-12)
 
 
 def test_consecutive_blocks_make_the_points():
