@@ -51,26 +51,36 @@ COVERAGE_LEVEL = 0.95
 REGISTRATION = "registration"  # the parameter set of a model's base / measurement frame and tool
 
 
-def baseline(problem: Problem, q: np.ndarray) -> tuple[str, np.ndarray]:
-    """The geometry the uncalibrated machine is compared at, and its row's name. For a model
-    whose ``parameter_sets`` declare a ``registration`` set (an estimated base or
-    measurement frame and tool), those parameters fitted to the readings q (K, n_q) at the
-    problem's noise, every other parameter nominal: "registration only", what the robot
-    gives once registered to the measuring system (the identity frame of the bare nominal
-    geometry is no robot's error). Otherwise the nominal geometry, "nominal"."""
-    model = problem.model
-    names = (model.parameter_sets or {}).get(REGISTRATION)
+def register(problem: Problem, q: np.ndarray, g0: np.ndarray | None = None) -> np.ndarray | None:
+    """The geometry with the model's ``registration`` parameter set (its estimated base or
+    measurement frame and tool, ``Mechanism.parameter_sets``) fitted by least squares to the
+    readings q (K, n_q) at the problem's noise, every other parameter held at g0 (None: the
+    nominal geometry, the fit starting from the model's own start, e.g. a rigid registration).
+    None when the model declares no such set or the poses cannot register it."""
+    names = (problem.model.parameter_sets or {}).get(REGISTRATION)
     if not names:
-        return "nominal", model.nominal.copy()
+        return None
     from redcal.estimation.calibrate import Calibrator
 
-    fit = problem.replace(names=tuple(names), auto=True, g0=None, prior=None)
+    start = None if g0 is None else np.asarray(g0, float).copy()
+    fit = problem.replace(names=tuple(names), auto=True, g0=start, prior=None)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # its chi-square is the robot's error, not news
-            return "registration only", Calibrator(fit).fit(np.asarray(q, float)).g
-    except (CalibrationError, InputError):  # too few poses to register: the bare geometry
-        return "nominal", model.nominal.copy()
+            return Calibrator(fit).fit(np.asarray(q, float)).g
+    except (CalibrationError, InputError):  # too few poses to register
+        return None
+
+
+def baseline(problem: Problem, q: np.ndarray) -> tuple[str, np.ndarray]:
+    """The geometry the uncalibrated machine is compared at, and its row's name: for a model
+    with a registration set, "registration only" (``register`` from the nominal geometry:
+    what the robot gives once registered to the measuring system; the identity frame of the
+    bare nominal geometry is no robot's error), otherwise the nominal geometry, "nominal"."""
+    g = register(problem, q)
+    if g is None:
+        return "nominal", problem.model.nominal.copy()
+    return "registration only", g
 
 
 @dataclass
@@ -142,6 +152,9 @@ class Validation:
     n_free: int
     units: list[str]
     baseline: str = "nominal"
+    # (K, n_s) at the calibrated geometry with its registration set refitted to these poses
+    # (``register``): the calibration on a day the measuring frame moved; None without one
+    registered_predicted: np.ndarray | None = None
 
     @property
     def errors(self) -> np.ndarray:
@@ -181,6 +194,24 @@ class Validation:
     @property
     def points(self) -> dict[str, dict[str, float]]:
         return point_figures(self.model, self.errors)
+
+    @property
+    def registered_errors(self) -> np.ndarray | None:
+        if self.registered_predicted is None:
+            return None
+        return self.measured - self.registered_predicted
+
+    @property
+    def registered_points(self) -> dict[str, dict[str, float]] | None:
+        e = self.registered_errors
+        return None if e is None else point_figures(self.model, e)
+
+    def _rows(self) -> list[tuple[str, np.ndarray]]:
+        """(label, errors) of the geometries the summary compares."""
+        rows = [("calibrated", self.errors)]
+        if self.registered_errors is not None:
+            rows.append(("calibrated, re-registered", self.registered_errors))
+        return rows + [(self.baseline, self.nominal_errors)]
 
     @property
     def nominal_points(self) -> dict[str, dict[str, float]]:
@@ -241,21 +272,19 @@ class Validation:
         head = f"held-out validation of {self.model.name}: {self.n_poses} poses"
         lo, hi = stats.chi2.ppf([0.025, 0.975], self.dof)
         base = self.baseline
-        w = max(12, len(base) + 6)
-        lines = [
-            head,
-            "=" * len(head),
-            f"{'readings':<{w}} {'rmse':>12} {'max':>12}   [{unit}]",
-            f"{'calibrated':<{w}} {self.rmse:>12.4e} {self.max:>12.4e}",
-            f"{base:<{w}} {self.nominal_rmse:>12.4e} {self.nominal_max:>12.4e}",
-        ]
-        for name, cal in self.points.items():
-            nom = self.nominal_points[name]
-            lines += [
-                f"{'point ' + name:<{w}} {'rmse':>12} {'max':>12}   [{unit}, error norm]",
-                f"{'  calibrated':<{w}} {cal['rmse']:>12.4e} {cal['max']:>12.4e}",
-                f"{'  ' + base:<{w}} {nom['rmse']:>12.4e} {nom['max']:>12.4e}",
-            ]
+        rows = self._rows()
+        w = max(12, *(len(label) + 3 for label, _ in rows))
+        lines = [head, "=" * len(head), f"{'readings':<{w}} {'rmse':>12} {'max':>12}   [{unit}]"]
+        for label, e in rows:
+            rmse, top = np.sqrt(np.mean(e**2)), np.max(np.abs(e))
+            lines.append(f"{label:<{w}} {rmse:>12.4e} {top:>12.4e}")
+        figures = [(label, point_figures(self.model, e)) for label, e in rows]
+        for name in self.model.point_columns:
+            lines.append(f"{'point ' + name:<{w}} {'rmse':>12} {'max':>12}   [{unit}, error norm]")
+            for label, f in figures:
+                lines.append(
+                    f"{'  ' + label:<{w}} {f[name]['rmse']:>12.4e} {f[name]['max']:>12.4e}"
+                )
         lines.append(
             f"{'sensor':<{w}} {'rmse':>12} {'max':>12} {'pred. std':>12} {base + ' rmse':>13}"
         )
@@ -284,6 +313,7 @@ class Validation:
 
     def to_dict(self) -> dict:
         axis = self.per_axis()
+        e_reg = self.registered_errors
         return dict(
             model=self.model.name,
             n_poses=self.n_poses,
@@ -295,6 +325,9 @@ class Validation:
             nominal_max=self.nominal_max,
             points=self.points,
             nominal_points=self.nominal_points,
+            registered_rmse=None if e_reg is None else float(np.sqrt(np.mean(e_reg**2))),
+            registered_max=None if e_reg is None else float(np.max(np.abs(e_reg))),
+            registered_points=self.registered_points,
             per_axis={
                 r["sensor"]: {k: (r[k] if k == "unit" else float(r[k])) for k in axis.columns[1:]}
                 for _, r in axis.iterrows()
@@ -358,7 +391,10 @@ def validate(
     cal = predict(model, q_a, result.g)
     label, g_base = baseline(result.problem, q)
     nom = predict(model, q_a, g_base, jacobians=False)
-    for what, pr in (("calibrated", cal), (label, nom)):
+    g_reg = register(result.problem, q, result.g)
+    reg = None if g_reg is None else predict(model, q_a, g_reg, jacobians=False)
+    checks = [("calibrated", cal), (label, nom)] + ([] if reg is None else [("re-registered", reg)])
+    for what, pr in checks:
         bad = np.flatnonzero(~pr.converged)
         if len(bad):
             raise InputError(
@@ -386,4 +422,5 @@ def validate(
         n_free=len(result.free),
         units=list(units) if units is not None else [model.length_unit] * model.n_s,
         baseline=label,
+        registered_predicted=None if reg is None else reg.s,
     )

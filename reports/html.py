@@ -1034,22 +1034,28 @@ def _validation(rep: Report, val: dict) -> None:
         "</p>"
     )
     base = val.get("baseline", "nominal")  # files before the baseline was named: nominal
+    again = "calibrated, re-registered"
+    rows = [("calibrated", val["rmse"], val["max"])]
+    if val.get("registered_rmse") is not None:
+        rows.append((again, val["registered_rmse"], val["registered_max"]))
     summary = pd.DataFrame(
-        [
-            ("calibrated", val["rmse"], val["max"]),
-            (base, val["nominal_rmse"], val.get("nominal_max")),
-        ],
+        rows + [(base, val["nominal_rmse"], val.get("nominal_max"))],
         columns=["geometry", f"rmse [{unit}]", f"max [{unit}]"],
     )
     rep.table("validation_summary", summary, formats={c: ".4e" for c in summary.columns[1:]})
     points = val.get("points") or {}
     if points:
         nominal = val.get("nominal_points") or {}
+        registered = val.get("registered_points") or {}
         frame = pd.DataFrame(
             [
                 (name, geometry, f["rmse"], f["max"])
                 for name in points
-                for geometry, f in (("calibrated", points[name]), (base, nominal.get(name)))
+                for geometry, f in (
+                    ("calibrated", points[name]),
+                    (again, registered.get(name)),
+                    (base, nominal.get(name)),
+                )
                 if f is not None
             ],
             columns=["point", "geometry", f"rmse [{unit}]", f"max [{unit}]"],

@@ -15,7 +15,7 @@ from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.models import load_model
 from redcal.estimation.pointerror import consecutive, point_figures, point_lines
 from redcal.estimation.selection import cross_validate
-from redcal.estimation.validate import baseline, validate
+from redcal.estimation.validate import baseline, register, validate
 
 from .test_cli import redcal
 
@@ -114,6 +114,16 @@ def test_registration_only_baseline(tiago):
     assert val.points["tool"]["rmse"] == pytest.approx(np.sqrt(np.mean(e**2)), rel=1e-12)
     assert val.points["tool"]["max"] == pytest.approx(e.max(), rel=1e-12)
     assert "  registration only" in val.summary() and "point tool" in val.summary()
+    g_reg = register(r.problem, long.q, r.g)  # the calibration, its frame and tool refitted
+    np.testing.assert_array_equal(g_reg[rest], r.g[rest])
+    assert np.all(g_reg[reg] != r.g[reg])
+    x = m.points(long.q[:, : m.n_a], g_reg).reshape(len(long.q), 3)
+    d_reg = np.linalg.norm(long.q[:, m.n_a :] - x, axis=1)
+    assert val.registered_points["tool"]["rmse"] == pytest.approx(
+        np.sqrt(np.mean(d_reg**2)), rel=1e-6
+    )
+    assert val.registered_points["tool"]["rmse"] < val.points["tool"]["rmse"]
+    assert "  calibrated, re-registered" in val.summary()
 
 
 def test_models_without_a_frame_keep_the_nominal_baseline():
@@ -142,7 +152,7 @@ def test_command_line_writes_the_point_figures(tmp_path):
     r = redcal("validate", res, LONG, *ign, "--json", val, "--report", tmp_path / "rep")
     assert r.returncode == 0, r.stderr
     table = (tmp_path / "rep" / "validation_points.csv").read_text()
-    assert "registration only" in table and "tool" in table
+    assert "registration only" in table and "re-registered" in table and "tool" in table
     v = json.loads(val.read_text())
     assert v["baseline"] == "registration only"
     assert set(v["points"]) == set(v["nominal_points"]) == {"tool"}
