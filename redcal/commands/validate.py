@@ -22,9 +22,10 @@ def register(sub) -> None:
     p = command(
         sub,
         "validate",
-        "held-out validation of a calibration: RMSE, max and per-sensor errors (calibrated "
-        "and nominal), each pose's predicted error covariance, coverage of the predicted 95% "
-        "regions and the chi-square of the held-out errors",
+        "held-out validation of a calibration: RMSE, max and per-sensor errors, per tracked "
+        "point the RMSE and max of its error norm (calibrated, and nominal or, with an "
+        "estimated base frame, registration only), each pose's predicted error covariance, "
+        "coverage of the predicted 95% regions and the chi-square of the held-out errors",
         "redcal validate result.json heldout.csv --json validation.json --report validation/",
     )
     p.add_argument("result", type=Path, help="calibration result (calibrate --json)")
