@@ -165,12 +165,12 @@ class CalibrationResult:
     @property
     def training_errors(self) -> np.ndarray | None:
         """Measured minus predicted sensor readings (K, n_s) of the poses fitted, predicted
-        from their measured actuators at g (``validate.predict``), as FIGAROH and a
+        from their measured actuators at g (``prediction.predict``), as FIGAROH and a
         metrologist count the training error; None without the readings, where the
         actuators do not fix the pose, or where a pose's kinematics do not converge."""
         if self.q is None or self.model.dof != self.model.n_a or len(self.q) == 0:
             return None
-        from redcal.estimation.validate import predict
+        from redcal.estimation.prediction import predict
 
         m = self.model
         pr = predict(m, self.q[:, : m.n_a], self.g, jacobians=False)

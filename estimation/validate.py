@@ -38,13 +38,13 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 from redcal.estimation.errors import CalibrationError, InputError
-from redcal.estimation.linalg import lstsq, whitener
+from redcal.estimation.linalg import whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.pointerror import point_figures
+from redcal.estimation.prediction import Prediction, predict  # noqa: F401 (re-exported)
 from redcal.estimation.problem import Problem
 from redcal.estimation.results import CalibrationResult
 from redcal.estimation.simulate import UnreachableError, check_reachable
-from redcal.estimation.transforms import kinematics
 from scipy import stats
 
 COVERAGE_LEVEL = 0.95
@@ -81,48 +81,6 @@ def baseline(problem: Problem, q: np.ndarray) -> tuple[str, np.ndarray]:
     if g is None:
         return "nominal", problem.model.nominal.copy()
     return "registration only", g
-
-
-@dataclass
-class Prediction:
-    """Predicted sensor readings s (K, n_s) at actuator settings, with the pose, a mask of
-    the poses whose kinematics converged and, when asked, S = ds/dq_a (K, n_s, n_a) and
-    D = ds/dg (K, n_s, n_g, every parameter of the model)."""
-
-    s: np.ndarray
-    p: np.ndarray
-    q_c: np.ndarray
-    converged: np.ndarray
-    S: np.ndarray | None = None
-    D: np.ndarray | None = None
-
-
-def predict(model: Mechanism, q_a: np.ndarray, g: np.ndarray, jacobians: bool = True) -> Prediction:
-    """Sensor readings predicted from actuator settings q_a (K, n_a) at geometry g, by the
-    forward kinematics; with their implicit-function derivatives (module docstring)."""
-    if model.dof != model.n_a:
-        raise InputError(
-            f"model {model.name}: the actuators ({model.n_a}) do not fix the pose "
-            f"({model.dof} degrees of freedom), so sensor readings cannot be predicted from them"
-        )
-    q_a = np.asarray(q_a, float).reshape(-1, model.n_a)
-    g = np.asarray(g, float)
-    fk = kinematics(model, q_a, g)
-    b = model.evaluate(fk.p, q_a, fk.q_c, g)
-    scale = 1.0 + np.abs(fk.x).max(axis=1, initial=0.0)
-    closed = np.all(np.abs(b["f_c"]) <= 1e-8 * scale[:, None], axis=1)
-    ok = fk.converged & closed & np.all(np.isfinite(b["f_s"]), axis=1)
-    out = Prediction(b["f_s"], fk.p, fk.q_c, ok)
-    if not jacobians:
-        return out
-    bp = model.evaluate_param(fk.p, q_a, fk.q_c, g)
-    X = np.concatenate([b["A_c"], b["B_c"]], axis=2)
-    d, regular = lstsq(X, -np.concatenate([b["B_a"], bp["L_c"]], axis=2))
-    dp = d[:, : model.n_p]
-    out.S = b["A_s"] @ dp[:, :, : model.n_a]
-    out.D = b["A_s"] @ dp[:, :, model.n_a :] + bp["L_s"]
-    out.converged = ok & regular
-    return out
 
 
 def reading_terms(S: np.ndarray, Sigma_as: np.ndarray) -> np.ndarray:

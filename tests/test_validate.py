@@ -6,6 +6,7 @@ import warnings
 
 import numpy as np
 import pytest
+from redcal.estimation import prediction as P
 from redcal.estimation import validate as V
 from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.errors import InputError
@@ -136,14 +137,14 @@ def test_bad_held_out_input_is_named(tetra, monkeypatch):
     bad[2, 1] = 25.0
     with pytest.raises(InputError, match=r"row 3, column 'qy': 25 is outside"):
         V.validate(res, bad)
-    real = V.kinematics
+    real = P.kinematics  # predict moved to estimation/prediction.py
 
     def failing(model, q_a, g, **kw):  # the solver gives up at the second and fourth poses
         fk = real(model, q_a, g, **kw)
         fk.converged[[1, 3]] = False
         return fk
 
-    monkeypatch.setattr(V, "kinematics", failing)
+    monkeypatch.setattr(P, "kinematics", failing)
     with pytest.raises(InputError, match=r"2 held-out pose\(s\): 'b' \(row 2\), 'd' \(row 4\)"):
         V.validate(res, q[:4], ["a", "b", "c", "d"])
 
