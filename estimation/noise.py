@@ -395,7 +395,8 @@ def _hold_candidate(st: ComponentStatistics, free: np.ndarray) -> tuple[int, str
     i = int(np.argmin(dof))
     if dof[i] < HOLD_DOF:
         return int(idx[i]), (
-            f"only {dof[i]:.2g} effective dof (redundancy {st.r[idx[i]]:.2g}), below {HOLD_DOF:g}"
+            f"only {dof[i]:.2g} effective dof (redundancy {st.r[idx[i]]:.2g} at the noise of "
+            f"that iteration), below {HOLD_DOF:g}"
         )
     return None
 

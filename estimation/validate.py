@@ -31,62 +31,56 @@ Arrays over poses have the pose axis first: (K, n) and (K, rows, cols).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from redcal.estimation.errors import InputError
-from redcal.estimation.linalg import lstsq, whitener
+from redcal.estimation.errors import CalibrationError, InputError
+from redcal.estimation.linalg import whitener
 from redcal.estimation.mechanism import Mechanism
+from redcal.estimation.pointerror import point_figures
+from redcal.estimation.prediction import Prediction, predict  # noqa: F401 (re-exported)
+from redcal.estimation.problem import Problem
 from redcal.estimation.results import CalibrationResult
 from redcal.estimation.simulate import UnreachableError, check_reachable
-from redcal.estimation.transforms import kinematics
 from scipy import stats
 
 COVERAGE_LEVEL = 0.95
+REGISTRATION = "registration"  # the parameter set of a model's base / measurement frame and tool
 
 
-@dataclass
-class Prediction:
-    """Predicted sensor readings s (K, n_s) at actuator settings, with the pose, a mask of
-    the poses whose kinematics converged and, when asked, S = ds/dq_a (K, n_s, n_a) and
-    D = ds/dg (K, n_s, n_g, every parameter of the model)."""
+def register(problem: Problem, q: np.ndarray, g0: np.ndarray | None = None) -> np.ndarray | None:
+    """The geometry with the model's ``registration`` parameter set (its estimated base or
+    measurement frame and tool, ``Mechanism.parameter_sets``) fitted by least squares to the
+    readings q (K, n_q) at the problem's noise, every other parameter held at g0 (None: the
+    nominal geometry, the fit starting from the model's own start, e.g. a rigid registration).
+    None when the model declares no such set or the poses cannot register it."""
+    names = (problem.model.parameter_sets or {}).get(REGISTRATION)
+    if not names:
+        return None
+    from redcal.estimation.calibrate import Calibrator
 
-    s: np.ndarray
-    p: np.ndarray
-    q_c: np.ndarray
-    converged: np.ndarray
-    S: np.ndarray | None = None
-    D: np.ndarray | None = None
+    start = None if g0 is None else np.asarray(g0, float).copy()
+    fit = problem.replace(names=tuple(names), auto=True, g0=start, prior=None)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # its chi-square is the robot's error, not news
+            return Calibrator(fit).fit(np.asarray(q, float)).g
+    except (CalibrationError, InputError):  # too few poses to register
+        return None
 
 
-def predict(model: Mechanism, q_a: np.ndarray, g: np.ndarray, jacobians: bool = True) -> Prediction:
-    """Sensor readings predicted from actuator settings q_a (K, n_a) at geometry g, by the
-    forward kinematics; with their implicit-function derivatives (module docstring)."""
-    if model.dof != model.n_a:
-        raise InputError(
-            f"model {model.name}: the actuators ({model.n_a}) do not fix the pose "
-            f"({model.dof} degrees of freedom), so sensor readings cannot be predicted from them"
-        )
-    q_a = np.asarray(q_a, float).reshape(-1, model.n_a)
-    g = np.asarray(g, float)
-    fk = kinematics(model, q_a, g)
-    b = model.evaluate(fk.p, q_a, fk.q_c, g)
-    scale = 1.0 + np.abs(fk.x).max(axis=1, initial=0.0)
-    closed = np.all(np.abs(b["f_c"]) <= 1e-8 * scale[:, None], axis=1)
-    ok = fk.converged & closed & np.all(np.isfinite(b["f_s"]), axis=1)
-    out = Prediction(b["f_s"], fk.p, fk.q_c, ok)
-    if not jacobians:
-        return out
-    bp = model.evaluate_param(fk.p, q_a, fk.q_c, g)
-    X = np.concatenate([b["A_c"], b["B_c"]], axis=2)
-    d, regular = lstsq(X, -np.concatenate([b["B_a"], bp["L_c"]], axis=2))
-    dp = d[:, : model.n_p]
-    out.S = b["A_s"] @ dp[:, :, : model.n_a]
-    out.D = b["A_s"] @ dp[:, :, model.n_a :] + bp["L_s"]
-    out.converged = ok & regular
-    return out
+def baseline(problem: Problem, q: np.ndarray) -> tuple[str, np.ndarray]:
+    """The geometry the uncalibrated machine is compared at, and its row's name: for a model
+    with a registration set, "registration only" (``register`` from the nominal geometry:
+    what the robot gives once registered to the measuring system; the identity frame of the
+    bare nominal geometry is no robot's error), otherwise the nominal geometry, "nominal"."""
+    g = register(problem, q)
+    if g is None:
+        return "nominal", problem.model.nominal.copy()
+    return "registration only", g
 
 
 def reading_terms(S: np.ndarray, Sigma_as: np.ndarray) -> np.ndarray:
@@ -99,9 +93,12 @@ def reading_terms(S: np.ndarray, Sigma_as: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Validation:
-    """Held-out errors of a calibrated geometry, and of the nominal one, with what the
-    calibration predicted for them. Errors are measured minus predicted, in the units of
-    the readings (``units``); ``C`` (K, n_s, n_s) is each pose's predicted error covariance."""
+    """Held-out errors of a calibrated geometry, and of the baseline one (``baseline``: the
+    nominal geometry, or registration only, see ``baseline()``; the ``nominal_*`` figures are
+    its), with what the calibration predicted for them. Errors are measured minus predicted,
+    in the units of the readings (``units``); ``C`` (K, n_s, n_s) is each pose's predicted
+    error covariance. ``points`` / ``nominal_points``: per tracked point, the RMSE and max of
+    the error norm (``redcal.estimation.pointerror``)."""
 
     model: Mechanism
     pose_ids: np.ndarray
@@ -112,6 +109,10 @@ class Validation:
     chi2: float  # joint chi-square of all errors (module docstring)
     n_free: int
     units: list[str]
+    baseline: str = "nominal"
+    # (K, n_s) at the calibrated geometry with its registration set refitted to these poses
+    # (``register``): the calibration on a day the measuring frame moved; None without one
+    registered_predicted: np.ndarray | None = None
 
     @property
     def errors(self) -> np.ndarray:
@@ -147,6 +148,32 @@ class Validation:
     @property
     def nominal_max(self) -> float:
         return float(np.max(np.abs(self.nominal_errors)))
+
+    @property
+    def points(self) -> dict[str, dict[str, float]]:
+        return point_figures(self.model, self.errors)
+
+    @property
+    def registered_errors(self) -> np.ndarray | None:
+        if self.registered_predicted is None:
+            return None
+        return self.measured - self.registered_predicted
+
+    @property
+    def registered_points(self) -> dict[str, dict[str, float]] | None:
+        e = self.registered_errors
+        return None if e is None else point_figures(self.model, e)
+
+    def _rows(self) -> list[tuple[str, np.ndarray]]:
+        """(label, errors) of the geometries the summary compares."""
+        rows = [("calibrated", self.errors)]
+        if self.registered_errors is not None:
+            rows.append(("calibrated, re-registered", self.registered_errors))
+        return rows + [(self.baseline, self.nominal_errors)]
+
+    @property
+    def nominal_points(self) -> dict[str, dict[str, float]]:
+        return point_figures(self.model, self.nominal_errors)
 
     @property
     def mahalanobis2(self) -> np.ndarray:
@@ -202,17 +229,26 @@ class Validation:
         unit = self.units[0] if len(set(self.units)) == 1 else "reading units"
         head = f"held-out validation of {self.model.name}: {self.n_poses} poses"
         lo, hi = stats.chi2.ppf([0.025, 0.975], self.dof)
-        lines = [
-            head,
-            "=" * len(head),
-            f"{'':<12} {'rmse':>12} {'max':>12}   [{unit}]",
-            f"{'calibrated':<12} {self.rmse:>12.4e} {self.max:>12.4e}",
-            f"{'nominal':<12} {self.nominal_rmse:>12.4e} {self.nominal_max:>12.4e}",
-            f"{'sensor':<12} {'rmse':>12} {'max':>12} {'pred. std':>12} {'nominal rmse':>13}",
-        ]
+        base = self.baseline
+        rows = self._rows()
+        w = max(12, *(len(label) + 3 for label, _ in rows))
+        lines = [head, "=" * len(head), f"{'readings':<{w}} {'rmse':>12} {'max':>12}   [{unit}]"]
+        for label, e in rows:
+            rmse, top = np.sqrt(np.mean(e**2)), np.max(np.abs(e))
+            lines.append(f"{label:<{w}} {rmse:>12.4e} {top:>12.4e}")
+        figures = [(label, point_figures(self.model, e)) for label, e in rows]
+        for name in self.model.point_columns:
+            lines.append(f"{'point ' + name:<{w}} {'rmse':>12} {'max':>12}   [{unit}, error norm]")
+            for label, f in figures:
+                lines.append(
+                    f"{'  ' + label:<{w}} {f[name]['rmse']:>12.4e} {f[name]['max']:>12.4e}"
+                )
+        lines.append(
+            f"{'sensor':<{w}} {'rmse':>12} {'max':>12} {'pred. std':>12} {base + ' rmse':>13}"
+        )
         for _, r in self.per_axis().iterrows():
             lines.append(
-                f"{r['sensor']:<12} {r['rmse']:>12.4e} {r['max']:>12.4e} "
+                f"{r['sensor']:<{w}} {r['rmse']:>12.4e} {r['max']:>12.4e} "
                 f"{r['predicted_std']:>12.4e} {r['nominal_rmse']:>13.4e}"
             )
         lines.append(
@@ -235,14 +271,21 @@ class Validation:
 
     def to_dict(self) -> dict:
         axis = self.per_axis()
+        e_reg = self.registered_errors
         return dict(
             model=self.model.name,
             n_poses=self.n_poses,
             units=self.units,
             rmse=self.rmse,
             max=self.max,
+            baseline=self.baseline,
             nominal_rmse=self.nominal_rmse,
             nominal_max=self.nominal_max,
+            points=self.points,
+            nominal_points=self.nominal_points,
+            registered_rmse=None if e_reg is None else float(np.sqrt(np.mean(e_reg**2))),
+            registered_max=None if e_reg is None else float(np.max(np.abs(e_reg))),
+            registered_points=self.registered_points,
             per_axis={
                 r["sensor"]: {k: (r[k] if k == "unit" else float(r[k])) for k in axis.columns[1:]}
                 for _, r in axis.iterrows()
@@ -304,8 +347,12 @@ def validate(
     except UnreachableError as exc:
         raise InputError(f"held-out poses: {exc}") from None
     cal = predict(model, q_a, result.g)
-    nom = predict(model, q_a, model.nominal, jacobians=False)
-    for what, pr in (("calibrated", cal), ("nominal", nom)):
+    label, g_base = baseline(result.problem, q)
+    nom = predict(model, q_a, g_base, jacobians=False)
+    g_reg = register(result.problem, q, result.g)
+    reg = None if g_reg is None else predict(model, q_a, g_reg, jacobians=False)
+    checks = [("calibrated", cal), (label, nom)] + ([] if reg is None else [("re-registered", reg)])
+    for what, pr in checks:
         bad = np.flatnonzero(~pr.converged)
         if len(bad):
             raise InputError(
@@ -332,4 +379,6 @@ def validate(
         chi2=joint_chi2(e, B, D, result.information),
         n_free=len(result.free),
         units=list(units) if units is not None else [model.length_unit] * model.n_s,
+        baseline=label,
+        registered_predicted=None if reg is None else reg.s,
     )
