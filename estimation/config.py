@@ -121,3 +121,40 @@ def model_file_path(value: object, source: str | Path, key: str) -> Path:
     if isinstance(value, dict):
         return package_path(value, source, key)
     return relative_path(value, source, key)
+
+
+def family_config(
+    config: dict, default: dict, optional: Iterable[str], tolerance_keys: Iterable[str], source
+) -> dict:
+    """The keys of a family's model file over its ``default`` (``kind`` dropped), after
+    ``check_keys``; a ``tolerance`` table given in the file updates the default's key by key
+    (its keys checked against ``tolerance_keys``)."""
+    check_keys(config, (), optional, source)
+    cfg = {**default, **{k: v for k, v in config.items() if k != "kind"}}
+    if "tolerance" in config:
+        check_keys(config["tolerance"], (), tolerance_keys, source, section="tolerance")
+        cfg["tolerance"] = {**default["tolerance"], **config["tolerance"]}
+    return cfg
+
+
+def tolerance_keys(cfg: dict, keys: Iterable[str], source) -> dict[str, float]:
+    """The positive numbers of the ``tolerance`` table, by key (``number_key``)."""
+    return {k: number_key(cfg["tolerance"], k, f"{source}: [tolerance]") for k in keys}
+
+
+def check_ranges(box: np.ndarray, travel: np.ndarray, source) -> None:
+    """InputError unless every ``workspace`` row and the ``travel`` are [low, high] (the
+    travel not empty)."""
+    if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
+        raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
+
+
+def deviation_key(cfg: dict, parameters) -> dict[str, float]:
+    """The scenario's deviation from nominal drawn with the ``deviation_seed`` key: half a
+    tolerance standard deviation per parameter, by name."""
+    rng = np.random.default_rng(int(cfg["deviation_seed"]))
+    tols = np.array([p.tolerance for p in parameters])
+    return {
+        p.name: float(d)
+        for p, d in zip(parameters, 0.5 * tols * rng.standard_normal(len(parameters)), strict=True)
+    }

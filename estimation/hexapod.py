@@ -29,8 +29,17 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
-from redcal.estimation.config import array_key, check_keys, number_key
+from redcal.estimation.config import (
+    array_key,
+    check_ranges,
+    deviation_key,
+    family_config,
+    number_key,
+    sensor_names_key,
+    tolerance_keys,
+)
 from redcal.estimation.errors import InputError
+from redcal.estimation.gauges import rigid_motion
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
 
@@ -114,11 +123,7 @@ def _leg_lengths(base, platform, poses) -> np.ndarray:
 def from_config(config: dict, source: Path) -> Mechanism:
     """The hexapod a model file describes (``kind = "hexapod"``); keys not given take the
     values of ``DEFAULT``. ``source`` is the file, named in errors."""
-    check_keys(config, (), OPTIONAL, source)
-    cfg = {**DEFAULT, **{k: v for k, v in config.items() if k != "kind"}}
-    if "tolerance" in config:
-        check_keys(config["tolerance"], (), TOLERANCE_KEYS, source, section="tolerance")
-        cfg["tolerance"] = {**DEFAULT["tolerance"], **config["tolerance"]}
+    cfg = family_config(config, DEFAULT, OPTIONAL, TOLERANCE_KEYS, source)
     base = array_key(cfg, "base", (6, 3), source)
     platform = array_key(cfg, "platform", (6, 3), source)
     home = array_key(cfg, "home", (6,), source)
@@ -126,8 +131,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     points = array_key(cfg, "points", (-1, 3), source)
     box = array_key(cfg, "workspace", (6, 2), source)
     travel = array_key(cfg, "travel", (2,), source)
-    if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
-        raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
+    check_ranges(box, travel, source)
     l_home = _leg_lengths(base, platform, home[None])[0]
     l0 = array_key(cfg, "leg_zero", (6,), source) if "leg_zero" in config else l_home
     measure = cfg["measure"]
@@ -137,9 +141,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         raise InputError(
             f"{source}: key 'points' needs one point (measure = 'pose') or more ('points')"
         )
-    tol = {}
-    for key in TOLERANCE_KEYS:
-        tol[key] = number_key(cfg["tolerance"], key, f"{source}: [tolerance]")
+    tol = tolerance_keys(cfg, TOLERANCE_KEYS, source)
     sigma_legs, sigma_tracker = (
         number_key(cfg, k, source) for k in ("sigma_legs", "sigma_tracker")
     )
@@ -191,18 +193,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     else:
         f_s = sp.Matrix([e for pt in tracked for e in pt])
         sensors = tuple(f"{axis}{tag}" for tag in tags for axis in "xyz")
-    if "sensors" in config:
-        named = config["sensors"]
-        if not (
-            isinstance(named, list)
-            and len(named) == len(sensors)
-            and all(isinstance(s, str) for s in named)
-            and len(set(named)) == len(named)
-        ):
-            raise InputError(
-                f"{source}: key 'sensors' must list {len(sensors)} distinct column names"
-            )
-        sensors = tuple(named)
+    sensors = sensor_names_key(config, sensors, source)
     actuators = tuple(f"leg{i}" for i in range(1, 7))
 
     # the workspace box must stay inside the leg travel (checked at its 64 corners, at the
@@ -219,29 +210,17 @@ def from_config(config: dict, source: Path) -> Mechanism:
         raise InputError(
             f"{source}: the workspace needs leg readings outside the 'travel' {travel.tolist()}"
         )
-    rng = np.random.default_rng(int(cfg["deviation_seed"]))
-    tols = np.array([p.tolerance for p in pars])
-    deviation = {
-        p.name: float(d)
-        for p, d in zip(pars, 0.5 * tols * rng.standard_normal(len(pars)), strict=True)
-    }
+    deviation = deviation_key(cfg, pars)
     n_points = len(points)
     rotations = measure != "pose"
+
+    moved = np.concatenate([np.arange(18, 36), np.arange(42, 42 + 3 * n_points)])
 
     def platform_frame(gv: np.ndarray) -> np.ndarray:
         """The platform-frame gauge at g: (n_g, 6) columns v_x, v_y, v_z, w_x, w_y, w_z of
         δa_i = ω × a_i + v and δc_j = ω × c_j + v (b and l0 unchanged); only the three
         translations when the platform's orientation is read."""
-        gv = np.asarray(gv, float)
-        moved = np.concatenate([gv[18:36].reshape(6, 3), gv[42:].reshape(n_points, 3)])
-        rows = np.concatenate([np.arange(18, 36), np.arange(42, 42 + 3 * n_points)]).reshape(-1, 3)
-        basis = np.zeros((len(gv), 6))
-        for (ix, iy, iz), (px, py, pz) in zip(rows, moved, strict=True):
-            basis[[ix, iy, iz], 0:3] = np.eye(3)
-            # ω × p = (ω_y p_z - ω_z p_y, ω_z p_x - ω_x p_z, ω_x p_y - ω_y p_x)
-            basis[ix, 3:] = (0.0, pz, -py)
-            basis[iy, 3:] = (-pz, 0.0, px)
-            basis[iz, 3:] = (py, -px, 0.0)
+        basis = rigid_motion(gv, moved)
         return basis if rotations else basis[:, :3]
 
     return Mechanism(
