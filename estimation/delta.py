@@ -41,8 +41,17 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
-from redcal.estimation.config import array_key, check_keys, number_key, sensor_names_key
+from redcal.estimation.config import (
+    array_key,
+    check_ranges,
+    deviation_key,
+    family_config,
+    number_key,
+    sensor_names_key,
+    tolerance_keys,
+)
 from redcal.estimation.errors import InputError
+from redcal.estimation.gauges import rigid_motion
 from redcal.estimation.mechanism import Mechanism, Parameter
 
 # The default delta: base joints on a 100 mm circle at 0, 120, 240 deg (actuator axes
@@ -126,11 +135,7 @@ def _angles(g: np.ndarray, positions: np.ndarray) -> np.ndarray:
 def from_config(config: dict, source: Path) -> Mechanism:
     """The delta robot a model file describes (``kind = "delta"``); keys not given take the
     values of ``DEFAULT``. ``source`` is the file, named in errors."""
-    check_keys(config, (), OPTIONAL, source)
-    cfg = {**DEFAULT, **{k: v for k, v in config.items() if k != "kind"}}
-    if "tolerance" in config:
-        check_keys(config["tolerance"], (), TOLERANCE_KEYS, source, section="tolerance")
-        cfg["tolerance"] = {**DEFAULT["tolerance"], **config["tolerance"]}
+    cfg = family_config(config, DEFAULT, OPTIONAL, TOLERANCE_KEYS, source)
     base = array_key(cfg, "base", (3, 3), source)
     axes = np.radians(array_key(cfg, "axes", (3, 2), source))
     zero = np.radians(array_key(cfg, "zero", (3,), source))
@@ -141,11 +146,10 @@ def from_config(config: dict, source: Path) -> Mechanism:
     home = array_key(cfg, "home", (3,), source)
     box = array_key(cfg, "workspace", (3, 2), source)
     travel = np.radians(array_key(cfg, "travel", (2,), source))
-    if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
-        raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
+    check_ranges(box, travel, source)
     if np.any(arms <= 0) or np.any(forearms <= 0):
         raise InputError(f"{source}: keys 'arms' and 'forearms' must be positive lengths")
-    tol = {k: number_key(cfg["tolerance"], k, f"{source}: [tolerance]") for k in TOLERANCE_KEYS}
+    tol = tolerance_keys(cfg, TOLERANCE_KEYS, source)
     sigma_motors, sigma_tracker = (
         number_key(cfg, k, source) for k in ("sigma_motors", "sigma_tracker")
     )
@@ -215,12 +219,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     inner = _angles(nominal, _corners((workspace + home[:, None]) / 2)) - zero
     ranges = np.column_stack([inner.min(0), inner.max(0)])
     limits = np.tile(travel, (3, 1))
-    rng = np.random.default_rng(int(cfg["deviation_seed"]))
-    tols = np.array([p.tolerance for p in pars])
-    deviation = {
-        p.name: float(d)
-        for p, d in zip(pars, 0.5 * tols * rng.standard_normal(len(pars)), strict=True)
-    }
+    deviation = deviation_key(cfg, pars)
 
     def platform_joints(gv: np.ndarray) -> np.ndarray:
         """(n_g, 9): δb_i = δp_i = e_k for each arm i and axis k."""
@@ -233,10 +232,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
 
     def platform_frame(gv: np.ndarray) -> np.ndarray:
         """(n_g, 3): δp_i = δc = e_k (base, axes and lengths unchanged)."""
-        basis = np.zeros((len(gv), 3))
-        for k in range(3):
-            basis[[24 + k, 27 + k, 30 + k, 33 + k], k] = 1.0
-        return basis
+        return rigid_motion(gv, np.arange(24, 36))[:, :3]
 
     return Mechanism(
         name=str(cfg["name"]),

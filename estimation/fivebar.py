@@ -30,7 +30,15 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
-from redcal.estimation.config import array_key, check_keys, number_key, sensor_names_key
+from redcal.estimation.config import (
+    array_key,
+    check_ranges,
+    deviation_key,
+    family_config,
+    number_key,
+    sensor_names_key,
+    tolerance_keys,
+)
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism, Parameter
 
@@ -117,11 +125,7 @@ def workspace_settings(
 def from_config(config: dict, source: Path) -> Mechanism:
     """The five-bar a model file describes (``kind = "fivebar"``); keys not given take the
     values of ``DEFAULT``. ``source`` is the file, named in errors."""
-    check_keys(config, (), OPTIONAL, source)
-    cfg = {**DEFAULT, **{k: v for k, v in config.items() if k != "kind"}}
-    if "tolerance" in config:
-        check_keys(config["tolerance"], (), TOLERANCE_KEYS, source, section="tolerance")
-        cfg["tolerance"] = {**DEFAULT["tolerance"], **config["tolerance"]}
+    cfg = family_config(config, DEFAULT, OPTIONAL, TOLERANCE_KEYS, source)
     base = array_key(cfg, "base", (2, 2), source)
     l_p = array_key(cfg, "proximal", (2,), source)
     l_d = array_key(cfg, "distal", (2,), source)
@@ -130,13 +134,12 @@ def from_config(config: dict, source: Path) -> Mechanism:
     home = array_key(cfg, "home", (2,), source)
     box = array_key(cfg, "workspace", (2, 2), source)
     travel = np.radians(array_key(cfg, "travel", (2,), source))
-    if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
-        raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
+    check_ranges(box, travel, source)
     camera = cfg["camera"]
     if not isinstance(camera, bool):
         raise InputError(f"{source}: key 'camera' must be true or false, got {camera!r}")
     cam = array_key(cfg, "camera_pose", (3,), source)
-    tol = {k: number_key(cfg["tolerance"], k, f"{source}: [tolerance]") for k in TOLERANCE_KEYS}
+    tol = tolerance_keys(cfg, TOLERANCE_KEYS, source)
     sigma_encoders, sigma_camera = (
         number_key(cfg, k, source) for k in ("sigma_encoders", "sigma_camera")
     )
@@ -210,9 +213,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         )
     elbows = base + l_p[:, None] * np.column_stack([np.cos(off), np.sin(off)])  # at home
     phi0 = np.arctan2(home[1] - elbows[:, 1], home[0] - elbows[:, 0])
-    rng = np.random.default_rng(int(cfg["deviation_seed"]))
-    tolerances = np.array([p.tolerance for p in pars])
-    deviation = 0.5 * tolerances * rng.standard_normal(len(pars))
+    deviation = deviation_key(cfg, pars)
     return Mechanism(
         name=str(cfg["name"]),
         p=(x, y),
@@ -231,7 +232,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         description=str(cfg.get("description", "planar 5R five-bar, tracked end joint")),
         tool=P,
         scenario=dict(
-            deviation={p.name: float(d) for p, d in zip(pars, deviation, strict=True)},
+            deviation=deviation,
             sigma_a=sigma_encoders,
             sigma_s=sigma_camera,
             grid=5,

@@ -51,8 +51,17 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
-from redcal.estimation.config import array_key, check_keys, number_key, sensor_names_key
+from redcal.estimation.config import (
+    array_key,
+    check_ranges,
+    deviation_key,
+    family_config,
+    number_key,
+    sensor_names_key,
+    tolerance_keys,
+)
 from redcal.estimation.errors import InputError
+from redcal.estimation.gauges import rigid_motion
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
 
@@ -194,11 +203,7 @@ class Geometry:
 def from_config(config: dict, source: Path) -> Mechanism:
     """The tripod a model file describes (``kind = "tripod"``); keys not given take the
     values of ``DEFAULT``. ``source`` is the file, named in errors."""
-    check_keys(config, (), OPTIONAL, source)
-    cfg = {**DEFAULT, **{k: v for k, v in config.items() if k != "kind"}}
-    if "tolerance" in config:
-        check_keys(config["tolerance"], (), TOLERANCE_KEYS, source, section="tolerance")
-        cfg["tolerance"] = {**DEFAULT["tolerance"], **config["tolerance"]}
+    cfg = family_config(config, DEFAULT, OPTIONAL, TOLERANCE_KEYS, source)
     measure = cfg["measure"]
     if measure not in GAUGE_FIX:
         raise InputError(
@@ -220,8 +225,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     home = array_key(cfg, "home", (3,), source)
     box = array_key(cfg, "workspace", (3, 2), source)
     travel = array_key(cfg, "travel", (2,), source)
-    if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
-        raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
+    check_ranges(box, travel, source)
     points = array_key(cfg, "points", (-1, 3), source)
     probes = array_key(cfg, "probes", (-1, 2), source)
     if measure == "pose" and len(points) != 1 or len(points) < 1:
@@ -230,7 +234,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         )
     if measure == "probes" and len(probes) < 1:
         raise InputError(f"{source}: key 'probes' needs at least one probe")
-    tol = {k: number_key(cfg["tolerance"], k, f"{source}: [tolerance]") for k in TOLERANCE_KEYS}
+    tol = tolerance_keys(cfg, TOLERANCE_KEYS, source)
     sigma_sliders, sigma_sensors = (
         number_key(cfg, k, source) for k in ("sigma_sliders", "sigma_sensors")
     )
@@ -363,9 +367,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         raise InputError(
             f"{source}: the workspace needs slider readings outside the 'travel' {travel.tolist()}"
         )
-    rng = np.random.default_rng(int(cfg["deviation_seed"]))
-    tolerances = np.array([p.tolerance for p in pars])
-    deviation = 0.5 * tolerances * rng.standard_normal(len(pars))
+    deviation = deviation_key(cfg, pars)
     return Mechanism(
         name=str(cfg["name"]),
         p=pose,
@@ -384,7 +386,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         description=str(cfg.get("description", "3-PRS tripod (z and two tilts), mixed type")),
         tool=tool,
         scenario=dict(
-            deviation={p.name: float(d) for p, d in zip(pars, deviation, strict=True)},
+            deviation=deviation,
             sigma_a=sigma_sliders,
             sigma_s=sigma_sensors,
             grid=4,
@@ -412,19 +414,12 @@ def _platform_frame(measure: str, start: int, n_g: int):
     probes (the probed face is the frame's z = 0 plane)."""
     keep = {"points": [0, 1, 2, 3, 4, 5], "pose": [0, 1, 2], "probes": [0, 1, 5]}[measure]
 
+    rows = np.arange(24, 24 + 9)
+    if measure != "probes":
+        rows = np.concatenate([rows, np.arange(start, n_g)])
+
     def platform_frame(gv: np.ndarray) -> np.ndarray:
-        gv = np.asarray(gv, float)
-        rows = np.arange(24, 24 + 9)
-        if measure != "probes":
-            rows = np.concatenate([rows, np.arange(start, n_g)])
-        basis = np.zeros((n_g, 6))
-        for ix, iy, iz in rows.reshape(-1, 3):
-            px, py, pz = gv[[ix, iy, iz]]
-            basis[[ix, iy, iz], 0:3] = np.eye(3)
-            basis[ix, 3:] = (0.0, pz, -py)  # ω × p
-            basis[iy, 3:] = (-pz, 0.0, px)
-            basis[iz, 3:] = (py, -px, 0.0)
-        return basis[:, keep]
+        return rigid_motion(gv, rows)[:, keep]
 
     return platform_frame
 
