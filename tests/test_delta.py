@@ -13,17 +13,19 @@ from redcal.estimation.delta import (
     workspace_poses,
     workspace_settings,
 )
-from redcal.estimation.errors import InputError
 from redcal.estimation.identifiability import practical
-from redcal.estimation.linalg import left, whitener
 from redcal.estimation.models import load_model
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, random_settings, true_readings
 from redcal.estimation.transforms import inverse, kinematics, reading_covariance
-from scipy import stats
 from scipy.linalg import subspace_angles
 
 from .conftest import central_differences, rel
+from .families import (
+    check_bad_model_file,
+    monte_carlo_nees,
+    whitened_H,
+)
 
 
 @pytest.fixture(scope="module")
@@ -121,16 +123,10 @@ def test_closed_form_inverse_against_the_numerical_forward(delta):
     assert np.abs(delta.evaluate(fk.p, settings, np.zeros((len(fk.p), 0)), g)["f_c"]).max() < 1e-9
 
 
-def _whitened_H(model, q_a, g, Sigma):
-    red = redundancy(model, true_readings(model, q_a, g), g, Sigma)
-    assert red.converged.all()
-    return left(whitener(Sigma, "Sigma"), red.H).reshape(-1, len(g)) * model.tolerances
-
-
 @pytest.mark.parametrize("seed", [0, 1])
 def test_gauges_span_the_null_space(delta, Sigma, seed):
     g = delta.true_geometry()
-    J = _whitened_H(delta, workspace_settings(delta, 40, seed, g), g, Sigma)
+    J = whitened_H(delta, workspace_settings(delta, 40, seed, g), g, Sigma)
     _, s, Vt = np.linalg.svd(J)
     assert s[-12] < 1e-9 * s[0] < s[-13] * 1e-2  # rank n - 12, with a clear gap
     gauge = np.hstack([delta.gauges[k](g) for k in ("platform joints", "platform frame")])
@@ -170,39 +166,14 @@ def test_noise_free_recovery_with_the_gauge_fix(delta, Sigma):
     ],
 )
 def test_bad_model_files_through_the_cli(tmp_path, monkeypatch, capsys, text, expect):
-    import re
-    import warnings
-
-    from redcal.cli import main
-
-    path = tmp_path / "delta.toml"
-    path.write_text(text)
-    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
-    code = main(["identify", "--model", str(path)])
-    err = capsys.readouterr().err
-    assert code == 2 and "Traceback" not in err and str(path) in err and re.search(expect, err), err
-    with pytest.raises(InputError):
-        load_model(str(path))
+    check_bad_model_file(tmp_path / "delta.toml", text, expect, monkeypatch, capsys)
 
 
 def _monte_carlo(model, K, trials, seed, prior=None):
     """NEES and std ratios of the 24 gauge-free parameters (gauge fix held at the truth)."""
-    from redcal.estimation.montecarlo import monte_carlo
-
-    Sigma = reading_covariance(model, model.scenario["sigma_a"], model.scenario["sigma_s"])
-    g = model.true_geometry()
     names = [n for n in model.parameter_names if n not in GAUGE_FIX]
-    idx = model.index(names)
-    q_a = workspace_settings(model, K, seed, g)
-    est, ok = monte_carlo(model, q_a, g, Sigma, names, trials=trials, seed=seed + 1, prior=prior)
-    assert ok.all()
-    J = _whitened_H(model, q_a, g, Sigma)[:, idx] / model.tolerances[idx]
-    info = J.T @ J + (np.diag(model.tolerances[idx] ** -2.0) if prior else 0.0)
-    d = est - g[idx]
-    nees = float(np.mean(np.einsum("ti,ij,tj->t", d, info, d)))
-    band = stats.chi2.ppf([0.025, 0.975], trials * len(idx)) / trials
-    ratio = d.std(axis=0) / np.sqrt(np.diag(np.linalg.inv(info)))
-    return nees, band, ratio
+    q_a = workspace_settings(model, K, seed, model.true_geometry())
+    return monte_carlo_nees(model, names, q_a, trials, seed, prior)
 
 
 def test_monte_carlo_in_the_reference_workspace(delta):

@@ -8,15 +8,17 @@ import pinocchio as pin
 import pytest
 from redcal.estimation import dh, urdf
 from redcal.estimation.calibrate import Calibrator
-from redcal.estimation.errors import InputError
 from redcal.estimation.identifiability import practical
-from redcal.estimation.linalg import left, whitener
 from redcal.estimation.models import load_model
-from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, true_readings
-from redcal.estimation.transforms import inverse, kinematics, reading_covariance
+from redcal.estimation.transforms import inverse, kinematics
 from scipy.linalg import subspace_angles
 
+from tests.families import (
+    check_bad_model_file,
+    scenario_Sigma,
+    whitened_H,
+)
 from tests.robots import pin_points
 
 # the PUMA 560 in the modified convention (Craig): a, alpha, d, theta offset, type
@@ -193,21 +195,11 @@ def test_forward_and_inverse_over_the_workspace(ur5):
     assert np.all((q > lo) & (q < hi))
 
 
-def _Sigma(model):
-    return reading_covariance(model, model.scenario["sigma_a"], model.scenario["sigma_s"])
-
-
-def _whitened_H(model, q_a, g, Sigma):
-    red = redundancy(model, true_readings(model, q_a, g), g, Sigma)
-    assert red.converged.all()
-    return left(whitener(Sigma, "Sigma"), red.H).reshape(-1, len(g)) * model.tolerances
-
-
 @pytest.mark.parametrize("level", ["joint_offset", "full"])
 def test_gauges_lie_in_the_null_space(ur5, tmp_path, level):
     model = ur5 if level == "joint_offset" else _load(tmp_path, 'kind = "dh"\nlevel = "full"\n')
     g = _truth(model)
-    J = _whitened_H(model, dh.workspace_settings(model, 60, 2), g, _Sigma(model))
+    J = whitened_H(model, dh.workspace_settings(model, 60, 2), g, scenario_Sigma(model))
     gauge = np.hstack([basis(g) for basis in model.gauges.values()]) / model.tolerances[:, None]
     assert np.abs(J @ gauge).max() < 1e-9 * np.abs(J).max()
     if level == "joint_offset":  # here the gauges are the whole null space
@@ -222,7 +214,7 @@ def test_noise_free_recovery(ur5):
     the base found by registration: the rest recovered to 1e-9 of the tolerances."""
     g = ur5.true_geometry()
     q = true_readings(ur5, dh.workspace_settings(ur5, 40, 3), g)
-    S = _Sigma(ur5)
+    S = scenario_Sigma(ur5)
     dependent = practical(ur5, q[:, : ur5.n_a], ur5.nominal, S).dependent
     assert len(dependent) == 2
     g0 = ur5.start(q)
@@ -256,19 +248,7 @@ def test_noise_free_recovery(ur5):
     ],
 )
 def test_bad_model_files_through_the_cli(tmp_path, monkeypatch, capsys, text, expect):
-    import re
-    import warnings
-
-    from redcal.cli import main
-
-    path = tmp_path / "arm.toml"
-    path.write_text(text)
-    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
-    code = main(["identify", "--model", str(path)])
-    err = capsys.readouterr().err
-    assert code == 2 and "Traceback" not in err and str(path) in err and re.search(expect, err), err
-    with pytest.raises(InputError):
-        load_model(str(path))
+    check_bad_model_file(tmp_path / "arm.toml", text, expect, monkeypatch, capsys)
 
 
 def _monte_carlo(model, K, trials, seed):
@@ -277,7 +257,7 @@ def _monte_carlo(model, K, trials, seed):
     (the URDF family's Monte Carlo)."""
     from tests.test_urdf import monte_carlo
 
-    S = _Sigma(model)
+    S = scenario_Sigma(model)
     g = model.true_geometry()
     q0 = true_readings(model, dh.workspace_settings(model, K, seed), g)
     dependent = practical(model, q0[:, : model.n_a], g, S).dependent

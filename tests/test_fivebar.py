@@ -5,7 +5,6 @@ base-frame gauge in the null space, noise-free recovery, model files, and Monte 
 import numpy as np
 import pytest
 from redcal.estimation.calibrate import Calibrator
-from redcal.estimation.errors import InputError
 from redcal.estimation.fivebar import (
     DEFAULT,
     GAUGE_FIX,
@@ -18,11 +17,16 @@ from redcal.estimation.fivebar import (
 from redcal.estimation.models import load_model
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, true_readings
-from redcal.estimation.transforms import inverse, kinematics, left, reading_covariance, whitener
-from scipy import stats
+from redcal.estimation.transforms import inverse, kinematics
 from scipy.linalg import subspace_angles
 
 from .conftest import central_differences, rel
+from .families import (
+    check_bad_model_file,
+    monte_carlo_nees,
+    scenario_Sigma,
+    whitened_H,
+)
 
 
 @pytest.fixture(scope="module")
@@ -35,10 +39,6 @@ def camera(tmp_path_factory):
     path = tmp_path_factory.mktemp("camera") / "fivebar_camera.toml"
     path.write_text('kind = "fivebar"\nname = "fivebar_camera"\ncamera = true\n')
     return load_model(str(path))
-
-
-def _Sigma(model):
-    return reading_covariance(model, model.scenario["sigma_a"], model.scenario["sigma_s"])
 
 
 def test_sizes_groups_and_one_code_path(five, camera, tmp_path):
@@ -95,7 +95,7 @@ def test_jacobians_against_finite_differences(request, which, block, value, arg)
 
 def test_H_against_finite_differences_of_delta_q(five):
     g = five.true_geometry()
-    S = _Sigma(five)
+    S = scenario_Sigma(five)
     q = true_readings(five, workspace_settings(five, 6, 7, g), g)
     H = redundancy(five, q, g, S).H
 
@@ -129,16 +129,9 @@ def test_forward_and_inverse_against_the_closed_forms(five):
     assert np.all((q_a > lo) & (q_a < hi))
 
 
-def _whitened_H(model, q_a, g):
-    S = _Sigma(model)
-    red = redundancy(model, true_readings(model, q_a, g), g, S)
-    assert red.converged.all()
-    return left(whitener(S, "Sigma"), red.H).reshape(-1, len(g)) * model.tolerances
-
-
 def test_camera_frame_gauge_spans_the_null_space(five, camera):
     g = camera.true_geometry()
-    J = _whitened_H(camera, workspace_settings(camera, 40, 0, g), g)
+    J = whitened_H(camera, workspace_settings(camera, 40, 0, g), g)
     _, s, Vt = np.linalg.svd(J)
     assert s[-3] < 1e-9 * s[0] and s[-3] < 1e-5 * s[-4]  # rank 10 of 13, a clear gap
     gauge = camera.gauges["base frame"](g) / camera.tolerances[:, None]
@@ -148,21 +141,21 @@ def test_camera_frame_gauge_spans_the_null_space(five, camera):
     assert np.linalg.matrix_rank(gauge[camera.index(GAUGE_FIX)]) == 3
     # without the camera frame every parameter is identifiable
     g5 = five.true_geometry()
-    s5 = np.linalg.svd(_whitened_H(five, workspace_settings(five, 40, 0, g5), g5), compute_uv=False)
+    s5 = np.linalg.svd(whitened_H(five, workspace_settings(five, 40, 0, g5), g5), compute_uv=False)
     assert s5[-1] > 1e-3 * s5[0]
 
 
 def test_noise_free_recovery(five, camera):
     g = five.true_geometry()
     q = true_readings(five, workspace_settings(five, 30, 3, g), g)
-    fit = Calibrator(five, Sigma_as=_Sigma(five)).fit(q)
+    fit = Calibrator(five, Sigma_as=scenario_Sigma(five)).fit(q)
     assert fit.converged and rel(fit.g, g) < 1e-10, np.abs(fit.g - g).max()
     # with the camera: truth in the camera-fixed frame, recovered with the gauge fix
     gc = camera.true_geometry()
     idx = camera.index(GAUGE_FIX)
     gc[idx] = camera.nominal[idx]
     q = true_readings(camera, workspace_settings(camera, 30, 3, gc), gc)
-    fit = Calibrator(camera, fix=list(GAUGE_FIX), Sigma_as=_Sigma(camera)).fit(q)
+    fit = Calibrator(camera, fix=list(GAUGE_FIX), Sigma_as=scenario_Sigma(camera)).fit(q)
     assert fit.converged and rel(fit.g, gc) < 1e-10, np.abs(fit.g - gc).max()
 
 
@@ -181,39 +174,14 @@ def test_noise_free_recovery(five, camera):
     ],
 )
 def test_bad_model_files_through_the_cli(tmp_path, monkeypatch, capsys, text, expect):
-    import re
-    import warnings
-
-    from redcal.cli import main
-
-    path = tmp_path / "fivebar.toml"
-    path.write_text(text)
-    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
-    code = main(["identify", "--model", str(path)])
-    err = capsys.readouterr().err
-    assert code == 2 and "Traceback" not in err and str(path) in err and re.search(expect, err), err
-    with pytest.raises(InputError):
-        load_model(str(path))
+    check_bad_model_file(tmp_path / "fivebar.toml", text, expect, monkeypatch, capsys)
 
 
 def _monte_carlo(model, K, trials, seed):
     """NEES and std ratios of the gauge-free parameters (the camera's pose at the truth)."""
-    from redcal.estimation.montecarlo import monte_carlo
-
-    S = _Sigma(model)
-    g = model.true_geometry()
     names = list(model.parameter_sets["gauge fixed"])
-    idx = model.index(names)
-    q_a = workspace_settings(model, K, seed, g)
-    est, ok = monte_carlo(model, q_a, g, S, names, trials=trials, seed=seed + 1)
-    assert ok.all()
-    J = _whitened_H(model, q_a, g)[:, idx] / model.tolerances[idx]
-    info = J.T @ J
-    d = est - g[idx]
-    nees = float(np.mean(np.einsum("ti,ij,tj->t", d, info, d)))
-    band = stats.chi2.ppf([0.025, 0.975], trials * len(idx)) / trials
-    ratio = d.std(axis=0) / np.sqrt(np.diag(np.linalg.inv(info)))
-    return nees, band, ratio
+    q_a = workspace_settings(model, K, seed, model.true_geometry())
+    return monte_carlo_nees(model, names, q_a, trials, seed)
 
 
 def test_monte_carlo_in_the_default_workspace(five):

@@ -5,7 +5,6 @@ gauge in the null space of H, noise-free recovery, model files, and Monte Carlo.
 import numpy as np
 import pytest
 from redcal.estimation.calibrate import Calibrator
-from redcal.estimation.errors import InputError
 from redcal.estimation.hexapod import (
     DEFAULT,
     GAUGE_FIX,
@@ -15,15 +14,18 @@ from redcal.estimation.hexapod import (
     workspace_settings,
 )
 from redcal.estimation.identifiability import practical
-from redcal.estimation.linalg import left, whitener
 from redcal.estimation.models import load_model
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, true_readings
 from redcal.estimation.transforms import inverse, kinematics, reading_covariance
-from scipy import stats
 from scipy.linalg import subspace_angles
 
 from .conftest import central_differences, rel
+from .families import (
+    check_bad_model_file,
+    monte_carlo_nees,
+    whitened_H,
+)
 
 
 @pytest.fixture(scope="module")
@@ -114,16 +116,10 @@ def test_inverse_and_forward_kinematics_over_the_workspace(hexa):
     assert kinematics(hexa, grid(hexa, 2), hexa.nominal).converged.all()
 
 
-def _whitened_H(model, q_a, g, Sigma):
-    red = redundancy(model, true_readings(model, q_a, g), g, Sigma)
-    assert red.converged.all()
-    return left(whitener(Sigma, "Sigma"), red.H).reshape(-1, len(g)) * model.tolerances
-
-
 @pytest.mark.parametrize("seed", [0, 1])
 def test_platform_frame_gauge_spans_the_null_space(hexa, Sigma, seed):
     g = hexa.true_geometry()
-    J = _whitened_H(hexa, workspace_settings(hexa, 40, seed, g), g, Sigma)
+    J = whitened_H(hexa, workspace_settings(hexa, 40, seed, g), g, Sigma)
     _, s, Vt = np.linalg.svd(J)
     assert s[-6] < 1e-9 * s[0] < s[-7] * 1e-2  # rank n - 6, with a clear gap
     gauge = hexa.gauges["platform frame"](g) / hexa.tolerances[:, None]  # scaled like J
@@ -159,7 +155,7 @@ def test_other_measurements(tmp_path, measure, n_s, n_gauge):
     assert m.n_s == n_s and len(m.parameters) == 42 + 3 * n_points
     g = m.true_geometry()
     S = reading_covariance(m, 1e-3, 1e-3)
-    J = _whitened_H(m, workspace_settings(m, 30, 2, g), g, S)
+    J = whitened_H(m, workspace_settings(m, 30, 2, g), g, S)
     _, s, Vt = np.linalg.svd(J)
     assert s[-n_gauge] < 1e-9 * s[0] < s[-n_gauge - 1] * 1e-2
     gauge = m.gauges["platform frame"](g) / m.tolerances[:, None]
@@ -180,39 +176,14 @@ def test_other_measurements(tmp_path, measure, n_s, n_gauge):
     ],
 )
 def test_bad_model_files_through_the_cli(tmp_path, monkeypatch, capsys, text, expect):
-    import re
-    import warnings
-
-    from redcal.cli import main
-
-    path = tmp_path / "hexapod.toml"
-    path.write_text(text)
-    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
-    code = main(["identify", "--model", str(path)])
-    err = capsys.readouterr().err
-    assert code == 2 and "Traceback" not in err and str(path) in err and re.search(expect, err), err
-    with pytest.raises(InputError):
-        load_model(str(path))
+    check_bad_model_file(tmp_path / "hexapod.toml", text, expect, monkeypatch, capsys)
 
 
 def _monte_carlo(model, K, trials, seed, prior=None):
     """NEES and std ratios of the 39 gauge-free parameters (gauge fix held at the truth)."""
-    from redcal.estimation.montecarlo import monte_carlo
-
-    Sigma = reading_covariance(model, model.scenario["sigma_a"], model.scenario["sigma_s"])
-    g = model.true_geometry()
     names = [n for n in model.parameter_names if n not in GAUGE_FIX]
-    idx = model.index(names)
-    q_a = workspace_settings(model, K, seed, g)
-    est, ok = monte_carlo(model, q_a, g, Sigma, names, trials=trials, seed=seed + 1, prior=prior)
-    assert ok.all()
-    J = _whitened_H(model, q_a, g, Sigma)[:, idx] / model.tolerances[idx]
-    info = J.T @ J + (np.diag(model.tolerances[idx] ** -2.0) if prior else 0.0)
-    d = est - g[idx]
-    nees = float(np.mean(np.einsum("ti,ij,tj->t", d, info, d)))
-    band = stats.chi2.ppf([0.025, 0.975], trials * len(idx)) / trials
-    ratio = d.std(axis=0) / np.sqrt(np.diag(np.linalg.inv(info)))
-    return nees, band, ratio
+    q_a = workspace_settings(model, K, seed, model.true_geometry())
+    return monte_carlo_nees(model, names, q_a, trials, seed, prior)
 
 
 def test_monte_carlo_in_the_reference_workspace(hexa):

@@ -6,12 +6,11 @@ Carlo."""
 import numpy as np
 import pytest
 from redcal.estimation.calibrate import Calibrator
-from redcal.estimation.errors import InputError
 from redcal.estimation.identifiability import practical
 from redcal.estimation.models import load_model
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, true_readings
-from redcal.estimation.transforms import inverse, kinematics, left, reading_covariance, whitener
+from redcal.estimation.transforms import inverse, kinematics
 from redcal.estimation.tripod import (
     DEFAULT,
     GAUGE_FIX,
@@ -22,10 +21,15 @@ from redcal.estimation.tripod import (
     workspace_settings,
     workspace_states,
 )
-from scipy import stats
 from scipy.linalg import subspace_angles
 
 from .conftest import central_differences, rel
+from .families import (
+    check_bad_model_file,
+    monte_carlo_nees,
+    scenario_Sigma,
+    whitened_H,
+)
 
 
 @pytest.fixture(scope="module")
@@ -42,10 +46,6 @@ def _variant(tmp_path_factory, measure: str):
 @pytest.fixture(scope="module")
 def probes(tmp_path_factory):
     return _variant(tmp_path_factory, "probes")
-
-
-def _Sigma(model):
-    return reading_covariance(model, model.scenario["sigma_a"], model.scenario["sigma_s"])
 
 
 def test_sizes_groups_and_one_code_path(tri, probes, tmp_path):
@@ -101,7 +101,7 @@ def test_jacobians_against_finite_differences(request, which, block, value, arg)
 
 def test_H_against_finite_differences_of_delta_q(tri):
     g = tri.true_geometry()
-    S = _Sigma(tri)
+    S = scenario_Sigma(tri)
     q = true_readings(tri, workspace_settings(tri, 6, 7, g), g)
     H = redundancy(tri, q, g, S).H
 
@@ -146,18 +146,11 @@ def test_parasitic_motions_follow_the_geometry(tri):
     assert np.abs(true[:, 2:5] - nominal[:, 2:5]).max() == 0.0  # the states themselves
 
 
-def _whitened_H(model, q_a, g):
-    S = _Sigma(model)
-    red = redundancy(model, true_readings(model, q_a, g), g, S)
-    assert red.converged.all()
-    return left(whitener(S, "Sigma"), red.H).reshape(-1, len(g)) * model.tolerances
-
-
 @pytest.mark.parametrize("measure,k", [("points", 6), ("pose", 3), ("probes", 7)])
 def test_gauges_span_the_null_space(tmp_path_factory, measure, k):
     model = _variant(tmp_path_factory, measure)
     g = model.true_geometry()
-    J = _whitened_H(model, workspace_settings(model, 40, 0, g), g)
+    J = whitened_H(model, workspace_settings(model, 40, 0, g), g)
     _, s, Vt = np.linalg.svd(J)
     # rank n - k, with a clear gap to the weakest identifiable direction
     assert s[-k] < 1e-10 * s[0] and s[-k] < 1e-3 * s[-k - 1]
@@ -181,7 +174,7 @@ def test_weak_directions_are_the_optional_parameters(tri):
     feet, leg lengths and axis azimuths held) has none: every std within 3 tolerances."""
     g = tri.true_geometry()
     q_a = workspace_settings(tri, 60, 1, g)
-    ident = practical(tri, q_a, g, _Sigma(tri), tri.parameter_names)
+    ident = practical(tri, q_a, g, scenario_Sigma(tri), tri.parameter_names)
     assert ident.rank == 30
     s = ident.singular_values[:30]
     assert s[-6] < 1e-5 * s[0] < s[-7]
@@ -189,11 +182,11 @@ def test_weak_directions_are_the_optional_parameters(tri):
         dict(DEFAULT, workspace=[[-20, 20], [-16, 16], [-16, 16]], name="tripod_wide"), "wide"
     )
     sw = practical(
-        wide, workspace_settings(wide, 60, 1, g), g, _Sigma(wide), wide.parameter_names
+        wide, workspace_settings(wide, 60, 1, g), g, scenario_Sigma(wide), wide.parameter_names
     ).singular_values
     assert 12 < sw[24] / s[24] < 20 and 12 < sw[29] / s[29] < 20
     names = list(tri.parameter_sets["gauge fixed"])
-    J = _whitened_H(tri, q_a, g)[:, tri.index(names)]
+    J = whitened_H(tri, q_a, g)[:, tri.index(names)]
     assert np.sqrt(np.diag(np.linalg.inv(J.T @ J))).max() < 3
 
 
@@ -204,7 +197,7 @@ def test_noise_free_recovery_with_a_minimal_gauge_fix(tri):
     idx = tri.index(held)
     g[idx] = tri.nominal[idx]
     q = true_readings(tri, workspace_settings(tri, 60, 3, g), g)
-    fit = Calibrator(tri, fix=list(GAUGE_FIX["points"]), Sigma_as=_Sigma(tri)).fit(q)
+    fit = Calibrator(tri, fix=list(GAUGE_FIX["points"]), Sigma_as=scenario_Sigma(tri)).fit(q)
     assert fit.converged and fit.chi2 < 1e-10
     assert rel(fit.g, g) < 1e-8, np.abs(fit.g - g).max()
 
@@ -227,40 +220,15 @@ def test_noise_free_recovery_with_a_minimal_gauge_fix(tri):
     ],
 )
 def test_bad_model_files_through_the_cli(tmp_path, monkeypatch, capsys, text, expect):
-    import re
-    import warnings
-
-    from redcal.cli import main
-
-    path = tmp_path / "tripod.toml"
-    path.write_text(text)
-    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
-    code = main(["identify", "--model", str(path)])
-    err = capsys.readouterr().err
-    assert code == 2 and "Traceback" not in err and str(path) in err and re.search(expect, err), err
-    with pytest.raises(InputError):
-        load_model(str(path))
+    check_bad_model_file(tmp_path / "tripod.toml", text, expect, monkeypatch, capsys)
 
 
 def _monte_carlo(model, K, trials, seed, prior=None):
     """NEES and std ratios of the gauge-free default parameters (gauge fix and optional
     parameters held at the truth)."""
-    from redcal.estimation.montecarlo import monte_carlo
-
-    S = _Sigma(model)
-    g = model.true_geometry()
     names = list(model.parameter_sets["gauge fixed"])
-    idx = model.index(names)
-    q_a = workspace_settings(model, K, seed, g)
-    est, ok = monte_carlo(model, q_a, g, S, names, trials=trials, seed=seed + 1, prior=prior)
-    assert ok.all()
-    J = _whitened_H(model, q_a, g)[:, idx] / model.tolerances[idx]
-    info = J.T @ J + (np.diag(model.tolerances[idx] ** -2.0) if prior else 0.0)
-    d = est - g[idx]
-    nees = float(np.mean(np.einsum("ti,ij,tj->t", d, info, d)))
-    band = stats.chi2.ppf([0.025, 0.975], trials * len(idx)) / trials
-    ratio = d.std(axis=0) / np.sqrt(np.diag(np.linalg.inv(info)))
-    return nees, band, ratio
+    q_a = workspace_settings(model, K, seed, model.true_geometry())
+    return monte_carlo_nees(model, names, q_a, trials, seed, prior)
 
 
 def test_monte_carlo_in_the_default_workspace(tri):

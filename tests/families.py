@@ -1,0 +1,75 @@
+"""Checks every mechanism family's tests share (hexapod, tripod, five-bar, delta, DH): the
+scenario's reading covariance, the whitened identification Jacobian, the Monte Carlo NEES
+against the linear covariance, and a bad model file through the CLI. Each family's test
+keeps its own assertions and tolerances; these compute what they assert on."""
+
+from __future__ import annotations
+
+import re
+import warnings
+
+import numpy as np
+import pytest
+from redcal.estimation.errors import InputError
+from redcal.estimation.linalg import left, whitener
+from redcal.estimation.models import load_model
+from redcal.estimation.redundancy import redundancy
+from redcal.estimation.simulate import true_readings
+from redcal.estimation.transforms import reading_covariance
+from scipy import stats
+
+
+def scenario_Sigma(model):
+    """The reading covariance of the model's scenario noise (sigma_a, sigma_s)."""
+    return reading_covariance(model, model.scenario["sigma_a"], model.scenario["sigma_s"])
+
+
+def whitened_H(model, q_a, g, Sigma=None):
+    """H at noise-free readings of settings q_a, whitened by Sigma (default the scenario's)
+    and scaled by the tolerances: (K n_r, n_g). Asserts that every pose converged."""
+    Sigma = scenario_Sigma(model) if Sigma is None else Sigma
+    red = redundancy(model, true_readings(model, q_a, g), g, Sigma)
+    assert red.converged.all()
+    return left(whitener(Sigma, "Sigma"), red.H).reshape(-1, len(g)) * model.tolerances
+
+
+def scaled_gauges(model, g, names=None):
+    """The model's gauge directions at g (all, or those ``names``) side by side, scaled like
+    ``whitened_H``'s columns."""
+    names = list(model.gauges) if names is None else names
+    return np.hstack([model.gauges[k](g) for k in names]) / model.tolerances[:, None]
+
+
+def monte_carlo_nees(model, names, q_a, trials, seed, prior=None):
+    """NEES and std ratios of the parameters ``names`` (the others held at the truth) over
+    ``trials`` noisy copies of the readings at settings q_a (the scenario's noise), against
+    the linear covariance (with the tolerance prior's information when ``prior``): NEES,
+    its 95% chi-square band per trial, the ratios of spread to predicted std."""
+    from redcal.estimation.montecarlo import monte_carlo
+
+    S = scenario_Sigma(model)
+    g = model.true_geometry()
+    idx = model.index(names)
+    est, ok = monte_carlo(model, q_a, g, S, names, trials=trials, seed=seed + 1, prior=prior)
+    assert ok.all()
+    J = whitened_H(model, q_a, g, S)[:, idx] / model.tolerances[idx]
+    info = J.T @ J + (np.diag(model.tolerances[idx] ** -2.0) if prior else 0.0)
+    d = est - g[idx]
+    nees = float(np.mean(np.einsum("ti,ij,tj->t", d, info, d)))
+    band = stats.chi2.ppf([0.025, 0.975], trials * len(idx)) / trials
+    ratio = d.std(axis=0) / np.sqrt(np.diag(np.linalg.inv(info)))
+    return nees, band, ratio
+
+
+def check_bad_model_file(path, text, expect, monkeypatch, capsys):
+    """The model file ``text`` at ``path``: ``identify`` exits 2 naming the file with an
+    error matching ``expect``, without a traceback; loading it raises InputError."""
+    from redcal.cli import main
+
+    path.write_text(text)
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
+    code = main(["identify", "--model", str(path)])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err and str(path) in err and re.search(expect, err), err
+    with pytest.raises(InputError):
+        load_model(str(path))
