@@ -73,3 +73,20 @@ def check_bad_model_file(path, text, expect, monkeypatch, capsys):
     assert code == 2 and "Traceback" not in err and str(path) in err and re.search(expect, err), err
     with pytest.raises(InputError):
         load_model(str(path))
+
+
+def truth_with_nominal(model, names):
+    """The model's true geometry with the parameters ``names`` (a gauge fix) at nominal."""
+    g = model.true_geometry()
+    idx = model.index(list(names))
+    g[idx] = model.nominal[idx]
+    return g
+
+
+def noise_free_fit(model, q_a, g, fix, Sigma=None):
+    """The Calibrator's fit, the parameters ``fix`` held, of the noise-free readings of
+    settings q_a at geometry g (Sigma default the scenario's)."""
+    from redcal.estimation.calibrate import Calibrator
+
+    Sigma = scenario_Sigma(model) if Sigma is None else Sigma
+    return Calibrator(model, fix=list(fix), Sigma_as=Sigma).fit(true_readings(model, q_a, g))

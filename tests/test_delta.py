@@ -4,7 +4,6 @@ space of H, noise-free recovery, model files, and Monte Carlo."""
 
 import numpy as np
 import pytest
-from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.delta import (
     DEFAULT,
     GAUGE_FIX,
@@ -24,6 +23,9 @@ from .conftest import central_differences, rel
 from .families import (
     check_bad_model_file,
     monte_carlo_nees,
+    noise_free_fit,
+    scaled_gauges,
+    truth_with_nominal,
     whitened_H,
 )
 
@@ -129,9 +131,9 @@ def test_gauges_span_the_null_space(delta, Sigma, seed):
     J = whitened_H(delta, workspace_settings(delta, 40, seed, g), g, Sigma)
     _, s, Vt = np.linalg.svd(J)
     assert s[-12] < 1e-9 * s[0] < s[-13] * 1e-2  # rank n - 12, with a clear gap
-    gauge = np.hstack([delta.gauges[k](g) for k in ("platform joints", "platform frame")])
+    gauge = scaled_gauges(delta, g, ("platform joints", "platform frame"))
     assert gauge.shape == (36, 12)
-    assert np.degrees(subspace_angles(Vt[-12:].T, gauge / delta.tolerances[:, None])).max() < 1e-6
+    assert np.degrees(subspace_angles(Vt[-12:].T, gauge)).max() < 1e-6
     ident = practical(delta, workspace_settings(delta, 40, seed, g), g, Sigma)
     assert ident.rank == 24
 
@@ -139,16 +141,11 @@ def test_gauges_span_the_null_space(delta, Sigma, seed):
 def test_noise_free_recovery_with_the_gauge_fix(delta, Sigma):
     """Truth with the gauge-fixing coordinates at nominal: recovered to 1e-9; the full
     truth is reproduced without residual in the gauge fix's frame."""
-    g = delta.true_geometry()
-    idx = delta.index(GAUGE_FIX)
-    g[idx] = delta.nominal[idx]
-    q = true_readings(delta, workspace_settings(delta, 40, 3, g), g)
-    fit = Calibrator(delta, fix=list(GAUGE_FIX), Sigma_as=Sigma).fit(q)
+    g = truth_with_nominal(delta, GAUGE_FIX)
+    fit = noise_free_fit(delta, workspace_settings(delta, 40, 3, g), g, GAUGE_FIX, Sigma)
     assert fit.converged and rel(fit.g, g) < 1e-9
     full = delta.true_geometry()
-    fit = Calibrator(delta, fix=list(GAUGE_FIX), Sigma_as=Sigma).fit(
-        true_readings(delta, workspace_settings(delta, 40, 3, full), full)
-    )
+    fit = noise_free_fit(delta, workspace_settings(delta, 40, 3, full), full, GAUGE_FIX, Sigma)
     assert fit.chi2 < 1e-12
 
 

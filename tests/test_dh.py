@@ -16,6 +16,7 @@ from scipy.linalg import subspace_angles
 
 from tests.families import (
     check_bad_model_file,
+    scaled_gauges,
     scenario_Sigma,
     whitened_H,
 )
@@ -200,7 +201,7 @@ def test_gauges_lie_in_the_null_space(ur5, tmp_path, level):
     model = ur5 if level == "joint_offset" else _load(tmp_path, 'kind = "dh"\nlevel = "full"\n')
     g = _truth(model)
     J = whitened_H(model, dh.workspace_settings(model, 60, 2), g, scenario_Sigma(model))
-    gauge = np.hstack([basis(g) for basis in model.gauges.values()]) / model.tolerances[:, None]
+    gauge = scaled_gauges(model, g)
     assert np.abs(J @ gauge).max() < 1e-9 * np.abs(J).max()
     if level == "joint_offset":  # here the gauges are the whole null space
         _, s, Vt = np.linalg.svd(J)

@@ -24,7 +24,10 @@ from .conftest import central_differences, rel
 from .families import (
     check_bad_model_file,
     monte_carlo_nees,
+    noise_free_fit,
+    scaled_gauges,
     scenario_Sigma,
+    truth_with_nominal,
     whitened_H,
 )
 
@@ -134,7 +137,7 @@ def test_camera_frame_gauge_spans_the_null_space(five, camera):
     J = whitened_H(camera, workspace_settings(camera, 40, 0, g), g)
     _, s, Vt = np.linalg.svd(J)
     assert s[-3] < 1e-9 * s[0] and s[-3] < 1e-5 * s[-4]  # rank 10 of 13, a clear gap
-    gauge = camera.gauges["base frame"](g) / camera.tolerances[:, None]
+    gauge = scaled_gauges(camera, g, ["base frame"])
     unit = gauge / np.linalg.norm(gauge, axis=0)
     assert np.linalg.norm(J @ unit, axis=0).max() < 1e-10 * s[0]
     assert np.degrees(subspace_angles(Vt[-3:].T, gauge)).max() < 1e-4
@@ -151,11 +154,8 @@ def test_noise_free_recovery(five, camera):
     fit = Calibrator(five, Sigma_as=scenario_Sigma(five)).fit(q)
     assert fit.converged and rel(fit.g, g) < 1e-10, np.abs(fit.g - g).max()
     # with the camera: truth in the camera-fixed frame, recovered with the gauge fix
-    gc = camera.true_geometry()
-    idx = camera.index(GAUGE_FIX)
-    gc[idx] = camera.nominal[idx]
-    q = true_readings(camera, workspace_settings(camera, 30, 3, gc), gc)
-    fit = Calibrator(camera, fix=list(GAUGE_FIX), Sigma_as=scenario_Sigma(camera)).fit(q)
+    gc = truth_with_nominal(camera, GAUGE_FIX)
+    fit = noise_free_fit(camera, workspace_settings(camera, 30, 3, gc), gc, GAUGE_FIX)
     assert fit.converged and rel(fit.g, gc) < 1e-10, np.abs(fit.g - gc).max()
 
 

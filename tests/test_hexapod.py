@@ -4,7 +4,6 @@ gauge in the null space of H, noise-free recovery, model files, and Monte Carlo.
 
 import numpy as np
 import pytest
-from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.hexapod import (
     DEFAULT,
     GAUGE_FIX,
@@ -24,6 +23,9 @@ from .conftest import central_differences, rel
 from .families import (
     check_bad_model_file,
     monte_carlo_nees,
+    noise_free_fit,
+    scaled_gauges,
+    truth_with_nominal,
     whitened_H,
 )
 
@@ -122,7 +124,7 @@ def test_platform_frame_gauge_spans_the_null_space(hexa, Sigma, seed):
     J = whitened_H(hexa, workspace_settings(hexa, 40, seed, g), g, Sigma)
     _, s, Vt = np.linalg.svd(J)
     assert s[-6] < 1e-9 * s[0] < s[-7] * 1e-2  # rank n - 6, with a clear gap
-    gauge = hexa.gauges["platform frame"](g) / hexa.tolerances[:, None]  # scaled like J
+    gauge = scaled_gauges(hexa, g, ["platform frame"])
     assert np.degrees(subspace_angles(Vt[-6:].T, gauge)).max() < 1e-6
     ident = practical(hexa, workspace_settings(hexa, 40, seed, g), g, Sigma)
     assert ident.rank == 39
@@ -130,18 +132,13 @@ def test_platform_frame_gauge_spans_the_null_space(hexa, Sigma, seed):
 
 def test_noise_free_recovery_with_a_minimal_gauge_fix(hexa, Sigma):
     """Truth with the six gauge-fixing coordinates at nominal: recovered to 1e-8."""
-    g = hexa.true_geometry()
-    idx = hexa.index(GAUGE_FIX)
-    g[idx] = hexa.nominal[idx]
-    q = true_readings(hexa, workspace_settings(hexa, 60, 3, g), g)
-    fit = Calibrator(hexa, fix=list(GAUGE_FIX), Sigma_as=Sigma).fit(q)
+    g = truth_with_nominal(hexa, GAUGE_FIX)
+    fit = noise_free_fit(hexa, workspace_settings(hexa, 60, 3, g), g, GAUGE_FIX, Sigma)
     assert fit.converged and rel(fit.g, g) < 1e-8
     # the full truth (gauge coordinates deviating too) is reproduced exactly in the gauge
     # fix's frame: same readings, no residual
     full = hexa.true_geometry()
-    fit = Calibrator(hexa, fix=list(GAUGE_FIX), Sigma_as=Sigma).fit(
-        true_readings(hexa, workspace_settings(hexa, 60, 3, full), full)
-    )
+    fit = noise_free_fit(hexa, workspace_settings(hexa, 60, 3, full), full, GAUGE_FIX, Sigma)
     assert fit.chi2 < 1e-12
 
 
@@ -158,7 +155,7 @@ def test_other_measurements(tmp_path, measure, n_s, n_gauge):
     J = whitened_H(m, workspace_settings(m, 30, 2, g), g, S)
     _, s, Vt = np.linalg.svd(J)
     assert s[-n_gauge] < 1e-9 * s[0] < s[-n_gauge - 1] * 1e-2
-    gauge = m.gauges["platform frame"](g) / m.tolerances[:, None]
+    gauge = scaled_gauges(m, g, ["platform frame"])
     assert gauge.shape == (len(g), n_gauge)
     assert np.degrees(subspace_angles(Vt[-n_gauge:].T, gauge)).max() < 1e-6
 

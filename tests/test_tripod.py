@@ -5,7 +5,6 @@ Carlo."""
 
 import numpy as np
 import pytest
-from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.identifiability import practical
 from redcal.estimation.models import load_model
 from redcal.estimation.redundancy import redundancy
@@ -27,7 +26,10 @@ from .conftest import central_differences, rel
 from .families import (
     check_bad_model_file,
     monte_carlo_nees,
+    noise_free_fit,
+    scaled_gauges,
     scenario_Sigma,
+    truth_with_nominal,
     whitened_H,
 )
 
@@ -154,7 +156,7 @@ def test_gauges_span_the_null_space(tmp_path_factory, measure, k):
     _, s, Vt = np.linalg.svd(J)
     # rank n - k, with a clear gap to the weakest identifiable direction
     assert s[-k] < 1e-10 * s[0] and s[-k] < 1e-3 * s[-k - 1]
-    gauge = np.concatenate([f(g) for f in model.gauges.values()], 1) / model.tolerances[:, None]
+    gauge = scaled_gauges(model, g)
     assert gauge.shape == (len(g), k)
     # in the null space (directly), and the null space (its SVD estimate is only as sharp
     # as the gap to the weak directions allows)
@@ -192,12 +194,9 @@ def test_weak_directions_are_the_optional_parameters(tri):
 
 def test_noise_free_recovery_with_a_minimal_gauge_fix(tri):
     """Truth with the gauge fix and the optional parameters at nominal: recovered to 1e-8."""
-    g = tri.true_geometry()
     held = [p.name for p in tri.parameters if p.extra] + list(GAUGE_FIX["points"])
-    idx = tri.index(held)
-    g[idx] = tri.nominal[idx]
-    q = true_readings(tri, workspace_settings(tri, 60, 3, g), g)
-    fit = Calibrator(tri, fix=list(GAUGE_FIX["points"]), Sigma_as=scenario_Sigma(tri)).fit(q)
+    g = truth_with_nominal(tri, held)
+    fit = noise_free_fit(tri, workspace_settings(tri, 60, 3, g), g, GAUGE_FIX["points"])
     assert fit.converged and fit.chi2 < 1e-10
     assert rel(fit.g, g) < 1e-8, np.abs(fit.g - g).max()
 
