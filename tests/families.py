@@ -18,6 +18,8 @@ from redcal.estimation.simulate import true_readings
 from redcal.estimation.transforms import reading_covariance
 from scipy import stats
 
+from .conftest import central_differences
+
 
 def scenario_Sigma(model):
     """The reading covariance of the model's scenario noise (sigma_a, sigma_s)."""
@@ -90,3 +92,28 @@ def noise_free_fit(model, q_a, g, fix, Sigma=None):
 
     Sigma = scenario_Sigma(model) if Sigma is None else Sigma
     return Calibrator(model, fix=list(fix), Sigma_as=Sigma).fit(true_readings(model, q_a, g))
+
+
+def jacobian_and_differences(model, args, block, value, arg, h):
+    """The Jacobian ``block`` of f_c or f_s (``value``) at args = (p, q_a, q_c, g) and its
+    central differences in argument ``arg`` with step h."""
+    args = list(args)
+    b = model.evaluate(*args)
+    b.update(model.evaluate_param(*args))
+
+    def fun(x):
+        a = list(args)
+        a[arg] = x
+        return model.evaluate(*a)[value]
+
+    return b[block], central_differences(fun, np.asarray(args[arg], float), h)
+
+
+def H_and_differences(model, q, g, Sigma, h):
+    """H at readings q and geometry g and the central differences (step h) of Delta_q(g)."""
+    H = redundancy(model, q, g, Sigma).H
+
+    def dq(gv):
+        return redundancy(model, q, gv, Sigma, jacobians=False).delta_q
+
+    return H, central_differences(dq, g, h)

@@ -14,14 +14,15 @@ from redcal.estimation.delta import (
 )
 from redcal.estimation.identifiability import practical
 from redcal.estimation.models import load_model
-from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, random_settings, true_readings
 from redcal.estimation.transforms import inverse, kinematics, reading_covariance
 from scipy.linalg import subspace_angles
 
-from .conftest import central_differences, rel
+from .conftest import rel
 from .families import (
+    H_and_differences,
     check_bad_model_file,
+    jacobian_and_differences,
     monte_carlo_nees,
     noise_free_fit,
     scaled_gauges,
@@ -76,27 +77,16 @@ def _state(model, K=8, seed=4):
 )
 def test_jacobians_against_finite_differences(delta, block, value, arg):
     args = list(_state(delta))
-    b = delta.evaluate(*args)
-    b.update(delta.evaluate_param(*args))
-
-    def fun(x):
-        a = list(args)
-        a[arg] = x
-        return delta.evaluate(*a)[value]
-
     h = 1e-6 if arg in (1, 3) else 1e-4
-    assert rel(b[block], central_differences(fun, np.asarray(args[arg], float), h)) < 1e-6
+    J, fd = jacobian_and_differences(delta, args, block, value, arg, h)
+    assert rel(J, fd) < 1e-6
 
 
 def test_H_against_finite_differences_of_delta_q(delta, Sigma):
     g = delta.true_geometry()
     q = true_readings(delta, workspace_settings(delta, 6, 7, g), g)
-    H = redundancy(delta, q, g, Sigma).H
-
-    def dq(gv):
-        return redundancy(delta, q, gv, Sigma, jacobians=False).delta_q
-
-    assert rel(H, central_differences(dq, g, 1e-6)) < 1e-6
+    H, fd = H_and_differences(delta, q, g, Sigma, 1e-6)
+    assert rel(H, fd) < 1e-6
 
 
 def test_closed_form_inverse_against_the_numerical_forward(delta):

@@ -15,14 +15,15 @@ from redcal.estimation.fivebar import (
     workspace_settings,
 )
 from redcal.estimation.models import load_model
-from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, true_readings
 from redcal.estimation.transforms import inverse, kinematics
 from scipy.linalg import subspace_angles
 
-from .conftest import central_differences, rel
+from .conftest import rel
 from .families import (
+    H_and_differences,
     check_bad_model_file,
+    jacobian_and_differences,
     monte_carlo_nees,
     noise_free_fit,
     scaled_gauges,
@@ -84,28 +85,17 @@ def _state(model, K=8, seed=4):
 def test_jacobians_against_finite_differences(request, which, block, value, arg):
     model = request.getfixturevalue(which)
     args = list(_state(model))
-    b = model.evaluate(*args)
-    b.update(model.evaluate_param(*args))
-
-    def fun(x):
-        a = list(args)
-        a[arg] = x
-        return model.evaluate(*a)[value]
-
     h = 1e-6 * max(1.0, float(np.abs(args[arg]).max()))
-    assert rel(b[block], central_differences(fun, np.asarray(args[arg], float), h)) < 1e-6
+    J, fd = jacobian_and_differences(model, args, block, value, arg, h)
+    assert rel(J, fd) < 1e-6
 
 
 def test_H_against_finite_differences_of_delta_q(five):
     g = five.true_geometry()
     S = scenario_Sigma(five)
     q = true_readings(five, workspace_settings(five, 6, 7, g), g)
-    H = redundancy(five, q, g, S).H
-
-    def dq(gv):
-        return redundancy(five, q, gv, S, jacobians=False).delta_q
-
-    assert rel(H, central_differences(dq, g, 1e-6)) < 1e-6
+    H, fd = H_and_differences(five, q, g, S, 1e-6)
+    assert rel(H, fd) < 1e-6
 
 
 def test_forward_and_inverse_against_the_closed_forms(five):

@@ -14,14 +14,15 @@ from redcal.estimation.hexapod import (
 )
 from redcal.estimation.identifiability import practical
 from redcal.estimation.models import load_model
-from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, true_readings
 from redcal.estimation.transforms import inverse, kinematics, reading_covariance
 from scipy.linalg import subspace_angles
 
-from .conftest import central_differences, rel
+from .conftest import rel
 from .families import (
+    H_and_differences,
     check_bad_model_file,
+    jacobian_and_differences,
     monte_carlo_nees,
     noise_free_fit,
     scaled_gauges,
@@ -70,16 +71,9 @@ def _state(model, K=8, seed=4):
 )
 def test_jacobians_against_finite_differences(hexa, block, value, arg):
     args = list(_state(hexa))
-    b = hexa.evaluate(*args)
-    b.update(hexa.evaluate_param(*args))
-
-    def fun(x):
-        a = list(args)
-        a[arg] = x
-        return hexa.evaluate(*a)[value]
-
     h = 1e-5 if arg == 3 else 1e-6 * max(1.0, float(np.abs(args[arg]).max()))
-    assert rel(b[block], central_differences(fun, np.asarray(args[arg], float), h)) < 1e-6
+    J, fd = jacobian_and_differences(hexa, args, block, value, arg, h)
+    assert rel(J, fd) < 1e-6
 
 
 def test_H_against_finite_differences_of_delta_q(hexa, Sigma):
@@ -87,13 +81,7 @@ def test_H_against_finite_differences_of_delta_q(hexa, Sigma):
     about 1e-7 relative)."""
     g = hexa.true_geometry()
     q = true_readings(hexa, workspace_settings(hexa, 6, 7, g), g)
-    H = redundancy(hexa, q, g, Sigma).H
-    h = 1e-4
-
-    def dq(gv):
-        return redundancy(hexa, q, gv, Sigma, jacobians=False).delta_q
-
-    fd = central_differences(dq, g, h)
+    H, fd = H_and_differences(hexa, q, g, Sigma, 1e-4)
     assert rel(H, fd) < 1e-6
 
 

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 from redcal.estimation.identifiability import practical
 from redcal.estimation.models import load_model
-from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, true_readings
 from redcal.estimation.transforms import inverse, kinematics
 from redcal.estimation.tripod import (
@@ -22,9 +21,11 @@ from redcal.estimation.tripod import (
 )
 from scipy.linalg import subspace_angles
 
-from .conftest import central_differences, rel
+from .conftest import rel
 from .families import (
+    H_and_differences,
     check_bad_model_file,
+    jacobian_and_differences,
     monte_carlo_nees,
     noise_free_fit,
     scaled_gauges,
@@ -89,28 +90,17 @@ def _state(model, K=8, seed=4):
 def test_jacobians_against_finite_differences(request, which, block, value, arg):
     model = request.getfixturevalue(which)
     args = list(_state(model))
-    b = model.evaluate(*args)
-    b.update(model.evaluate_param(*args))
-
-    def fun(x):
-        a = list(args)
-        a[arg] = x
-        return model.evaluate(*a)[value]
-
     h = 1e-6 if arg == 3 else 1e-6 * max(1.0, float(np.abs(args[arg]).max()))
-    assert rel(b[block], central_differences(fun, np.asarray(args[arg], float), h)) < 1e-6
+    J, fd = jacobian_and_differences(model, args, block, value, arg, h)
+    assert rel(J, fd) < 1e-6
 
 
 def test_H_against_finite_differences_of_delta_q(tri):
     g = tri.true_geometry()
     S = scenario_Sigma(tri)
     q = true_readings(tri, workspace_settings(tri, 6, 7, g), g)
-    H = redundancy(tri, q, g, S).H
-
-    def dq(gv):
-        return redundancy(tri, q, gv, S, jacobians=False).delta_q
-
-    assert rel(H, central_differences(dq, g, 1e-5)) < 1e-6
+    H, fd = H_and_differences(tri, q, g, S, 1e-5)
+    assert rel(H, fd) < 1e-6
 
 
 def test_forward_kinematics_against_the_closed_form_over_the_workspace(tri):
