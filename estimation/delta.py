@@ -36,11 +36,11 @@ default geometry of the built-in ``delta``. Angles in model files are in degrees
 
 from __future__ import annotations
 
-from itertools import product
 from pathlib import Path
 
 import numpy as np
 import sympy as sp
+from redcal.estimation.boxes import box_corners, box_samples
 from redcal.estimation.config import (
     array_key,
     check_ranges,
@@ -89,11 +89,6 @@ OPTIONAL = (*(k for k in DEFAULT if k != "kind"), "sensors", "description")
 TOLERANCE_KEYS = tuple(DEFAULT["tolerance"])
 GAUGE_FIX = (*(f"p{i}_{a}" for i in (1, 2, 3) for a in "xyz"), "c_x", "c_y", "c_z")
 ARM = ("b{i}_x", "b{i}_y", "b{i}_z", "az_{i}", "el_{i}", "theta0_{i}", "arm_{i}", "forearm_{i}")
-
-
-def _corners(box: np.ndarray) -> np.ndarray:
-    """The 8 corners (8, 3) of a position box (3, 2)."""
-    return np.array(list(product(*box)))
 
 
 def _split(g: np.ndarray) -> dict[str, np.ndarray]:
@@ -216,7 +211,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
             f"{source}: the workspace needs actuator angles outside the 'travel' "
             f"{np.degrees(travel).round(6).tolist()} deg"
         )
-    inner = _angles(nominal, _corners((workspace + home[:, None]) / 2)) - zero
+    inner = _angles(nominal, box_corners((workspace + home[:, None]) / 2)) - zero
     ranges = np.column_stack([inner.min(0), inner.max(0)])
     limits = np.tile(travel, (3, 1))
     deviation = deviation_key(cfg, pars)
@@ -284,12 +279,7 @@ def workspace_poses(
 ) -> np.ndarray:
     """K platform positions (K, 3) drawn uniformly over the model's workspace box (``scenario
     ["workspace"]``, absolute, mm); ``corners=True`` puts its 8 corners first."""
-    box = np.asarray(model.scenario["workspace"], float)
-    rng = np.random.default_rng(seed)
-    out = box[:, 0] + (box[:, 1] - box[:, 0]) * rng.random((K, 3))
-    if corners:
-        out = np.concatenate([_corners(box), out])[: max(K, 8)]
-    return out
+    return box_samples(model.scenario["workspace"], K, seed, corners)
 
 
 def workspace_settings(

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
+from redcal.estimation.boxes import box_samples
 from redcal.estimation.config import (
     array_key,
     check_ranges,
@@ -109,8 +110,7 @@ def forward_points(model: Mechanism, q: np.ndarray, g: np.ndarray | None = None)
 
 def workspace_points(model: Mechanism, K: int, seed: int | None = 0) -> np.ndarray:
     """K end-joint positions (K, 2) drawn uniformly over the workspace box (absolute, mm)."""
-    box = np.asarray(model.scenario["workspace"], float)
-    return box[:, 0] + (box[:, 1] - box[:, 0]) * np.random.default_rng(seed).random((K, 2))
+    return box_samples(model.scenario["workspace"], K, seed)
 
 
 def workspace_settings(

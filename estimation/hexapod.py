@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
+from redcal.estimation.boxes import box_corners, box_samples
 from redcal.estimation.config import (
     array_key,
     check_ranges,
@@ -106,11 +107,6 @@ OPTIONAL = (
 )
 TOLERANCE_KEYS = ("base", "platform", "leg_zero", "points")
 GAUGE_FIX = ("a1_x", "a1_y", "a1_z", "a2_x", "a2_z", "a3_z")  # a minimal platform-frame fix
-
-
-def _corners(box: np.ndarray) -> np.ndarray:
-    """The 64 corners (64, 6) of a pose box (6, 2)."""
-    return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, 6)
 
 
 def _leg_lengths(base, platform, poses) -> np.ndarray:
@@ -203,8 +199,8 @@ def from_config(config: dict, source: Path) -> Mechanism:
     # fail there. Realistic pose sets come from workspace_settings.
     workspace = home[:, None] + np.concatenate([box[:3], np.radians(box[3:])])
     limits = np.column_stack([np.full(6, travel[0]), np.full(6, travel[1])])
-    reach = _leg_lengths(base, platform, _corners(workspace)) - l0
-    inner = _leg_lengths(base, platform, _corners((workspace + home[:, None]) / 2)) - l0
+    reach = _leg_lengths(base, platform, box_corners(workspace)) - l0
+    inner = _leg_lengths(base, platform, box_corners((workspace + home[:, None]) / 2)) - l0
     ranges = np.column_stack([inner.min(0), inner.max(0)])
     if np.any(reach.min(0) < limits[:, 0]) or np.any(reach.max(0) > limits[:, 1]):
         raise InputError(
@@ -272,12 +268,7 @@ def workspace_poses(
     """K poses (K, 6) drawn uniformly over the model's workspace box (``scenario
     ["workspace"]``, absolute, mm and rad); ``corners=True`` puts its 64 corners first
     (then at least 64 poses)."""
-    box = np.asarray(model.scenario["workspace"], float)
-    rng = np.random.default_rng(seed)
-    out = box[:, 0] + (box[:, 1] - box[:, 0]) * rng.random((K, 6))
-    if corners:
-        out = np.concatenate([_corners(box), out])[: max(K, 64)]
-    return out
+    return box_samples(model.scenario["workspace"], K, seed, corners)
 
 
 def workspace_settings(

@@ -51,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
+from redcal.estimation.boxes import box_corners, box_samples
 from redcal.estimation.config import (
     array_key,
     check_ranges,
@@ -134,11 +135,6 @@ def _unit_rows(a: np.ndarray, key: str, source) -> np.ndarray:
     if np.any(norm < 1e-9):
         raise InputError(f"{source}: key {key!r} has a zero direction")
     return a / norm
-
-
-def _corners(box: np.ndarray) -> np.ndarray:
-    """The 2^n corners (2^n, n) of a box (n, 2), e.g. of platform states."""
-    return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, len(box))
 
 
 # closed form, numpy -------------------------------------------------------------------
@@ -359,8 +355,8 @@ def from_config(config: dict, source: Path) -> Mechanism:
     nominal = Geometry(np.array([p.nominal for p in pars]))
     half = (box + home[[2, 3, 4], None]) / 2
     try:
-        reach = nominal.reach(_corners(box))[0]
-        inner = nominal.reach(_corners(half))[0]
+        reach = nominal.reach(box_corners(box))[0]
+        inner = nominal.reach(box_corners(half))[0]
     except ValueError:
         raise InputError(f"{source}: the legs do not reach the workspace's corners") from None
     if np.any(reach < travel[0]) or np.any(reach > travel[1]):
@@ -466,8 +462,7 @@ def settings(
 def workspace_states(model: Mechanism, K: int, seed: int | None = 0) -> np.ndarray:
     """K platform states (z, rx, ry) (K, 3) drawn uniformly over the workspace box
     (``scenario["workspace"]``, absolute, mm and rad)."""
-    box = np.asarray(model.scenario["workspace"], float)
-    return box[:, 0] + (box[:, 1] - box[:, 0]) * np.random.default_rng(seed).random((K, 3))
+    return box_samples(model.scenario["workspace"], K, seed)
 
 
 def workspace_settings(
