@@ -15,7 +15,7 @@ from redcal.estimation.delta import (
 from redcal.estimation.identifiability import practical
 from redcal.estimation.models import load_model
 from redcal.estimation.simulate import grid, random_settings, true_readings
-from redcal.estimation.transforms import inverse, kinematics, reading_covariance
+from redcal.estimation.transforms import inverse, kinematics
 from scipy.linalg import subspace_angles
 
 from .conftest import rel
@@ -26,6 +26,7 @@ from .families import (
     monte_carlo_nees,
     noise_free_fit,
     scaled_gauges,
+    scenario_Sigma,
     truth_with_nominal,
     whitened_H,
 )
@@ -38,7 +39,7 @@ def delta():
 
 @pytest.fixture(scope="module")
 def Sigma(delta):
-    return reading_covariance(delta, delta.scenario["sigma_a"], delta.scenario["sigma_s"])
+    return scenario_Sigma(delta)
 
 
 def test_sizes_groups_and_one_code_path(delta, tmp_path):

@@ -26,6 +26,7 @@ from .families import (
     monte_carlo_nees,
     noise_free_fit,
     scaled_gauges,
+    scenario_Sigma,
     truth_with_nominal,
     whitened_H,
 )
@@ -38,7 +39,7 @@ def hexa():
 
 @pytest.fixture(scope="module")
 def Sigma(hexa):
-    return reading_covariance(hexa, hexa.scenario["sigma_a"], hexa.scenario["sigma_s"])
+    return scenario_Sigma(hexa)
 
 
 def test_sizes_groups_and_one_code_path(hexa, tmp_path):
