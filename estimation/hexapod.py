@@ -43,6 +43,7 @@ from redcal.estimation.errors import InputError
 from redcal.estimation.gauges import rigid_motion
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
+from redcal.estimation.tracked import check_points, point_parameters, tracker_model
 
 # The default hexapod: base joints in three pairs on a 150 mm circle (120 k ± 12 deg),
 # platform joints in three pairs on a 100 mm circle (120 k ± 48 deg), leg i from base
@@ -133,10 +134,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     measure = cfg["measure"]
     if measure not in ("points", "pose"):
         raise InputError(f"{source}: key 'measure' must be 'points' or 'pose', got {measure!r}")
-    if len(points) < 1 or (measure == "pose" and len(points) != 1):
-        raise InputError(
-            f"{source}: key 'points' needs one point (measure = 'pose') or more ('points')"
-        )
+    check_points(points, measure, source)
     tol = tolerance_keys(cfg, TOLERANCE_KEYS, source)
     sigma_legs, sigma_tracker = (
         number_key(cfg, k, source) for k in ("sigma_legs", "sigma_tracker")
@@ -157,19 +155,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         pars.append(
             Parameter(f"l0_{i}", float(v), "mm", tol["leg_zero"], f"zero length of leg {i}")
         )
-    tags = [""] if len(points) == 1 else [str(j) for j in range(1, len(points) + 1)]
-    for tag, row in zip(tags, points, strict=True):
-        for axis, v in zip("xyz", row, strict=True):
-            pars.append(
-                Parameter(
-                    f"c{tag}_{axis}",
-                    float(v),
-                    "mm",
-                    tol["points"],
-                    f"tracked point {tag or 1}, {axis} (platform frame)",
-                )
-            )
-    pars = tuple(pars)
+    pars = tuple(pars + point_parameters(points, tol["points"]))
 
     pose = sp.symbols("x y z rx ry rz")
     q = sp.symbols("q1:7")
@@ -183,12 +169,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     legs = [t + R * a[i] - b[i] for i in range(6)]
     f_c = sp.Matrix([sp.sqrt(leg.dot(leg)) - (q[i] + l0s[i]) for i, leg in enumerate(legs)])
     tracked = [t + R * c for c in cs]
-    if measure == "pose":
-        f_s = sp.Matrix([*tracked[0], *pose[3:]])
-        sensors = ("x", "y", "z", "rx", "ry", "rz")
-    else:
-        f_s = sp.Matrix([e for pt in tracked for e in pt])
-        sensors = tuple(f"{axis}{tag}" for tag in tags for axis in "xyz")
+    f_s, sensors = tracker_model(tracked, pose, measure)
     sensors = sensor_names_key(config, sensors, source)
     actuators = tuple(f"leg{i}" for i in range(1, 7))
 

@@ -65,6 +65,7 @@ from redcal.estimation.errors import InputError
 from redcal.estimation.gauges import rigid_motion
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
+from redcal.estimation.tracked import check_points, point_parameters, tracker_model
 
 # The default tripod: three vertical rails on a 150 mm circle at 90, 210, 330 deg, the
 # revolute axes tangential (each leg swings in its rail's radial plane), 200 mm legs to
@@ -224,10 +225,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     check_ranges(box, travel, source)
     points = array_key(cfg, "points", (-1, 3), source)
     probes = array_key(cfg, "probes", (-1, 2), source)
-    if measure == "pose" and len(points) != 1 or len(points) < 1:
-        raise InputError(
-            f"{source}: key 'points' needs one point (measure = 'pose') or more ('points')"
-        )
+    check_points(points, measure, source)
     if measure == "probes" and len(probes) < 1:
         raise InputError(f"{source}: key 'probes' needs at least one probe")
     tol = tolerance_keys(cfg, TOLERANCE_KEYS, source)
@@ -280,7 +278,6 @@ def from_config(config: dict, source: Path) -> Mechanism:
         pars[8 * i + 4] = Parameter(
             f"q0_{i + 1}", float(q0[i]), "mm", tol["slider_zero"], pars[8 * i + 4].description
         )
-    tags = [""] if len(points) == 1 else [str(j) for j in range(1, len(points) + 1)]
     if measure == "probes":
         zero = home[2]  # readings 0 at home, a level platform
         o = array_key(cfg, "probe_zero", (len(probes),), source) if "probe_zero" in config else None
@@ -297,17 +294,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
                 ),
             ]
     else:
-        for tag, row in zip(tags, points, strict=True):
-            for axis, v in zip("xyz", row, strict=True):
-                pars.append(
-                    Parameter(
-                        f"c{tag}_{axis}",
-                        float(v),
-                        "mm",
-                        tol["points"],
-                        f"tracked point {tag or 1}, {axis} (platform frame)",
-                    )
-                )
+        pars += point_parameters(points, tol["points"])
     pars = tuple(pars)
 
     pose = sp.symbols("x y z rx ry rz")
@@ -338,12 +325,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     else:
         tracked = [t + R * sp.Matrix(sensor_g[3 * j : 3 * j + 3]) for j in range(len(points))]
         tool = tracked[0]
-        if measure == "pose":
-            f_s = sp.Matrix([*tracked[0], *pose[3:]])
-            default_sensors = ("x", "y", "z", "rx", "ry", "rz")
-        else:
-            f_s = sp.Matrix([e for pt in tracked for e in pt])
-            default_sensors = tuple(f"{axis}{tag}" for tag in tags for axis in "xyz")
+        f_s, default_sensors = tracker_model(tracked, pose, measure)
     sensors = sensor_names_key(config, default_sensors, source)
     actuators = ("slider1", "slider2", "slider3")
 
