@@ -29,11 +29,22 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
-from redcal.estimation.config import array_key, check_keys, number_key
+from redcal.estimation.boxes import box_corners, box_samples
+from redcal.estimation.config import (
+    array_key,
+    check_ranges,
+    deviation_key,
+    family_config,
+    number_key,
+    sensor_names_key,
+    tolerance_keys,
+)
 from redcal.estimation.errors import InputError
+from redcal.estimation.gauges import rigid_motion
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.pointerror import consecutive
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
+from redcal.estimation.tracked import check_points, point_parameters, tracker_model
 
 # The default hexapod: base joints in three pairs on a 150 mm circle (120 k ± 12 deg),
 # platform joints in three pairs on a 100 mm circle (120 k ± 48 deg), leg i from base
@@ -100,11 +111,6 @@ TOLERANCE_KEYS = ("base", "platform", "leg_zero", "points")
 GAUGE_FIX = ("a1_x", "a1_y", "a1_z", "a2_x", "a2_z", "a3_z")  # a minimal platform-frame fix
 
 
-def _corners(box: np.ndarray) -> np.ndarray:
-    """The 64 corners (64, 6) of a pose box (6, 2)."""
-    return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, 6)
-
-
 def _leg_lengths(base, platform, poses) -> np.ndarray:
     """|t + R a_i - b_i| for poses (K, 6) with angles in rad: (K, 6)."""
     R = rpy_matrix(poses[:, 3:])
@@ -115,11 +121,7 @@ def _leg_lengths(base, platform, poses) -> np.ndarray:
 def from_config(config: dict, source: Path) -> Mechanism:
     """The hexapod a model file describes (``kind = "hexapod"``); keys not given take the
     values of ``DEFAULT``. ``source`` is the file, named in errors."""
-    check_keys(config, (), OPTIONAL, source)
-    cfg = {**DEFAULT, **{k: v for k, v in config.items() if k != "kind"}}
-    if "tolerance" in config:
-        check_keys(config["tolerance"], (), TOLERANCE_KEYS, source, section="tolerance")
-        cfg["tolerance"] = {**DEFAULT["tolerance"], **config["tolerance"]}
+    cfg = family_config(config, DEFAULT, OPTIONAL, TOLERANCE_KEYS, source)
     base = array_key(cfg, "base", (6, 3), source)
     platform = array_key(cfg, "platform", (6, 3), source)
     home = array_key(cfg, "home", (6,), source)
@@ -127,20 +129,14 @@ def from_config(config: dict, source: Path) -> Mechanism:
     points = array_key(cfg, "points", (-1, 3), source)
     box = array_key(cfg, "workspace", (6, 2), source)
     travel = array_key(cfg, "travel", (2,), source)
-    if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
-        raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
+    check_ranges(box, travel, source)
     l_home = _leg_lengths(base, platform, home[None])[0]
     l0 = array_key(cfg, "leg_zero", (6,), source) if "leg_zero" in config else l_home
     measure = cfg["measure"]
     if measure not in ("points", "pose"):
         raise InputError(f"{source}: key 'measure' must be 'points' or 'pose', got {measure!r}")
-    if len(points) < 1 or (measure == "pose" and len(points) != 1):
-        raise InputError(
-            f"{source}: key 'points' needs one point (measure = 'pose') or more ('points')"
-        )
-    tol = {}
-    for key in TOLERANCE_KEYS:
-        tol[key] = number_key(cfg["tolerance"], key, f"{source}: [tolerance]")
+    check_points(points, measure, source)
+    tol = tolerance_keys(cfg, TOLERANCE_KEYS, source)
     sigma_legs, sigma_tracker = (
         number_key(cfg, k, source) for k in ("sigma_legs", "sigma_tracker")
     )
@@ -160,19 +156,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         pars.append(
             Parameter(f"l0_{i}", float(v), "mm", tol["leg_zero"], f"zero length of leg {i}")
         )
-    tags = [""] if len(points) == 1 else [str(j) for j in range(1, len(points) + 1)]
-    for tag, row in zip(tags, points, strict=True):
-        for axis, v in zip("xyz", row, strict=True):
-            pars.append(
-                Parameter(
-                    f"c{tag}_{axis}",
-                    float(v),
-                    "mm",
-                    tol["points"],
-                    f"tracked point {tag or 1}, {axis} (platform frame)",
-                )
-            )
-    pars = tuple(pars)
+    pars = tuple(pars + point_parameters(points, tol["points"]))
 
     pose = sp.symbols("x y z rx ry rz")
     q = sp.symbols("q1:7")
@@ -186,24 +170,8 @@ def from_config(config: dict, source: Path) -> Mechanism:
     legs = [t + R * a[i] - b[i] for i in range(6)]
     f_c = sp.Matrix([sp.sqrt(leg.dot(leg)) - (q[i] + l0s[i]) for i, leg in enumerate(legs)])
     tracked = [t + R * c for c in cs]
-    if measure == "pose":
-        f_s = sp.Matrix([*tracked[0], *pose[3:]])
-        sensors = ("x", "y", "z", "rx", "ry", "rz")
-    else:
-        f_s = sp.Matrix([e for pt in tracked for e in pt])
-        sensors = tuple(f"{axis}{tag}" for tag in tags for axis in "xyz")
-    if "sensors" in config:
-        named = config["sensors"]
-        if not (
-            isinstance(named, list)
-            and len(named) == len(sensors)
-            and all(isinstance(s, str) for s in named)
-            and len(set(named)) == len(named)
-        ):
-            raise InputError(
-                f"{source}: key 'sensors' must list {len(sensors)} distinct column names"
-            )
-        sensors = tuple(named)
+    f_s, sensors = tracker_model(tracked, pose, measure)
+    sensors = sensor_names_key(config, sensors, source)
     actuators = tuple(f"leg{i}" for i in range(1, 7))
 
     # the workspace box must stay inside the leg travel (checked at its 64 corners, at the
@@ -213,36 +181,24 @@ def from_config(config: dict, source: Path) -> Mechanism:
     # fail there. Realistic pose sets come from workspace_settings.
     workspace = home[:, None] + np.concatenate([box[:3], np.radians(box[3:])])
     limits = np.column_stack([np.full(6, travel[0]), np.full(6, travel[1])])
-    reach = _leg_lengths(base, platform, _corners(workspace)) - l0
-    inner = _leg_lengths(base, platform, _corners((workspace + home[:, None]) / 2)) - l0
+    reach = _leg_lengths(base, platform, box_corners(workspace)) - l0
+    inner = _leg_lengths(base, platform, box_corners((workspace + home[:, None]) / 2)) - l0
     ranges = np.column_stack([inner.min(0), inner.max(0)])
     if np.any(reach.min(0) < limits[:, 0]) or np.any(reach.max(0) > limits[:, 1]):
         raise InputError(
             f"{source}: the workspace needs leg readings outside the 'travel' {travel.tolist()}"
         )
-    rng = np.random.default_rng(int(cfg["deviation_seed"]))
-    tols = np.array([p.tolerance for p in pars])
-    deviation = {
-        p.name: float(d)
-        for p, d in zip(pars, 0.5 * tols * rng.standard_normal(len(pars)), strict=True)
-    }
+    deviation = deviation_key(cfg, pars)
     n_points = len(points)
     rotations = measure != "pose"
+
+    moved = np.concatenate([np.arange(18, 36), np.arange(42, 42 + 3 * n_points)])
 
     def platform_frame(gv: np.ndarray) -> np.ndarray:
         """The platform-frame gauge at g: (n_g, 6) columns v_x, v_y, v_z, w_x, w_y, w_z of
         δa_i = ω × a_i + v and δc_j = ω × c_j + v (b and l0 unchanged); only the three
         translations when the platform's orientation is read."""
-        gv = np.asarray(gv, float)
-        moved = np.concatenate([gv[18:36].reshape(6, 3), gv[42:].reshape(n_points, 3)])
-        rows = np.concatenate([np.arange(18, 36), np.arange(42, 42 + 3 * n_points)]).reshape(-1, 3)
-        basis = np.zeros((len(gv), 6))
-        for (ix, iy, iz), (px, py, pz) in zip(rows, moved, strict=True):
-            basis[[ix, iy, iz], 0:3] = np.eye(3)
-            # ω × p = (ω_y p_z - ω_z p_y, ω_z p_x - ω_x p_z, ω_x p_y - ω_y p_x)
-            basis[ix, 3:] = (0.0, pz, -py)
-            basis[iy, 3:] = (-pz, 0.0, px)
-            basis[iz, 3:] = (py, -px, 0.0)
+        basis = rigid_motion(gv, moved)
         return basis if rotations else basis[:, :3]
 
     return Mechanism(
@@ -297,12 +253,7 @@ def workspace_poses(
     """K poses (K, 6) drawn uniformly over the model's workspace box (``scenario
     ["workspace"]``, absolute, mm and rad); ``corners=True`` puts its 64 corners first
     (then at least 64 poses)."""
-    box = np.asarray(model.scenario["workspace"], float)
-    rng = np.random.default_rng(seed)
-    out = box[:, 0] + (box[:, 1] - box[:, 0]) * rng.random((K, 6))
-    if corners:
-        out = np.concatenate([_corners(box), out])[: max(K, 64)]
-    return out
+    return box_samples(model.scenario["workspace"], K, seed, corners)
 
 
 def workspace_settings(

@@ -51,11 +51,22 @@ from pathlib import Path
 
 import numpy as np
 import sympy as sp
-from redcal.estimation.config import array_key, check_keys, number_key, sensor_names_key
+from redcal.estimation.boxes import box_corners, box_samples
+from redcal.estimation.config import (
+    array_key,
+    check_ranges,
+    deviation_key,
+    family_config,
+    number_key,
+    sensor_names_key,
+    tolerance_keys,
+)
 from redcal.estimation.errors import InputError
+from redcal.estimation.gauges import rigid_motion
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.pointerror import consecutive
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
+from redcal.estimation.tracked import check_points, point_parameters, tracker_model
 
 # The default tripod: three vertical rails on a 150 mm circle at 90, 210, 330 deg, the
 # revolute axes tangential (each leg swings in its rail's radial plane), 200 mm legs to
@@ -128,11 +139,6 @@ def _unit_rows(a: np.ndarray, key: str, source) -> np.ndarray:
     return a / norm
 
 
-def _corners(box: np.ndarray) -> np.ndarray:
-    """The 2^n corners (2^n, n) of a box (n, 2), e.g. of platform states."""
-    return np.stack(np.meshgrid(*box, indexing="ij"), -1).reshape(-1, len(box))
-
-
 # closed form, numpy -------------------------------------------------------------------
 class Geometry:
     """The tripod's geometry g as arrays (numpy), for the closed-form inverse."""
@@ -195,11 +201,7 @@ class Geometry:
 def from_config(config: dict, source: Path) -> Mechanism:
     """The tripod a model file describes (``kind = "tripod"``); keys not given take the
     values of ``DEFAULT``. ``source`` is the file, named in errors."""
-    check_keys(config, (), OPTIONAL, source)
-    cfg = {**DEFAULT, **{k: v for k, v in config.items() if k != "kind"}}
-    if "tolerance" in config:
-        check_keys(config["tolerance"], (), TOLERANCE_KEYS, source, section="tolerance")
-        cfg["tolerance"] = {**DEFAULT["tolerance"], **config["tolerance"]}
+    cfg = family_config(config, DEFAULT, OPTIONAL, TOLERANCE_KEYS, source)
     measure = cfg["measure"]
     if measure not in GAUGE_FIX:
         raise InputError(
@@ -221,17 +223,13 @@ def from_config(config: dict, source: Path) -> Mechanism:
     home = array_key(cfg, "home", (3,), source)
     box = array_key(cfg, "workspace", (3, 2), source)
     travel = array_key(cfg, "travel", (2,), source)
-    if not (np.all(box[:, 0] <= box[:, 1]) and travel[0] < travel[1]):
-        raise InputError(f"{source}: 'workspace' and 'travel' need [low, high] with low <= high")
+    check_ranges(box, travel, source)
     points = array_key(cfg, "points", (-1, 3), source)
     probes = array_key(cfg, "probes", (-1, 2), source)
-    if measure == "pose" and len(points) != 1 or len(points) < 1:
-        raise InputError(
-            f"{source}: key 'points' needs one point (measure = 'pose') or more ('points')"
-        )
+    check_points(points, measure, source)
     if measure == "probes" and len(probes) < 1:
         raise InputError(f"{source}: key 'probes' needs at least one probe")
-    tol = {k: number_key(cfg["tolerance"], k, f"{source}: [tolerance]") for k in TOLERANCE_KEYS}
+    tol = tolerance_keys(cfg, TOLERANCE_KEYS, source)
     sigma_sliders, sigma_sensors = (
         number_key(cfg, k, source) for k in ("sigma_sliders", "sigma_sensors")
     )
@@ -281,7 +279,6 @@ def from_config(config: dict, source: Path) -> Mechanism:
         pars[8 * i + 4] = Parameter(
             f"q0_{i + 1}", float(q0[i]), "mm", tol["slider_zero"], pars[8 * i + 4].description
         )
-    tags = [""] if len(points) == 1 else [str(j) for j in range(1, len(points) + 1)]
     if measure == "probes":
         zero = home[2]  # readings 0 at home, a level platform
         o = array_key(cfg, "probe_zero", (len(probes),), source) if "probe_zero" in config else None
@@ -298,17 +295,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
                 ),
             ]
     else:
-        for tag, row in zip(tags, points, strict=True):
-            for axis, v in zip("xyz", row, strict=True):
-                pars.append(
-                    Parameter(
-                        f"c{tag}_{axis}",
-                        float(v),
-                        "mm",
-                        tol["points"],
-                        f"tracked point {tag or 1}, {axis} (platform frame)",
-                    )
-                )
+        pars += point_parameters(points, tol["points"])
     pars = tuple(pars)
 
     pose = sp.symbols("x y z rx ry rz")
@@ -339,12 +326,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
     else:
         tracked = [t + R * sp.Matrix(sensor_g[3 * j : 3 * j + 3]) for j in range(len(points))]
         tool = tracked[0]
-        if measure == "pose":
-            f_s = sp.Matrix([*tracked[0], *pose[3:]])
-            default_sensors = ("x", "y", "z", "rx", "ry", "rz")
-        else:
-            f_s = sp.Matrix([e for pt in tracked for e in pt])
-            default_sensors = tuple(f"{axis}{tag}" for tag in tags for axis in "xyz")
+        f_s, default_sensors = tracker_model(tracked, pose, measure)
     sensors = sensor_names_key(config, default_sensors, source)
     actuators = ("slider1", "slider2", "slider3")
 
@@ -356,17 +338,15 @@ def from_config(config: dict, source: Path) -> Mechanism:
     nominal = Geometry(np.array([p.nominal for p in pars]))
     half = (box + home[[2, 3, 4], None]) / 2
     try:
-        reach = nominal.reach(_corners(box))[0]
-        inner = nominal.reach(_corners(half))[0]
+        reach = nominal.reach(box_corners(box))[0]
+        inner = nominal.reach(box_corners(half))[0]
     except ValueError:
         raise InputError(f"{source}: the legs do not reach the workspace's corners") from None
     if np.any(reach < travel[0]) or np.any(reach > travel[1]):
         raise InputError(
             f"{source}: the workspace needs slider readings outside the 'travel' {travel.tolist()}"
         )
-    rng = np.random.default_rng(int(cfg["deviation_seed"]))
-    tolerances = np.array([p.tolerance for p in pars])
-    deviation = 0.5 * tolerances * rng.standard_normal(len(pars))
+    deviation = deviation_key(cfg, pars)
     return Mechanism(
         name=str(cfg["name"]),
         p=pose,
@@ -385,7 +365,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         description=str(cfg.get("description", "3-PRS tripod (z and two tilts), mixed type")),
         tool=tool,
         scenario=dict(
-            deviation={p.name: float(d) for p, d in zip(pars, deviation, strict=True)},
+            deviation=deviation,
             sigma_a=sigma_sliders,
             sigma_s=sigma_sensors,
             grid=4,
@@ -416,19 +396,12 @@ def _platform_frame(measure: str, start: int, n_g: int):
     probes (the probed face is the frame's z = 0 plane)."""
     keep = {"points": [0, 1, 2, 3, 4, 5], "pose": [0, 1, 2], "probes": [0, 1, 5]}[measure]
 
+    rows = np.arange(24, 24 + 9)
+    if measure != "probes":
+        rows = np.concatenate([rows, np.arange(start, n_g)])
+
     def platform_frame(gv: np.ndarray) -> np.ndarray:
-        gv = np.asarray(gv, float)
-        rows = np.arange(24, 24 + 9)
-        if measure != "probes":
-            rows = np.concatenate([rows, np.arange(start, n_g)])
-        basis = np.zeros((n_g, 6))
-        for ix, iy, iz in rows.reshape(-1, 3):
-            px, py, pz = gv[[ix, iy, iz]]
-            basis[[ix, iy, iz], 0:3] = np.eye(3)
-            basis[ix, 3:] = (0.0, pz, -py)  # ω × p
-            basis[iy, 3:] = (-pz, 0.0, px)
-            basis[iz, 3:] = (py, -px, 0.0)
-        return basis[:, keep]
+        return rigid_motion(gv, rows)[:, keep]
 
     return platform_frame
 
@@ -475,8 +448,7 @@ def settings(
 def workspace_states(model: Mechanism, K: int, seed: int | None = 0) -> np.ndarray:
     """K platform states (z, rx, ry) (K, 3) drawn uniformly over the workspace box
     (``scenario["workspace"]``, absolute, mm and rad)."""
-    box = np.asarray(model.scenario["workspace"], float)
-    return box[:, 0] + (box[:, 1] - box[:, 0]) * np.random.default_rng(seed).random((K, 3))
+    return box_samples(model.scenario["workspace"], K, seed)
 
 
 def workspace_settings(

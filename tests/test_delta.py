@@ -4,7 +4,6 @@ space of H, noise-free recovery, model files, and Monte Carlo."""
 
 import numpy as np
 import pytest
-from redcal.estimation.calibrate import Calibrator
 from redcal.estimation.delta import (
     DEFAULT,
     GAUGE_FIX,
@@ -13,17 +12,24 @@ from redcal.estimation.delta import (
     workspace_poses,
     workspace_settings,
 )
-from redcal.estimation.errors import InputError
 from redcal.estimation.identifiability import practical
-from redcal.estimation.linalg import left, whitener
 from redcal.estimation.models import load_model
-from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, random_settings, true_readings
-from redcal.estimation.transforms import inverse, kinematics, reading_covariance
-from scipy import stats
+from redcal.estimation.transforms import inverse, kinematics
 from scipy.linalg import subspace_angles
 
-from .conftest import central_differences, rel
+from .conftest import rel
+from .families import (
+    H_and_differences,
+    check_bad_model_file,
+    jacobian_and_differences,
+    monte_carlo_nees,
+    noise_free_fit,
+    scaled_gauges,
+    scenario_Sigma,
+    truth_with_nominal,
+    whitened_H,
+)
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +39,7 @@ def delta():
 
 @pytest.fixture(scope="module")
 def Sigma(delta):
-    return reading_covariance(delta, delta.scenario["sigma_a"], delta.scenario["sigma_s"])
+    return scenario_Sigma(delta)
 
 
 def test_sizes_groups_and_one_code_path(delta, tmp_path):
@@ -72,27 +78,16 @@ def _state(model, K=8, seed=4):
 )
 def test_jacobians_against_finite_differences(delta, block, value, arg):
     args = list(_state(delta))
-    b = delta.evaluate(*args)
-    b.update(delta.evaluate_param(*args))
-
-    def fun(x):
-        a = list(args)
-        a[arg] = x
-        return delta.evaluate(*a)[value]
-
     h = 1e-6 if arg in (1, 3) else 1e-4
-    assert rel(b[block], central_differences(fun, np.asarray(args[arg], float), h)) < 1e-6
+    J, fd = jacobian_and_differences(delta, args, block, value, arg, h)
+    assert rel(J, fd) < 1e-6
 
 
 def test_H_against_finite_differences_of_delta_q(delta, Sigma):
     g = delta.true_geometry()
     q = true_readings(delta, workspace_settings(delta, 6, 7, g), g)
-    H = redundancy(delta, q, g, Sigma).H
-
-    def dq(gv):
-        return redundancy(delta, q, gv, Sigma, jacobians=False).delta_q
-
-    assert rel(H, central_differences(dq, g, 1e-6)) < 1e-6
+    H, fd = H_and_differences(delta, q, g, Sigma, 1e-6)
+    assert rel(H, fd) < 1e-6
 
 
 def test_closed_form_inverse_against_the_numerical_forward(delta):
@@ -121,21 +116,15 @@ def test_closed_form_inverse_against_the_numerical_forward(delta):
     assert np.abs(delta.evaluate(fk.p, settings, np.zeros((len(fk.p), 0)), g)["f_c"]).max() < 1e-9
 
 
-def _whitened_H(model, q_a, g, Sigma):
-    red = redundancy(model, true_readings(model, q_a, g), g, Sigma)
-    assert red.converged.all()
-    return left(whitener(Sigma, "Sigma"), red.H).reshape(-1, len(g)) * model.tolerances
-
-
 @pytest.mark.parametrize("seed", [0, 1])
 def test_gauges_span_the_null_space(delta, Sigma, seed):
     g = delta.true_geometry()
-    J = _whitened_H(delta, workspace_settings(delta, 40, seed, g), g, Sigma)
+    J = whitened_H(delta, workspace_settings(delta, 40, seed, g), g, Sigma)
     _, s, Vt = np.linalg.svd(J)
     assert s[-12] < 1e-9 * s[0] < s[-13] * 1e-2  # rank n - 12, with a clear gap
-    gauge = np.hstack([delta.gauges[k](g) for k in ("platform joints", "platform frame")])
+    gauge = scaled_gauges(delta, g, ("platform joints", "platform frame"))
     assert gauge.shape == (36, 12)
-    assert np.degrees(subspace_angles(Vt[-12:].T, gauge / delta.tolerances[:, None])).max() < 1e-6
+    assert np.degrees(subspace_angles(Vt[-12:].T, gauge)).max() < 1e-6
     ident = practical(delta, workspace_settings(delta, 40, seed, g), g, Sigma)
     assert ident.rank == 24
 
@@ -143,16 +132,11 @@ def test_gauges_span_the_null_space(delta, Sigma, seed):
 def test_noise_free_recovery_with_the_gauge_fix(delta, Sigma):
     """Truth with the gauge-fixing coordinates at nominal: recovered to 1e-9; the full
     truth is reproduced without residual in the gauge fix's frame."""
-    g = delta.true_geometry()
-    idx = delta.index(GAUGE_FIX)
-    g[idx] = delta.nominal[idx]
-    q = true_readings(delta, workspace_settings(delta, 40, 3, g), g)
-    fit = Calibrator(delta, fix=list(GAUGE_FIX), Sigma_as=Sigma).fit(q)
+    g = truth_with_nominal(delta, GAUGE_FIX)
+    fit = noise_free_fit(delta, workspace_settings(delta, 40, 3, g), g, GAUGE_FIX, Sigma)
     assert fit.converged and rel(fit.g, g) < 1e-9
     full = delta.true_geometry()
-    fit = Calibrator(delta, fix=list(GAUGE_FIX), Sigma_as=Sigma).fit(
-        true_readings(delta, workspace_settings(delta, 40, 3, full), full)
-    )
+    fit = noise_free_fit(delta, workspace_settings(delta, 40, 3, full), full, GAUGE_FIX, Sigma)
     assert fit.chi2 < 1e-12
 
 
@@ -170,39 +154,14 @@ def test_noise_free_recovery_with_the_gauge_fix(delta, Sigma):
     ],
 )
 def test_bad_model_files_through_the_cli(tmp_path, monkeypatch, capsys, text, expect):
-    import re
-    import warnings
-
-    from redcal.cli import main
-
-    path = tmp_path / "delta.toml"
-    path.write_text(text)
-    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
-    code = main(["identify", "--model", str(path)])
-    err = capsys.readouterr().err
-    assert code == 2 and "Traceback" not in err and str(path) in err and re.search(expect, err), err
-    with pytest.raises(InputError):
-        load_model(str(path))
+    check_bad_model_file(tmp_path / "delta.toml", text, expect, monkeypatch, capsys)
 
 
 def _monte_carlo(model, K, trials, seed, prior=None):
     """NEES and std ratios of the 24 gauge-free parameters (gauge fix held at the truth)."""
-    from redcal.estimation.montecarlo import monte_carlo
-
-    Sigma = reading_covariance(model, model.scenario["sigma_a"], model.scenario["sigma_s"])
-    g = model.true_geometry()
     names = [n for n in model.parameter_names if n not in GAUGE_FIX]
-    idx = model.index(names)
-    q_a = workspace_settings(model, K, seed, g)
-    est, ok = monte_carlo(model, q_a, g, Sigma, names, trials=trials, seed=seed + 1, prior=prior)
-    assert ok.all()
-    J = _whitened_H(model, q_a, g, Sigma)[:, idx] / model.tolerances[idx]
-    info = J.T @ J + (np.diag(model.tolerances[idx] ** -2.0) if prior else 0.0)
-    d = est - g[idx]
-    nees = float(np.mean(np.einsum("ti,ij,tj->t", d, info, d)))
-    band = stats.chi2.ppf([0.025, 0.975], trials * len(idx)) / trials
-    ratio = d.std(axis=0) / np.sqrt(np.diag(np.linalg.inv(info)))
-    return nees, band, ratio
+    q_a = workspace_settings(model, K, seed, model.true_geometry())
+    return monte_carlo_nees(model, names, q_a, trials, seed, prior)
 
 
 def test_monte_carlo_in_the_reference_workspace(delta):
