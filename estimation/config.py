@@ -123,40 +123,6 @@ def sensor_names_key(config: dict, default: tuple[str, ...], source) -> tuple[st
     return tuple(named)
 
 
-def package_path(value: object, source: str | Path, key: str) -> Path:
-    """A file installed by a Python distribution, given in a model file as
-    ``{ package = "example-robot-data", path = "tiago_description/robots/tiago.urdf" }``:
-    the one file of the distribution's installed files (``importlib.metadata``) whose path
-    ends with ``path``, so that data-only wheels (example-robot-data installs its robots under
-    ``cmeel.prefix/share/...``) resolve without a hand-written install path."""
-    import importlib.metadata
-
-    check_keys(value, ("package", "path"), (), source, key)
-    package, tail = value["package"], value["path"]
-    if not all(isinstance(v, str) and v for v in (package, tail)):
-        raise InputError(f"{source}: [{key}] package and path must be non-empty strings")
-    try:
-        files = importlib.metadata.files(package) or []
-    except importlib.metadata.PackageNotFoundError:
-        raise InputError(
-            f"{source}: [{key}] package {package!r} is not installed (pip install {package})"
-        ) from None
-    tail = tail.strip("/")
-    found = [f for f in files if str(f) == tail or str(f).endswith("/" + tail)]
-    if len(found) != 1:
-        what = "no file" if not found else f"{len(found)} files"
-        raise InputError(f"{source}: [{key}] package {package!r} installs {what} {tail!r}")
-    return Path(found[0].locate()).resolve()
-
-
-def model_file_path(value: object, source: str | Path, key: str) -> Path:
-    """A file named in a model file: a path relative to the file (``relative_path``) or a
-    file of an installed package (``package_path``)."""
-    if isinstance(value, dict):
-        return package_path(value, source, key)
-    return relative_path(value, source, key)
-
-
 def family_config(
     config: dict, default: dict, optional: Iterable[str], tolerance_keys: Iterable[str], source
 ) -> dict:

@@ -44,7 +44,7 @@ from redcal.estimation.gauges import rigid_motion
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.pointerror import consecutive
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
-from redcal.estimation.tracked import check_points, point_parameters, tracker_model
+from redcal.estimation.tracked import check_points, point_parameters, point_tags, tracker_model
 
 # The default hexapod: base joints in three pairs on a 150 mm circle (120 k ± 12 deg),
 # platform joints in three pairs on a 100 mm circle (120 k ± 48 deg), leg i from base
@@ -230,7 +230,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
         ),
         groups={"legs": actuators, "tracker": sensors},
         tracked_points=consecutive(
-            sensors, [f"c{t}" for t in tags[: 1 if measure == "pose" else None]]
+            sensors, [f"c{t}" for t in point_tags(len(points))[: 1 if measure == "pose" else None]]
         ),
         gauges={"platform frame": platform_frame},
         parameter_sets={

@@ -66,7 +66,7 @@ from redcal.estimation.gauges import rigid_motion
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.pointerror import consecutive
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
-from redcal.estimation.tracked import check_points, point_parameters, tracker_model
+from redcal.estimation.tracked import check_points, point_parameters, point_tags, tracker_model
 
 # The default tripod: three vertical rails on a 150 mm circle at 90, 210, 330 deg, the
 # revolute axes tangential (each leg swings in its rail's radial plane), 200 mm legs to
@@ -378,7 +378,9 @@ def from_config(config: dict, source: Path) -> Mechanism:
         groups={"sliders": actuators, "sensors": sensors},
         tracked_points=None  # dial probes read one coordinate each: no point
         if measure == "probes"
-        else consecutive(sensors, [f"c{t}" for t in tags[: 1 if measure == "pose" else None]]),
+        else consecutive(
+            sensors, [f"c{t}" for t in point_tags(len(points))[: 1 if measure == "pose" else None]]
+        ),
         gauges={"platform frame": _platform_frame(measure, n_legpars, len(pars))}
         | ({"base frame": _base_frame(n_legpars, len(pars))} if measure == "probes" else {}),
         parameter_sets={

@@ -75,7 +75,7 @@ def export_urdf(model: SerialChain, g: np.ndarray, out: str | Path) -> Path:
     stay: they apply to the joint variable, which is the reading. A chain that came from no
     URDF file (a DH table) starts from its own nominal joints (``chain_urdf``)."""
     from lxml import etree
-    from redcal.estimation.io import atomic_write
+    from redcal.estimation.atomic import atomic_write
 
     g = np.asarray(g, float)
     if model.urdf is None:  # a chain from a table (kind = "dh"): its own URDF
