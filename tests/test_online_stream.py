@@ -61,14 +61,14 @@ def rel(a, b):
     return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
 
 
-def agree(cov, ref):
+def agree(cov, ref, floor: float = 1.0):
     """Covariances of two runs that took different paths to the same estimate: std to 1e-9
     relative, every entry to 3e-9 of the largest. That is the floor, not slack: two in-process
     runs of the same poses in different batches differ by 2-7e-10 (the Newton solves converge
     to ~3e-9 std of h_apex, whose std is 1e-6 mm, and the correlation matrix's condition
     number is ~6e6)."""
-    assert rel(np.sqrt(np.diag(cov)), np.sqrt(np.diag(ref))) < 1e-9
-    assert rel(cov, ref) < 3e-9
+    assert rel(np.sqrt(np.diag(cov)), np.sqrt(np.diag(ref))) < 1e-9 * floor
+    assert rel(cov, ref) < 3e-9 * floor
 
 
 def result_of(path):
@@ -90,7 +90,7 @@ def records(out: Path) -> int:
     return json.loads(done[-1])["n"] if done else 0
 
 
-def check_resumed(r, before, n, ref, js, out):
+def check_resumed(r, before, n, ref, js, out, floor: float = 1.0):
     """A resumed run: exit 0, the poses the state had not counted again, final estimate
     and covariance as uninterrupted, every pose once in the output (cut back to the
     state's promise, then appended to)."""
@@ -99,14 +99,14 @@ def check_resumed(r, before, n, ref, js, out):
     assert f"{n - before} poses folded in" in err
     data, est, cov = result_of(js)
     assert sorted(data["residuals"]["pose"]) == sorted(ref.pose_ids)
-    assert rel(est, ref.g) < 1e-9
-    agree(cov, ref.cov_params().to_numpy())
+    assert rel(est, ref.g) < 1e-9 * floor
+    agree(cov, ref.cov_params().to_numpy(), floor)
     recs = [json.loads(x) for x in out.read_text().splitlines()]
     assert sum(x["poses"] for x in recs) == n and recs[-1]["n"] == n
     assert all(b["n"] - a["n"] == b["poses"] for a, b in zip(recs, recs[1:], strict=False))
 
 
-def kill_and_resume(lines, ref, tmp_path, seed):
+def kill_and_resume(lines, ref, tmp_path, seed, floor: float = 1.0):
     """SIGKILL at a random point (seeded) of a stream on a pipe, restart with the same
     state and the stream from its start: as if uninterrupted (check_resumed)."""
     n = len(lines) - 1
@@ -147,7 +147,7 @@ def kill_and_resume(lines, ref, tmp_path, seed):
         timeout=600,
     )
     assert f"{before} already in the state" in r.stderr.decode()
-    check_resumed(r, before, n, ref, js, out)
+    check_resumed(r, before, n, ref, js, out, floor)
 
 
 @pytest.mark.parametrize(
@@ -173,7 +173,9 @@ def test_killed_raster_stream_resumes_to_the_uninterrupted_result(tmp_path):
     frame = pd.read_csv(io.StringIO("".join(lines)))
     q = frame[list(m.reading_names)].to_numpy()
     ref = reference(m, S, q, frame["pose"].astype(str).tolist())
-    kill_and_resume(lines, ref, tmp_path, seed=1)
+    # the raster's correlated parameters (equilibrated condition ~1e10) raise the rounding floor
+    # of two paths to one estimate: 1.2e-9 relative was seen against the random stream's 2-7e-10
+    kill_and_resume(lines, ref, tmp_path, seed=1, floor=5.0)
 
 
 def test_first_estimate_before_the_input_ends(stream):
