@@ -55,6 +55,7 @@ from redcal.estimation.identifiability import (
     Identifiability,
     analyse_matrix,
     column_scale,
+    prior_covers,
     redundancy_at_settings,
 )
 from redcal.estimation.linalg import left, whitener
@@ -659,10 +660,8 @@ def _check_identifiable(cands: Candidates, P: np.ndarray | None, n: int) -> None
         cands.U.reshape(-1, cands.m), cands.names, cands.scale, tol, len(cands), cands.scaling
     )
     if not ident.full_rank:
-        if P is not None:
-            N = ident.null_space / cands.scale[:, None]
-            if np.linalg.matrix_rank(N.T @ P @ N) == N.shape[1]:
-                return
+        if prior_covers(ident.null_space / cands.scale[:, None], P):
+            return
         raise UnidentifiableDesignError(
             f"no pose set from these {len(cands)} candidates identifies the parameters: rank "
             f"{ident.rank} of {cands.m}; no information on {'; '.join(ident.null_combinations())}. "

@@ -466,6 +466,15 @@ def analyse_matrix(
     )
 
 
+def prior_covers(null_space: np.ndarray, information: np.ndarray | None) -> bool:
+    """Whether a prior's information (n, n) determines every direction of ``null_space``
+    (n, k), both in parameter units: then the data's rank deficiency is no obstacle."""
+    if information is None:
+        return False
+    N = null_space
+    return bool(np.linalg.matrix_rank(N.T @ information @ N) == N.shape[1])
+
+
 def analyse(
     model: Mechanism,
     H: np.ndarray,

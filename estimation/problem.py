@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from redcal.estimation import FORMS
 from redcal.estimation.errors import InputError, RankDeficientError, fix_hint
-from redcal.estimation.identifiability import Identifiability, analyse
+from redcal.estimation.identifiability import Identifiability, analyse, prior_covers
 from redcal.estimation.linalg import whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.transforms import reading_covariance
@@ -290,11 +290,8 @@ class Problem:
         ident = self.analyse(H, g)
         if ident.full_rank:
             return
-        info = self.prior_information()
-        if info is not None:
-            N = ident.null_space
-            if np.linalg.matrix_rank(N.T @ info @ N) == N.shape[1]:
-                return
+        if prior_covers(ident.null_space, self.prior_information()):
+            return
         combos = "; ".join(ident.null_statements())
         dep = list(ident.dependent)
         raise RankDeficientError(
