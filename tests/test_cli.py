@@ -43,6 +43,10 @@ def test_version_and_help():
     for cmd in NAMES:
         h = redcal(cmd, "--help")
         assert h.returncode == 0 and "example:" in h.stdout, cmd
+    top = redcal("--help")
+    # argparse %-formats each sub-command's one-line help: a bare % once printed a dict here
+    assert top.returncode == 0 and "option_strings" not in top.stdout
+    assert "predicted 95% regions" in " ".join(top.stdout.split())
 
 
 def test_demo(tmp_path):
