@@ -231,7 +231,7 @@ class Calibrator:
             params = gtsam.GaussNewtonParams()
             make = gtsam.GaussNewtonOptimizer
         params.setMaxIterations(self.max_iter)
-        params.setRelativeErrorTol(1e-10)  # chi2 to 1e-10: the step is then ~1e-5 std
+        params.setRelativeErrorTol(solver.REL_TOL)
         params.setAbsoluteErrorTol(0.0)
         opt = make(graph, values, params)
         result = opt.optimize()

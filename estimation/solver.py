@@ -9,6 +9,20 @@ eq. 17-19. The loop follows GTSAM's LevenbergMarquardtOptimizer and GaussNewtonO
 for step (damping lambda I as a prior on the step, lambda times or divided by 10, fidelity
 above 1e-3, the same relative and absolute error stopping rules), so that it takes the same
 iterations as GTSAM did on the block factors, without a Python callback per block.
+
+One rule is added, for the last step. The cost carries noise of ~5e-11 of itself: W Delta_q
+cancels ~100 mm to leave ~1e-4 mm, and the forward transforms stop at a relative step of
+1e-9 (or an estimated error of 1e-12), from warm starts that depend on the path, so the
+same x evaluated twice differs in its last ~5 digits of the cost (tetra2dof, 120 poses:
+5e-11 and 4e-11 relative on the compiled and numpy kernels). With GTSAM's relative
+tolerance of 1e-10, the last step, whose decrease the quadratic model predicts at ~1e-11 of
+the cost, was then accepted or refused on that noise: on the same fit the compiled kernel
+measured a decrease (6 iterations) and numpy an increase (5). So a step whose predicted
+decrease is below ``rel_tol`` of the cost is not judged by comparing costs: it is taken, as
+GTSAM does in exact arithmetic, since at that size the model is exact (|W H dx|^2 is twice
+the predicted decrease: the step is below sqrt(2 rel_tol cost) std in every parameter),
+is not counted as an iteration, and ends the loop (LM leaves out, as GTSAM does, a step
+whose predicted decrease is at the rounding of the model's own cost).
 """
 
 from __future__ import annotations
@@ -26,6 +40,7 @@ KEY = gtsam.symbol("g", 0)
 LAMBDA_FACTOR = 10.0
 LAMBDA_UPPER = 1e5
 MIN_MODEL_FIDELITY = 1e-3
+REL_TOL = 1e-10  # the calibrator's relative error tolerance: chi^2 to 1e-10, steps ~1e-5 std
 
 
 @dataclass
@@ -89,6 +104,15 @@ def _damped(linear: gtsam.GaussianFactorGraph, n: int, lam: float) -> gtsam.Gaus
     return damped
 
 
+def _predicted_decrease(
+    linear: gtsam.GaussianFactorGraph, delta: np.ndarray
+) -> tuple[float, float]:
+    """(cost of the quadratic model at delta = 0, its decrease at delta): GTSAM's
+    linearizedCostChange, from eq. 17-19."""
+    old = linear.error(_values(np.zeros(len(delta))))
+    return old, old - linear.error(_values(delta))
+
+
 def converged(rel_tol: float, abs_tol: float, current: float, new: float) -> bool:
     """GTSAM's checkConvergence (error threshold 0)."""
     if new <= 0.0:
@@ -102,19 +126,19 @@ def levenberg_marquardt(
     x0: np.ndarray,
     max_iter: int,
     lambda_initial: float = 1e-6,
-    rel_tol: float = 1e-10,
+    rel_tol: float = REL_TOL,
     abs_tol: float = 0.0,
 ) -> tuple[np.ndarray, int]:
     """GTSAM's Levenberg-Marquardt (fixed lambda factor, no diagonal damping) on ``batch``
     from x0: (estimate, accepted iterations). An indeterminate damped system raises lambda,
     as in GTSAM; lambda reaching 1e5 ends the search. Unlike GTSAM, which then returns the
     start as if converged, a search in which no damped system could be solved at all raises
-    RuntimeError (the calibrator's clear error)."""
+    RuntimeError (the calibrator's clear error). A step predicted to decrease the cost by
+    less than ``rel_tol`` of it ends the loop as the module says."""
     x = np.asarray(x0, float).copy()
     error, lam, it = batch.error(x), lambda_initial, 0
     if error <= 0.0 or max_iter <= 0:
         return x, it
-    zero = _values(np.zeros(len(x)))
     while True:
         current = error
         linear = batch.linearize(x)
@@ -127,8 +151,10 @@ def levenberg_marquardt(
                 delta = None
             if delta is not None:
                 solved = True
-                old = linear.error(zero)
-                lin_change = old - linear.error(_values(delta))
+                old, lin_change = _predicted_decrease(linear, delta)
+                if 0.0 <= lin_change < rel_tol * error:  # below the cost's noise
+                    tiny = lin_change <= np.finfo(float).eps * old  # GTSAM refuses it
+                    return (x if tiny else x + delta), it
                 if lin_change >= 0.0:
                     x_new = x + delta
                     new_error = batch.error(x_new)
@@ -157,17 +183,22 @@ def levenberg_marquardt(
 
 
 def gauss_newton(
-    batch: Batch, x0: np.ndarray, max_iter: int, rel_tol: float = 1e-10, abs_tol: float = 0.0
+    batch: Batch, x0: np.ndarray, max_iter: int, rel_tol: float = REL_TOL, abs_tol: float = 0.0
 ) -> tuple[np.ndarray, int]:
     """GTSAM's Gauss-Newton on ``batch`` from x0: (estimate, iterations). An indeterminate
-    system raises GTSAM's RuntimeError."""
+    system raises GTSAM's RuntimeError. A step predicted to decrease the cost by less than
+    ``rel_tol`` of it ends the loop uncounted, as the module says."""
     x = np.asarray(x0, float).copy()
     error, it = batch.error(x), 0
     if error <= 0.0 or max_iter <= 0:
         return x, it
     while True:
         current = error
-        x = x + batch.linearize(x).optimize().at(KEY)
+        linear = batch.linearize(x)
+        delta = linear.optimize().at(KEY)
+        if _predicted_decrease(linear, delta)[1] < rel_tol * error:
+            return x + delta, it
+        x = x + delta
         error, it = batch.error(x), it + 1
         if (
             it >= max_iter

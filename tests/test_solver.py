@@ -27,8 +27,8 @@ def _layouts(model, q, weights=None, **options):
     fits of the same problem, and how far today's own layouts (block factors of 7 poses,
     per-pose factors) are from the block fit, in std: the floor any two layouts can agree
     to. Rounding alone (the forward transforms converge to ~1e-10 of Delta_q, J^T J) moves
-    the estimate by ~1e-10..1e-8 std, and where a last tiny LM step is taken or not on the
-    cost's rounding by 1e-5..1e-4 std (GTSAM's relative error tolerance 1e-10)."""
+    the estimate by ~1e-10..1e-8 std, and where GTSAM takes a last tiny LM step or not on
+    the cost's noise by 1e-5..1e-4 std (its relative error tolerance 1e-10)."""
     fit = {
         (layout, size): Calibrator(model, factors=layout, block_size=size, **options).fit(
             q, weights=weights
@@ -40,22 +40,22 @@ def _layouts(model, q, weights=None, **options):
     return block, fit["hessian", 256], spread
 
 
+def _last_step(fit) -> float:
+    """The largest step, in std of any parameter, that the loop takes without comparing
+    costs (predicted decrease below REL_TOL of the cost 0.5 chi^2): |W H dx|^2 is twice the
+    predicted decrease, and |dx_i| / std_i <= |W H dx| (Cauchy-Schwarz, std_i^2 the
+    diagonal of (J^T J)^-1). GTSAM takes or refuses that step on the cost's noise."""
+    return float(np.sqrt(solver.REL_TOL * fit.chi2))
+
+
 def _assert_same(block, hessian, spread: float):
-    """The same estimate as the block factors' to 1e-8 std or today's own spread, the same
-    chi^2 and covariance, no more iterations."""
+    """The same estimate as the block factors' to 1e-8 std, today's own spread or the last
+    step GTSAM decides on noise, the same chi^2 and covariance, no more iterations."""
     assert block.converged and hessian.converged
-    assert _std_diff(block, hessian) <= max(1e-8, 2.0 * spread)
+    assert _std_diff(block, hessian) <= max(1e-8, 2.0 * spread, _last_step(block))
     assert abs(block.chi2 - hessian.chi2) < 1e-9 * block.chi2
     assert rel(block.covariance, hessian.covariance) < 1e-8
     assert hessian.iterations <= block.iterations
-
-
-@pytest.fixture(autouse=True)
-def numpy_kernel(monkeypatch):
-    """The layouts compared on one kernel, the numpy oracle (tests/test_kernel.py holds the
-    compiled kernel to it): on the compiled kernel the hessian layout took one more,
-    rounding-sized LM step than block in two of these cases (6 against 5, 5 against 4)."""
-    monkeypatch.setenv("REDCAL_KERNEL", "numpy")
 
 
 @pytest.fixture(scope="module")
