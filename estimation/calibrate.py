@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import gtsam
 import numpy as np
 from redcal.estimation import OPTIMIZERS, ROBUST, factors, solver
+from redcal.estimation import kernel as compiled_kernel
 from redcal.estimation.errors import (
     CalibrationError,
     ExcludedPosesWarning,
@@ -91,6 +92,10 @@ class Calibrator:
         LM/GN loop matching GTSAM's), ``block`` (GTSAM graph of vectorised factors of
         ``block_size`` poses each) or ``pose`` (one per pose, GTSAM's robust noise models).
     max_iter: optimizer iterations; check_rank: refuse unidentifiable free sets.
+    kernel: the per-pose kernel of every evaluation of eq. 15-20, ``auto``, ``compiled``
+        or ``numpy`` (None: REDCAL_KERNEL, else ``auto``; see redcal.estimation.kernel). A
+        computing choice, not part of the problem: both give the same fit. ``compiled``
+        where it cannot be had raises InputError with the reason (at construction).
     estimate_noise: estimate the reading noise per reading group (``model.reading_groups``)
         by iterative variance-component estimation (redcal.estimation.noise, Förstner 1979)
         and report the covariance under the estimated noise; the problem's Sigma_as is then
@@ -114,9 +119,12 @@ class Calibrator:
         estimate_noise: bool = False,
         noise_tol: float = 1e-4,
         noise_max_iter: int = 50,
+        kernel: str | None = None,
         **problem_options,
     ):
         problem = Problem.of(problem, "Calibrator", **problem_options)
+        if kernel is not None:
+            compiled_kernel.use_compiled(problem.model, kernel)  # a bad choice: InputError now
         if optimizer not in OPTIMIZERS:
             raise InputError(
                 f"unknown optimizer {optimizer!r}; choose one of {', '.join(OPTIMIZERS)}"
@@ -136,7 +144,7 @@ class Calibrator:
             group_masks(problem.model, problem.Sigma_as)  # correlated groups: clear error now
         self.problem = problem
         self.optimizer, self.factors, self.block_size = optimizer, factors, block_size
-        self.max_iter, self.check_rank = max_iter, check_rank
+        self.max_iter, self.check_rank, self.kernel = max_iter, check_rank, kernel
         self.robust = robust
         self.robust_k = (
             robust_threshold(robust, problem.model.redundancy)
@@ -178,6 +186,7 @@ class Calibrator:
             optimizer=self.optimizer,
             max_iter=self.max_iter,
             estimate_noise=self.estimate_noise,
+            kernel=self.kernel,
         )
 
     # ------------------------------------------------------------------------------
@@ -297,11 +306,18 @@ class Calibrator:
         fit = self._solve(p, q, ids, p.Sigma_as, weights, g0[p.free], g0, check=True)
         return self._result(*fit, ids).check_finite()
 
-    @staticmethod
-    def _evaluator(problem, q, Sigma_as, weights, g0) -> factors.PoseEvaluator:
+    def _evaluator(self, problem, q, Sigma_as, weights, g0) -> factors.PoseEvaluator:
         """All poses' evaluation for ``problem`` at the reading covariance Sigma_as."""
         return factors.PoseEvaluator(
-            problem.model, q, Sigma_as, problem.free, g0, problem.form, problem.M_c, weights
+            problem.model,
+            q,
+            Sigma_as,
+            problem.free,
+            g0,
+            problem.form,
+            problem.M_c,
+            weights,
+            kernel=self.kernel,
         )
 
     def _solve(

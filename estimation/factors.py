@@ -29,6 +29,7 @@ class PoseEvaluator:
     and contribute nothing (never silently kept). ``weights`` (K,) are known per-pose
     weights: pose k's reading covariance is Sigma_as / weights[k] (a per-pose weight column;
     a uniform scale of Sigma_as does not move the ml fit, so only the whitening changes).
+    ``kernel`` is passed to every ``redundancy`` call (None: REDCAL_KERNEL).
     """
 
     def __init__(
@@ -41,7 +42,9 @@ class PoseEvaluator:
         form: str = "ml",
         M_c: np.ndarray | None = None,
         weights: np.ndarray | None = None,
+        kernel: str | None = None,
     ):
+        self.kernel = kernel
         self.weights = None if weights is None else np.asarray(weights, float)
         self.model, self.q, self.Sigma_as, self.form, self.M_c = model, q, Sigma_as, form, M_c
         self.free = np.asarray(free, int)
@@ -80,7 +83,14 @@ class PoseEvaluator:
             self._prev, (self._x, self._red) = (self._x, self._red), self._prev
         elif self._x is None or not np.array_equal(x, self._x):
             red = redundancy(
-                self.model, self.q, self.g(x), self.Sigma_as, self.form, self.M_c, warm=self._warm
+                self.model,
+                self.q,
+                self.g(x),
+                self.Sigma_as,
+                self.form,
+                self.M_c,
+                warm=self._warm,
+                kernel=self.kernel,
             )
             bad = ~red.converged
             if bad.any():
