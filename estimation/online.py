@@ -40,6 +40,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 from redcal.estimation import factors
+from redcal.estimation import kernel as compiled_kernel
 from redcal.estimation.errors import CalibrationError, DuplicatePoseError, InputError, StateError
 from redcal.estimation.identifiability import WEAK
 from redcal.estimation.mechanism import Mechanism
@@ -70,7 +71,9 @@ class OnlineCalibrator:
 
     Settings: ``relinearize`` (threshold in predicted std), ``drift`` (random-walk std per
     segment, mm; scalar or per free parameter), ``segment_poses`` / ``segment_seconds``
-    (segment length when drifting).
+    (segment length when drifting). ``kernel``: the per-pose kernel of every evaluation
+    (``auto``, ``compiled``, ``numpy``; None: REDCAL_KERNEL), as for ``Calibrator``; a
+    computing choice, so not among the options a resumed state must match.
     """
 
     def __init__(
@@ -80,6 +83,7 @@ class OnlineCalibrator:
         drift: float | Sequence[float] | None = None,
         segment_poses: int | None = None,
         segment_seconds: float | None = None,
+        kernel: str | None = None,
         **problem_options,
     ):
         if problem_options.get("robust"):
@@ -90,6 +94,9 @@ class OnlineCalibrator:
                 'fix="auto": only batch calibration fixes parameters automatically; '
                 "name the parameters to fix"
             )
+        if kernel is not None:
+            compiled_kernel.use_compiled(problem.model, kernel)  # a bad choice: InputError now
+        self.kernel = kernel
         self.problem = problem
         self.model = model = problem.model
         self.free = problem.free
@@ -155,7 +162,9 @@ class OnlineCalibrator:
     def _linearise(self, rows: np.ndarray, x: np.ndarray):
         """Whitened e and J (per pose) of stored poses at free parameters x (vectorised)."""
         p = self.problem
-        red = redundancy(p.model, self.q[rows], self._g(x), p.Sigma_as, p.form, p.M_c)
+        red = redundancy(
+            p.model, self.q[rows], self._g(x), p.Sigma_as, p.form, p.M_c, kernel=self.kernel
+        )
         if not red.converged.all():
             bad = [self.ids[rows[i]] for i in np.flatnonzero(~red.converged)]
             raise CalibrationError(f"transforms did not converge at poses {', '.join(bad)}")
