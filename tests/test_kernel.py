@@ -329,3 +329,39 @@ def test_a_model_symengine_cannot_compile_falls_back(monkeypatch):
     assert not kernel.use_compiled(m, "auto")
     with pytest.raises(InputError, match="symengine could not compile .*besselj"):
         kernel.use_compiled(m, "compiled")
+
+
+@pytest.mark.parametrize("kind", ["batch", "online"])
+def test_kernel_option_of_the_calibrators(monkeypatch, kind):
+    """``kernel=`` overrides REDCAL_KERNEL in every evaluation a calibrator makes; a bad
+    value or ``compiled`` where it cannot be had is an InputError at construction."""
+    from redcal.estimation import redundancy as redundancy_module
+    from redcal.estimation.calibrate import Calibrator
+    from redcal.estimation.online import OnlineCalibrator
+
+    make = Calibrator if kind == "batch" else OnlineCalibrator
+    m, q, S = _problem("tetra2dof", K=40, seed=11)
+    options = dict(fix=["l_post"], Sigma_as=S)
+    with pytest.raises(InputError, match="kernel='fast': choose one of"):
+        make(m, kernel="fast", **options)
+    asked = []
+    real = redundancy_module.redundancy
+
+    def spy(*args, **kw):
+        asked.append(kw.get("kernel"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(redundancy_module.compiled_kernel, "solve", None)  # numpy must run
+    monkeypatch.setenv("REDCAL_KERNEL", "compiled")
+    target = "redcal.estimation." + ("factors" if kind == "batch" else "online")
+    monkeypatch.setattr(f"{target}.redundancy", spy)
+    cal = make(m, kernel="numpy", **options)
+    if kind == "batch":
+        fit = cal.fit(q)
+        assert fit.converged and fit.settings["kernel"] == "numpy"
+    else:
+        cal.update(q)
+    assert asked and set(asked) == {"numpy"}
+    monkeypatch.setattr(kernel, "_LIB", [kernel._Library(None, "not built (no compiler)")])
+    with pytest.raises(InputError, match="compiled kernel cannot be had: not built"):
+        make(m, kernel="compiled", **options)
