@@ -143,18 +143,18 @@ def test_tetra_robust_same_as_block_factors(tetra, noisy, loss, weighted):
     assert set(hessian.downweighted) == set(block.downweighted) >= set(map(str, rows))
 
 
-def test_hexapod_same_as_block_factors():
+def _hexapod_case():
+    """The hexapod, noisy readings of 80 workspace settings, its gauge fixed."""
     hexa = load_model("hexapod")
     S = reading_covariance(hexa, hexa.scenario["sigma_a"], hexa.scenario["sigma_s"])
     g = hexa.true_geometry()
-    q_a = workspace_settings(hexa, 80, 3, g)
-    q = true_readings(hexa, q_a, g)
+    q = true_readings(hexa, workspace_settings(hexa, 80, 3, g), g)
     q = q + np.random.default_rng(6).standard_normal(q.shape) @ np.linalg.cholesky(S).T
-    for options in (dict(), dict(optimizer="gn")):
-        _assert_same(*_layouts(hexa, q, fix=list(GAUGE_FIX), Sigma_as=S, **options))
+    return hexa, q, dict(fix=list(GAUGE_FIX), Sigma_as=S)
 
 
-def test_urdf_arm_same_as_block_factors(tmp_path):
+def _urdf_case(tmp_path):
+    """A UR5 (joint offsets, a tracked point), 60 noisy readings, its dependent fixed."""
     from .test_urdf import chain, dependent_and_start, readings, truth
 
     arm = chain("ur5", "joint_offset", "point")
@@ -163,7 +163,18 @@ def test_urdf_arm_same_as_block_factors(tmp_path):
     q = readings(arm, g_true, 60, tmp_path)
     q = q + np.random.default_rng(7).standard_normal(q.shape) @ np.linalg.cholesky(S).T
     dependent, g0 = dependent_and_start(arm, q, g_true, S)
-    _assert_same(*_layouts(arm, q, fix=dependent, Sigma_as=S, g0=g0))
+    return arm, q, dict(fix=dependent, Sigma_as=S, g0=g0)
+
+
+def test_hexapod_same_as_block_factors():
+    hexa, q, options = _hexapod_case()
+    for more in (dict(), dict(optimizer="gn")):
+        _assert_same(*_layouts(hexa, q, **options, **more))
+
+
+def test_urdf_arm_same_as_block_factors(tmp_path):
+    arm, q, options = _urdf_case(tmp_path)
+    _assert_same(*_layouts(arm, q, **options))
 
 
 def test_indeterminate_system_is_a_calibration_error(tetra, noisy):
@@ -197,3 +208,39 @@ def test_lm_that_solves_no_damped_system_is_an_error_not_the_start():
 def test_unknown_layout_is_named():
     with pytest.raises(ValueError, match="unknown factor layout 'blocks'.*hessian, block, pose"):
         Calibrator(load_model("tetra2dof"), fix=["l_post"], factors="blocks")
+
+
+@pytest.mark.parametrize("case", ["tetra", "prior", "huber", "hexapod", "urdf"])
+def test_compiled_hessian_no_more_iterations_than_pose(tetra, noisy, tmp_path, case):
+    """The hessian layout on the compiled kernel takes no more LM iterations than the pose
+    layout (for a robust loss: than the block layout, the same IRLS rounds; per-pose factors
+    run GTSAM's robust noise model, another algorithm: 9 against hessian's 10 here), and as
+    many as on the numpy kernel (before the last step below the tolerance was taken
+    uncounted, 6 against 5 on 'prior'), with the same estimate to that step's size."""
+    q, S = noisy
+    weights = None
+    options = dict(fix=["l_post"], Sigma_as=S)
+    model = tetra
+    if case == "prior":
+        options = dict(Sigma_as=S, fix=[], prior=Prior(["l_post"], [100.0], [[0.05**2]]))
+        weights = np.random.default_rng(3).uniform(0.5, 2.0, len(q))
+    elif case == "huber":
+        q = q.copy()
+        q[::10] += 100 * np.sqrt(np.diag(S))
+        options["robust"] = "huber"
+    elif case == "hexapod":
+        model, q, options = _hexapod_case()
+    elif case == "urdf":
+        model, q, options = _urdf_case(tmp_path)
+    other = "block" if case == "huber" else "pose"
+    fit = {
+        (layout, k): Calibrator(model, factors=layout, kernel=k, **options).fit(q, weights=weights)
+        for layout, k in (("hessian", "compiled"), ("hessian", "numpy"), (other, "compiled"))
+    }
+    compiled, oracle = fit["hessian", "compiled"], fit["hessian", "numpy"]
+    reference = fit[other, "compiled"]
+    assert compiled.converged and oracle.converged and reference.converged
+    assert compiled.iterations <= reference.iterations
+    assert compiled.iterations == oracle.iterations
+    assert _std_diff(compiled, oracle) <= _last_step(oracle)
+    assert abs(compiled.chi2 - oracle.chi2) < 1e-9 * oracle.chi2
