@@ -3,11 +3,17 @@ and the full joint problem, on tetra2dof (l_post fixed, the spec's noise, random
 settings).
 
     python -m redcal.studies.scaling [--out DIR] [--quick] [--quiet] [--seed N] [--repeats R]
-                                     [--hexapod]
+                                     [--hexapod] [--only ROWS]
 
 ``--hexapod`` adds the built-in hexapod (random workspace poses, gauge fixed): Delta_q + H
 cold and warm, and batch calibration, at K = 1,000 and 10,000, and ``batch_block`` at 10,000
-(``run_hexapod``).
+(``run_hexapod``). ``--only`` runs some rows, e.g. ``--only H:10000,H_warm:10000,one,
+batch:100000,hexapod.batch:10000 --hexapod``.
+
+Every row that evaluates poses (H, H_warm, one, batch, urdf_*) runs on both kernels, the
+repeats interleaved: the row's time is the compiled kernel's, beside it numpy's and the
+same-run ratio (a batch row also each kernel's iterations and how far the two estimates are
+apart, in std).
 
 Measured, as wall-clock medians of up to R repeats in one process (fewer when a case's repeats
 pass a time budget), after a warm-up that compiles the model:
@@ -17,6 +23,8 @@ pass a time budget), after a warm-up that compiles the model:
   the readings, the slowest case), us/pose;
 - ``H_warm``: the same at the true geometry, warm-started from an evaluation at a geometry
   1e-4 mm away (what every iteration of a calibration does), us/pose;
+- ``one``: Delta_q and H of one pose per call at the true geometry from the default start
+  (the online linearisation of a new pose), over ``one`` poses in turn, us per call;
 - ``batch``: Calibrator(fix=["l_post"]).fit from nominal (the default layout: one
   HessianFactor of all poses per linearisation, redcal's LM loop), seconds;
 - ``batch_block``: the same fit on GTSAM block factors (the layout before), timed alternately
@@ -81,6 +89,7 @@ SIZES = {
     "full": dict(
         H=[100, 1_000, 10_000, 100_000],
         H_warm=[100, 1_000, 10_000, 100_000],
+        one=[200],
         batch=[100, 300, 1_000, 2_000, 10_000, 100_000],
         batch_block=[10_000, 100_000],
         online=[100, 1_000, 10_000, 100_000],
@@ -94,6 +103,7 @@ SIZES = {
     "quick": dict(
         H=[100, 1_000, 10_000],
         H_warm=[100, 1_000, 10_000],
+        one=[200],
         batch=[100, 1_000, 10_000],
         batch_block=[10_000],
         online=[100, 1_000, 10_000],
@@ -141,10 +151,18 @@ def _kernels(model) -> tuple[str, ...]:
     return ("numpy", "compiled") if kernel.use_compiled(model, "auto") else ("numpy",)
 
 
-def _both(fn: Callable[[str], object], model, K: int, repeats: int) -> dict:
+def _both(fn: Callable[[str], object], model, K: int, repeats: int, calls: int = 1) -> dict:
     """fn(kernel) timed on each kernel of ``_kernels``, the repeats interleaved so that both
     see the same load: the row is the compiled kernel's (numpy's where it cannot be had), with
-    both kernels' medians and their ratio. The results must agree (same convergence)."""
+    both kernels' medians and their ratio. The results must agree (same convergence).
+    ``calls``: how many calls of K poses one fn(kernel) makes (us/pose is per call)."""
+    return _both_outputs(fn, model, K, repeats, calls)[0]
+
+
+def _both_outputs(
+    fn: Callable[[str], object], model, K: int, repeats: int, calls: int = 1
+) -> tuple[dict, dict]:
+    """``_both``'s row and the last output of each kernel."""
     kernels = _kernels(model)
     times: dict[str, list[float]] = {k: [] for k in kernels}
     outs = {k: fn(k) for k in kernels}  # once untimed: the compiled model blocks
@@ -152,8 +170,8 @@ def _both(fn: Callable[[str], object], model, K: int, repeats: int) -> dict:
         for k in kernels:
             t = time.perf_counter()
             outs[k] = fn(k)
-            times[k].append(time.perf_counter() - t)
-    assert all(o.converged.all() for o in outs.values())
+            times[k].append((time.perf_counter() - t) / calls)
+    assert all(np.all(o.converged) for o in outs.values())
     med = {k: float(np.median(v)) for k, v in times.items()}
     main = kernels[-1]
     row = dict(
@@ -167,7 +185,7 @@ def _both(fn: Callable[[str], object], model, K: int, repeats: int) -> dict:
     if main == "compiled":
         row["compiled_us_per_pose"] = 1e6 * med["compiled"] / K
         row["kernel_speedup"] = med["numpy"] / med["compiled"]
-    return row
+    return row, outs
 
 
 def bench_H(data: Data, K: int, repeats: int) -> dict:
@@ -181,26 +199,44 @@ def bench_H_warm(data: Data, K: int, repeats: int) -> dict:
     return _both(lambda k: redundancy(m, q, g, data.Sigma, warm=prev[k], kernel=k), m, K, repeats)
 
 
-def time_fit(cal: Calibrator, q: np.ndarray, repeats: int) -> tuple[dict, object]:
-    """A batch calibration of readings q timed (the row every batch case reports), and its
-    result."""
-    med, best, n, res = _time(lambda: cal.fit(q), repeats)
-    row = dict(
-        median_s=med,
-        min_s=best,
-        repeats=n,
+def bench_one(data: Data, calls: int, repeats: int) -> dict:
+    """Delta_q + H of one pose per call (the online linearisation of a new pose), at the true
+    geometry from the default start, ``calls`` poses one after the other: us per call."""
+    m, g = data.model, data.model.true_geometry()
+    q = [data.q[i : i + 1] for i in range(calls)]
+
+    def one(k: str):
+        for qi in q:
+            red = redundancy(m, qi, g, data.Sigma, kernel=k)
+        return red
+
+    return _both(one, m, 1, repeats, calls)
+
+
+def time_fit(model, q: np.ndarray, repeats: int, **options) -> tuple[dict, object]:
+    """A batch calibration of readings q (``Calibrator(model, **options)``) timed on both
+    kernels (``_both``): the row every batch case reports, with each kernel's iterations and
+    the two estimates' largest difference in std; and the result."""
+
+    def fit(k: str):
+        return Calibrator(model, kernel=k, **options).fit(q)
+
+    row, outs = _both_outputs(fit, model, len(q), repeats)
+    res = outs[row["kernel"]]
+    row.update(
         iterations=int(res.iterations),
+        numpy_iterations=int(outs["numpy"].iterations),
         converged=bool(res.converged),
         n_free=len(res.free),
-        us_per_pose=1e6 * med / len(q),
+        numpy_s=1e-6 * row["numpy_us_per_pose"] * len(q),
     )
+    ref = outs["numpy"]
+    row["kernels_std"] = float(np.abs((res.g - ref.g)[res.free] / ref.bse.to_numpy()).max())
     return row, res
 
 
 def bench_batch(data: Data, K: int, repeats: int, cache: dict) -> dict:
-    row, cache[K] = time_fit(
-        Calibrator(data.model, fix=FIX, Sigma_as=data.Sigma), data.q[:K], repeats
-    )
+    row, cache[K] = time_fit(data.model, data.q[:K], repeats, fix=FIX, Sigma_as=data.Sigma)
     return row
 
 
@@ -440,9 +476,9 @@ def bench_urdf(sizes: dict, seed: int, repeats: int) -> list[dict]:
             repeats,
         )
         rows.append(dict(method="urdf_H_warm", K=K, **row))
-    cal = Calibrator(model, fix=dependent, Sigma_as=S)
     for K in sizes.get("urdf_batch", []):
-        rows.append(dict(method="urdf_batch", K=K, **time_fit(cal, q[:K], repeats)[0]))
+        row = time_fit(model, q[:K], repeats, fix=dependent, Sigma_as=S)[0]
+        rows.append(dict(method="urdf_batch", K=K, **row))
     for r in rows:
         if r["K"] and "us_per_pose" not in r:
             r["us_per_pose"] = 1e6 * r["median_s"] / r["K"]
@@ -452,7 +488,7 @@ def bench_urdf(sizes: dict, seed: int, repeats: int) -> list[dict]:
 def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
     """Every measurement of ``sizes`` (default: those of ``mode``, "full" or "quick")."""
     sizes = SIZES[mode] if sizes is None else sizes
-    K_max = max(50, max(max(v) for v in sizes.values())) + ONLINE_UPDATES
+    K_max = max(50, *(max(v) for v in sizes.values() if v)) + ONLINE_UPDATES
     t0 = time.perf_counter()
     data = Data(K_max, seed)
     Calibrator(data.model, fix=FIX, Sigma_as=data.Sigma).fit(data.q[:50])  # warm-up, compile
@@ -477,8 +513,10 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=No
             add("H", K, bench_H(data, K, repeats))
         for K in sizes.get("H_warm", []):
             add("H_warm", K, bench_H_warm(data, K, repeats))
+        for calls in sizes.get("one", []):
+            add("one", 1, bench_one(data, calls, repeats))
         for K in sizes.get("batch", []):
-            add("batch", K, bench_batch(data, K, repeats if K < 100_000 else 1, batch))
+            add("batch", K, bench_batch(data, K, repeats, batch))
         for K in sizes.get("batch_block", []):
             reps = repeats if K < 100_000 else min(repeats, 2)
             add("batch_block", K, bench_layouts(data.model, FIX, data.Sigma, data.q[:K], reps))
@@ -517,7 +555,11 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=No
 
 # the hexapod (issue 8: Delta_q + H at most 40 us/pose, a batch of 1e4 poses at most 3 s)
 HEXAPOD_SIZES = dict(
-    H=[1_000, 10_000], H_warm=[1_000, 10_000], batch=[1_000, 10_000], batch_block=[10_000]
+    H=[1_000, 10_000],
+    H_warm=[1_000, 10_000],
+    one=[200],
+    batch=[1_000, 10_000],
+    batch_block=[10_000],
 )
 
 
@@ -545,7 +587,7 @@ def run_hexapod(seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
     batch calibration (GTSAM, gauge fixed) at the sizes of ``HEXAPOD_SIZES``."""
     sizes = HEXAPOD_SIZES if sizes is None else sizes
     t0 = time.perf_counter()
-    data = HexapodData(max(max(v) for v in sizes.values()), seed)
+    data = HexapodData(max(200, *(max(v) for v in sizes.values() if v)), seed)
     Calibrator(data.model, fix=data.fix, Sigma_as=data.Sigma).fit(data.q[:100])  # compile
     log(f"hexapod: data simulated and the model compiled in {time.perf_counter() - t0:.1f} s")
     rows: list[dict] = []
@@ -554,9 +596,11 @@ def run_hexapod(seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
         for method, bench in (("H", bench_H), ("H_warm", bench_H_warm)):
             for K in sizes.get(method, []):
                 rows.append(dict(method=method, K=K, **bench(data, K, repeats)))
+        for calls in sizes.get("one", []):
+            rows.append(dict(method="one", K=1, **bench_one(data, calls, repeats)))
         for K in sizes.get("batch", []):
-            cal = Calibrator(data.model, fix=data.fix, Sigma_as=data.Sigma)
-            rows.append(dict(method="batch", K=K, **time_fit(cal, data.q[:K], repeats)[0]))
+            row = time_fit(data.model, data.q[:K], repeats, fix=data.fix, Sigma_as=data.Sigma)[0]
+            rows.append(dict(method="batch", K=K, **row))
         for K in sizes.get("batch_block", []):
             row = bench_layouts(data.model, data.fix, data.Sigma, data.q[:K], repeats)
             rows.append(dict(method="batch_block", K=K, **row))
@@ -576,10 +620,27 @@ def run_hexapod(seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
         headline=dict(
             H_us_per_pose_K10000=_value(rows, "H", 10_000, "us_per_pose"),
             H_warm_us_per_pose_K10000=_value(rows, "H_warm", 10_000, "us_per_pose"),
+            one_us=_value(rows, "one", 1, "us_per_pose"),
+            one_numpy_us=_value(rows, "one", 1, "numpy_us_per_pose"),
             batch_s_K10000=_value(rows, "batch", 10_000),
+            batch_numpy_s_K10000=_value(rows, "batch", 10_000, "numpy_s"),
             batch_block_s_K10000=_value(rows, "batch_block", 10_000),
             batch_block_speedup_K10000=_value(rows, "batch_block", 10_000, "speedup"),
         ),
+    )
+
+
+def _kernel_note(r) -> str:
+    """Both kernels of a row side by side: us/pose, or seconds and iterations of a fit."""
+    if pd.notna(r.get("numpy_s", np.nan)):
+        return (
+            f"compiled {r['median_s']:.4g} | numpy {r['numpy_s']:.4g} s = "
+            f"{r['kernel_speedup']:.1f}x, iterations {int(r['iterations'])} | "
+            f"{int(r['numpy_iterations'])}, {r['kernels_std']:.1e} std apart"
+        )
+    return (
+        f"compiled {r['compiled_us_per_pose']:.3g} | numpy "
+        f"{r['numpy_us_per_pose']:.3g} us/pose = {r['kernel_speedup']:.1f}x"
     )
 
 
@@ -606,6 +667,11 @@ def headline(rows: list[dict]) -> dict:
         for K in (1_000, 10_000, 100_000)
     }
     out.update({f"batch_s_K{K}": _value(rows, "batch", K) for K in (1_000, 10_000, 100_000)})
+    out.update(
+        {f"batch_numpy_s_K{K}": _value(rows, "batch", K, "numpy_s") for K in (10_000, 100_000)}
+    )
+    out["one_us"] = _value(rows, "one", 1, "us_per_pose")
+    out["one_numpy_us"] = _value(rows, "one", 1, "numpy_us_per_pose")
     for K in (10_000, 100_000):
         out[f"batch_block_s_K{K}"] = _value(rows, "batch_block", K)
         out[f"batch_block_hessian_s_K{K}"] = _value(rows, "batch_block", K, "hessian_s")
@@ -654,10 +720,7 @@ def table(summary: dict) -> str:
                 f"{r['stream_poses_per_s']:.0f} while streaming, {int(r['updates'])} updates"
             )
         if pd.notna(r.get("kernel_speedup", np.nan)):
-            notes.append(
-                f"compiled {r['compiled_us_per_pose']:.3g} | numpy "
-                f"{r['numpy_us_per_pose']:.3g} us/pose = {r['kernel_speedup']:.1f}x"
-            )
+            notes.append(_kernel_note(r))
         if pd.notna(r.get("speedup")):
             notes.append(_layout_note(r))
         if "vs_batch_std" in r and pd.notna(r.get("vs_batch_std")):
@@ -670,13 +733,8 @@ def table(summary: dict) -> str:
             f"{per_pose} {int(r['repeats']):>4}  {'; '.join(notes)}"
         )
     for r in summary.get("hexapod", {}).get("rows", []):
-        notes = ""
+        notes = f"  {_kernel_note(r)}" if pd.notna(r.get("kernel_speedup", np.nan)) else ""
         note = f"  {_layout_note(r)}" if "speedup" in r else ""
-        if pd.notna(r.get("kernel_speedup", np.nan)):
-            notes = (
-                f"  compiled {r['compiled_us_per_pose']:.3g} | numpy "
-                f"{r['numpy_us_per_pose']:.3g} us/pose = {r['kernel_speedup']:.1f}x"
-            )
         lines.append(
             f"{'hexapod ' + r['method']:<12} {int(r['K']):>7} {r['median_s']:>10.4g} "
             f"{r['us_per_pose']:>9.3g} {int(r['repeats']):>4}{notes}{note}"
@@ -742,6 +800,24 @@ def write_outputs(summary: dict, out: Path) -> None:
     plot(summary, out / "scaling.png")
 
 
+def selected(sizes: dict, only: list[str] | None, case: str = "") -> dict:
+    """The rows of ``sizes`` that ``--only`` names (all without it): ``METHOD`` (every K of
+    the mode) or ``METHOD:K``, prefixed ``hexapod.`` for the hexapod case. ValueError names
+    an unknown method."""
+    if only is None:
+        return sizes
+    out: dict[str, list[int]] = {}
+    for item in only:
+        name, _, K = item.partition(":")
+        where, _, method = name.rpartition(".")
+        if where != case:
+            continue
+        if method not in sizes:
+            raise ValueError(f"--only {item}: no {method!r} rows; choose among {', '.join(sizes)}")
+        out.setdefault(method, []).extend(sizes[method] if not K else [int(float(K))])
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(
         prog="python -m redcal.studies.scaling",
@@ -756,13 +832,27 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--hexapod", action="store_true", help="also the hexapod case (Delta_q + H, batch)"
     )
+    ap.add_argument(
+        "--only",
+        type=lambda v: v.split(","),
+        default=None,
+        metavar="ROWS",
+        help="only these rows, comma-separated METHOD or METHOD:K (hexapod.METHOD[:K] for "
+        "the hexapod), e.g. H_warm:10000,one,batch:100000,hexapod.batch:10000",
+    )
     args = ap.parse_args(argv)
     if args.repeats < 1:
         ap.error("--repeats must be at least 1")
+    mode = "quick" if args.quick else "full"
+    try:
+        sizes = selected(SIZES[mode], args.only)
+        hexapod_sizes = selected(HEXAPOD_SIZES, args.only, "hexapod")
+    except ValueError as exc:
+        ap.error(str(exc))
     log = (lambda *a, **k: None) if args.quiet else print
-    summary = run("quick" if args.quick else "full", args.seed, args.repeats, log)
+    summary = run(mode, args.seed, args.repeats, log, sizes)
     if args.hexapod:
-        summary["hexapod"] = run_hexapod(args.seed, args.repeats, log)
+        summary["hexapod"] = run_hexapod(args.seed, args.repeats, log, hexapod_sizes)
     log(table(summary))
     if args.out is not None:
         write_outputs(summary, args.out)
