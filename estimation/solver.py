@@ -18,11 +18,12 @@ same x evaluated twice differs in its last ~5 digits of the cost (tetra2dof, 120
 tolerance of 1e-10, the last step, whose decrease the quadratic model predicts at ~1e-11 of
 the cost, was then accepted or refused on that noise: on the same fit the compiled kernel
 measured a decrease (6 iterations) and numpy an increase (5). So a step whose predicted
-decrease is below ``rel_tol`` of the cost is not judged by comparing costs: it is taken, as
-GTSAM does in exact arithmetic, since at that size the model is exact (|W H dx|^2 is twice
-the predicted decrease: the step is below sqrt(2 rel_tol cost) std in every parameter),
-is not counted as an iteration, and ends the loop (LM leaves out, as GTSAM does, a step
-whose predicted decrease is at the rounding of the model's own cost).
+decrease is below ``rel_tol`` of the cost is not judged by comparing costs: the loop has
+converged (the test on the predicted reduction of MINPACK's ftol), the step is not taken
+and not evaluated. It is below sqrt(2 rel_tol cost) std in every parameter (|W H dx|^2 is
+twice the predicted decrease, and |dx_i| / std_i <= |W H dx|), what the tolerance accepts
+anyway, and leaving it out saves the pass over the poses its evaluation cost (the hexapod,
+1e4 poses: 3 passes, not 4).
 """
 
 from __future__ import annotations
@@ -153,8 +154,7 @@ def levenberg_marquardt(
                 solved = True
                 old, lin_change = _predicted_decrease(linear, delta)
                 if 0.0 <= lin_change < rel_tol * error:  # below the cost's noise
-                    tiny = lin_change <= np.finfo(float).eps * old  # GTSAM refuses it
-                    return (x if tiny else x + delta), it
+                    return x, it
                 if lin_change >= 0.0:
                     x_new = x + delta
                     new_error = batch.error(x_new)
@@ -187,7 +187,7 @@ def gauss_newton(
 ) -> tuple[np.ndarray, int]:
     """GTSAM's Gauss-Newton on ``batch`` from x0: (estimate, iterations). An indeterminate
     system raises GTSAM's RuntimeError. A step predicted to decrease the cost by less than
-    ``rel_tol`` of it ends the loop uncounted, as the module says."""
+    ``rel_tol`` of it ends the loop, as the module says."""
     x = np.asarray(x0, float).copy()
     error, it = batch.error(x), 0
     if error <= 0.0 or max_iter <= 0:
@@ -197,7 +197,7 @@ def gauss_newton(
         linear = batch.linearize(x)
         delta = linear.optimize().at(KEY)
         if _predicted_decrease(linear, delta)[1] < rel_tol * error:
-            return x + delta, it
+            return x, it
         x = x + delta
         error, it = batch.error(x), it + 1
         if (

@@ -41,8 +41,8 @@ def _layouts(model, q, weights=None, **options):
 
 
 def _last_step(fit) -> float:
-    """The largest step, in std of any parameter, that the loop takes without comparing
-    costs (predicted decrease below REL_TOL of the cost 0.5 chi^2): |W H dx|^2 is twice the
+    """The largest step, in std of any parameter, that redcal's loop leaves out as converged
+    (predicted decrease below REL_TOL of the cost 0.5 chi^2): |W H dx|^2 is twice the
     predicted decrease, and |dx_i| / std_i <= |W H dx| (Cauchy-Schwarz, std_i^2 the
     diagonal of (J^T J)^-1). GTSAM takes or refuses that step on the cost's noise."""
     return float(np.sqrt(solver.REL_TOL * fit.chi2))
@@ -128,8 +128,9 @@ def test_tetra_same_as_block_factors(tetra, noisy, options, weighted):
 def test_tetra_robust_same_as_block_factors(tetra, noisy, loss, weighted):
     """Robust losses by IRLS in both layouts. The later IRLS rounds move x so little that
     their LM steps are accepted or not on the cost's rounding (~1e-12 of it), so iteration
-    counts differ either way and the estimates agree to the LM tolerance (1e-4 std) or
-    today's own spread; every pose is weighted the same."""
+    counts differ either way and the estimates agree to the last step the tolerance leaves
+    out (``_last_step``: 8e-4 std at chi^2 6156) or today's own spread; every pose is weighted
+    the same."""
     q, S = noisy
     bad = q.copy()
     rows = np.random.default_rng(4).choice(len(q), 12, replace=False)
@@ -137,7 +138,7 @@ def test_tetra_robust_same_as_block_factors(tetra, noisy, loss, weighted):
     w = np.random.default_rng(3).uniform(0.5, 2.0, len(q)) if weighted else None
     block, hessian, spread = _layouts(tetra, bad, w, fix=["l_post"], Sigma_as=S, robust=loss)
     assert block.converged and hessian.converged
-    assert _std_diff(block, hessian) <= max(1e-4, 2.0 * spread), spread
+    assert _std_diff(block, hessian) <= max(2.0 * spread, _last_step(block)), spread
     assert abs(block.chi2 - hessian.chi2) < 1e-6 * block.chi2
     assert np.abs(block.weights - hessian.weights).max() < 1e-4
     assert set(hessian.downweighted) == set(block.downweighted) >= set(map(str, rows))
@@ -215,8 +216,8 @@ def test_compiled_hessian_no_more_iterations_than_pose(tetra, noisy, tmp_path, c
     """The hessian layout on the compiled kernel takes no more LM iterations than the pose
     layout (for a robust loss: than the block layout, the same IRLS rounds; per-pose factors
     run GTSAM's robust noise model, another algorithm: 9 against hessian's 10 here), and as
-    many as on the numpy kernel (before the last step below the tolerance was taken
-    uncounted, 6 against 5 on 'prior'), with the same estimate to that step's size."""
+    many as on the numpy kernel (before a last step predicted below the tolerance ended
+    the loop, 6 against 5 on 'prior'), with the same estimate to that step's size."""
     q, S = noisy
     weights = None
     options = dict(fix=["l_post"], Sigma_as=S)
