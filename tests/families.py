@@ -15,15 +15,9 @@ from redcal.estimation.linalg import left, whitener
 from redcal.estimation.models import load_model
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import true_readings
-from redcal.estimation.transforms import reading_covariance
-from scipy import stats
+from redcal.studies.families import scenario_Sigma
 
 from .conftest import central_differences
-
-
-def scenario_Sigma(model):
-    """The reading covariance of the model's scenario noise (sigma_a, sigma_s)."""
-    return reading_covariance(model, model.scenario["sigma_a"], model.scenario["sigma_s"])
 
 
 def whitened_H(model, q_a, g, Sigma=None):
@@ -45,22 +39,16 @@ def scaled_gauges(model, g, names=None):
 def monte_carlo_nees(model, names, q_a, trials, seed, prior=None):
     """NEES and std ratios of the parameters ``names`` (the others held at the truth) over
     ``trials`` noisy copies of the readings at settings q_a (the scenario's noise), against
-    the linear covariance (with the tolerance prior's information when ``prior``): NEES,
-    its 95% chi-square band per trial, the ratios of spread to predicted std."""
-    from redcal.estimation.montecarlo import monte_carlo
+    the linear covariance (with the tolerance prior's information when ``prior``): the
+    families study's computation (``redcal.studies.families``), one chunk from seed + 1. Returns
+    NEES, its 95% chi-square band per trial, the ratios of spread to predicted std."""
+    from redcal.studies import families
 
-    S = scenario_Sigma(model)
-    g = model.true_geometry()
-    idx = model.index(names)
-    est, ok = monte_carlo(model, q_a, g, S, names, trials=trials, seed=seed + 1, prior=prior)
-    assert ok.all()
-    J = whitened_H(model, q_a, g, S)[:, idx] / model.tolerances[idx]
-    info = J.T @ J + (np.diag(model.tolerances[idx] ** -2.0) if prior else 0.0)
-    d = est - g[idx]
-    nees = float(np.mean(np.einsum("ti,ij,tj->t", d, info, d)))
-    band = stats.chi2.ppf([0.025, 0.975], trials * len(idx)) / trials
-    ratio = d.std(axis=0) / np.sqrt(np.diag(np.linalg.inv(info)))
-    return nees, band, ratio
+    with_prior = prior is not None
+    out = families.chunk(model, names, q_a, trials, seed + 1, with_prior)
+    s = families.summarise(model, names, q_a, [out], with_prior)
+    assert s["failed"] == 0, s["failed"]
+    return s["nees_mean"], s["nees_band"], np.asarray(s["std_ratio"])
 
 
 def check_bad_model_file(path, text, expect, monkeypatch, capsys):

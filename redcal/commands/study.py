@@ -11,6 +11,7 @@ from redcal.commands.common import command
 STUDIES = {
     "paper": "the paper's 25-pose experiment, with its report",
     "consistency": "Monte Carlo consistency of both forward-transform forms versus noise level",
+    "families": "Monte Carlo NEES of each mechanism family's built-in over its default workspace",
     "identifiability": "identifiability of parameter and sensor sets",
     "design": "optimised versus grid versus random pose sets at equal N",
     "online": "a stream of poses with and without thermal drift",
