@@ -13,6 +13,9 @@ estimated too, f_s = R(cam_rz)^T (P - cam), and the base frame becomes a gauge: 
 motion of the base joints and the camera together, with the zero offsets turning along
 (δA = v + ω e_z × A, δcam = v + ω e_z × cam, δcam_rz = δoff_i = ω), leaves every reading
 unchanged: 3 directions, fixed by the camera's pose (``GAUGE_FIX``) or a prior.
+The camera's pose is then the ``registration`` parameter set: validate's and compare's
+baseline is the camera registered to the readings, the mechanism nominal (without the camera
+the baseline is the nominal geometry).
 
 Parameters: ``A1_x, A1_y, A2_x, A2_y`` (base joints, mm), ``off_1, off_2`` (zero offsets,
 rad), ``l_p1, l_p2`` (proximal links), ``l_d1, l_d2`` (distal links, mm): 10, and 13 with the
@@ -243,7 +246,10 @@ def from_config(config: dict, source: Path) -> Mechanism:
         groups={"encoders": ("q1", "q2"), "camera": sensors},
         tracked_points={"P": sensors},  # the end point P in the plane
         gauges={"base frame": _base_frame} if camera else None,
-        parameter_sets={"gauge fixed": tuple(p.name for p in pars if p.name not in GAUGE_FIX)},
+        parameter_sets={"gauge fixed": tuple(p.name for p in pars if p.name not in GAUGE_FIX)}
+        # the camera's pose is the estimated measurement frame: registering it alone, the
+        # mechanism left nominal, is validate's and compare's baseline
+        | ({"registration": GAUGE_FIX} if camera else {}),
     )
 
 

@@ -149,6 +149,35 @@ def test_noise_free_recovery(five, camera):
     assert fit.converged and rel(fit.g, gc) < 1e-10, np.abs(fit.g - gc).max()
 
 
+def test_camera_pose_is_the_registration_baseline(five, camera):
+    """With camera = true the camera's pose is the registration set: validate's baseline is
+    "registration only" (the camera fitted to the held-out readings, the mechanism nominal),
+    and on readings whose camera sits 3 mm and 20 mrad off its nominal pose it predicts
+    better than the nominal geometry; without the camera the baseline stays "nominal"."""
+    from redcal.estimation.prediction import predict
+    from redcal.estimation.validate import validate
+
+    assert camera.parameter_sets["registration"] == GAUGE_FIX
+    assert "registration" not in five.parameter_sets
+    g = camera.true_geometry()
+    g[camera.index(list(GAUGE_FIX))] += (3.0, -2.0, 0.02)
+    S = scenario_Sigma(camera)
+    rng = np.random.default_rng(4)
+    train, held = (
+        true_readings(camera, workspace_settings(camera, 30, seed, g), g) for seed in (1, 2)
+    )
+    train, held = (
+        q + rng.standard_normal(q.shape) @ np.linalg.cholesky(S).T for q in (train, held)
+    )
+    result = Calibrator(camera, fix=list(GAUGE_FIX), Sigma_as=S).fit(train)
+    val = validate(result, held)
+    assert val.baseline == "registration only"
+    bare = held[:, 2:] - predict(camera, held[:, :2], camera.nominal, jacobians=False).s
+    nominal_rmse = np.sqrt(np.mean(bare**2))
+    assert val.nominal_rmse < 0.2 * nominal_rmse, (val.nominal_rmse, nominal_rmse)
+    assert "  registration only" in val.summary()
+
+
 @pytest.mark.parametrize(
     "text,expect",
     [

@@ -126,9 +126,15 @@ def test_registration_only_baseline(tiago):
     assert "  calibrated, re-registered" in val.summary()
 
 
-def test_models_without_a_frame_keep_the_nominal_baseline():
-    m = load_model("tetra2dof")
-    label, g = baseline(Calibrator(m, fix=["l_post"]).problem, np.zeros((3, m.n_q)))
+@pytest.mark.parametrize("name", ["tetra2dof", "tripod", "delta", "hexapod", "fivebar"])
+def test_models_without_a_frame_keep_the_nominal_baseline(name):
+    """The tracker (tripod, delta, hexapod), camera (five-bar without camera = true) and
+    probes (tetra2dof: the machine's own planes, its probe zeros not a frame) read in the base
+    frame: no registration set, and the baseline is the nominal geometry."""
+    m = load_model(name)
+    assert "registration" not in (m.parameter_sets or {})
+    free = list((m.parameter_sets or {}).get("gauge fixed", m.parameter_sets.get("base", ())))
+    label, g = baseline(Calibrator(m, free=free).problem, np.zeros((3, m.n_q)))
     assert label == "nominal"
     np.testing.assert_array_equal(g, m.nominal)
 
