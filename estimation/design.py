@@ -67,6 +67,10 @@ from redcal.estimation.transforms import Forward, kinematics, reading_covariance
 
 SINGULAR = 1e-5  # relative smallest singular value of the column-equilibrated Jacobians
 RIDGE = 1e-10  # relative ridge that keeps the information invertible while it is singular
+# losses within this relative distance are ties: the first candidate (or start) wins, so the
+# design does not hang on rounding (mirror-symmetric candidates, e.g. the five-bar's, have
+# equal losses that the compiled and numpy kernels round apart)
+TIE = 1e-9
 
 
 MAX_GRID = 200_000  # candidates of a default grid: 17^6 settings of a hexapod would be 24 million
@@ -318,6 +322,14 @@ def ridge(cands: Candidates) -> np.ndarray:
     return np.diag(RIDGE * np.diag(cands.information.mean(axis=0)))
 
 
+def _first_best(losses: np.ndarray) -> int:
+    """The index of the smallest loss; among losses tied with it (within TIE), the first."""
+    low = np.min(losses)
+    if not np.isfinite(low):
+        return int(np.argmin(losses))
+    return int(np.flatnonzero(losses <= low + TIE * max(abs(low), 1.0))[0])
+
+
 def _singular(M: np.ndarray) -> bool:
     ev = np.linalg.eigvalsh(M)
     return bool(ev[0] <= 1e-12 * max(ev[-1], 1e-300))
@@ -349,7 +361,7 @@ def greedy(
         losses = crit.loss_added(M + R, cands.U, cands.information)
         if not replicate:
             losses[list(start) + chosen] = np.inf
-        best = int(np.argmin(losses))
+        best = _first_best(losses)
         if not np.isfinite(losses[best]):
             raise DesignError("no candidate is left to add (all chosen already)")
         chosen.append(best)
@@ -369,8 +381,8 @@ def _local_search(cands, design, criterion, P, R, replicate, max_sweeps):
             if not replicate:
                 others = np.delete(design, pos)
                 losses[others] = np.inf
-            best = int(np.argmin(losses))
-            if losses[best] < current - 1e-10 * max(abs(current), 1.0):
+            best = _first_best(losses)
+            if losses[best] < current - TIE * max(abs(current), 1.0):
                 design[pos], M, current = best, M_minus + cands.information[best], losses[best]
                 improved = True
         if not improved:
@@ -406,7 +418,7 @@ def exchange(
     best, best_loss = None, np.inf
     for s in starts:
         design, loss = _local_search(cands, s, criterion, P, R, replicate, max_sweeps)
-        if best is None or loss < best_loss:
+        if best is None or loss < best_loss - TIE * max(abs(best_loss), 1.0):
             best, best_loss = design, loss
     return best
 
@@ -529,7 +541,7 @@ def next_pose(
     crit = Criterion("D") if criterion.name != "D" and _singular(M) else criterion
     losses = crit.loss_added(M + R, cands.U, cands.information)
     losses[list(exclude)] = np.inf
-    best = int(np.argmin(losses))
+    best = _first_best(losses)
     return best, float(losses[best])
 
 

@@ -149,6 +149,22 @@ def test_noise_free_recovery(five, camera):
     assert fit.converged and rel(fit.g, gc) < 1e-10, np.abs(fit.g - gc).max()
 
 
+def test_design_does_not_hang_on_rounding(monkeypatch, capsys, tmp_path):
+    """The five-bar is mirror-symmetric: mirrored poses have D-losses equal to rounding,
+    which the compiled and numpy kernels round apart. Ties go to the first candidate (and
+    the first start), so the README's 12-pose D-optimal design is the same on both."""
+    from redcal.cli import main
+
+    designs = []
+    for kernel in ("compiled", "numpy"):
+        monkeypatch.setenv("REDCAL_KERNEL", kernel)
+        out = tmp_path / f"{kernel}.csv"
+        assert main(["design", "--model", "fivebar", "--n", "12", "--out", str(out)]) == 0
+        designs.append(out.read_text())
+    capsys.readouterr()
+    assert designs[0] == designs[1]
+
+
 def test_camera_pose_is_the_registration_baseline(five, camera):
     """With camera = true the camera's pose is the registration set: validate's baseline is
     "registration only" (the camera fitted to the held-out readings, the mechanism nominal),
