@@ -380,6 +380,9 @@ class Comparison:
             else "no cross-validation"
         )
         for c in self.candidates:
+            e = None if c.result is None else c.result.training_errors
+            if e is not None:
+                lines += point_lines(self.model, e, f"{c.name[:22]:<22} training")
             if c.cv is not None:
                 lines += point_lines(self.model, c.cv.errors, f"{c.name[:22]:<22} cv")
         lines.append(
@@ -407,6 +410,7 @@ class Comparison:
             if c.result is not None:
                 d["estimate"] = dict(zip(c.result.names, c.result.params.tolist(), strict=True))
                 d["std"] = dict(zip(c.result.names, c.result.bse.tolist(), strict=True))
+                d["training"] = c.result.training()
             if c.cv is not None:
                 d["cv"] = c.cv.to_dict()
             rows.append(d)
@@ -428,6 +432,28 @@ class Comparison:
         )
 
 
+REGISTRATION = "registration only"  # the row of a model's registration set (validate's baseline)
+
+
+def with_registration(
+    model: Mechanism, candidates: Mapping[str, Sequence[str]]
+) -> dict[str, tuple[str, ...]]:
+    """The candidates with, first, the row "registration only" for a model that declares a
+    ``registration`` parameter set (its estimated base or measurement frame and tool, the rest
+    nominal: the uncalibrated machine once registered, validate's baseline): that set's
+    parameters that some candidate frees (so a parameter fixed in every candidate stays
+    fixed). Unchanged when the model has no such set, or a candidate already is it."""
+    out = {k: tuple(v) for k, v in candidates.items()}
+    names = (model.parameter_sets or {}).get("registration")
+    if not names:
+        return out
+    freed = {n for v in out.values() for n in v}
+    reg = tuple(n for n in names if n in freed)
+    if not reg or any(set(v) == set(reg) for v in out.values()) or REGISTRATION in out:
+        return out
+    return {REGISTRATION: reg, **out}
+
+
 def compare(
     problem: Problem | Mechanism,
     q: np.ndarray,
@@ -436,6 +462,7 @@ def compare(
     seed: int = 0,
     pose_ids: Sequence | None = None,
     estimate_noise: bool = False,
+    registration: bool = True,
     **options,
 ) -> Comparison:
     """Fit every candidate free set to readings q (K, n_q) as ``problem.with_free(set)``
@@ -443,7 +470,9 @@ def compare(
     (e.g. a robust loss) and compare them (module docstring). ``problem`` may be a model
     with ``Problem.build``'s keywords among ``options`` (not ``free``/``fix``/``extra``/
     ``prior``). Candidates the poses cannot identify are reported as rank deficient (with
-    their null combinations), not fitted.
+    their null combinations), not fitted. ``registration``: for a model with a registration
+    set, the row "registration only" comes first (``with_registration``), a candidate like the
+    others (its chi-square, criteria, cross-validation and point errors beside theirs).
 
     ``estimate_noise``: the reading noise is first estimated (variance components) with the
     largest identifiable candidate, and every candidate is then compared at that noise: the
@@ -461,6 +490,8 @@ def compare(
     if problem.prior is not None:
         raise InputError("compare fits without a prior (its criteria count the poses only)")
     model = problem.model
+    if registration:
+        candidates = with_registration(model, candidates)
     q = np.asarray(q, float)
     red = redundancy(model, q, problem.geometry, problem.Sigma_as, problem.form)
     H = red.H[red.converged]

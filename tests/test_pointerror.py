@@ -14,7 +14,7 @@ from redcal.estimation.io import read_measurements
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.models import load_model
 from redcal.estimation.pointerror import consecutive, point_figures, point_lines
-from redcal.estimation.selection import cross_validate
+from redcal.estimation.selection import compare, cross_validate, with_registration
 from redcal.estimation.validate import baseline, register, validate
 
 from .test_cli import redcal
@@ -137,6 +137,42 @@ def test_models_without_a_frame_keep_the_nominal_baseline(name):
     label, g = baseline(Calibrator(m, free=free).problem, np.zeros((3, m.n_q)))
     assert label == "nominal"
     np.testing.assert_array_equal(g, m.nominal)
+
+
+def test_compare_has_a_registration_row(tiago):
+    """compare puts "registration only" (the registration set, the joints nominal) first for
+    a model with a registration set, fitted like a candidate: its chi-square is that of the
+    registration alone, its training point error the marker distances at its geometry; it is
+    left out on request, when a candidate is that set, and for a model without the set."""
+    m, short, _, cal, _ = tiago
+    fix = {"torso_lift_joint.offset", "arm_1_joint.offset", "arm_7_joint.offset"}
+    default = [n for n in m.default_names if n not in fix]
+    cmp = compare(cal.problem, short.q, {"default": default}, cv=None)
+    first, second = cmp.candidates
+    assert (first.name, second.name) == ("registration only", "default")
+    assert first.free == list(m.parameter_sets["registration"]) and first.ok
+    g = first.result.g
+    joints = np.setdiff1d(np.arange(len(g)), m.index(first.free))
+    np.testing.assert_array_equal(g[joints], m.nominal[joints])
+    x = m.points(short.q[:, : m.n_a], g).reshape(len(short.q), 3)
+    d = np.linalg.norm(short.q[:, m.n_a :] - x, axis=1)
+    rows = cmp.to_dict()["candidates"]
+    assert rows[0]["training"]["points"]["tool"]["rmse"] == pytest.approx(
+        np.sqrt(np.mean(d**2)), rel=1e-9
+    )
+    assert rows[0]["chi2"] > rows[1]["chi2"]
+    assert "registration only      training point tool: RMSE" in cmp.summary()
+    assert "default                training point tool: RMSE" in cmp.summary()
+    assert [
+        c.name
+        for c in compare(
+            cal.problem, short.q, {"d": default}, cv=None, registration=False
+        ).candidates
+    ] == ["d"]
+    reg = list(m.parameter_sets["registration"])
+    assert list(with_registration(m, {"mine": reg, "d": default})) == ["mine", "d"]
+    tetra = load_model("tetra2dof")
+    assert list(with_registration(tetra, {"base": tetra.parameter_sets["base"]})) == ["base"]
 
 
 def test_cross_validation_points(tiago):

@@ -1,5 +1,6 @@
 """redcal compare: fit candidate free-parameter sets to one measurement file and say which
-the data support (chi-square, AIC, BIC, cross-validated RMSE, rank and conditioning)."""
+the data support (chi-square, AIC, BIC, cross-validated RMSE, rank and conditioning); a model
+with a registration set also gets the row "registration only" (``selection.with_registration``)."""
 
 from __future__ import annotations
 
@@ -76,6 +77,12 @@ def register(sub) -> None:
         "--cv", type=int, default=5, metavar="K", help="folds of the cross-validation (0: none)"
     )
     p.add_argument("--cv-seed", type=int, default=0, help="seed of the fold assignment")
+    p.add_argument(
+        "--no-registration",
+        action="store_true",
+        help="no 'registration only' row (by default a model with a registration set, e.g. a "
+        "URDF or DH arm's base and tool, gets it first: the frame fitted, the rest nominal)",
+    )
     add_ignore_columns(p)
     add_outputs(p)
     p.set_defaults(run=run)
@@ -112,6 +119,7 @@ def run(args) -> int:
         pose_ids=meas.pose,
         estimate_noise=args.estimate_noise,
         robust=args.robust,
+        registration=not args.no_registration,
     )
     print(cmp.summary())
     data = dict(cmp.to_dict(), provenance=provenance(args, model, args.file))
