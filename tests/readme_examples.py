@@ -1,6 +1,7 @@
 """Run a README section's worked example: its Python block, then each ``$ redcal ...`` line of
 its console block, checking that every output line the README shows (all but ``...``) is
-printed."""
+printed, by the rule of tests/test_readme.py: the words exactly, every number to the digits
+quoted, a line ending in `` ...`` for the rest of that line."""
 
 from __future__ import annotations
 
@@ -21,6 +22,8 @@ def run_worked_example(title: str, capsys, monkeypatch, tmp_path) -> None:
 
     from redcal.cli import main
 
+    from .test_readme import _match  # the README's quoted-line rule (numbers to the digits quoted)
+
     text = section(title)
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)
@@ -36,6 +39,6 @@ def run_worked_example(title: str, capsys, monkeypatch, tmp_path) -> None:
         code = main(argv[1:])
         out, err = capsys.readouterr()
         assert code == 0, (line, err)
-        printed = set((out + err).splitlines())
-        missing = [s for s in shown if s != "..." and s not in printed]
+        printed = (out + err).splitlines()
+        missing = [s for s in shown if s != "..." and all(_match(s, p) for p in printed)]
         assert not missing, (line, missing)
