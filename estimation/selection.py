@@ -436,19 +436,15 @@ REGISTRATION = "registration only"  # the row of a model's registration set (val
 
 
 def with_registration(
-    model: Mechanism, candidates: Mapping[str, Sequence[str]]
+    model: Mechanism, candidates: Mapping[str, Sequence[str]], fix: Sequence[str] = ()
 ) -> dict[str, tuple[str, ...]]:
     """The candidates with, first, the row "registration only" for a model that declares a
     ``registration`` parameter set (its estimated base or measurement frame and tool, the rest
-    nominal: the uncalibrated machine once registered, validate's baseline): that set's
-    parameters that some candidate frees (so a parameter fixed in every candidate stays
-    fixed). Unchanged when the model has no such set, or a candidate already is it."""
+    nominal: the uncalibrated machine once registered, validate's baseline), less the
+    parameters ``fix`` (held in every candidate). Unchanged when the model has no such set,
+    or a candidate already is it."""
     out = {k: tuple(v) for k, v in candidates.items()}
-    names = (model.parameter_sets or {}).get("registration")
-    if not names:
-        return out
-    freed = {n for v in out.values() for n in v}
-    reg = tuple(n for n in names if n in freed)
+    reg = tuple(n for n in (model.parameter_sets or {}).get("registration", ()) if n not in fix)
     if not reg or any(set(v) == set(reg) for v in out.values()) or REGISTRATION in out:
         return out
     return {REGISTRATION: reg, **out}
@@ -471,8 +467,10 @@ def compare(
     with ``Problem.build``'s keywords among ``options`` (not ``free``/``fix``/``extra``/
     ``prior``). Candidates the poses cannot identify are reported as rank deficient (with
     their null combinations), not fitted. ``registration``: for a model with a registration
-    set, the row "registration only" comes first (``with_registration``), a candidate like the
-    others (its chi-square, criteria, cross-validation and point errors beside theirs).
+    set, the row "registration only" comes first (``with_registration``: the whole set; pass
+    ``registration=False`` and candidates from ``with_registration(model, sets, fix)`` to hold
+    some of it), a candidate like the others (its chi-square, criteria, cross-validation and
+    point errors beside theirs).
 
     ``estimate_noise``: the reading noise is first estimated (variance components) with the
     largest identifiable candidate, and every candidate is then compared at that noise: the

@@ -149,6 +149,38 @@ def test_noise_free_recovery(five, camera):
     assert fit.converged and rel(fit.g, gc) < 1e-10, np.abs(fit.g - gc).max()
 
 
+def test_compare_registers_the_camera(tmp_path, capsys):
+    """redcal compare on a camera five-bar: the row "registration only" (the camera's pose,
+    less --fix) comes first, with its training point error in text and JSON; --no-registration
+    leaves it out."""
+    import json
+
+    import pandas as pd
+
+    from redcal.cli import main
+
+    path = tmp_path / "camera.toml"
+    path.write_text('kind = "fivebar"\nname = "fivebar_camera"\ncamera = true\n')
+    model = load_model(str(path))
+    g = model.true_geometry()
+    g[model.index(list(GAUGE_FIX))] += (3.0, -2.0, 0.02)
+    q = true_readings(model, workspace_settings(model, 30, 1, g), g)
+    pd.DataFrame(q, columns=model.reading_names).to_csv(tmp_path / "cam.csv", index=False)
+    mech = "mechanism: default -cam_x -cam_y -cam_rz"  # the camera held: its gauge fixed
+    args = ["compare", str(tmp_path / "cam.csv"), "--model", str(path), "--set", mech]
+    out = tmp_path / "c.json"
+    assert main([*args, "--cv", "0", "--fix", "cam_rz", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    rows = json.loads(out.read_text())["candidates"]
+    assert [r["candidate"] for r in rows] == ["registration only", "mechanism"]
+    assert rows[0]["free"] == ["cam_x", "cam_y"]
+    assert set(rows[0]["training"]["points"]) == {"P"}
+    assert "registration only      training point P: RMSE" in text
+    assert main([*args, "--cv", "0", "--no-registration", "--json", str(out), "--force"]) == 0
+    capsys.readouterr()
+    assert [r["candidate"] for r in json.loads(out.read_text())["candidates"]] == ["mechanism"]
+
+
 def test_design_does_not_hang_on_rounding(monkeypatch, capsys, tmp_path):
     """The five-bar is mirror-symmetric: mirrored poses have D-losses equal to rounding,
     which the compiled and numpy kernels round apart. Ties go to the first candidate (and

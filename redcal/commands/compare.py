@@ -91,7 +91,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from redcal.estimation.io import InputError, read_geometry
     from redcal.estimation.problem import Problem
-    from redcal.estimation.selection import candidate_sets, compare
+    from redcal.estimation.selection import candidate_sets, compare, with_registration
     from redcal.estimation.transforms import reading_covariance
 
     model = model_of(args)
@@ -101,14 +101,15 @@ def run(args) -> int:
         raise InputError("give the candidate parameter sets: --sets NAME ... and/or --set SPEC")
     if args.cv == 1 or args.cv < 0:
         raise InputError(f"--cv must be 0 (none) or at least 2 folds, got {args.cv}")
-    cands = candidate_sets(model, [*args.sets, *args.specs], args.fix)
+    given = candidate_sets(model, [*args.sets, *args.specs], args.fix)
+    cands = given if args.no_registration else with_registration(model, given, args.fix)
     meas = load_readings(args.file, model, ignore=args.ignore_columns)
     if args.cv > len(meas.q):
         raise InputError(f"--cv {args.cv}: more folds than the {len(meas.q)} poses of {args.file}")
     S = reading_covariance(model, *sigmas(args, model))
     g0 = None if args.geometry is None else read_geometry(args.geometry, model)
     problem = Problem.build(
-        model, free=next(iter(cands.values())), Sigma_as=S, form=args.form, g0=g0
+        model, free=next(iter(given.values())), Sigma_as=S, form=args.form, g0=g0
     )
     cmp = compare(
         problem,
@@ -119,7 +120,7 @@ def run(args) -> int:
         pose_ids=meas.pose,
         estimate_noise=args.estimate_noise,
         robust=args.robust,
-        registration=not args.no_registration,
+        registration=False,  # added above, less --fix
     )
     print(cmp.summary())
     data = dict(cmp.to_dict(), provenance=provenance(args, model, args.file))
