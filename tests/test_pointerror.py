@@ -187,10 +187,18 @@ def test_cross_validation_points(tiago):
 def test_command_line_writes_the_point_figures(tmp_path):
     ign = ["--ignore-columns", *IGNORE]
     res, val, cmp = (tmp_path / f for f in ("r.json", "v.json", "c.json"))
-    r = redcal("calibrate", SHORT, "--model", MODEL, "--fix", "auto", *ign, "--json", res)
+    r = redcal(
+        "calibrate", SHORT, "--model", MODEL, "--fix", "auto", "--cv", 3, *ign, "--json", res
+    )
     assert r.returncode == 0, r.stderr
-    training = json.loads(res.read_text())["training"]
+    written = json.loads(res.read_text())
+    training = written["training"]
     assert 0.9 * FIGAROH_RMSE_37 < training["points"]["tool"]["rmse"] < FIGAROH_RMSE_37
+    cv = written["cv"]["points"]["tool"]
+    assert cv["max"] >= cv["rmse"] > training["points"]["tool"]["rmse"]
+    assert (
+        "training point tool: RMSE" in r.stdout and "cross-validated point tool: RMSE" in r.stdout
+    )
     r = redcal("validate", res, LONG, *ign, "--json", val, "--report", tmp_path / "rep")
     assert r.returncode == 0, r.stderr
     table = (tmp_path / "rep" / "validation_points.csv").read_text()
@@ -205,4 +213,6 @@ def test_command_line_writes_the_point_figures(tmp_path):
     assert r.returncode == 0, r.stderr
     rows = json.loads(cmp.read_text())["candidates"]
     assert [set(c["cv"]["points"]) for c in rows] == [{"tool"}, {"tool"}]
+    assert [set(c["training"]["points"]) for c in rows] == [{"tool"}, {"tool"}]
     assert r.stdout.count("cv point tool: RMSE") == 2
+    assert r.stdout.count("training point tool: RMSE") == 2
