@@ -33,7 +33,7 @@ from collections.abc import Sequence
 import numpy as np
 import pandas as pd
 from redcal.estimation import records
-from redcal.estimation.errors import CalibrationError
+from redcal.estimation.errors import CalibrationError, InputError
 from redcal.estimation.identifiability import practical
 from redcal.estimation.linalg import left, whitener
 from redcal.estimation.mechanism import Mechanism
@@ -190,6 +190,11 @@ def run_family(
     model = load_model(name)
     q_a = settings(model, POSES[name] if poses is None else poses, seed)
     names = free_names(model, q_a)
+    if len(q_a) * model.redundancy <= len(names):
+        raise InputError(
+            f"{name}: {len(q_a)} poses give {len(q_a) * model.redundancy} redundant readings for "
+            f"{len(names)} parameters; use more --poses"
+        )
     sizes = [min(CHUNK, trials - i) for i in range(0, trials, CHUNK)]
     tasks = [
         dict(model=name, names=names, q_a=q_a.tolist(), trials=t, seed=s, prior=prior)

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from redcal.estimation.errors import InputError
 from redcal.estimation.models import load_model
 from redcal.studies import families
 from scipy import stats
@@ -57,6 +58,8 @@ def test_main_writes_and_checks_its_flags(tmp_path, capsys):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert [f["model"] for f in summary["families"]] == ["fivebar"]
     assert (tmp_path / "parameters.csv").read_text().count("fivebar,") == 10
+    with pytest.raises(InputError, match="4 poses give 8 redundant readings for 10 parameters"):
+        families.run_family("fivebar", trials=2, poses=4)
     for bad in (["--trials", "1"], ["--poses", "0"], ["--model", "nosuch"]):
         with pytest.raises(SystemExit) as exc:
             families.main(bad)
