@@ -282,6 +282,30 @@ def test_monte_carlo_ur5_long_and_full(ur5, tmp_path):
     assert lo <= nees <= hi and 0.85 <= ratio.min() and ratio.max() <= 1.15, (nees, ratio)
 
 
+def test_registration_only_baseline(ur5):
+    """The DH arm's base and tool are its registration set: with the tracker 0.2 m and
+    0.3 rad away from the nominal base, validate's baseline is "registration only" (base and
+    tool fitted to the held-out readings, the joints nominal), far better than the bare
+    nominal geometry, and the calibration better than both."""
+    from redcal.estimation.prediction import predict
+    from redcal.estimation.validate import validate
+
+    S = scenario_Sigma(ur5)
+    g = ur5.true_geometry()
+    g[ur5.index(["base.x", "base.y", "base.yaw"])] += (0.2, -0.1, 0.3)
+    rng = np.random.default_rng(5)
+    train, held = (true_readings(ur5, dh.workspace_settings(ur5, 40, seed), g) for seed in (1, 2))
+    train, held = (
+        q + rng.standard_normal(q.shape) @ np.linalg.cholesky(S).T for q in (train, held)
+    )
+    result = Calibrator(ur5, fix="auto", Sigma_as=S).fit(train)
+    val = validate(result, held)
+    assert val.baseline == "registration only"
+    bare = held[:, ur5.n_a :] - predict(ur5, held[:, : ur5.n_a], ur5.nominal, jacobians=False).s
+    assert val.nominal_rmse < 0.05 * np.sqrt(np.mean(bare**2)), val.nominal_rmse
+    assert val.rmse < val.nominal_rmse
+
+
 def test_readme_model_file_is_the_built_in(ur5, tmp_path):
     import re
 
