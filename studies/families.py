@@ -16,7 +16,7 @@ l_post). Over the N trials that converged:
 - NEES e^T P^-1 e of the n free parameters (e: estimate - truth, P: the linear covariance at
   the truth), consistent when its mean lies in the 95% band of chi-square(N n) / N;
 - the fit's chi-square (eq. 17) against its K r - n degrees of freedom, band chi-square(N dof) / N
-  (without ``--prior``: the prior's term is not part of it);
+  (not reported with ``--prior``, whose fits also carry the prior's term);
 - per parameter: empirical / predicted std (sampling spread about 1 / sqrt(2 (N - 1))) and the
   bias in predicted-std units (spread about 1 / sqrt(N)).
 
