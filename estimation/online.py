@@ -32,6 +32,7 @@ recognised (``has``) and refused by ``update``.
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 from redcal.estimation import factors
+from redcal.estimation import kernel as compiled_kernel
 from redcal.estimation.errors import CalibrationError, DuplicatePoseError, InputError, StateError
 from redcal.estimation.identifiability import WEAK
 from redcal.estimation.mechanism import Mechanism
@@ -93,6 +95,8 @@ class OnlineCalibrator:
         self.problem = problem
         self.model = model = problem.model
         self.free = problem.free
+        self._free = np.asarray(problem.free, np.intp)  # for indexing (a list index is slower)
+        self._plan: compiled_kernel.Plan | None = None  # the compiled kernel's, once asked for
         self._g0 = problem.geometry
         n = len(self.free)
         if relinearize <= 0:
@@ -139,7 +143,7 @@ class OnlineCalibrator:
         """The stored poses' weights, (K,) (1 where none was given)."""
         return self._w[: self._n]
 
-    def _append(self, q: np.ndarray, w: np.ndarray) -> None:
+    def _append(self, q: np.ndarray, w: np.ndarray | float) -> None:
         if self._n + len(q) > len(self._q):
             size = max(2 * len(self._q), self._n + len(q))
             grown, grown_w = np.empty((size, self._q.shape[1])), np.empty(size)
@@ -152,16 +156,36 @@ class OnlineCalibrator:
     def _key(self, j: int) -> int:
         return gtsam.symbol("g", j)
 
+    def _evaluate(self, q: np.ndarray, g: np.ndarray):
+        """Delta_q (eq. 15-16), H (eq. 20) and the convergence flags of readings q (K, n_q)
+        at g. On the compiled kernel, its plan for this problem is kept (noise model and form
+        do not change) and the kernel is called directly: in a stream of one-pose updates
+        ``redundancy``'s per-call set-up (plan look-up, result records) cost about as much
+        as the kernel itself (measured in the update loop at K = 1e4: 118 us for
+        ``redundancy`` of one pose, 40 us for the kernel call). Same start and results as
+        ``redundancy`` (which runs on the numpy kernel, or where the model's start is
+        computed in Python)."""
+        p = self.problem
+        if compiled_kernel.use_compiled(p.model):
+            if self._plan is None:
+                self._plan = compiled_kernel.plan(p.model, p.Sigma_as, p.form, p.M_c, True)
+            if self._plan.spec.start:
+                res = compiled_kernel.run(self._plan, q, g, None)
+                return res.delta_q, res.H, res.converged
+        red = redundancy(p.model, q, g, p.Sigma_as, p.form, p.M_c)
+        return red.delta_q, red.H, red.converged
+
     def _linearise(self, rows: np.ndarray, x: np.ndarray):
         """Whitened e and J (per pose) of stored poses at free parameters x (vectorised)."""
-        p = self.problem
-        red = redundancy(p.model, self.q[rows], self._g(x), p.Sigma_as, p.form, p.M_c)
-        if not red.converged.all():
-            bad = [self.ids[rows[i]] for i in np.flatnonzero(~red.converged)]
+        delta_q, H, converged = self._evaluate(self._q[rows], self._g(x))
+        if not converged.all():
+            bad = [self.ids[rows[i]] for i in np.flatnonzero(~converged)]
             raise CalibrationError(f"transforms did not converge at poses {', '.join(bad)}")
-        sqrt_w = np.sqrt(self.weights[rows])[:, None]
-        e = (red.delta_q @ self.W.T) * sqrt_w
-        J = factors.left(self.W, red.H[:, :, self.free]) * sqrt_w[:, :, None]
+        sqrt_w = np.sqrt(self._w[rows])[:, None]
+        e = (delta_q @ self.W.T) * sqrt_w
+        J = factors.left(self.W, H[:, :, self._free]) * sqrt_w[:, :, None]
+        if math.isfinite(float(np.vdot(e, e)) + float(np.vdot(J, J))):  # the usual case
+            return e, J  # (BLAS dot products: no floating-point warnings to silence)
         with np.errstate(over="ignore", invalid="ignore"):
             finite = np.isfinite(np.einsum("ki,ki->k", e, e)) & np.isfinite(J).all(axis=(1, 2))
         if not finite.all():  # e.g. a reading of 1e300 mm: its square overflows the summary
@@ -181,16 +205,17 @@ class OnlineCalibrator:
         """Put the poses start..start+n-1 into segments (opening new ones as the current one
         fills up: by pose count or by the time column); returns the rows of each segment.
         Works segment by segment, not pose by pose."""
-        groups: dict[int, np.ndarray] = {}
-        t = np.asarray(self.t[start : start + n], float)
         if not self.segments:
             self._new_segment()
+        if self.drift is None:  # one segment: every pose goes there
+            self.segments[-1].rows.extend(range(start, start + n))
+            return {len(self.segments) - 1: np.arange(start, start + n)}
+        groups: dict[int, np.ndarray] = {}
+        t = np.asarray(self.t[start : start + n], float)
         i = 0
         while i < n:
             seg = self.segments[-1]
-            if self.drift is None:
-                take = n - i
-            elif self.segment_poses is not None:
+            if self.segment_poses is not None:
                 take = self.segment_poses - len(seg.rows)
             else:  # time segments; without times (NaN) every pose stays in this one
                 t0 = self.t[seg.rows[0]] if seg.rows else t[i]
@@ -288,7 +313,7 @@ class OnlineCalibrator:
         """A fresh iSAM2 holding the summary factors of ``summarised`` (first, so that their
         factor indices are the first ones), every segment's variable at its ``x0``, the
         prior on the first segment and the drift links between segments."""
-        self.isam = gtsam.ISAM2(gtsam.ISAM2Params())
+        self.isam = gtsam.ISAM2(_isam_params())
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         for seg in summarised:
             graph.add(self._summary_factor(seg))
@@ -393,10 +418,10 @@ class OnlineCalibrator:
         ``weights``: known per-pose weights, as for ``Calibrator.fit`` (a measurement's ``w``
         column: pose k's reading covariance is Sigma_as / w_k)."""
         q = np.atleast_2d(np.asarray(q, float))
-        if q.shape[1] != self.model.n_q or not np.all(np.isfinite(q)):
+        if q.shape[1] != self.model.n_q or not np.isfinite(q).all():
             raise InputError(f"readings must be finite, of shape (k, {self.model.n_q})")
         w = pose_weights(weights, len(q))
-        start = len(self.q)
+        start = self._n
         ids = (
             [str(start + i) for i in range(len(q))]
             if pose_ids is None
@@ -409,9 +434,9 @@ class OnlineCalibrator:
             raise DuplicatePoseError(
                 f"pose id(s) {', '.join(known or ids)} already folded in (or repeated)"
             )
-        tt = np.full(len(q), np.nan) if t is None else np.atleast_1d(np.asarray(t, float))
-        self.t.extend(tt.tolist())
-        self._append(q, np.ones(len(q)) if w is None else w)
+        tt = [math.nan] * len(q) if t is None else np.asarray(t, float).reshape(-1).tolist()
+        self.t.extend(tt)
+        self._append(q, 1.0 if w is None else w)
         self.ids += ids
         relins = self.relinearizations
         groups = self._assign(start, len(q))
@@ -433,14 +458,17 @@ class OnlineCalibrator:
         if self.isam is None:
             if self._identifiable():
                 self._start()
-        elif len(self.q) >= 4 * self._K_pre:  # coordinates for what is known by now
+        elif self._n >= 4 * self._K_pre:  # coordinates for what is known by now
             self._rebuild()
         else:
             self._guarded(lambda: [self._swap(self.segments[j]) for j in groups], self._settle)
             if self.isam is None:
                 self._rebuild()
         return self._record(
-            ids[-1], None if np.isnan(tt[-1]) else tt[-1], len(ids), self.relinearizations > relins
+            ids[-1],
+            None if math.isnan(tt[-1]) else tt[-1],
+            len(ids),
+            self.relinearizations > relins,
         )
 
     def has(self, pose_id) -> bool:
@@ -471,10 +499,12 @@ class OnlineCalibrator:
 
     def _record(self, pose: str, t, poses: int = 1, relinearised: bool = False) -> dict:
         est, std = self.estimate_free, None
-        if self.isam is not None:
-            std = np.sqrt(np.diag(self.covariance()))
+        if self.isam is not None:  # diag(T C T') without forming it
+            T = self._T
+            C = self.isam.marginalCovariance(self.segments[-1].key)
+            std = np.sqrt(((T @ C) * T).sum(axis=1))
         row = dict(
-            n=len(self.q),
+            n=self._n,
             pose=pose,
             t=None if t is None else float(t),
             segment=len(self.segments) - 1,
@@ -705,6 +735,20 @@ class OnlineCalibrator:
         x0 = [a["estimate"][j].copy() for j in range(len(self.segments))]
         self._precondition(x0[-1])
         self._guarded(lambda: self._build([s for s in self.segments if s.Lam is not None], x0))
+
+
+def _isam_params() -> gtsam.ISAM2Params:
+    """iSAM2's settings for the summary swaps: a removed factor's slot is reused by the next
+    one (``findUnusedFactorSlots``). GTSAM's default appends every new factor and leaves the
+    removed one's slot empty, so the factor graph grows by one slot per update and the
+    update's cost with it (measured, one 10-parameter HessianFactor swapped: 22 us per update
+    over the first 1,000 swaps, 130 us after 20,000; with the slots reused, 17 us flat).
+    Every factor is linear (LinearContainerFactor), so relinearisation is off: redcal
+    re-linearises the summaries itself (``_settle``)."""
+    params = gtsam.ISAM2Params()
+    params.findUnusedFactorSlots = True
+    params.enableRelinearization = False
+    return params
 
 
 _STATE_ARRAYS = ("q", "ids", "t", "segment", "has", "g_lin", "Lam", "eta", "f", "estimate")
