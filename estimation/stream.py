@@ -44,9 +44,13 @@ MAX_BATCH = 256  # lines already waiting are folded in together (a fast stream k
 
 class Checkpoints:
     """When to write the state: every ``every`` poses if given; by default whenever the
-    input is idle (a slow stream: after every pose) and, while poses keep coming, at most
-    every ``min_seconds`` and never more than 1/``share`` of the time spent writing (the
-    state grows with K: a fast stream at large K is not slowed down by its checkpoints)."""
+    input is idle and, while poses keep coming, at most every ``min_seconds``; either way
+    never more than 1/``share`` of the time spent writing. The state holds every reading,
+    so a write costs O(K) (measured, tetra2dof: 6 ms at K = 2e3, 22 ms at 1e4, 50-60 ms at
+    1e5): a slow stream, idle after every pose, once wrote it after every pose, which at
+    K = 1e4 made a pose cost 24 ms instead of 1 ms. Now the poses of the last
+    ``share`` x (one write's time) are what a crash can lose; they are folded in again
+    when the stream is fed again (``has``)."""
 
     def __init__(self, every: int | None = None, min_seconds: float = 1.0, share: float = 20.0):
         if every is not None and every < 1:
@@ -62,7 +66,8 @@ class Checkpoints:
         if self.every is not None:
             return self.pending >= self.every
         waited = time.monotonic() - self.last
-        return idle or waited >= max(self.min_seconds, self.share * self.seconds)
+        budget = self.share * self.seconds
+        return waited >= (budget if idle else max(self.min_seconds, budget))
 
     def write(self, oc: OnlineCalibrator, path: str | Path, extra: dict | None = None) -> None:
         t0 = time.monotonic()

@@ -50,6 +50,10 @@ def test_state_does_not_grow_with_poses(tetra):
     relins = oc.relinearizations
     oc.replay(q[100:])
     assert oc.isam.getFactorsUnsafe().nrFactors() == n_factors  # one summary, swapped
+    # in a reused slot (findUnusedFactorSlots; the new factor goes in before the old one
+    # leaves, so two slots alternate): GTSAM's default appends the new factor and leaves the
+    # old one's slot empty, a graph (and an update cost) growing by one slot per pose
+    assert oc.isam.getFactorsUnsafe().size() <= n_factors + 1
     assert oc.relinearizations - relins <= 4  # about once each time K doubles: O(1) per pose
 
 
@@ -164,3 +168,20 @@ def test_pose_weights_online_as_in_batch(tetra):
     for bad in (0.0, -1.0, np.nan, np.inf, 1e308):
         with pytest.raises(ValueError, match="pose weight"):
             OnlineCalibrator(tetra, fix=["l_post"]).update(q[0], weights=[bad])
+
+
+def test_poses_one_at_a_time_end_where_one_batch_of_them_ends(tetra):
+    """300 one-pose updates (the readings' buffer grown by doubling, the summary swapped
+    in iSAM2 each time) hold every reading in order and finalize to the estimate of the
+    same poses folded in as one batch."""
+    g, S, _, _ = scenario(tetra)
+    q = simulate(tetra, random_settings(tetra, 300, seed=21), g, S, seed=22)
+    oc = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S)
+    for row in q:
+        oc.update(row)
+    assert len(oc._q) >= 300 and len(oc._q) < 2 * 300 + 64
+    np.testing.assert_array_equal(oc.q, q)
+    batch = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S)
+    batch.update(q)
+    a, b = oc.finalize(), batch.finalize()
+    assert np.abs((a.g - b.g)[b.free] / b.bse.to_numpy()).max() < 1e-6

@@ -256,3 +256,58 @@ def test_an_absurd_reading_after_the_start_is_skipped(tetra, tmp_path):
     skipped = [e for e in events if isinstance(e, Skipped)]
     assert [(s.line, s.problem) for s in skipped] == [(2, RowProblem.NO_CONVERGENCE)]
     assert run.folded == 1 and oc.has("last") and not oc.has("x")
+
+
+class _Clock:
+    """A monotonic clock the test moves by hand (no timing in a unit test)."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class _SlowSave:
+    """Stands for an OnlineCalibrator whose state write takes ``cost`` seconds."""
+
+    def __init__(self, clock: _Clock, cost: float) -> None:
+        self.clock, self.cost, self.writes = clock, cost, 0
+
+    def save(self, path, extra=None) -> None:
+        self.clock.now += self.cost
+        self.writes += 1
+
+
+def test_checkpoints_take_at_most_a_share_of_the_time_even_when_idle(monkeypatch):
+    """A write costs O(K): an idle input (a slow stream, idle after every pose) no longer
+    writes after every pose once a write takes long, but within share x its time; while
+    poses keep coming, at most every min_seconds as well."""
+    import redcal.estimation.stream as stream_module
+    from redcal.estimation.stream import Checkpoints
+
+    clock = _Clock()
+    monkeypatch.setattr(stream_module.time, "monotonic", clock)
+    policy = Checkpoints()  # share 20, min_seconds 1
+    assert not policy.due(idle=True)  # nothing folded in yet
+    policy.pending = 1
+    assert policy.due(idle=True)  # the first write: nothing known of its cost
+    oc = _SlowSave(clock, cost=0.05)
+    policy.write(oc, "s.npz")
+    assert policy.pending == 0 and policy.seconds == pytest.approx(0.05)
+    policy.pending = 1
+    clock.now += 0.5
+    assert not policy.due(idle=True)  # 0.5 s < 20 x 0.05 s
+    clock.now += 0.6
+    assert policy.due(idle=True) and policy.due(idle=False)  # 1.1 s > 1 s
+    fast = _SlowSave(clock, cost=0.001)
+    policy.write(fast, "s.npz")
+    policy.pending = 1
+    clock.now += 0.03
+    assert policy.due(idle=True)  # a cheap write: idle means written (0.03 s > 0.02 s)
+    assert not policy.due(idle=False)  # poses coming: at most every second
+    every = Checkpoints(every=3)
+    every.pending = 2
+    assert not every.due(idle=True)
+    every.pending = 3
+    assert every.due(idle=False)
