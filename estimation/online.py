@@ -380,7 +380,7 @@ class OnlineCalibrator:
         parameter (the Mahalanobis distance over sqrt(n)). Adding poses moves the estimate by
         about sqrt(added / K) of this, so re-linearising at 1 happens each time K doubles."""
         d = x - seg.g_lin
-        return float(np.sqrt(max(d @ seg.Lam @ d, 0.0) / len(d)))
+        return math.sqrt(max(float(d @ seg.Lam @ d), 0.0) / len(d))
 
     def _settle(self, max_passes: int = 1, tol: float | None = None, force: bool = False) -> None:
         """Re-linearise the segments that moved more than ``tol`` (default: the threshold)
@@ -483,7 +483,7 @@ class OnlineCalibrator:
             if seg.Lam is None:
                 continue
             d = est.get(seg.key, self._x0) - seg.g_lin
-            total += seg.f - 2.0 * float(seg.eta @ d) + float(d @ seg.Lam @ d)
+            total += seg.f + float(d @ (seg.Lam @ d - 2.0 * seg.eta))
         return total
 
     def _new_segment(self) -> None:
