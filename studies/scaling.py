@@ -26,11 +26,12 @@ pass a time budget), after a warm-up that compiles the model:
   evaluating the poses (cost, linearisation, elimination at a cached evaluation), us/pose;
 - ``joint_gtsam`` / ``joint_scipy``: the full joint problem (redcal.estimation.checks.joint),
   seconds, and the largest difference of its estimate from the batch estimate, in predicted std;
-- ``online``: one single-pose OnlineCalibrator.update after K poses, ms (median over the
-  updates; the occasional re-linearisation of the summary is included in the mean), with
-  the state written at the command line's default rate (``online_nockpt``: without), and
-  the parts of an update timed alone (linearisation of the pose, iSAM2 update, covariance,
-  one state write);
+- ``online``: one single-pose OnlineCalibrator.update after K poses streamed one at a time,
+  ms (median and p90 over the updates, the kernels alternated pose by pose: both side by
+  side with their ratio; the occasional re-linearisation of the summary is in the mean),
+  with the state written at the command line's default rate (``online_nockpt``: without),
+  and the parts of an update timed alone (linearisation of the pose, iSAM2 update,
+  covariance, one state write);
 - ``stream``: K lines end to end through ``redcal online - --jsonl --state``, poses/s.
 
 The URDF case (``bench_urdf``): the Panda of example-robot-data (``pip install -e '.[test]'``;
@@ -286,12 +287,19 @@ def bench_joint(data: Data, K: int, repeats: int, solver, batch: dict) -> dict:
 
 
 def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
-    """Single-pose updates after the first K poses (folded in as one batch); with
-    ``checkpoint``, the state is written as ``redcal online --state`` does by default on a
-    fast stream (Checkpoints: at most every ~1 s and at most 1/20 of the time), and that
-    write is part of the update's time. Also the parts of an update, timed on their own:
-    the pose's linearisation (forward transform, Delta_q, H), one iSAM2 update (summary
-    swap plus the estimate read), the marginal covariance, and one state write."""
+    """Single-pose updates after K poses streamed one at a time (untimed, compiled kernel
+    where it can be had), then ONLINE_UPDATES more, timed, alternating the kernels of
+    ``_kernels`` pose by pose (REDCAL_KERNEL; one calibrator: both kernels give the same
+    state, and see the same load and the same K). Each update is timed with the estimate
+    and its std it returns; with ``checkpoint``, the state is written as ``redcal online
+    --state`` does by default on a fast stream (Checkpoints: at most every ~1 s and at most
+    1/20 of the time), and that write is part of the update's time. The row is the
+    compiled kernel's (numpy's where it cannot be had): median, p90, mean, max, with both
+    kernels' medians and p90 and the ratio (``*_us_per_pose``: us per one-pose update).
+    Also the parts of an update, timed on their own: the pose's linearisation as the update
+    calls the kernel (forward transform, Delta_q, H; ``linearise_numpy``: ``redundancy`` on
+    the numpy kernel), one iSAM2 update (summary swap plus the estimate read), the marginal
+    covariance, and one state write."""
     import tempfile
 
     try:
@@ -299,32 +307,50 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
         from redcal.estimation.stream import Checkpoints
     except ImportError:
         return None
+    kernels = _kernels(data.model)
+    before_env = os.environ.get("REDCAL_KERNEL")
     oc = OnlineCalibrator(data.model, fix=FIX, Sigma_as=data.Sigma)
-    oc.update(data.q[:K])  # the first K poses in one batch
-    before = oc.relinearizations
-    policy = Checkpoints()
-    with tempfile.TemporaryDirectory() as tmp:
-        state = Path(tmp) / "state.npz"
-        times, writes = [], 0
-        for i in range(ONLINE_UPDATES):
-            t = time.perf_counter()
-            oc.update(data.q[K + i])
-            policy.pending += 1
-            if checkpoint and policy.due(idle=False):
-                policy.write(oc, state)
-                writes += 1
-            times.append(time.perf_counter() - t)
-        save_s = []
-        for _ in range(3):
-            t = time.perf_counter()
-            oc.save(state)
-            save_s.append(time.perf_counter() - t)
-    times = np.array(times)
+    try:
+        os.environ["REDCAL_KERNEL"] = kernels[-1]
+        t0 = time.perf_counter()
+        for i in range(K):
+            oc.update(data.q[i])
+        stream_s = time.perf_counter() - t0
+        before = oc.relinearizations
+        policy = Checkpoints()
+        times: dict[str, list[float]] = {k: [] for k in kernels}
+        with tempfile.TemporaryDirectory() as tmp:
+            state = Path(tmp) / "state.npz"
+            writes = 0
+            for i in range(ONLINE_UPDATES):
+                k = kernels[i % len(kernels)]
+                os.environ["REDCAL_KERNEL"] = k
+                t = time.perf_counter()
+                oc.update(data.q[K + i])
+                policy.pending += 1
+                if checkpoint and policy.due(idle=False):
+                    policy.write(oc, state)
+                    writes += 1
+                times[k].append(time.perf_counter() - t)
+            save_s = []
+            for _ in range(3):
+                t = time.perf_counter()
+                oc.save(state)
+                save_s.append(time.perf_counter() - t)
+    finally:
+        if before_env is None:
+            os.environ.pop("REDCAL_KERNEL", None)
+        else:
+            os.environ["REDCAL_KERNEL"] = before_env
+    med = {k: float(np.median(v)) for k, v in times.items()}
+    p90 = {k: float(np.percentile(v, 90)) for k, v in times.items()}
+    main = kernels[-1]
+    main_t = np.array(times[main])
     seg = oc.segments[-1]
     x = oc.estimate
     one = data.q[K : K + 50]
     parts = dict(
-        linearise=lambda i: redundancy(data.model, one[i : i + 1], x, data.Sigma),
+        linearise=lambda i: oc._evaluate(one[i : i + 1], x),  # as the update calls the kernel
         linearise_numpy=lambda i: redundancy(
             data.model, one[i : i + 1], x, data.Sigma, kernel="numpy"
         ),
@@ -339,19 +365,29 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
             fn(i)
             ts.append(time.perf_counter() - t)
         breakdown[f"{name}_ms"] = 1e3 * float(np.median(ts))
-    return dict(
-        median_s=float(np.median(times)),
-        min_s=float(times.min()),
-        mean_s=float(times.mean()),
-        max_s=float(times.max()),
-        repeats=len(times),
-        ms_per_update=1e3 * float(np.median(times)),
+    row = dict(
+        median_s=med[main],
+        min_s=float(main_t.min()),
+        mean_s=float(main_t.mean()),
+        max_s=float(main_t.max()),
+        repeats=len(main_t),
+        ms_per_update=1e3 * med[main],
+        p90_ms=1e3 * p90[main],
+        kernel=main,
+        numpy_us_per_pose=1e6 * med["numpy"],
+        numpy_p90_us=1e6 * p90["numpy"],
+        streamed_us_per_pose=1e6 * stream_s / K,
         relinearizations=int(oc.relinearizations - before),
         checkpoint=checkpoint,
         checkpoints=writes,
         save_ms=1e3 * float(np.median(save_s)),
         **breakdown,
     )
+    if main == "compiled":
+        row["compiled_us_per_pose"] = 1e6 * med["compiled"]
+        row["compiled_p90_us"] = 1e6 * p90["compiled"]
+        row["kernel_speedup"] = med["numpy"] / med["compiled"]
+    return row
 
 
 def bench_stream(data: Data, K: int) -> dict:
