@@ -198,7 +198,7 @@ class OnlineCalibrator:
 
     def _g(self, x: np.ndarray) -> np.ndarray:
         g = self._g0.copy()
-        g[self.free] = x
+        g[self._free] = x
         return g
 
     def _assign(self, start: int, n: int) -> dict[int, np.ndarray]:
@@ -362,7 +362,7 @@ class OnlineCalibrator:
         graph = gtsam.NonlinearFactorGraph()
         graph.add(self._summary_factor(seg))
         remove = [] if seg.factor_index is None else [seg.factor_index]
-        res = self._isam_update(graph, gtsam.Values(), remove)
+        res = self._isam_update(graph, _NO_VALUES, remove)
         seg.factor_index = res.getNewFactorsIndices()[0]
 
     def _isam_update(self, graph, values, remove=()) -> gtsam.ISAM2Result:
@@ -735,6 +735,9 @@ class OnlineCalibrator:
         x0 = [a["estimate"][j].copy() for j in range(len(self.segments))]
         self._precondition(x0[-1])
         self._guarded(lambda: self._build([s for s in self.segments if s.Lam is not None], x0))
+
+
+_NO_VALUES = gtsam.Values()  # no new variables (iSAM2 takes the values by const reference)
 
 
 def _isam_params() -> gtsam.ISAM2Params:
