@@ -1,11 +1,13 @@
-"""The user's private cache: files derived from inputs (a URDF's parsed chain), kept between
+"""The user's private cache: files derived from inputs (a URDF's parsed chain, folder ``urdf``;
+a sympy-defined model's names, values and generated code, folder ``models``), kept between
 runs so that a second run of the same model skips the work, keyed by a hash of everything the
 file depends on and redcal's version.
 
 The folder is ``$XDG_CACHE_HOME/redcal/<name>`` (else ``~/.cache/redcal/<name>``), made 0700
-and used only while it is the user's own and nobody else can write it: a cache entry is read
-back as data (JSON), never run, yet a folder others could write could still feed a run a
-wrong geometry. Entries are written atomically; a stale or unreadable entry is a miss.
+and used only while it is the user's own and nobody else can write it: a folder others could
+write could feed a run a wrong geometry, and a model entry holds the numpy code sympy
+generated for the model, which is run. Entries are JSON, written atomically; a stale or
+unreadable entry is a miss.
 """
 
 from __future__ import annotations

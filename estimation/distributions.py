@@ -5,12 +5,13 @@ without importing scipy.stats, which costs a command ~0.6-1 s of start-up."""
 from __future__ import annotations
 
 import numpy as np
-from scipy import special
 
 
 def chi2_ppf(q: float | np.ndarray, df: float | np.ndarray) -> np.ndarray:
     """Quantile of the chi-square distribution with ``df`` degrees of freedom (nan where
     df <= 0 or q is outside [0, 1]), as ``scipy.stats.chi2.ppf``."""
+    from scipy import special  # imported where a quantile is asked for (~0.07 s)
+
     q, df = np.broadcast_arrays(np.asarray(q, float), np.asarray(df, float))
     with np.errstate(invalid="ignore"):
         out = 2.0 * special.gammaincinv(df / 2.0, q)
@@ -20,6 +21,8 @@ def chi2_ppf(q: float | np.ndarray, df: float | np.ndarray) -> np.ndarray:
 def chi2_isf(q: float | np.ndarray, df: float | np.ndarray) -> np.ndarray:
     """The x with P(X > x) = q (nan where df <= 0 or q is outside [0, 1]), as
     ``scipy.stats.chi2.isf``: accurate for small tails, where 1 - q would lose digits."""
+    from scipy import special  # imported where a quantile is asked for (~0.07 s)
+
     q, df = np.broadcast_arrays(np.asarray(q, float), np.asarray(df, float))
     with np.errstate(invalid="ignore"):
         out = 2.0 * special.gammainccinv(df / 2.0, q)
@@ -29,6 +32,8 @@ def chi2_isf(q: float | np.ndarray, df: float | np.ndarray) -> np.ndarray:
 def chi2_sf(x: float | np.ndarray, df: float | np.ndarray) -> np.ndarray:
     """Upper tail P(X > x) of the chi-square distribution (nan where df <= 0), as
     ``scipy.stats.chi2.sf``."""
+    from scipy import special  # imported where a quantile is asked for (~0.07 s)
+
     x, df = np.broadcast_arrays(np.asarray(x, float), np.asarray(df, float))
     with np.errstate(invalid="ignore"):
         out = special.chdtrc(df, np.maximum(x, 0.0))
@@ -37,5 +42,7 @@ def chi2_sf(x: float | np.ndarray, df: float | np.ndarray) -> np.ndarray:
 
 def norm_ppf(q: float | np.ndarray) -> np.ndarray:
     """Quantile of the standard normal distribution, as ``scipy.stats.norm.ppf``."""
+    from scipy import special  # imported where a quantile is asked for (~0.07 s)
+
     q = np.asarray(q, float)
     return np.where((q >= 0) & (q <= 1), special.ndtri(q), np.nan)[()]

@@ -136,13 +136,11 @@ def _compiles(model: Mechanism) -> str:
 
 
 def _unsupported(model: Mechanism) -> str:
-    from sympy.core.function import AppliedUndef
-
     if _chain(model) is not None:
         n_pts = len(model.kinematics.tool0)
         if (model.n_s, n_pts) != ((6, 1) if model.measure == "pose" else (3 * n_pts, n_pts)):
             return f"URDF chain {model.name} names {model.n_s} sensors for its measurement"
-    elif model.f_c.atoms(AppliedUndef) or model.f_s.atoms(AppliedUndef):
+    elif model.undefined_functions():
         return f"model {model.name} evaluates its blocks numerically (f_c, f_s not closed-form)"
     if model.n_fc < model.n_a + model.n_c:
         return f"model {model.name} has fewer loop closures than joints"
@@ -218,14 +216,8 @@ def cache_dir() -> Path | None:
 def _cache_key(model: Mechanism) -> str:
     import symengine as se
 
-    # what the blocks are a function of: the arguments and f_c, f_s (not the cached
-    # fingerprint, which dataclasses.replace carries over to a changed model)
-    import sympy as sp
-
-    definition = "|".join(sp.srepr(e) for e in (model.p, model.q_a, model.q_c, model.g))
-    definition += f"|{sp.srepr(model.f_c)}|{sp.srepr(model.f_s)}"
     versions = f"symengine {se.__version__}|python {platform.python_version()}"
-    text = f"{definition}|{_cpu()}|{versions}|{_code()}"
+    text = f"{model.block_definition()}|{_cpu()}|{versions}|{_code()}"
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -311,7 +303,7 @@ def _chain_blocks(model: Mechanism, kin) -> Blocks:
     tool_idx = np.array([cols(idx) for idx in kin.tool], np.intc).reshape(-1, 3)
     tool0 = np.ascontiguousarray(kin.tool0, float)
     arrays = (ints, dbl, tool_idx, tool0)
-    n = (len(kin.elements), len(tool0), model.n_a, len(model.g))
+    n = (len(kin.elements), len(tool0), model.n_a, model.n_g)
     pose = int(model.measure == "pose")
     chains = [_Chain(*n, which, pose, *(a.ctypes.data for a in arrays)) for which in (0, 1)]
     fn = ctypes.cast(_library().chain, ctypes.c_void_p).value
@@ -401,7 +393,7 @@ def plan(
         model.n_c,
         n_s,
         n_fc,
-        len(model.g),
+        model.n_g,
         int(ml),
         int(M_c is not None),
         int(jacobians),
@@ -501,8 +493,8 @@ def solve(
     if form not in FORMS:
         raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
     g = np.asarray(g, float)
-    if g.shape[-1] != len(model.g) or g.ndim > 2 or (g.ndim == 2 and len(g) != len(q)):
-        raise ValueError(f"g has shape {g.shape}, model {model.name} has {len(model.g)} entries")
+    if g.shape[-1] != model.n_g or g.ndim > 2 or (g.ndim == 2 and len(g) != len(q)):
+        raise ValueError(f"g has shape {g.shape}, model {model.name} has {model.n_g} entries")
     pl = plan(model, Sigma_as, form, M_c, jacobians)
     if x0 is None and not pl.spec.start:  # the model's pose_start, in Python
         q_a = q[:, : model.n_a]

@@ -52,45 +52,114 @@ class Compiled:
     param: Callable  # (p, q_a, q_c, g) -> L_c, L_s
 
 
-def _compile(
-    args: Sequence[sp.Symbol], blocks: Sequence[sp.Matrix]
-) -> Callable[..., list[np.ndarray]]:
+class Evaluator:
+    """Vectorised evaluator of a list of matrices (blocks of eq. 1-2) over poses, from code
+    sympy's ``lambdify`` generated (common subexpressions shared), held as data (``spec``:
+    the source, where each name it uses comes from, the constant entries, the shapes), so
+    that a model cache can store it and make it again without sympy. The scalar (math
+    module) code for one pose is generated where first needed (``lambdify``: module ->
+    code) unless the spec holds it."""
+
+    def __init__(self, spec: dict, lambdify: Callable[[str], dict] | None = None) -> None:
+        self.spec = spec
+        self._lambdify = lambdify
+        self._template = np.array(spec["template"], float)
+        self._varying = list(spec["varying"])
+        self._functions: dict[str, Callable] = {}
+
+    def code(self, module: str) -> dict:
+        """The generated code for ``module`` (numpy or math), generated now if not yet."""
+        if module not in self.spec["code"]:
+            if self._lambdify is None:
+                raise RuntimeError(f"no {module} code in this evaluator's spec")
+            self.spec["code"][module] = self._lambdify(module)
+        return self.spec["code"][module]
+
+    def function(self, module: str) -> Callable:
+        if module not in self._functions:
+            self._functions[module] = _function(self.code(module))
+        return self._functions[module]
+
+    def __call__(self, columns: list, K: int) -> list[np.ndarray]:
+        """``columns``: one array (K,) or scalar per argument; plain floats for K = 1 (the
+        same code on floats, math module: one pose costs ~10x less)."""
+        varying = self._varying
+        if K == 1:
+            stacked = self._template.copy()[None, :]
+            try:
+                stacked[0, varying] = self.function("math")(*columns)
+            except (ValueError, OverflowError, ZeroDivisionError):  # math raises, numpy: nan
+                stacked[0, varying] = np.nan
+        else:
+            stacked = np.repeat(self._template[None, :], K, axis=0)  # constant entries, once
+            for j, e in zip(varying, self.function("numpy")(*columns), strict=True):
+                stacked[:, j] = e
+        out, start = [], 0
+        for rows, cols in self.spec["shapes"]:
+            out.append(stacked[:, start : start + rows * cols].reshape(K, rows, cols))
+            start += rows * cols
+        return out
+
+
+def _generated(fn: Callable) -> dict:
+    """A lambdified function as data: its source and, per global name it uses, the module
+    (numpy, math, functools, builtins) that name is taken from; TypeError where a name
+    comes from elsewhere (then it cannot be made again from the data)."""
+    import builtins
+    import functools
+    import inspect
+    import math
+
+    names = {}
+    for name in fn.__code__.co_names:
+        if name not in fn.__globals__:
+            continue  # an attribute, or a builtin (found again without help)
+        value = fn.__globals__[name]
+        module = next(
+            (m for m in (np, math, functools, builtins) if getattr(m, name, None) is value),
+            None,
+        )
+        if module is None:
+            raise TypeError(f"generated code uses {name!r}, not from numpy or math")
+        names[name] = module.__name__
+    return dict(source=inspect.getsource(fn), names=names, function=fn.__name__)
+
+
+def _function(code: dict) -> Callable:
+    """The function of ``_generated`` data, made again: its source run in a namespace of
+    the names it uses, taken from the modules recorded."""
+    import importlib
+
+    if "callable" in code:
+        return code["callable"]
+    namespace = {n: getattr(importlib.import_module(m), n) for n, m in code["names"].items()}
+    exec(compile(code["source"], f"<redcal generated {code['function']}>", "exec"), namespace)
+    return namespace[code["function"]]
+
+
+def _compile(args: Sequence[sp.Symbol], blocks: Sequence[sp.Matrix]) -> Evaluator:
     """Lambdify a list of matrices with common subexpressions shared, broadcast over poses."""
     import sympy as sp
 
     flat = [sp.sympify(e) for b in blocks for e in b]
     varying = [j for j, e in enumerate(flat) if not e.is_number]
-    template = np.array([float(e) if e.is_number else 0.0 for e in flat])
     exprs = [flat[j] for j in varying]
-    fn = sp.lambdify(list(args), exprs, modules="numpy", cse=True)
-    scalar: list = []  # the same code on floats (math module): one pose costs ~10x less
-    shapes = [b.shape for b in blocks]
 
-    def evaluate(columns: list, K: int) -> list[np.ndarray]:
-        """``columns``: one array (K,) or scalar per argument; plain floats for K = 1."""
-        if K == 1:
-            if not scalar:
-                scalar.append(sp.lambdify(list(args), exprs, modules="math", cse=True))
-            stacked = template.copy()[None, :]
-            try:
-                stacked[0, varying] = scalar[0](*columns)
-            except (
-                ValueError,
-                OverflowError,
-                ZeroDivisionError,
-            ):  # math raises where numpy gives nan
-                stacked[0, varying] = np.nan
-        else:
-            stacked = np.repeat(template[None, :], K, axis=0)  # constant entries, once
-            for j, e in zip(varying, fn(*columns), strict=True):
-                stacked[:, j] = e
-        out, start = [], 0
-        for rows, cols in shapes:
-            out.append(stacked[:, start : start + rows * cols].reshape(K, rows, cols))
-            start += rows * cols
-        return out
+    def lambdify(module: str) -> dict:
+        fn = sp.lambdify(list(args), exprs, modules=module, cse=True)
+        try:
+            return _generated(fn)
+        except (TypeError, OSError):  # not data: kept as the function itself
+            return dict(function=fn.__name__, callable=fn)
 
-    return evaluate
+    spec = dict(
+        template=[float(e) if e.is_number else 0.0 for e in flat],
+        varying=varying,
+        shapes=[list(b.shape) for b in blocks],
+        code={},
+    )
+    spec["code"]["numpy"] = lambdify("numpy")
+    return Evaluator(spec, lambdify)
 
 
 @dataclass
@@ -171,20 +240,12 @@ class Mechanism:
         self.actuator_limits = np.asarray(self.actuator_limits, float).reshape(-1, 2)
         self.p0 = np.asarray(self.p0, float)
         self.q_c0 = np.asarray(self.q_c0, float)
-        sizes = {
-            "p": (len(self.p), self.p0.size),
-            "q_c": (len(self.q_c), self.q_c0.size),
-            "q_a": (len(self.q_a), len(self.actuator_names)),
-            "g": (len(self.g), len(self.parameters)),
-            "f_s": (self.f_s.shape[0], len(self.sensor_names)),
-            "actuator_ranges": (len(self.q_a), self.actuator_ranges.shape[0]),
-        }
-        for what, (a, b) in sizes.items():
-            if a != b:
-                raise InputError(f"mechanism {self.name}: {what} sizes disagree ({a} vs {b})")
-        free = self.f_s.free_symbols - set(self.p) - set(self.g)
-        if free:
-            raise InputError(f"mechanism {self.name}: f_s depends on {sorted(map(str, free))}")
+        self._check_equations()
+        if self.actuator_ranges.shape[0] != self.n_a:
+            raise InputError(
+                f"mechanism {self.name}: actuator_ranges sizes disagree "
+                f"({self.n_a} vs {self.actuator_ranges.shape[0]})"
+            )
         if self.reading_units is not None and len(self.reading_units) != len(self.reading_names):
             raise InputError(
                 f"mechanism {self.name}: reading_units names {len(self.reading_units)} units "
@@ -212,22 +273,43 @@ class Mechanism:
         if self.dof < 1:
             raise InputError(f"mechanism {self.name}: loop closure leaves {self.dof} DoF")
 
+    def _check_equations(self) -> None:
+        """The symbols and expressions agree with the names and start values (sizes), and
+        f_s depends on p and g only (eq. 1)."""
+        sizes = {
+            "p": (len(self.p), self.p0.size),
+            "q_c": (len(self.q_c), self.q_c0.size),
+            "q_a": (len(self.q_a), len(self.actuator_names)),
+            "g": (len(self.g), len(self.parameters)),
+            "f_s": (self.f_s.shape[0], len(self.sensor_names)),
+        }
+        for what, (a, b) in sizes.items():
+            if a != b:
+                raise InputError(f"mechanism {self.name}: {what} sizes disagree ({a} vs {b})")
+        free = self.f_s.free_symbols - set(self.p) - set(self.g)
+        if free:
+            raise InputError(f"mechanism {self.name}: f_s depends on {sorted(map(str, free))}")
+
     # sizes -------------------------------------------------------------------------
     @property
     def n_p(self) -> int:
-        return len(self.p)
+        return self.p0.size
 
     @property
     def n_a(self) -> int:
-        return len(self.q_a)
+        return len(self.actuator_names)
 
     @property
     def n_c(self) -> int:
-        return len(self.q_c)
+        return self.q_c0.size
 
     @property
     def n_s(self) -> int:
-        return self.f_s.shape[0]
+        return len(self.sensor_names)
+
+    @property
+    def n_g(self) -> int:
+        return len(self.parameters)
 
     @property
     def n_fc(self) -> int:
@@ -318,6 +400,21 @@ class Mechanism:
             self._fingerprint = hashlib.sha256("\n".join(parts).encode()).hexdigest()
         return self._fingerprint
 
+    def block_definition(self) -> str:
+        """What the blocks of eq. 1-2 are a function of, as text: the arguments (p, q_a,
+        q_c, g) and f_c, f_s (the compiled kernel's cache key; not ``fingerprint``, which a
+        changed copy of a model may carry over)."""
+        import sympy as sp
+
+        definition = "|".join(sp.srepr(e) for e in (self.p, self.q_a, self.q_c, self.g))
+        return definition + f"|{sp.srepr(self.f_c)}|{sp.srepr(self.f_s)}"
+
+    def undefined_functions(self) -> bool:
+        """Whether f_c or f_s holds undefined functions (blocks evaluated numerically)."""
+        from sympy.core.function import AppliedUndef
+
+        return bool(self.f_c.atoms(AppliedUndef) or self.f_s.atoms(AppliedUndef))
+
     # compiled model (eq. 1-2) ------------------------------------------------------
     def symbolic_blocks(self) -> tuple[tuple[sp.Symbol, ...], list[sp.Matrix], list[sp.Matrix]]:
         """The arguments (p, q_a, q_c, g) and the blocks of eq. 1-2 as sympy matrices: CORE
@@ -353,9 +450,9 @@ class Mechanism:
         p, q_a, q_c = (np.atleast_2d(np.asarray(v, float)) for v in (p, q_a, q_c))
         K = p.shape[0]
         g = np.asarray(g, float)
-        if g.shape[-1] != len(self.g):
-            raise InputError(f"g has {g.shape[-1]} entries, model {self.name} has {len(self.g)}")
-        if K == 1 and g.size == len(self.g):  # one pose: plain floats, as the scalar code takes
+        if g.shape[-1] != self.n_g:
+            raise InputError(f"g has {g.shape[-1]} entries, model {self.name} has {self.n_g}")
+        if K == 1 and g.size == self.n_g:  # one pose: plain floats, as the scalar code takes
             return [*p.ravel().tolist(), *q_a.ravel().tolist(), *q_c.ravel().tolist()] + (
                 g.ravel().tolist()
             ), 1
@@ -386,11 +483,11 @@ class Mechanism:
 
     def evaluate_tool(self, p, g) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tool point t(p, g) (K, n_t) and its Jacobians dt/dp, dt/dg (K, n_t, .)."""
-        if self.tool is None:
-            raise InputError(f"model {self.name} declares no tool point")
         if self._tool is None:
             import sympy as sp
 
+            if self.tool is None:
+                raise InputError(f"model {self.name} declares no tool point")
             t = self.tool
             blocks = [t, t.jacobian(sp.Matrix(self.p)), t.jacobian(sp.Matrix(self.g))]
             self._tool = _compile((*self.p, *self.q_a, *self.q_c, *self.g), blocks)
@@ -414,3 +511,167 @@ class Mechanism:
         if values:
             g[self.index(list(values))] = list(values.values())
         return g
+
+
+# the model cache's entries ------------------------------------------------------------------
+SYMBOLIC = ("p", "q_a", "q_c", "g", "f_c", "f_s", "tool")  # sympy fields, made on first use
+DATA = (  # the fields a cache entry holds as they are (JSON)
+    "name",
+    "actuator_names",
+    "sensor_names",
+    "description",
+    "scenario",
+    "length_unit",
+    "reading_units",
+    "groups",
+    "tracked_points",
+    "spec",
+    "parameter_sets",
+)
+CALLABLES = ("gauges", "start", "pose_start")  # functions of g or q: not data
+
+
+def cache_entry(model: Mechanism) -> dict | None:
+    """What ``cached_mechanism`` needs of ``model`` as JSON data: the names, sizes, nominal
+    values, tolerances, reference scenario, fingerprint, the kernel's key text and the
+    generated code of the blocks of eq. 1-2 (numpy and math) and of the tool point. None
+    where the model holds what data cannot carry: functions (gauges, start, pose_start),
+    a subclass's own evaluation, or generated code using names not from numpy or math."""
+    if type(model) is not Mechanism or any(getattr(model, c) is not None for c in CALLABLES):
+        return None
+    evaluators = {"core": model.compiled.core, "param": model.compiled.param}
+    if model.tool is not None:
+        model.evaluate_tool(model.p0[None, :], model.nominal)  # makes model._tool
+        evaluators["tool"] = model._tool
+    specs = {}
+    for key, ev in evaluators.items():
+        for module in ("numpy", "math"):
+            if "callable" in ev.code(module):
+                return None
+        specs[key] = ev.spec
+    return dict(
+        fields={k: _data(getattr(model, k)) for k in DATA},
+        parameters=[
+            dict(
+                name=q.name,
+                nominal=q.nominal,
+                unit=q.unit,
+                tolerance=q.tolerance,
+                description=q.description,
+                extra=q.extra,
+            )
+            for q in model.parameters
+        ],
+        arrays={
+            k: getattr(model, k).tolist()
+            for k in ("actuator_ranges", "actuator_limits", "p0", "q_c0")
+        },
+        n_fc=model.n_fc,
+        fingerprint=model.fingerprint,
+        definition=model.block_definition(),
+        undefined=model.undefined_functions(),
+        evaluators=specs,
+    )
+
+
+def _data(value: object) -> object:
+    """``value`` (a scenario: dicts, lists, numbers, arrays) as JSON data, an array tagged
+    (``_value`` makes it again)."""
+    if isinstance(value, np.ndarray):
+        return {"ndarray": value.tolist(), "dtype": value.dtype.str}
+    if isinstance(value, dict):
+        return {k: _data(v) for k, v in value.items()}
+    return value
+
+
+def _value(data: object) -> object:
+    if isinstance(data, dict) and set(data) == {"ndarray", "dtype"}:
+        return np.array(data["ndarray"], dtype=data["dtype"])
+    if isinstance(data, dict):
+        return {k: _value(v) for k, v in data.items()}
+    return data
+
+
+def _tuples(value: dict | None) -> dict | None:
+    return None if value is None else {k: tuple(v) for k, v in value.items()}
+
+
+def cached_mechanism(entry: dict, rebuild: Callable[[], Mechanism]) -> CachedMechanism:
+    """The Mechanism of a cache entry (``cache_entry``), its generated code made into
+    functions at once (so that a damaged entry fails here, not in a fit); ``rebuild``
+    builds the model anew (with sympy) where its symbolic fields are asked for."""
+    f = entry["fields"]
+    model = CachedMechanism(
+        name=f["name"],
+        p=None,
+        q_a=None,
+        q_c=None,
+        parameters=tuple(Parameter(**q) for q in entry["parameters"]),
+        g=None,
+        f_c=None,
+        f_s=None,
+        actuator_names=tuple(f["actuator_names"]),
+        sensor_names=tuple(f["sensor_names"]),
+        **entry["arrays"],
+        description=f["description"],
+        scenario=_value(f["scenario"]),
+        length_unit=f["length_unit"],
+        reading_units=None if f["reading_units"] is None else tuple(f["reading_units"]),
+        groups=_tuples(f["groups"]),
+        tracked_points=_tuples(f["tracked_points"]),
+        spec=f["spec"],
+        parameter_sets=_tuples(f["parameter_sets"]),
+        rebuild=rebuild,
+        entry=entry,
+    )
+    for ev in (model._compiled.core, model._compiled.param, model._tool):
+        if ev is not None:
+            ev.function("numpy"), ev.function("math")
+    return model
+
+
+@dataclass
+class CachedMechanism(Mechanism):
+    """A Mechanism from the model cache (``cached_mechanism``), made without sympy: its
+    names, sizes, nominal values, tolerances and the numeric evaluators of eq. 1-2 (and of
+    the tool point) come from the entry, so a run that evaluates the model numerically
+    gives the numbers the freshly built model gives (the same generated code). The sympy
+    fields (``SYMBOLIC``) are those of ``rebuild()``, the model built anew where they are
+    first asked for (a symbolic output, a sensor subset, a kernel cache miss)."""
+
+    rebuild: Callable[[], Mechanism] | None = field(default=None, repr=False, compare=False)
+    entry: dict | None = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        for name in SYMBOLIC:  # made on first use (__getattr__)
+            self.__dict__.pop(name, None)
+        super().__post_init__()
+        evaluators = self.entry["evaluators"]
+        self._fingerprint = self.entry["fingerprint"]
+        self._compiled = Compiled(Evaluator(evaluators["core"]), Evaluator(evaluators["param"]))
+        if "tool" in evaluators:
+            self._tool = Evaluator(evaluators["tool"])
+
+    def __getattr__(self, name: str):
+        """The symbolic fields (SYMBOLIC), from the model built anew; called only where an
+        attribute is not found (so never again for them once made)."""
+        if name not in SYMBOLIC or "rebuild" not in self.__dict__:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        model = self.rebuild()
+        if model.fingerprint != self.fingerprint:  # the cache's key missed a change
+            raise RuntimeError(f"model {self.name}: the cached model is not the model built")
+        self.__dict__.update({k: getattr(model, k) for k in SYMBOLIC})
+        return self.__dict__[name]
+
+    def _check_equations(self) -> None:
+        """Checked where the entry was made."""
+
+    @property
+    def n_fc(self) -> int:
+        return self.entry["n_fc"]
+
+    def block_definition(self) -> str:
+        return self.entry["definition"]
+
+    def undefined_functions(self) -> bool:
+        return self.entry["undefined"]

@@ -207,11 +207,18 @@ class CalibrationResult:
     def table(self, truth: np.ndarray | None = None) -> pd.DataFrame:
         import pandas as pd
 
+        return pd.DataFrame(self._rows(truth))
+
+    def _rows(self, truth: np.ndarray | None = None) -> list[dict]:
+        """The rows of ``table`` (the summary prints them without pandas): per parameter
+        its estimate, std and 95% interval (``conf_int``)."""
+        from redcal.estimation.distributions import norm_ppf
+
         m = self.model
         rows = []
-        cov = self.covariance
+        std = np.sqrt(np.diag(self.covariance))
+        z = norm_ppf(1 - 0.05 / 2)
         pos = {j: k for k, j in enumerate(self.free)}
-        ci = self.conf_int()
         for i, par in enumerate(m.parameters):
             if par.extra and i not in pos:
                 continue
@@ -221,19 +228,18 @@ class CalibrationResult:
                 "unit": par.unit,
                 "nominal": par.nominal,
                 "estimate": self.g[i],
-                "std": np.sqrt(cov[pos[i], pos[i]]) if free else 0.0,
-                "ci_lower": ci["lower"][par.name] if free else np.nan,
-                "ci_upper": ci["upper"][par.name] if free else np.nan,
+                "std": std[pos[i]] if free else 0.0,
+                "ci_lower": self.g[i] - z * std[pos[i]] if free else np.nan,
+                "ci_upper": self.g[i] + z * std[pos[i]] if free else np.nan,
                 "free": free,
             }
             if truth is not None:
                 row["true"] = truth[i]
                 row["error"] = self.g[i] - truth[i]
             rows.append(row)
-        return pd.DataFrame(rows)
+        return rows
 
     def summary(self, truth: np.ndarray | None = None) -> str:
-        t = self.table(truth)
         head = (
             f"redcal calibration of {self.model.name}  ({self.method}, form {self.form}"
             + (f", prior {self.prior}" if self.prior else "")
@@ -248,7 +254,7 @@ class CalibrationResult:
             else "estimate       std [unit]   95% CI"
         )
         lines.append(cols)
-        for _, r in t.iterrows():
+        for r in self._rows(truth):
             fixed = "" if r["free"] else "  (fixed)"
             if truth is not None:
                 ratio = r["error"] / r["std"] if r["free"] and r["std"] > 0 else float("nan")
@@ -371,7 +377,7 @@ class CalibrationResult:
             parameters=params,
             free=self.names,
             covariance=cov.tolist(),
-            correlation=self.correlation().to_numpy().tolist(),
+            correlation=(cov / np.outer(std, std)).tolist(),  # correlation(), without pandas
             chi2=self.chi2,
             dof=self.dof,
             pvalue=self.pvalue if np.isfinite(self.pvalue) else None,

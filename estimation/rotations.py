@@ -12,10 +12,12 @@ eq. 2 (the rotation vector's Jacobian in the tip-pose readings of a chain). Wher
 from __future__ import annotations
 
 import warnings
+from typing import TYPE_CHECKING
 
 import numpy as np
-import sympy as sp
-from scipy.spatial.transform import Rotation
+
+if TYPE_CHECKING:  # sympy for the symbolic models only, imported where they are built
+    import sympy as sp
 
 
 def rpy_matrix(rpy: np.ndarray) -> np.ndarray:
@@ -38,6 +40,8 @@ def axis_rotation(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotation about the unit ``axis`` (3,) by ``angle`` (K,) -> (K, 3, 3): exp([axis angle]x)
     by scipy. Rodrigues by hand was 2.6x slower at 1e4 angles and 1.3x faster at one; in the
     Panda's chain evaluation the two do not differ beyond the noise (measured)."""
+    from scipy.spatial.transform import Rotation
+
     angle = np.asarray(angle, float)
     return Rotation.from_rotvec(angle[:, None] * np.asarray(axis, float)).as_matrix()
 
@@ -58,16 +62,22 @@ def rotvec_inverse_jacobian(phi: np.ndarray) -> np.ndarray:
 
 def rot_x(a) -> sp.Matrix:
     """The rotation about x by the angle ``a`` in sympy (the models derived symbolically)."""
+    import sympy as sp
+
     return sp.Matrix([[1, 0, 0], [0, sp.cos(a), -sp.sin(a)], [0, sp.sin(a), sp.cos(a)]])
 
 
 def rot_y(a) -> sp.Matrix:
     """The rotation about y by the angle ``a`` in sympy."""
+    import sympy as sp
+
     return sp.Matrix([[sp.cos(a), 0, sp.sin(a)], [0, 1, 0], [-sp.sin(a), 0, sp.cos(a)]])
 
 
 def rot_z(a) -> sp.Matrix:
     """The rotation about z by the angle ``a`` in sympy."""
+    import sympy as sp
+
     return sp.Matrix([[sp.cos(a), -sp.sin(a), 0], [sp.sin(a), sp.cos(a), 0], [0, 0, 1]])
 
 
@@ -80,6 +90,8 @@ def rpy_of(R: np.ndarray, near: np.ndarray | None = None) -> np.ndarray:
     """URDF roll, pitch, yaw of a rotation matrix (fixed axes x, y, z: R = Rz Ry Rx). Of the
     two solutions, (r, p, y) and (r + pi, pi - p, y + pi), the one nearer ``near`` (e.g. the
     URDF's own angles, so that a calibrated origin reads as a small change of them)."""
+    from scipy.spatial.transform import Rotation
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # gimbal lock: any one solution
         rpy = Rotation.from_matrix(R).as_euler("xyz")

@@ -1,5 +1,7 @@
 """The private cache: a URDF's parsed chain is read back on the second run (without
-yourdfpy), keyed by the file's content, and never from a folder others can write."""
+yourdfpy), keyed by the file's content, and never from a folder others can write; a
+sympy-defined model is read back without sympy, giving the fresh model's numbers, missed
+when its file changes, built again when its entry is damaged."""
 
 import dataclasses
 import json
@@ -7,6 +9,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from redcal.estimation import cache
 from redcal.estimation.urdf import read_chain
@@ -94,3 +97,137 @@ def test_unwritable_cache_home_still_reads(tmp_path, monkeypatch, ur5):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "file"))  # not a folder
     assert cache.cache_dir("urdf") is None
     assert read_chain(ur5, BASE, TIP)[0].name == "shoulder_pan_joint"
+
+
+# the compiled-model cache (sympy-defined models) -------------------------------------------
+def _load(spec, path=None):
+    """The model as ``load_model`` gives it in a new process (no per-process copy)."""
+    from importlib import import_module
+
+    from redcal.estimation import models
+
+    if path is not None:
+        return models._from_toml(path)
+    build = import_module(f"redcal.estimation.mechanisms.{spec}").build
+    return models.cached_build(("builtin", spec), build)
+
+
+def _compare(fresh, cached, K=7):
+    """Delta_q and H of the cached model equal the freshly built one's (one pose too: the
+    scalar code) on random settings of the reference experiment, off the nominal geometry."""
+    from redcal.estimation.redundancy import redundancy
+    from redcal.estimation.simulate import random_settings, true_readings
+    from redcal.estimation.transforms import reading_covariance
+
+    g = fresh.true_geometry()
+    q = true_readings(fresh, random_settings(fresh, K, seed=3), g)
+    Sigma = reading_covariance(fresh, fresh.scenario["sigma_a"], fresh.scenario["sigma_s"])
+    for rows in (slice(None), slice(0, 1)):
+        a = redundancy(fresh, q[rows], fresh.nominal, Sigma, kernel="numpy")
+        b = redundancy(cached, q[rows], fresh.nominal, Sigma, kernel="numpy")
+        np.testing.assert_allclose(b.delta_q, a.delta_q, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(b.H, a.H, rtol=1e-13, atol=1e-13)
+        assert np.abs(a.delta_q).max() > 1e-6  # the geometry's error is seen
+
+
+def test_second_load_of_a_builtin_comes_from_the_cache(home):
+    from redcal.estimation.mechanism import CachedMechanism
+
+    fresh = _load("tetra2dof")
+    (entry,) = (home / "models").iterdir()
+    assert entry.stat().st_mode & 0o777 == 0o600 and entry.suffix == ".json"
+    cached = _load("tetra2dof")
+    assert type(fresh) is not CachedMechanism and isinstance(cached, CachedMechanism)
+    assert not {"p", "g", "f_c", "f_s", "tool"} & set(vars(cached))  # no sympy made
+    assert cached.fingerprint == fresh.fingerprint
+    assert (cached.n_p, cached.n_a, cached.n_c, cached.n_s, cached.n_fc, cached.n_g) == (
+        fresh.n_p, fresh.n_a, fresh.n_c, fresh.n_s, fresh.n_fc, fresh.n_g
+    )  # fmt: skip
+    assert cached.parameters == fresh.parameters and cached.groups == fresh.groups
+    assert cached.parameter_sets == fresh.parameter_sets and cached.scenario == fresh.scenario
+    np.testing.assert_array_equal(cached.actuator_limits, fresh.actuator_limits)
+    _compare(fresh, cached)
+    t = [
+        fresh.evaluate_tool(fresh.p0[None], fresh.nominal),
+        cached.evaluate_tool(fresh.p0[None], fresh.nominal),
+    ]
+    for a, b in zip(*t, strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-14)
+
+
+def test_cached_calibration_gives_the_fresh_numbers(home, monkeypatch):
+    from redcal.estimation.calibrate import Calibrator
+    from redcal.estimation.io import read_measurements
+
+    from tests.test_bad_input import DEMO
+
+    monkeypatch.setenv("REDCAL_KERNEL", "numpy")
+    fresh = _load("tetra2dof")
+    cached = _load("tetra2dof")
+    fits = []
+    for model in (fresh, cached):
+        q = read_measurements(DEMO, model).q
+        fits.append(Calibrator(model, fix=["l_post"]).fit(q))
+    a, b = fits
+    np.testing.assert_allclose(b.g, a.g, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(b.covariance, a.covariance, rtol=1e-10)
+    assert b.chi2 == pytest.approx(a.chi2, rel=1e-12) and b.iterations == a.iterations
+
+
+def test_symbolic_fields_are_the_model_built_anew(home):
+    fresh = _load("planar2r")
+    cached = _load("planar2r")
+    assert "f_s" not in vars(cached)
+    assert cached.f_s == fresh.f_s and cached.f_c == fresh.f_c and cached.tool == fresh.tool
+    assert cached.g == fresh.g and cached.block_definition() == fresh.block_definition()
+    assert cached.undefined_functions() is False
+
+
+def test_a_changed_model_file_misses_the_cache(home, tmp_path):
+    from redcal.estimation.mechanism import CachedMechanism
+
+    path = tmp_path / "five.toml"
+    path.write_text('kind = "fivebar"\nproximal = [150.0, 150.0]\n')
+    first = _load(None, path)
+    assert isinstance(_load(None, path), CachedMechanism)
+    path.write_text('kind = "fivebar"\nproximal = [150.0, 151.0]\n')
+    changed = _load(None, path)
+    assert not isinstance(changed, CachedMechanism)
+    assert changed.fingerprint != first.fingerprint
+    assert len(list((home / "models").iterdir())) == 2
+    assert isinstance(_load(None, path), CachedMechanism)
+
+
+def test_a_model_with_functions_of_g_is_not_cached(home, tmp_path):
+    path = tmp_path / "hexapod.toml"
+    path.write_text('kind = "hexapod"\n')
+    assert _load(None, path).gauges  # functions, not data
+    assert not (home / "models").exists() or not list((home / "models").iterdir())
+
+
+def test_model_cache_folder_others_can_write_is_not_used(home):
+    _load("tetra2dof")
+    (entry,) = (home / "models").iterdir()
+    data = json.loads(entry.read_text())
+    data["parameters"][0]["nominal"] = 1e6  # a wrong geometry planted
+    entry.write_text(json.dumps(data))
+    assert _load("tetra2dof").parameters[0].nominal == 1e6  # the user's own folder: used
+    (home / "models").chmod(0o777)
+    model = _load("tetra2dof")
+    assert type(model).__name__ == "Mechanism" and model.parameters[0].nominal != 1e6
+
+
+@pytest.mark.parametrize("junk", [b"", b"not json", b"null", "bad code", "cut"])
+def test_damaged_model_entry_is_built_again(home, junk):
+    fresh = _load("tetra2dof")
+    (entry,) = (home / "models").iterdir()
+    text = entry.read_bytes()
+    if junk == "cut":
+        junk = text[: len(text) // 2]
+    elif junk == "bad code":
+        junk = text.replace(b'"source": "def', b'"source": "dfe', 1)  # code that cannot run
+    entry.write_bytes(junk)
+    again = _load("tetra2dof")
+    assert type(again).__name__ == "Mechanism" and again.fingerprint == fresh.fingerprint
+    assert json.loads(entry.read_text())["fingerprint"] == fresh.fingerprint  # rewritten
+    assert type(_load("tetra2dof")).__name__ == "CachedMechanism"

@@ -11,9 +11,14 @@ BUILTIN = ("tetra2dof", "planar2r", "hexapod", "tripod", "fivebar", "delta", "ur
 
 @cache
 def get(name: str) -> Mechanism:
-    """The mechanism registered under ``name``, built (and later compiled) once per process."""
+    """The mechanism registered under ``name``, built (and later compiled) once per process,
+    or read from the user's model cache (``models.cached_build``: no sympy) where a run
+    before built it."""
+    from redcal.estimation.models import cached_build
+
     if name not in BUILTIN:
         raise UnknownNameError(f"unknown model {name!r}; known models: {', '.join(BUILTIN)}")
-    model = import_module(f"redcal.estimation.mechanisms.{name}").build()
+    module = f"redcal.estimation.mechanisms.{name}"  # imported where built: it imports sympy
+    model = cached_build(("builtin", name), lambda: import_module(module).build())
     model.spec = name
     return model

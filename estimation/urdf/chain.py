@@ -13,15 +13,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import sympy as sp
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import CORE, PARAM, Compiled, Mechanism, Parameter
 from redcal.estimation.pointerror import consecutive
 from redcal.estimation.rotations import rotvec_inverse_jacobian
 from redcal.estimation.urdf.description import MOVING, Joint
 from redcal.estimation.urdf.kinematics import Element, Kinematics
-from scipy.linalg import null_space
-from scipy.spatial.transform import Rotation
 
 LEVELS = ("joint_offset", "full")
 MEASURES = ("point", "pose")
@@ -36,14 +33,21 @@ TOLERANCES = {
     "tool": 1e-2,  # m: measured points in tip_link
 }
 ORIGIN = ("x", "y", "z", "roll", "pitch", "yaw")
+# the Mechanism fields a chain holds in sympy only for the symbolic bookkeeping: made from
+# the names on first use (SerialChain.__getattr__), so that a run that evaluates the chain
+# numerically never imports sympy
+SYMBOLIC = ("p", "q_a", "q_c", "g", "f_c", "f_s")
 
 
 @dataclass
 class SerialChain(Mechanism):
     """A serial chain from URDF in the paper's form (see the module docstring): the pose p is
     the joint configuration, ``f_c = p - q_a``, ``f_s`` the measured points (or the tip
-    pose) by ``Kinematics``, evaluated and differentiated numerically (``f_s`` is kept as
-    the undefined functions ``fk_<sensor>(p, g)`` for the symbolic bookkeeping)."""
+    pose) by ``Kinematics``, evaluated and differentiated numerically. The symbols and
+    expressions of eq. 1 (``SYMBOLIC``: p = theta_<joint>, q_a = q_<joint>, g named after
+    the parameters, ``f_c = p - q_a`` and ``f_s`` the undefined functions
+    ``fk_<sensor>(p, g)``) are kept for the symbolic bookkeeping only and made from the
+    names where first asked for: build a chain with them None."""
 
     kinematics: Kinematics | None = None
     measure: str = "point"
@@ -52,6 +56,33 @@ class SerialChain(Mechanism):
     base_link: str = ""
     tip_link: str = ""
     level: str = "joint_offset"
+
+    def __post_init__(self) -> None:
+        for name in SYMBOLIC:  # made on first use (__getattr__)
+            self.__dict__.pop(name, None)
+        super().__post_init__()
+
+    def __getattr__(self, name: str):
+        """The symbolic fields (SYMBOLIC), made from the names on first use; called only
+        where an attribute is not found (so never again for them once made)."""
+        if name not in SYMBOLIC or "parameters" not in self.__dict__:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        import sympy as sp
+
+        p = tuple(sp.Symbol(f"theta_{j}") for j in self.actuator_names)
+        q_a = tuple(sp.Symbol(f"q_{j}") for j in self.actuator_names)
+        g = tuple(sp.Symbol(par.name) for par in self.parameters)
+        f_s = sp.Matrix([sp.Function(f"fk_{s}")(*p, *g) for s in self.sensor_names])
+        f_c = sp.Matrix(p) - sp.Matrix(q_a)
+        self.__dict__.update(p=p, q_a=q_a, q_c=(), g=g, f_c=f_c, f_s=f_s)
+        return self.__dict__[name]
+
+    def _check_equations(self) -> None:
+        """Nothing to check: the symbols are made from the names (``__getattr__``)."""
+
+    @property
+    def n_fc(self) -> int:
+        return self.n_a
 
     @property
     def compiled(self) -> Compiled:
@@ -93,7 +124,7 @@ class SerialChain(Mechanism):
         """f_s (K, n_s), A_s (K, n_s, n_p) and, with ``params``, L_s (K, n_s, n_g)."""
         kin = self.kinematics
         ch = kin.chain(theta, g)
-        K, n_g = ch["K"], len(self.g)
+        K, n_g = ch["K"], self.n_g
         w_q, v_q, w_g, v_g = kin.twists(ch, n_g, self.n_a, params)
         x = ch["x"]  # (K, n_pts, 3)
         points = x if self.measure == "point" else x[:, :1]
@@ -109,6 +140,8 @@ class SerialChain(Mechanism):
                     L[:, 3 * j : 3 * j + 3, idx] = ch["R"]
         f = points.reshape(K, -1)
         if self.measure == "pose":
+            from scipy.spatial.transform import Rotation
+
             phi = Rotation.from_matrix(ch["R"]).as_rotvec()
             Jinv = rotvec_inverse_jacobian(phi)
             f = np.hstack([f, phi])
@@ -131,7 +164,7 @@ class SerialChain(Mechanism):
             out += [(theta - q_a)[..., None], f_s[..., None], eye, -eye]
             out += [np.zeros((K, self.n_a, 0)), A_s]
         if params:
-            out += [np.zeros((K, self.n_a, len(self.g))), L_s]
+            out += [np.zeros((K, self.n_a, self.n_g)), L_s]
         return out
 
     def _core(self, columns: list, K: int) -> list[np.ndarray]:
@@ -253,10 +286,6 @@ def build_chain(
 
     n_a = len(moving)
     sensors = list(sensors) if sensors is not None else ["x", "y", "z"]
-    p = tuple(sp.Symbol(f"theta_{j.name}") for j in moving)
-    q_a = tuple(sp.Symbol(f"q_{j.name}") for j in moving)
-    g = tuple(sp.Symbol(par.name) for par in parameters)
-    f_s = sp.Matrix([sp.Function(f"fk_{s}")(*p, *g) for s in sensors])
     ranges, limits = [], []
     for j in moving:
         lo, hi = j.lower, j.upper
@@ -275,13 +304,13 @@ def build_chain(
         )
     model = SerialChain(
         name=name,
-        p=p,
-        q_a=q_a,
-        q_c=(),
+        p=None,
+        q_a=None,
+        q_c=None,
         parameters=tuple(parameters),
-        g=g,
-        f_c=sp.Matrix(p) - sp.Matrix(q_a),
-        f_s=f_s,
+        g=None,
+        f_c=None,
+        f_s=None,
         actuator_names=tuple(j.name for j in moving),
         sensor_names=tuple(sensors),
         actuator_ranges=ranges,
@@ -341,7 +370,9 @@ def _gauges(model: SerialChain, elements: list[Element], base: bool) -> dict:
     null space (a rotation of the points about the last axis against the offset)."""
     moving = [e for e in elements if e.type in MOVING]
     first, last = moving[0], moving[-1]
-    n_g = len(model.g)
+    from scipy.linalg import null_space
+
+    n_g = model.n_g
 
     def cols(e: Element) -> list[int]:
         return [*(e.xyz or []), *(e.rpy or []), e.offset]
@@ -385,6 +416,8 @@ def registration(model: SerialChain, q: np.ndarray) -> np.ndarray:
     (Kabsch / Umeyama without scale, scipy ``Rotation.align_vectors`` on the centred point
     sets) that best map the nominal measured points, at the read joints with the base at
     the identity, onto the measured ones."""
+    from scipy.spatial.transform import Rotation
+
     q = np.asarray(q, float).reshape(-1, model.n_q)
     g = model.nominal.copy()
     idx = model.index([f"base.{a}" for a in ORIGIN])

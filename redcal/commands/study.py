@@ -17,6 +17,7 @@ STUDIES = {
     "scaling": "cost versus K of H evaluation, batch, online and the full joint problem",
     "realdata": "a simulated campaign: unknown noise, outliers, model selection, held-out check",
     "uncertainty": "hexapod at 1 um: NEES of the linear and the bootstrap covariance",
+    "startup": "whole commands timed in fresh interpreters, first and second run",
 }
 
 
