@@ -119,8 +119,9 @@ def _read_table(path: Path) -> Table:
         raise InputError(f"{path}: not a readable table ({reason})") from None
 
 
-def _columns(path: Path, table: Table, required: tuple[str, ...]) -> None:
-    cols = table.columns
+def _columns(path: Path, cols: list[str], required: tuple[str, ...]) -> None:
+    """InputError naming what is wrong with a header ``cols`` (stripped names): a column
+    repeated, missing (with a close misspelling found) or unexpected."""
     dup = sorted({c for c in cols if cols.count(c) > 1})
     if dup:
         raise InputError(
@@ -378,7 +379,7 @@ def read_measurements(
     if len(table.cells) == 0:
         raise InputError(f"{path}: the file has a header but no data rows")
     table = table.drop(ignore)
-    _columns(path, table, model.reading_names)
+    _columns(path, table.columns, model.reading_names)
     rows = check_rows(model, table.columns, table.cells, reachable=reachable, factor=factor)
     _refuse_rows(path, np.flatnonzero(~rows.ok), lambda i: rows.reason[i], "more bad rows")
     return Measurements(rows.q, rows.pose, rows.t, str(path), rows.w)

@@ -299,8 +299,6 @@ class LineParser:
         return Pose(self.lineno, rows.q[0], pid, t, 1.0 if rows.w is None else float(rows.w[0]))
 
     def _header(self, text: str | None) -> None:
-        import pandas as pd
-
         where = f"{self.source}: line {self.lineno}"
         if text is None:
             raise InputError(f"{where}: the header is not UTF-8 text")
@@ -308,9 +306,9 @@ class LineParser:
             header = next(csv.reader([text.removeprefix("\ufeff")], skipinitialspace=True), [])
         except csv.Error as exc:
             raise InputError(f"{where}: the header is not a CSV line ({exc})") from None
-        frame = pd.DataFrame(columns=header)
-        _columns(Path(self.source), frame, self.model.reading_names)
-        self.columns = list(frame.columns)
+        header = [c.strip() for c in header]
+        _columns(Path(self.source), header, self.model.reading_names)
+        self.columns = header
 
 
 # ---------------------------------------------------------------------------------
