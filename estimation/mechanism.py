@@ -643,6 +643,11 @@ class CachedMechanism(Mechanism):
     entry: dict | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        if self.__dict__.get("f_c") is not None:  # given its equations (dataclasses.replace,
+            self.entry = self.rebuild = None  # maybe changed): a Mechanism like any other
+        if self.entry is None:
+            super().__post_init__()
+            return
         for name in SYMBOLIC:  # made on first use (__getattr__)
             self.__dict__.pop(name, None)
         super().__post_init__()
@@ -655,7 +660,7 @@ class CachedMechanism(Mechanism):
     def __getattr__(self, name: str):
         """The symbolic fields (SYMBOLIC), from the model built anew; called only where an
         attribute is not found (so never again for them once made)."""
-        if name not in SYMBOLIC or "rebuild" not in self.__dict__:
+        if name not in SYMBOLIC or self.__dict__.get("rebuild") is None:
             raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
         model = self.rebuild()
         if model.fingerprint != self.fingerprint:  # the cache's key missed a change
@@ -664,14 +669,16 @@ class CachedMechanism(Mechanism):
         return self.__dict__[name]
 
     def _check_equations(self) -> None:
-        """Checked where the entry was made."""
+        """Checked where the entry was made (else as any Mechanism's)."""
+        if self.entry is None:
+            super()._check_equations()
 
     @property
     def n_fc(self) -> int:
-        return self.entry["n_fc"]
+        return super().n_fc if self.entry is None else self.entry["n_fc"]
 
     def block_definition(self) -> str:
-        return self.entry["definition"]
+        return super().block_definition() if self.entry is None else self.entry["definition"]
 
     def undefined_functions(self) -> bool:
-        return self.entry["undefined"]
+        return super().undefined_functions() if self.entry is None else self.entry["undefined"]

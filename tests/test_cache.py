@@ -231,3 +231,18 @@ def test_damaged_model_entry_is_built_again(home, junk):
     assert type(again).__name__ == "Mechanism" and again.fingerprint == fresh.fingerprint
     assert json.loads(entry.read_text())["fingerprint"] == fresh.fingerprint  # rewritten
     assert type(_load("tetra2dof")).__name__ == "CachedMechanism"
+
+
+def test_a_changed_copy_of_a_cached_model_is_the_changed_model(home):
+    """dataclasses.replace with new equations gives a model of those equations, not the
+    cache entry's (a sensor subset compiled anew, as test_identifiability builds one)."""
+    fresh = _load("tetra2dof")
+    cached = _load("tetra2dof")
+    kw = dict(f_s=fresh.f_s.extract([0, 2], [0]), sensor_names=("sx", "sz"), _compiled=None)
+    kw.update(groups={"actuators": ("qx", "qy"), "probes": ("sx", "sz")}, reading_units=None)
+    a, b = dataclasses.replace(fresh, **kw), dataclasses.replace(cached, **kw)
+    args = (fresh.p0[None], [[3.0, 4.0]], fresh.q_c0[None], fresh.true_geometry())
+    ea, eb = a.evaluate(*args), b.evaluate(*args)
+    assert eb["f_s"].shape == (1, 2) and b.n_s == 2
+    for k in ea:
+        np.testing.assert_array_equal(eb[k], ea[k])
