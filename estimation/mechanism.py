@@ -550,7 +550,8 @@ def cache_entry(model: Mechanism) -> dict | None:
                 return None
         specs[key] = ev.spec
     return dict(
-        fields={k: _data(getattr(model, k)) for k in DATA},
+        fields={k: getattr(model, k) for k in DATA if k != "scenario"}
+        | {"scenario": _data(model.scenario)},
         parameters=[
             dict(
                 name=q.name,
@@ -576,11 +577,18 @@ def cache_entry(model: Mechanism) -> dict | None:
 
 def _data(value: object) -> object:
     """``value`` (a scenario: dicts, lists, numbers, arrays) as JSON data, an array tagged
-    (``_value`` makes it again)."""
+    (``_value`` makes it again); TypeError for what JSON would not give back as it was
+    (a tuple, a key that is not a string: then the model is not cached)."""
     if isinstance(value, np.ndarray):
         return {"ndarray": value.tolist(), "dtype": value.dtype.str}
+    if isinstance(value, tuple) or (
+        isinstance(value, dict) and not all(isinstance(k, str) for k in value)
+    ):
+        raise TypeError(f"{value!r} does not come back from JSON as it was")
     if isinstance(value, dict):
         return {k: _data(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_data(v) for v in value]
     return value
 
 
@@ -589,6 +597,8 @@ def _value(data: object) -> object:
         return np.array(data["ndarray"], dtype=data["dtype"])
     if isinstance(data, dict):
         return {k: _value(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_value(v) for v in data]
     return data
 
 

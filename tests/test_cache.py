@@ -246,3 +246,15 @@ def test_a_changed_copy_of_a_cached_model_is_the_changed_model(home):
     assert eb["f_s"].shape == (1, 2) and b.n_s == 2
     for k in ea:
         np.testing.assert_array_equal(eb[k], ea[k])
+
+
+def test_scenario_data_comes_back_as_it_was_or_is_refused():
+    from redcal.estimation.mechanism import _data, _value
+
+    scenario = {"workspace": np.array([[-1.0, 1.0], [0.0, 2.0]]), "seed": 3, "d": {"a": [1.5]}}
+    back = _value(json.loads(json.dumps(_data(scenario))))
+    np.testing.assert_array_equal(back["workspace"], scenario["workspace"])
+    assert back["workspace"].dtype == float and back["seed"] == 3 and back["d"] == {"a": [1.5]}
+    for bad in ({"grid": (3, 3)}, {1: 2.0}, {"a": [(1, 2)]}):
+        with pytest.raises(TypeError):
+            _data(bad)
