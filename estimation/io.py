@@ -237,8 +237,8 @@ def _numbers(raw: np.ndarray, column: str) -> tuple[np.ndarray, np.ndarray, np.n
         values = np.array([_float(x) for x in raw], dtype=float)
     problem = np.full(len(values), None, dtype=object)
     reason = np.full(len(values), None, dtype=object)
-    bad = np.flatnonzero(~np.isfinite(values))
-    for i in bad:  # only the bad cells: messages
+    finite = np.isfinite(values)
+    for i in () if finite.all() else np.flatnonzero(~finite):  # only the bad cells: messages
         text = str(raw[i]).strip()
         empty = text in ("", "None")
         problem[i] = RowProblem.EMPTY_VALUE if empty else RowProblem.NOT_FINITE
@@ -293,6 +293,8 @@ def check_rows(
     problem = np.full(n, None, dtype=object)
 
     def note(mask: np.ndarray, kind, text) -> None:  # first problem of a row wins
+        if not mask.any():  # the usual case: a stream checks one clean line at a time
+            return
         for i in np.flatnonzero(mask & (reason == None)):  # noqa: E711
             reason[i] = text(i)
             problem[i] = kind if isinstance(kind, RowProblem) else kind(i)
