@@ -51,7 +51,7 @@ from redcal.estimation.config import (
     tolerance_keys,
 )
 from redcal.estimation.errors import InputError
-from redcal.estimation.gauges import rigid_motion
+from redcal.estimation.gauges import Gauge
 from redcal.estimation.mechanism import Mechanism, Parameter
 
 # The default delta: base joints on a 100 mm circle at 0, 120, 240 deg (actuator axes
@@ -216,18 +216,12 @@ def from_config(config: dict, source: Path) -> Mechanism:
     limits = np.tile(travel, (3, 1))
     deviation = deviation_key(cfg, pars)
 
-    def platform_joints(gv: np.ndarray) -> np.ndarray:
-        """(n_g, 9): δb_i = δp_i = e_k for each arm i and axis k."""
-        basis = np.zeros((len(gv), 9))
-        for i in range(3):
-            for k in range(3):
-                basis[8 * i + k, 3 * i + k] = 1.0
-                basis[24 + 3 * i + k, 3 * i + k] = 1.0
-        return basis
-
-    def platform_frame(gv: np.ndarray) -> np.ndarray:
-        """(n_g, 3): δp_i = δc = e_k (base, axes and lengths unchanged)."""
-        return rigid_motion(gv, np.arange(24, 36))[:, :3]
+    # (n_g, 9): δb_i = δp_i = e_k for each arm i and axis k
+    platform_joints = Gauge(
+        "units", {"columns": [[8 * i + k, 24 + 3 * i + k] for i in range(3) for k in range(3)]}
+    )
+    # (n_g, 3): δp_i = δc = e_k (base, axes and lengths unchanged)
+    platform_frame = Gauge("rigid", {"rows": range(24, 36), "keep": range(3)})
 
     return Mechanism(
         name=str(cfg["name"]),

@@ -44,6 +44,7 @@ from redcal.estimation.config import (
     tolerance_keys,
 )
 from redcal.estimation.errors import InputError
+from redcal.estimation.gauges import Gauge
 from redcal.estimation.mechanism import Mechanism, Parameter
 
 # The default five-bar: base joints 100 mm apart on the x axis, proximal links 150 mm,
@@ -253,13 +254,6 @@ def from_config(config: dict, source: Path) -> Mechanism:
     )
 
 
-def _base_frame(gv: np.ndarray) -> np.ndarray:
-    """The base-frame gauge at g (camera estimated): (13, 3) columns v_x, v_y, ω."""
-    gv = np.asarray(gv, float)
-    basis = np.zeros((len(gv), 3))
-    for ix in (0, 2, 10):  # A1, A2 and the camera origin
-        px, py = gv[ix : ix + 2]
-        basis[ix : ix + 2, :2] = np.eye(2)
-        basis[ix : ix + 2, 2] = (-py, px)  # ω e_z × p
-    basis[[4, 5, 12], 2] = 1.0  # the offsets and the camera turn along
-    return basis
+# the base-frame gauge at g (camera estimated): (13, 3) columns v_x, v_y, ω of moving A1,
+# A2 and the camera origin rigidly in the plane, the offsets and the camera turning along
+_base_frame = Gauge("planar", {"points": [0, 2, 10], "turns": [4, 5, 12]})

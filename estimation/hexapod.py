@@ -40,7 +40,7 @@ from redcal.estimation.config import (
     tolerance_keys,
 )
 from redcal.estimation.errors import InputError
-from redcal.estimation.gauges import rigid_motion
+from redcal.estimation.gauges import Gauge
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.pointerror import consecutive
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
@@ -194,12 +194,10 @@ def from_config(config: dict, source: Path) -> Mechanism:
 
     moved = np.concatenate([np.arange(18, 36), np.arange(42, 42 + 3 * n_points)])
 
-    def platform_frame(gv: np.ndarray) -> np.ndarray:
-        """The platform-frame gauge at g: (n_g, 6) columns v_x, v_y, v_z, w_x, w_y, w_z of
-        δa_i = ω × a_i + v and δc_j = ω × c_j + v (b and l0 unchanged); only the three
-        translations when the platform's orientation is read."""
-        basis = rigid_motion(gv, moved)
-        return basis if rotations else basis[:, :3]
+    # the platform-frame gauge at g: columns v_x, v_y, v_z, w_x, w_y, w_z of δa_i = ω × a_i
+    # + v and δc_j = ω × c_j + v (b and l0 unchanged); only the three translations when the
+    # platform's orientation is read
+    platform_frame = Gauge("rigid", {"rows": moved, "keep": range(6 if rotations else 3)})
 
     return Mechanism(
         name=str(cfg["name"]),

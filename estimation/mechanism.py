@@ -528,16 +528,22 @@ DATA = (  # the fields a cache entry holds as they are (JSON)
     "spec",
     "parameter_sets",
 )
-CALLABLES = ("gauges", "start", "pose_start")  # functions of g or q: not data
+CALLABLES = ("start", "pose_start")  # functions of g or q: not data
 
 
 def cache_entry(model: Mechanism) -> dict | None:
     """What ``cached_mechanism`` needs of ``model`` as JSON data: the names, sizes, nominal
     values, tolerances, reference scenario, fingerprint, the kernel's key text and the
     generated code of the blocks of eq. 1-2 (numpy and math) and of the tool point. None
-    where the model holds what data cannot carry: functions (gauges, start, pose_start),
-    a subclass's own evaluation, or generated code using names not from numpy or math."""
+    where the model holds what data cannot carry: functions (start, pose_start, a gauge
+    that is not a ``gauges.Gauge``), a subclass's own evaluation, or generated code using
+    names not from numpy or math."""
+    from redcal.estimation.gauges import Gauge
+
     if type(model) is not Mechanism or any(getattr(model, c) is not None for c in CALLABLES):
+        return None
+    gauges = model.gauges or {}
+    if not all(isinstance(gauge, Gauge) for gauge in gauges.values()):
         return None
     evaluators = {"core": model.compiled.core, "param": model.compiled.param}
     if model.tool is not None:
@@ -567,6 +573,7 @@ def cache_entry(model: Mechanism) -> dict | None:
             k: getattr(model, k).tolist()
             for k in ("actuator_ranges", "actuator_limits", "p0", "q_c0")
         },
+        gauges={name: gauge.to_dict() for name, gauge in gauges.items()},
         n_fc=model.n_fc,
         fingerprint=model.fingerprint,
         definition=model.block_definition(),
@@ -610,6 +617,8 @@ def cached_mechanism(entry: dict, rebuild: Callable[[], Mechanism]) -> CachedMec
     """The Mechanism of a cache entry (``cache_entry``), its generated code made into
     functions at once (so that a damaged entry fails here, not in a fit); ``rebuild``
     builds the model anew (with sympy) where its symbolic fields are asked for."""
+    from redcal.estimation.gauges import Gauge
+
     f = entry["fields"]
     model = CachedMechanism(
         name=f["name"],
@@ -631,6 +640,7 @@ def cached_mechanism(entry: dict, rebuild: Callable[[], Mechanism]) -> CachedMec
         tracked_points=_tuples(f["tracked_points"]),
         spec=f["spec"],
         parameter_sets=_tuples(f["parameter_sets"]),
+        gauges={k: Gauge(**v) for k, v in entry.get("gauges", {}).items()} or None,
         rebuild=rebuild,
         entry=entry,
     )

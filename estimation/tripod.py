@@ -62,7 +62,7 @@ from redcal.estimation.config import (
     tolerance_keys,
 )
 from redcal.estimation.errors import InputError
-from redcal.estimation.gauges import rigid_motion
+from redcal.estimation.gauges import Gauge
 from redcal.estimation.mechanism import Mechanism, Parameter
 from redcal.estimation.pointerror import consecutive
 from redcal.estimation.rotations import rpy_matrix, rpy_matrix_symbolic
@@ -382,7 +382,7 @@ def from_config(config: dict, source: Path) -> Mechanism:
             sensors, [f"c{t}" for t in point_tags(len(points))[: 1 if measure == "pose" else None]]
         ),
         gauges={"platform frame": _platform_frame(measure, n_legpars, len(pars))}
-        | ({"base frame": _base_frame(n_legpars, len(pars))} if measure == "probes" else {}),
+        | ({"base frame": _base_frame(n_legpars)} if measure == "probes" else {}),
         parameter_sets={
             "gauge fixed": tuple(
                 p.name for p in pars if not p.extra and p.name not in GAUGE_FIX[measure]
@@ -402,38 +402,13 @@ def _platform_frame(measure: str, start: int, n_g: int):
     if measure != "probes":
         rows = np.concatenate([rows, np.arange(start, n_g)])
 
-    def platform_frame(gv: np.ndarray) -> np.ndarray:
-        return rigid_motion(gv, rows)[:, keep]
-
-    return platform_frame
+    return Gauge("rigid", {"rows": rows, "keep": keep})
 
 
-def _base_frame(start: int, n_g: int):
-    """The base-frame gauge of probes at g: (n_g, 4) columns v_x, v_y, v_z, ω_z of moving
-    rails, axes and probes rigidly (the probes read distances only, and no reading is
-    against the base plane's x, y or height, nor its rotation about z): δr = v + ω_z e_z ×
-    r (the foot kept on z = 0 by moving along the rail: δq0 = v_z / u_z), δu = ω_z e_z × u,
-    δaz = ω_z, δm = v + ω_z e_z × m, δo = v_z."""
-
-    def base_frame(gv: np.ndarray) -> np.ndarray:
-        gv = np.asarray(gv, float)
-        basis = np.zeros((n_g, 4))
-        for i in range(3):
-            rx, ry, ux, uy = gv[8 * i : 8 * i + 4]
-            uz = np.sqrt(1 - ux**2 - uy**2)
-            basis[8 * i : 8 * i + 2, :2] = np.eye(2)
-            basis[8 * i : 8 * i + 2, 2] = (-ux / uz, -uy / uz)
-            basis[8 * i + 4, 2] = 1 / uz
-            basis[8 * i : 8 * i + 4, 3] = (-ry, rx, -uy, ux)
-            basis[8 * i + 5, 3] = 1.0
-        for j in range(start, n_g, 3):
-            mx, my = gv[j : j + 2]
-            basis[j : j + 2, :2] = np.eye(2)
-            basis[j : j + 2, 3] = (-my, mx)
-            basis[j + 2, 2] = 1.0
-        return basis
-
-    return base_frame
+def _base_frame(start: int):
+    """The base-frame gauge of probes (``gauges._probed_base``): rails, axes and probes
+    moved rigidly, v_x, v_y, v_z, ω_z, probes from entry ``start`` on."""
+    return Gauge("probed base", {"start": start})
 
 
 # kinematics and workspace -------------------------------------------------------------

@@ -198,11 +198,38 @@ def test_a_changed_model_file_misses_the_cache(home, tmp_path):
     assert isinstance(_load(None, path), CachedMechanism)
 
 
-def test_a_model_with_functions_of_g_is_not_cached(home, tmp_path):
-    path = tmp_path / "hexapod.toml"
-    path.write_text('kind = "hexapod"\n')
-    assert _load(None, path).gauges  # functions, not data
-    assert not (home / "models").exists() or not list((home / "models").iterdir())
+@pytest.mark.parametrize(
+    "text",
+    [
+        'kind = "hexapod"\n',
+        'kind = "tripod"\nmeasure = "probes"\n',
+        'kind = "delta"\n',
+        'kind = "fivebar"\ncamera = true\n',
+    ],
+)
+def test_family_gauges_are_cached_as_data(home, tmp_path, text):
+    """The families' gauges are gauges.Gauge data: a second load comes from the cache, and
+    its gauge bases at a perturbed g are the freshly built model's."""
+    from redcal.estimation.mechanism import CachedMechanism
+
+    path = tmp_path / "family.toml"
+    path.write_text(text)
+    fresh = _load(None, path)
+    cached = _load(None, path)
+    assert isinstance(cached, CachedMechanism) and fresh.gauges
+    gv = fresh.nominal + 1e-3 * np.random.default_rng(0).standard_normal(len(fresh.nominal))
+    assert set(cached.gauges) == set(fresh.gauges)
+    for name, gauge in fresh.gauges.items():
+        np.testing.assert_allclose(cached.gauges[name](gv), gauge(gv), rtol=0, atol=1e-15)
+
+
+def test_a_model_with_a_function_as_gauge_is_not_cached():
+    from redcal.estimation.mechanism import cache_entry
+    from redcal.estimation.mechanisms.tetra2dof import build
+
+    model = build()
+    closure = dataclasses.replace(model, gauges={"x": lambda g: np.eye(len(g))[:, :1]})
+    assert cache_entry(model) is not None and cache_entry(closure) is None
 
 
 def test_model_cache_folder_others_can_write_is_not_used(home):
