@@ -149,6 +149,83 @@ def test_noise_free_recovery(five, camera):
     assert fit.converged and rel(fit.g, gc) < 1e-10, np.abs(fit.g - gc).max()
 
 
+def test_compare_registers_the_camera(tmp_path, capsys):
+    """redcal compare on a camera five-bar: the row "registration only" (the camera's pose,
+    less --fix) comes first, with its training point error in text and JSON; --no-registration
+    leaves it out."""
+    import json
+
+    import pandas as pd
+
+    from redcal.cli import main
+
+    path = tmp_path / "camera.toml"
+    path.write_text('kind = "fivebar"\nname = "fivebar_camera"\ncamera = true\n')
+    model = load_model(str(path))
+    g = model.true_geometry()
+    g[model.index(list(GAUGE_FIX))] += (3.0, -2.0, 0.02)
+    q = true_readings(model, workspace_settings(model, 30, 1, g), g)
+    pd.DataFrame(q, columns=model.reading_names).to_csv(tmp_path / "cam.csv", index=False)
+    mech = "mechanism: default -cam_x -cam_y -cam_rz"  # the camera held: its gauge fixed
+    args = ["compare", str(tmp_path / "cam.csv"), "--model", str(path), "--set", mech]
+    out = tmp_path / "c.json"
+    assert main([*args, "--cv", "0", "--fix", "cam_rz", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    rows = json.loads(out.read_text())["candidates"]
+    assert [r["candidate"] for r in rows] == ["registration only", "mechanism"]
+    assert rows[0]["free"] == ["cam_x", "cam_y"]
+    assert set(rows[0]["training"]["points"]) == {"P"}
+    assert "registration only      training point P: RMSE" in text
+    assert main([*args, "--cv", "0", "--no-registration", "--json", str(out), "--force"]) == 0
+    capsys.readouterr()
+    assert [r["candidate"] for r in json.loads(out.read_text())["candidates"]] == ["mechanism"]
+
+
+def test_design_does_not_hang_on_rounding(monkeypatch, capsys, tmp_path):
+    """The five-bar is mirror-symmetric: mirrored poses have D-losses equal to rounding,
+    which the compiled and numpy kernels round apart. Ties go to the first candidate (and
+    the first start), so the README's 12-pose D-optimal design is the same on both."""
+    from redcal.cli import main
+
+    designs = []
+    for kernel in ("compiled", "numpy"):
+        monkeypatch.setenv("REDCAL_KERNEL", kernel)
+        out = tmp_path / f"{kernel}.csv"
+        assert main(["design", "--model", "fivebar", "--n", "12", "--out", str(out)]) == 0
+        designs.append(out.read_text())
+    capsys.readouterr()
+    assert designs[0] == designs[1]
+
+
+def test_camera_pose_is_the_registration_baseline(five, camera):
+    """With camera = true the camera's pose is the registration set: validate's baseline is
+    "registration only" (the camera fitted to the held-out readings, the mechanism nominal),
+    and on readings whose camera sits 3 mm and 20 mrad off its nominal pose it predicts
+    better than the nominal geometry; without the camera the baseline stays "nominal"."""
+    from redcal.estimation.prediction import predict
+    from redcal.estimation.validate import validate
+
+    assert camera.parameter_sets["registration"] == GAUGE_FIX
+    assert "registration" not in five.parameter_sets
+    g = camera.true_geometry()
+    g[camera.index(list(GAUGE_FIX))] += (3.0, -2.0, 0.02)
+    S = scenario_Sigma(camera)
+    rng = np.random.default_rng(4)
+    train, held = (
+        true_readings(camera, workspace_settings(camera, 30, seed, g), g) for seed in (1, 2)
+    )
+    train, held = (
+        q + rng.standard_normal(q.shape) @ np.linalg.cholesky(S).T for q in (train, held)
+    )
+    result = Calibrator(camera, fix=list(GAUGE_FIX), Sigma_as=S).fit(train)
+    val = validate(result, held)
+    assert val.baseline == "registration only"
+    bare = held[:, 2:] - predict(camera, held[:, :2], camera.nominal, jacobians=False).s
+    nominal_rmse = np.sqrt(np.mean(bare**2))
+    assert val.nominal_rmse < 0.2 * nominal_rmse, (val.nominal_rmse, nominal_rmse)
+    assert "  registration only" in val.summary()
+
+
 @pytest.mark.parametrize(
     "text,expect",
     [

@@ -14,7 +14,7 @@ from redcal.estimation.io import read_measurements
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.models import load_model
 from redcal.estimation.pointerror import consecutive, point_figures, point_lines
-from redcal.estimation.selection import cross_validate
+from redcal.estimation.selection import compare, cross_validate, with_registration
 from redcal.estimation.validate import baseline, register, validate
 
 from .test_cli import redcal
@@ -126,11 +126,53 @@ def test_registration_only_baseline(tiago):
     assert "  calibrated, re-registered" in val.summary()
 
 
-def test_models_without_a_frame_keep_the_nominal_baseline():
-    m = load_model("tetra2dof")
-    label, g = baseline(Calibrator(m, fix=["l_post"]).problem, np.zeros((3, m.n_q)))
+@pytest.mark.parametrize("name", ["tetra2dof", "tripod", "delta", "hexapod", "fivebar"])
+def test_models_without_a_frame_keep_the_nominal_baseline(name):
+    """The tracker (tripod, delta, hexapod), camera (five-bar without camera = true) and
+    probes (tetra2dof: the machine's own planes, its probe zeros not a frame) read in the base
+    frame: no registration set, and the baseline is the nominal geometry."""
+    m = load_model(name)
+    assert "registration" not in (m.parameter_sets or {})
+    free = list((m.parameter_sets or {}).get("gauge fixed", m.parameter_sets.get("base", ())))
+    label, g = baseline(Calibrator(m, free=free).problem, np.zeros((3, m.n_q)))
     assert label == "nominal"
     np.testing.assert_array_equal(g, m.nominal)
+
+
+def test_compare_has_a_registration_row(tiago):
+    """compare puts "registration only" (the registration set, the joints nominal) first for
+    a model with a registration set, fitted like a candidate: its chi-square is that of the
+    registration alone, its training point error the marker distances at its geometry; it is
+    left out on request, when a candidate is that set, and for a model without the set."""
+    m, short, _, cal, _ = tiago
+    fix = {"torso_lift_joint.offset", "arm_1_joint.offset", "arm_7_joint.offset"}
+    default = [n for n in m.default_names if n not in fix]
+    cmp = compare(cal.problem, short.q, {"default": default}, cv=None)
+    first, second = cmp.candidates
+    assert (first.name, second.name) == ("registration only", "default")
+    assert first.free == list(m.parameter_sets["registration"]) and first.ok
+    g = first.result.g
+    joints = np.setdiff1d(np.arange(len(g)), m.index(first.free))
+    np.testing.assert_array_equal(g[joints], m.nominal[joints])
+    x = m.points(short.q[:, : m.n_a], g).reshape(len(short.q), 3)
+    d = np.linalg.norm(short.q[:, m.n_a :] - x, axis=1)
+    rows = cmp.to_dict()["candidates"]
+    assert rows[0]["training"]["points"]["tool"]["rmse"] == pytest.approx(
+        np.sqrt(np.mean(d**2)), rel=1e-9
+    )
+    assert rows[0]["chi2"] > rows[1]["chi2"]
+    assert "registration only      training point tool: RMSE" in cmp.summary()
+    assert "default                training point tool: RMSE" in cmp.summary()
+    assert [
+        c.name
+        for c in compare(
+            cal.problem, short.q, {"d": default}, cv=None, registration=False
+        ).candidates
+    ] == ["d"]
+    reg = list(m.parameter_sets["registration"])
+    assert list(with_registration(m, {"mine": reg, "d": default})) == ["mine", "d"]
+    tetra = load_model("tetra2dof")
+    assert list(with_registration(tetra, {"base": tetra.parameter_sets["base"]})) == ["base"]
 
 
 def test_cross_validation_points(tiago):
@@ -145,10 +187,18 @@ def test_cross_validation_points(tiago):
 def test_command_line_writes_the_point_figures(tmp_path):
     ign = ["--ignore-columns", *IGNORE]
     res, val, cmp = (tmp_path / f for f in ("r.json", "v.json", "c.json"))
-    r = redcal("calibrate", SHORT, "--model", MODEL, "--fix", "auto", *ign, "--json", res)
+    r = redcal(
+        "calibrate", SHORT, "--model", MODEL, "--fix", "auto", "--cv", 3, *ign, "--json", res
+    )
     assert r.returncode == 0, r.stderr
-    training = json.loads(res.read_text())["training"]
+    written = json.loads(res.read_text())
+    training = written["training"]
     assert 0.9 * FIGAROH_RMSE_37 < training["points"]["tool"]["rmse"] < FIGAROH_RMSE_37
+    cv = written["cv"]["points"]["tool"]
+    assert cv["max"] >= cv["rmse"] > training["points"]["tool"]["rmse"]
+    assert (
+        "training point tool: RMSE" in r.stdout and "cross-validated point tool: RMSE" in r.stdout
+    )
     r = redcal("validate", res, LONG, *ign, "--json", val, "--report", tmp_path / "rep")
     assert r.returncode == 0, r.stderr
     table = (tmp_path / "rep" / "validation_points.csv").read_text()
@@ -163,4 +213,6 @@ def test_command_line_writes_the_point_figures(tmp_path):
     assert r.returncode == 0, r.stderr
     rows = json.loads(cmp.read_text())["candidates"]
     assert [set(c["cv"]["points"]) for c in rows] == [{"tool"}, {"tool"}]
+    assert [set(c["training"]["points"]) for c in rows] == [{"tool"}, {"tool"}]
     assert r.stdout.count("cv point tool: RMSE") == 2
+    assert r.stdout.count("training point tool: RMSE") == 2

@@ -1,5 +1,6 @@
 """redcal compare: fit candidate free-parameter sets to one measurement file and say which
-the data support (chi-square, AIC, BIC, cross-validated RMSE, rank and conditioning)."""
+the data support (chi-square, AIC, BIC, cross-validated RMSE, rank and conditioning); a model
+with a registration set also gets the row "registration only" (``selection.with_registration``)."""
 
 from __future__ import annotations
 
@@ -76,6 +77,12 @@ def register(sub) -> None:
         "--cv", type=int, default=5, metavar="K", help="folds of the cross-validation (0: none)"
     )
     p.add_argument("--cv-seed", type=int, default=0, help="seed of the fold assignment")
+    p.add_argument(
+        "--no-registration",
+        action="store_true",
+        help="no 'registration only' row (by default a model with a registration set, e.g. a "
+        "URDF or DH arm's base and tool, gets it first: the frame fitted, the rest nominal)",
+    )
     add_ignore_columns(p)
     add_outputs(p)
     p.set_defaults(run=run)
@@ -84,7 +91,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from redcal.estimation.io import InputError, read_geometry
     from redcal.estimation.problem import Problem
-    from redcal.estimation.selection import candidate_sets, compare
+    from redcal.estimation.selection import candidate_sets, compare, with_registration
     from redcal.estimation.transforms import reading_covariance
 
     model = model_of(args)
@@ -94,14 +101,15 @@ def run(args) -> int:
         raise InputError("give the candidate parameter sets: --sets NAME ... and/or --set SPEC")
     if args.cv == 1 or args.cv < 0:
         raise InputError(f"--cv must be 0 (none) or at least 2 folds, got {args.cv}")
-    cands = candidate_sets(model, [*args.sets, *args.specs], args.fix)
+    given = candidate_sets(model, [*args.sets, *args.specs], args.fix)
+    cands = given if args.no_registration else with_registration(model, given, args.fix)
     meas = load_readings(args.file, model, ignore=args.ignore_columns)
     if args.cv > len(meas.q):
         raise InputError(f"--cv {args.cv}: more folds than the {len(meas.q)} poses of {args.file}")
     S = reading_covariance(model, *sigmas(args, model))
     g0 = None if args.geometry is None else read_geometry(args.geometry, model)
     problem = Problem.build(
-        model, free=next(iter(cands.values())), Sigma_as=S, form=args.form, g0=g0
+        model, free=next(iter(given.values())), Sigma_as=S, form=args.form, g0=g0
     )
     cmp = compare(
         problem,
@@ -112,6 +120,7 @@ def run(args) -> int:
         pose_ids=meas.pose,
         estimate_noise=args.estimate_noise,
         robust=args.robust,
+        registration=False,  # added above, less --fix
     )
     print(cmp.summary())
     data = dict(cmp.to_dict(), provenance=provenance(args, model, args.file))
