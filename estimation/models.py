@@ -24,17 +24,14 @@ from __future__ import annotations
 import hashlib
 import importlib
 import importlib.util
-import json
-import platform
 import sys
 import tomllib
 import traceback
 from collections.abc import Callable
-from functools import cache
 from importlib import metadata
 from pathlib import Path
 
-import numpy as np
+from redcal.estimation.cache import cached_build
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.mechanisms import BUILTIN, get
@@ -213,53 +210,6 @@ def _from_toml(path: Path) -> Mechanism:
     if kind == "urdf":  # a chain evaluates numerically: nothing compiled to keep
         return build()
     return cached_build(("file", str(path), path.read_bytes()), build)
-
-
-def cached_build(parts: tuple, build: Callable[[], Mechanism]) -> Mechanism:
-    """``build()``'s model, or the same model from the user's model cache (``cache``, folder
-    ``models``) without sympy where an entry for its definition is there
-    (``mechanism.cached_mechanism``); built otherwise and, where it can be held as data
-    (``mechanism.cache_entry``), stored for the next run. The entry's key: ``parts`` (what
-    defines the model besides the code: a built-in's name, a model file's path and bytes),
-    a hash of redcal's library code and the versions of Python, numpy and sympy. A damaged
-    entry is a miss (built again and rewritten). Python files are not cached: a file's
-    hash does not see the files it imports."""
-    from redcal.estimation import cache
-    from redcal.estimation.mechanism import cache_entry, cached_mechanism
-
-    entry = cache.key("model", _library_code(), _versions(), *parts) + ".json"
-    data = cache.read("models", entry)
-    if data is not None:
-        try:
-            return cached_mechanism(json.loads(data), build)
-        except Exception:  # noqa: BLE001 (our own entry, damaged or stale: build again)
-            pass
-    model = build()
-    try:
-        text = json.dumps(cache_entry(model))
-    except (TypeError, ValueError, ArithmeticError):  # not data (e.g. a numpy integer)
-        return model
-    if text != "null":
-        cache.write("models", entry, text.encode())
-    return model
-
-
-@cache
-def _library_code() -> str:
-    """SHA-256 of redcal's library code (every module of ``redcal.estimation``)."""
-    root = Path(__file__).resolve().parent
-    h = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        h.update(str(path.relative_to(root)).encode() + b"\0" + path.read_bytes())
-    return h.hexdigest()
-
-
-def _versions() -> str:
-    try:
-        sympy = metadata.version("sympy")
-    except metadata.PackageNotFoundError:
-        sympy = "none"
-    return f"python {platform.python_version()}|numpy {np.__version__}|sympy {sympy}"
 
 
 def _function(spec: str) -> Callable:

@@ -109,7 +109,7 @@ def _load(spec, path=None):
     if path is not None:
         return models._from_toml(path)
     build = import_module(f"redcal.estimation.mechanisms.{spec}").build
-    return models.cached_build(("builtin", spec), build)
+    return cache.cached_build(("builtin", spec), build)
 
 
 def _compare(fresh, cached, K=7):

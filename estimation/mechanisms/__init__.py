@@ -12,9 +12,9 @@ BUILTIN = ("tetra2dof", "planar2r", "hexapod", "tripod", "fivebar", "delta", "ur
 @cache
 def get(name: str) -> Mechanism:
     """The mechanism registered under ``name``, built (and later compiled) once per process,
-    or read from the user's model cache (``models.cached_build``: no sympy) where a run
+    or read from the user's model cache (``cache.cached_build``: no sympy) where a run
     before built it."""
-    from redcal.estimation.models import cached_build
+    from redcal.estimation.cache import cached_build
 
     if name not in BUILTIN:
         raise UnknownNameError(f"unknown model {name!r}; known models: {', '.join(BUILTIN)}")
