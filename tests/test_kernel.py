@@ -216,7 +216,7 @@ class _Numerical(Mechanism):
 
 def test_compiled_names_why_it_cannot_be_had(monkeypatch):
     base = get("planar2r")
-    kw = {f: getattr(base, f) for f in base.__dataclass_fields__ if f[0] != "_"}
+    kw = {f: getattr(base, f) for f in Mechanism.__dataclass_fields__ if f[0] != "_"}
     kw["f_s"] = sp.Matrix([sp.Function(f"fk_{s}")(*base.p, *base.g) for s in base.sensor_names])
     m = _Numerical(**kw, base=base)
     q = true_readings(base, random_settings(base, 3), base.nominal)
