@@ -43,7 +43,7 @@ def command(sub, name: str, help: str, example: str) -> argparse.ArgumentParser:
     """A sub-command whose --help ends with an example."""
     return sub.add_parser(
         name,
-        help=help.replace("%", "%%"),  # argparse %-formats a sub-command's help, not its description
+        help=help.replace("%", "%%"),  # argparse %-formats a sub-command's help
         description=help,
         epilog=f"example:\n  {example}",
         formatter_class=Formatter,
