@@ -811,7 +811,8 @@ def plot(summary: dict, path: Path) -> None:
     ax1.set_ylabel("wall time [s]")
     ax1.set_title(f"{summary['model']}: cost versus K")
     ax1.grid(True, which="both", alpha=0.3)
-    ax1.legend()
+    if ax1.get_legend_handles_labels()[0]:  # --only may have run none of these rows
+        ax1.legend()
     f = frame[frame.method == "online"]
     if len(f):
         ax2.semilogx(f.K, 1e3 * f.median_s, "o-", label="median (with checkpoints)")
