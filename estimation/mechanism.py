@@ -425,7 +425,7 @@ class Mechanism:
         import sympy as sp
 
         def jac(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
-            return f.jacobian(sp.Matrix(v)) if v else sp.zeros(f.shape[0], 0)
+            return _jacobian(f, v) if v else sp.zeros(f.shape[0], 0)
 
         args = (*self.p, *self.q_a, *self.q_c, *self.g)
         core = [
@@ -528,6 +528,27 @@ DATA = (  # the fields a cache entry holds as they are (JSON)
     "spec",
     "parameter_sets",
 )
+
+
+def _jacobian(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
+    """df/dv, differentiated by symengine (C++; ~11x sympy's time on tetra2dof's blocks,
+    the bulk of a model's first use) and given back as sympy. sympy's own where symengine
+    cannot take f or leaves a derivative unevaluated (an undefined function, a function
+    it does not know)."""
+    import sympy as sp
+
+    try:
+        import symengine as se
+
+        J = se.Matrix(f).jacobian(se.Matrix(list(v)))
+        out = sp.Matrix(J.rows, J.cols, [sp.sympify(e) for e in J])
+    except (ImportError, RuntimeError, TypeError, ValueError, NotImplementedError):
+        return f.jacobian(sp.Matrix(v))
+    if out.has(sp.Derivative, sp.Subs) or f.has(sp.Derivative, sp.Subs):
+        return f.jacobian(sp.Matrix(v))
+    return out
+
+
 CALLABLES = ("start", "pose_start")  # functions of g or q: not data
 
 
