@@ -145,8 +145,15 @@ def _compile(args: Sequence[sp.Symbol], blocks: Sequence[sp.Matrix]) -> Evaluato
     varying = [j for j, e in enumerate(flat) if not e.is_number]
     exprs = [flat[j] for j in varying]
 
+    shared: list = []  # sympy's cse of exprs, once for both modules (numpy, math)
+
+    def cse(e: list) -> tuple:
+        if not shared:
+            shared.append(sp.cse(e, list=False))
+        return shared[0]
+
     def lambdify(module: str) -> dict:
-        fn = sp.lambdify(list(args), exprs, modules=module, cse=True)
+        fn = sp.lambdify(list(args), exprs, modules=module, cse=cse)
         try:
             return _generated(fn)
         except (TypeError, OSError):  # not data: kept as the function itself
