@@ -141,3 +141,18 @@ def test_fingerprint_is_stable_across_processes_and_tells_models_apart():
     changed = dataclasses.replace(m, parameters=tuple(pars), _compiled=None, _fingerprint=None)
     assert changed.fingerprint != m.fingerprint
     assert get("planar2r").fingerprint != m.fingerprint
+
+
+def test_symengine_jacobian_is_sympys():
+    """Model blocks are differentiated by symengine, given back as sympy: the same
+    derivatives as sympy's (exactly, after expansion), and sympy's own where symengine
+    leaves a derivative unevaluated (an undefined function)."""
+    import sympy as sp
+    from redcal.estimation.mechanism import _jacobian
+
+    x, y, a = sp.symbols("x y a")
+    f = sp.Matrix([sp.sin(a * x) * sp.sqrt(x**2 + y**2), sp.atan2(y, x) + sp.exp(a * y)])
+    J = _jacobian(f, (x, y, a))
+    assert sp.simplify(J - f.jacobian(sp.Matrix([x, y, a]))) == sp.zeros(2, 3)
+    u = sp.Matrix([sp.Function("fk")(x, y) * a])
+    assert _jacobian(u, (x, a)) == u.jacobian(sp.Matrix([x, a]))
