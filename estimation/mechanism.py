@@ -14,7 +14,7 @@ vector for all poses, shape (n_g,), or one per pose, shape (K, n_g).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -135,6 +135,25 @@ def _function(code: dict) -> Callable:
     namespace = {n: getattr(importlib.import_module(m), n) for n, m in code["names"].items()}
     exec(compile(code["source"], f"<redcal generated {code['function']}>", "exec"), namespace)
     return namespace[code["function"]]
+
+
+def _jacobian(f: sp.Matrix, v: Sequence[sp.Symbol]) -> sp.Matrix:
+    """df/dv, differentiated by symengine (C++; ~11x sympy's time on tetra2dof's blocks,
+    the bulk of a model's first use) and given back as sympy; sympy's own where symengine
+    cannot take f or leaves a derivative unevaluated (an undefined function, a function
+    it does not know). An empty v gives the (rows, 0) matrix."""
+    import sympy as sp
+
+    if not v:
+        return sp.zeros(f.shape[0], 0)
+    try:
+        import symengine as se
+
+        J = se.Matrix(f).jacobian(se.Matrix(list(v)))
+        out = sp.Matrix(J.rows, J.cols, [sp.sympify(e) for e in J])
+    except (ImportError, RuntimeError, TypeError, ValueError, NotImplementedError):
+        return f.jacobian(sp.Matrix(v))
+    return f.jacobian(sp.Matrix(v)) if out.has(sp.Derivative, sp.Subs) else out
 
 
 def _compile(args: Sequence[sp.Symbol], blocks: Sequence[sp.Matrix]) -> Evaluator:
@@ -429,21 +448,16 @@ class Mechanism:
         numpy evaluators and the compiled kernel's both start from them)."""
         if self._symbolic is not None:
             return self._symbolic
-        import sympy as sp
-
-        def jac(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
-            return _jacobian(f, v) if v else sp.zeros(f.shape[0], 0)
-
         args = (*self.p, *self.q_a, *self.q_c, *self.g)
         core = [
             self.f_c,
             self.f_s,
-            jac(self.f_c, self.p),
-            jac(self.f_c, self.q_a),
-            jac(self.f_c, self.q_c),
-            jac(self.f_s, self.p),
+            _jacobian(self.f_c, self.p),
+            _jacobian(self.f_c, self.q_a),
+            _jacobian(self.f_c, self.q_c),
+            _jacobian(self.f_s, self.p),
         ]
-        self._symbolic = (args, core, [jac(self.f_c, self.g), jac(self.f_s, self.g)])
+        self._symbolic = (args, core, [_jacobian(self.f_c, self.g), _jacobian(self.f_s, self.g)])
         return self._symbolic
 
     @property
@@ -491,12 +505,10 @@ class Mechanism:
     def evaluate_tool(self, p, g) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The tool point t(p, g) (K, n_t) and its Jacobians dt/dp, dt/dg (K, n_t, .)."""
         if self._tool is None:
-            import sympy as sp
-
             if self.tool is None:
                 raise InputError(f"model {self.name} declares no tool point")
             t = self.tool
-            blocks = [t, t.jacobian(sp.Matrix(self.p)), t.jacobian(sp.Matrix(self.g))]
+            blocks = [t, _jacobian(t, self.p), _jacobian(t, self.g)]
             self._tool = _compile((*self.p, *self.q_a, *self.q_c, *self.g), blocks)
         p = np.atleast_2d(np.asarray(p, float))
         K = p.shape[0]
@@ -537,25 +549,6 @@ DATA = (  # the fields a cache entry holds as they are (JSON)
 )
 
 
-def _jacobian(f: sp.Matrix, v: tuple[sp.Symbol, ...]) -> sp.Matrix:
-    """df/dv, differentiated by symengine (C++; ~11x sympy's time on tetra2dof's blocks,
-    the bulk of a model's first use) and given back as sympy. sympy's own where symengine
-    cannot take f or leaves a derivative unevaluated (an undefined function, a function
-    it does not know)."""
-    import sympy as sp
-
-    try:
-        import symengine as se
-
-        J = se.Matrix(f).jacobian(se.Matrix(list(v)))
-        out = sp.Matrix(J.rows, J.cols, [sp.sympify(e) for e in J])
-    except (ImportError, RuntimeError, TypeError, ValueError, NotImplementedError):
-        return f.jacobian(sp.Matrix(v))
-    if out.has(sp.Derivative, sp.Subs) or f.has(sp.Derivative, sp.Subs):
-        return f.jacobian(sp.Matrix(v))
-    return out
-
-
 CALLABLES = ("start", "pose_start")  # functions of g or q: not data
 
 
@@ -586,17 +579,7 @@ def cache_entry(model: Mechanism) -> dict | None:
     return dict(
         fields={k: getattr(model, k) for k in DATA if k != "scenario"}
         | {"scenario": _data(model.scenario)},
-        parameters=[
-            dict(
-                name=q.name,
-                nominal=q.nominal,
-                unit=q.unit,
-                tolerance=q.tolerance,
-                description=q.description,
-                extra=q.extra,
-            )
-            for q in model.parameters
-        ],
+        parameters=[asdict(q) for q in model.parameters],
         arrays={
             k: getattr(model, k).tolist()
             for k in ("actuator_ranges", "actuator_limits", "p0", "q_c0")
