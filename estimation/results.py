@@ -120,17 +120,26 @@ class CalibrationResult:
     def correlation(self) -> pd.DataFrame:
         import pandas as pd
 
+        return pd.DataFrame(self._correlation(), index=self.names, columns=self.names)
+
+    def _correlation(self) -> np.ndarray:
         C = self.covariance
         d = np.sqrt(np.diag(C))
-        return pd.DataFrame(C / np.outer(d, d), index=self.names, columns=self.names)
+        return C / np.outer(d, d)
 
     def conf_int(self, alpha: float = 0.05) -> pd.DataFrame:
         import pandas as pd
+
+        lower, upper = self._interval(alpha)
+        return pd.DataFrame({"lower": lower, "upper": upper}, index=self.names)
+
+    def _interval(self, alpha: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+        """The free parameters' normal (1 - alpha) intervals, estimate -+ z std (numpy)."""
         from redcal.estimation.distributions import norm_ppf
 
         z = norm_ppf(1 - alpha / 2)
-        est, s = self.params.to_numpy(), self.bse.to_numpy()
-        return pd.DataFrame({"lower": est - z * s, "upper": est + z * s}, index=self.names)
+        est, s = self.g[self.free], np.sqrt(np.diag(self.covariance))
+        return est - z * s, est + z * s
 
     @property
     def chi2(self) -> float:
@@ -212,12 +221,10 @@ class CalibrationResult:
     def _rows(self, truth: np.ndarray | None = None) -> list[dict]:
         """The rows of ``table`` (the summary prints them without pandas): per parameter
         its estimate, std and 95% interval (``conf_int``)."""
-        from redcal.estimation.distributions import norm_ppf
-
         m = self.model
         rows = []
         std = np.sqrt(np.diag(self.covariance))
-        z = norm_ppf(1 - 0.05 / 2)
+        lower, upper = self._interval()
         pos = {j: k for k, j in enumerate(self.free)}
         for i, par in enumerate(m.parameters):
             if par.extra and i not in pos:
@@ -229,8 +236,8 @@ class CalibrationResult:
                 "nominal": par.nominal,
                 "estimate": self.g[i],
                 "std": std[pos[i]] if free else 0.0,
-                "ci_lower": self.g[i] - z * std[pos[i]] if free else np.nan,
-                "ci_upper": self.g[i] + z * std[pos[i]] if free else np.nan,
+                "ci_lower": lower[pos[i]] if free else np.nan,
+                "ci_upper": upper[pos[i]] if free else np.nan,
                 "free": free,
             }
             if truth is not None:
@@ -377,7 +384,7 @@ class CalibrationResult:
             parameters=params,
             free=self.names,
             covariance=cov.tolist(),
-            correlation=(cov / np.outer(std, std)).tolist(),  # correlation(), without pandas
+            correlation=self._correlation().tolist(),
             chi2=self.chi2,
             dof=self.dof,
             pvalue=self.pvalue if np.isfinite(self.pvalue) else None,
