@@ -505,10 +505,8 @@ class OnlineCalibrator:
 
     def _record(self, pose: str, t, poses: int = 1, relinearised: bool = False) -> dict:
         est, std = self.estimate_free, None
-        if self.isam is not None:  # diag(T C T') without forming it
-            T = self._T
-            C = self.isam.marginalCovariance(self.segments[-1].key)
-            std = np.sqrt(((T @ C) * T).sum(axis=1))
+        if self.isam is not None:
+            std = np.sqrt(np.diag(self.covariance()))
         row = dict(
             n=self._n,
             pose=pose,
