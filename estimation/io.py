@@ -90,11 +90,10 @@ def _read_csv(path: Path) -> Table:
         raise ValueError("no columns to parse from file")
     header = [c.strip() for c in rows[0]]
     n = len(header)
+    cells = np.empty((len(rows) - 1, n), dtype=object)
     for i, r in enumerate(rows[1:]):
         if len(r) > n:
             raise ValueError(f"expected {n} fields in data row {i + 1}, saw {len(r)}")
-    cells = np.empty((len(rows) - 1, n), dtype=object)
-    for i, r in enumerate(rows[1:]):
         cells[i] = r + [""] * (n - len(r))
     return Table(header, cells)
 
@@ -317,11 +316,9 @@ def check_rows(
     if "pose" in columns:
         pose = np.array([str(p).strip() for p in cells[:, columns.index("pose")]], dtype=object)
         note(pose == "", RowProblem.EMPTY_POSE, lambda i: "column 'pose': empty")
-        earlier: set[str] = set()
-        dup = np.zeros(n, bool)
-        for i, p in enumerate(pose):
-            dup[i] = p != "" and p in earlier
-            earlier.add(p)
+        dup = np.ones(n, bool)  # every occurrence of an id after its first
+        dup[np.unique(pose.astype(str), return_index=True)[1]] = False
+        dup &= pose != ""
         note(
             dup,
             RowProblem.DUPLICATE_POSE,
