@@ -42,8 +42,8 @@ from redcal.estimation.montecarlo import datasets, monte_carlo
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import grid, true_readings
 from redcal.estimation.transforms import reading_covariance
+from redcal.studies.consistency import band
 from redcal.studies.runner import Runner, study_parser, trial_seeds
-from scipy import stats
 
 TRIALS = 40
 CHUNK = 50  # trials per runner task (one batched Gauss-Newton over all of them)
@@ -125,13 +125,6 @@ def trial(task: dict) -> dict:
     model = load_model(task["model"])
     q_a = np.asarray(task["q_a"], float)
     return chunk(model, task["names"], q_a, task["trials"], task["seed"], task["prior"])
-
-
-def band(N: int, k: int, p: float = 0.95) -> tuple[float, float]:
-    """Two-sided band of the mean of N independent chi-square(k) variables."""
-    a = (1 - p) / 2
-    lo, hi = stats.chi2.ppf([a, 1 - a], N * k)
-    return float(lo / N), float(hi / N)
 
 
 def summarise(
