@@ -322,6 +322,11 @@ def ridge(cands: Candidates) -> np.ndarray:
     return np.diag(RIDGE * np.diag(cands.information.mean(axis=0)))
 
 
+def _better(loss: float, than: float) -> bool:
+    """Whether ``loss`` is smaller than ``than`` by more than a tie (TIE)."""
+    return loss < than - TIE * max(abs(than), 1.0)
+
+
 def _first_best(losses: np.ndarray) -> int:
     """The index of the smallest loss; among losses tied with it (within TIE), the first."""
     low = np.min(losses)
@@ -382,7 +387,7 @@ def _local_search(cands, design, criterion, P, R, replicate, max_sweeps):
                 others = np.delete(design, pos)
                 losses[others] = np.inf
             best = _first_best(losses)
-            if losses[best] < current - TIE * max(abs(current), 1.0):
+            if _better(losses[best], current):
                 design[pos], M, current = best, M_minus + cands.information[best], losses[best]
                 improved = True
         if not improved:
@@ -418,7 +423,7 @@ def exchange(
     best, best_loss = None, np.inf
     for s in starts:
         design, loss = _local_search(cands, s, criterion, P, R, replicate, max_sweeps)
-        if best is None or loss < best_loss - TIE * max(abs(best_loss), 1.0):
+        if best is None or _better(loss, best_loss):
             best, best_loss = design, loss
     return best
 
