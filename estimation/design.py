@@ -71,6 +71,10 @@ RIDGE = 1e-10  # relative ridge that keeps the information invertible while it i
 # design does not hang on rounding (mirror-symmetric candidates, e.g. the five-bar's, have
 # equal losses that the compiled and numpy kernels round apart)
 TIE = 1e-9
+# While the information is singular, the ridge's eigenvalues (RIDGE of the scale) carry a
+# rounding of eps / RIDGE relative each: the D-loss is then resolved only to about m times that
+# (2e-5 for 10 parameters), and losses closer than that are ties too.
+SINGULAR_TIE = np.finfo(float).eps / RIDGE
 
 
 MAX_GRID = 200_000  # candidates of a default grid: 17^6 settings of a hexapod would be 24 million
@@ -327,12 +331,13 @@ def _better(loss: float, than: float) -> bool:
     return loss < than - TIE * max(abs(than), 1.0)
 
 
-def _first_best(losses: np.ndarray) -> int:
-    """The index of the smallest loss; among losses tied with it (within TIE), the first."""
+def _first_best(losses: np.ndarray, tie: float = 0.0) -> int:
+    """The index of the smallest loss; among losses tied with it (within TIE relative, or
+    ``tie`` absolute where larger), the first."""
     low = np.min(losses)
     if not np.isfinite(low):
         return int(np.argmin(losses))
-    return int(np.flatnonzero(losses <= low + TIE * max(abs(low), 1.0))[0])
+    return int(np.flatnonzero(losses <= low + max(TIE * max(abs(low), 1.0), tie))[0])
 
 
 def _singular(M: np.ndarray) -> bool:
@@ -362,11 +367,12 @@ def greedy(
     chosen: list[int] = []
     D = Criterion("D")
     for _ in range(n):
-        crit = D if criterion.name != "D" and _singular(M) else criterion
+        singular = _singular(M)
+        crit = D if criterion.name != "D" and singular else criterion
         losses = crit.loss_added(M + R, cands.U, cands.information)
         if not replicate:
             losses[list(start) + chosen] = np.inf
-        best = _first_best(losses)
+        best = _first_best(losses, cands.m * SINGULAR_TIE if singular else 0.0)
         if not np.isfinite(losses[best]):
             raise DesignError("no candidate is left to add (all chosen already)")
         chosen.append(best)

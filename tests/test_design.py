@@ -559,3 +559,13 @@ def test_cli_design_next_poses_after_measured(tmp_path, capsys):
     assert main(argv) == 0
     assert "given the 9 poses measured so far" in capsys.readouterr().out
     assert read_settings(poses, get_tetra()).shape == (2, 2)
+
+
+def test_losses_within_the_ridge_rounding_tie_while_singular():
+    """While the information is singular the D-loss is resolved only to about m eps / RIDGE
+    (mirrored five-bar poses round 4e-6 apart at a loss of 36): closer losses go to the first
+    candidate, farther ones to the smaller; otherwise only the relative TIE applies."""
+    losses = np.array([36.0 + 4e-6, 36.0, 40.0])
+    assert D._first_best(losses) == 1
+    assert D._first_best(losses, 10 * D.SINGULAR_TIE) == 0
+    assert D._first_best(losses + [1e-3, 0.0, 0.0], 10 * D.SINGULAR_TIE) == 1
