@@ -2,22 +2,29 @@
  * sensitivity L^+ (eq. 14) from the last step's factorisation, the inverse transform with a
  * finite M_c (eq. 4-6), the inverse Jacobians (eq. 9) and H = A^- L^+ + L^- (eq. 20).
  *
- * The same algorithm as redcal.estimation.transforms and redundancy, pose by pose, with run-
- * time sizes: the same start (given), the same Gauss-Newton step (constraints eliminated by
- * the LU inverse of C_d, the rest by Householder QR), the same stopping rule and failure
- * masks. The model blocks come from C function pointers with the signature
- * void f(double *out, const double *in, void *user) (symengine's LLVM Lambdify), in =
- * (p, q_a, q_c, g), out = the blocks flattened row-major in the order of mechanism.CORE and
- * mechanism.PARAM.
+ * The same algorithm as redcal.estimation.transforms and redundancy, pose by pose: the same
+ * start (given), the same Gauss-Newton step (constraints eliminated by the LU inverse of C_d,
+ * the rest by Householder QR), the same stopping rule and failure masks. The model blocks come
+ * from C function pointers with the signature void f(double *out, const double *in, void *user)
+ * (symengine's LLVM Lambdify), in = (p, q_a, q_c, g), out = the blocks flattened row-major in
+ * the order of mechanism.CORE and mechanism.PARAM.
+ *
+ * One source serves every size: the per-pose code is inlined into one loop per entry of
+ * SIZES below, where the problem's sizes and form are compile-time constants (the small
+ * LU and QR loops are then unrolled: 1.5-1.8x faster per pose), and into a generic loop with
+ * run-time sizes for every other problem. Only n_g, the long contiguous inner loops, stays a
+ * run-time size everywhere.
  *
  * Matrices are row-major; every inner loop runs over contiguous columns. Loaded by ctypes;
  * the Python module object only lets setuptools build and install the shared library. */
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
 
 #define RCOND 1e-13  /* transforms.factor's rank threshold */
+#define INL static inline __attribute__((always_inline))
 
 typedef void (*rc_eval)(double *out, const double *in, void *user);
 
@@ -41,16 +48,35 @@ typedef struct {
     const double *st_qa0, *st_x0, *st_M;  /* (n_a), (n_p + n_c), (n_p + n_c, n_a) */
 } rc_spec;
 
+/* the sizes and form of one problem: literals in a specialised loop, the spec's values in the
+ * generic one */
+typedef struct {
+    int n_p, n_a, n_c, n_s, n_fc, ml, fmc;
+} rc_dims;
+
+#define N_Q(d) ((d).n_a + (d).n_s)
+#define N_X(d) ((d).n_p + (d).n_c + ((d).ml ? (d).n_a : 0))
+#define N_K(d) ((d).n_fc + (d).n_s)
+/* the forward form's constraint and residual rows (forward_linearise) */
+#define M_C(d) ((d).ml || !(d).fmc ? (d).n_fc : 0)
+#define M_R(d) ((d).ml ? N_Q(d) : ((d).fmc ? (d).n_fc : 0) + (d).n_s)
+
 /* dense helpers ---------------------------------------------------------------------- */
-static int all_finite(const double *a, int n) {
-    for (int i = 0; i < n; i++)
-        if (!isfinite(a[i])) return 0;
-    return 1;
+/* no NaN or infinity in a (n): on the exponent bits, a loop the compiler vectorises */
+INL int all_finite(const double *a, int n) {
+    const uint64_t e = 0x7ff0000000000000u;
+    uint64_t bad = 0;
+    for (int i = 0; i < n; i++) {
+        uint64_t b;
+        memcpy(&b, a + i, sizeof b);
+        bad |= (b & e) == e;
+    }
+    return !bad;
 }
 
 /* C (m, n) = A (m, l) B (l, n), or C += A B with acc */
-static void mul(int m, int l, int n, const double *A, int lda, const double *B, int ldb,
-                double *C, int ldc, int acc) {
+INL void mul(int m, int l, int n, const double *A, int lda, const double *B, int ldb, double *C,
+             int ldc, int acc) {
     for (int i = 0; i < m; i++) {
         double *c = C + (size_t)i * ldc;
         if (!acc) memset(c, 0, sizeof(double) * n);
@@ -65,7 +91,7 @@ static void mul(int m, int l, int n, const double *A, int lda, const double *B, 
 
 /* LU with partial pivoting of A (n, n) into lu; 0 where a pivot is exactly zero (singular,
  * as numpy's inverse decides) */
-static int lu_factor(int n, const double *A, int lda, double *lu, int *piv) {
+INL int lu_factor(int n, const double *A, int lda, double *lu, int *piv) {
     for (int i = 0; i < n; i++) memcpy(lu + (size_t)i * n, A + (size_t)i * lda, sizeof(double) * n);
     for (int k = 0; k < n; k++) {
         int p = k;
@@ -93,8 +119,8 @@ static int lu_factor(int n, const double *A, int lda, double *lu, int *piv) {
 }
 
 /* X (n, k) = s A^-1 B for B (n, k) (ldb), from lu_factor; s = 1 or -1 */
-static void lu_solve(int n, const double *lu, const int *piv, const double *B, int ldb, int k,
-                     double s, double *X) {
+INL void lu_solve(int n, const double *lu, const int *piv, const double *B, int ldb, int k,
+                  double s, double *X) {
     for (int i = 0; i < n; i++) {
         double *x = X + (size_t)i * k;
         const double *b = B + (size_t)i * ldb;
@@ -133,7 +159,7 @@ static void lu_solve(int n, const double *lu, const int *piv, const double *B, i
  * v (v_j = 1 implied) below it with their tau; row-wise updates (contiguous columns), d holds
  * n doubles. Returns 0 when the column rank is below full (|R_jj| <= rcond max |R_ii|), as
  * transforms.factor decides. */
-static int qr(int m, int n, double *A, double *tau, double rcond, double *d) {
+INL int qr(int m, int n, double *A, double *tau, double rcond, double *d) {
     for (int j = 0; j < n; j++) {
         double norm2 = 0.0;
         for (int i = j + 1; i < m; i++) norm2 += A[(size_t)i * n + j] * A[(size_t)i * n + j];
@@ -176,8 +202,8 @@ static int qr(int m, int n, double *A, double *tau, double rcond, double *d) {
 
 /* X (n, k) = -R^-1 (Q^T Y)[:n] for the QR above; Y (m, k) is overwritten with Q^T Y; d holds
  * k doubles */
-static void qr_solve(int m, int n, const double *A, const double *tau, double *Y, int k,
-                     double *X, double *d) {
+INL void qr_solve(int m, int n, const double *A, const double *tau, double *Y, int k, double *X,
+                  double *d) {
     for (int j = 0; j < n; j++) {
         if (tau[j] == 0.0) continue;
         double *yj = Y + (size_t)j * k;
@@ -207,22 +233,22 @@ static void qr_solve(int m, int n, const double *A, const double *tau, double *Y
     }
 }
 
-/* the factorisation of min ||r + J dx|| s.t. c + C dx = 0 (transforms.Factor) -------------- */
+/* the factorisation of min ||r + J dx|| s.t. c + C dx = 0 (transforms.Factor) for m_c
+ * constraints, m_r residuals and n unknowns --------------------------------------------- */
 typedef struct {
-    int m_c, m_r, n, n_i, ok;
+    int ok;
     double *LU, *B, *J_d, *A, *tau;  /* C_d's LU; A: the reduced Jacobian's QR */
-    double *lu, *t1;  /* scratch */
+    double *lu, *t1;                 /* scratch */
     int *piv;
 } rc_factor;
 
-static int factor(rc_factor *f, int m_c, int m_r, int n, const double *C, const double *J) {
-    f->m_c = m_c, f->m_r = m_r, f->n = n, f->n_i = n - m_c;
+INL int factor(rc_factor *f, int m_c, int m_r, int n, const double *C, const double *J) {
     int n_i = n - m_c;
     f->ok = 0;
     if (m_c) {
         if (!all_finite(C, m_c * n)) return 0;
         if (!lu_factor(m_c, C, n, f->LU, f->piv)) return 0;
-        lu_solve(m_c, f->LU, f->piv, C + m_c, n, n_i, -1.0, f->B);  /* B = -C_d^-1 C_i */
+        lu_solve(m_c, f->LU, f->piv, C + m_c, n, n_i, -1.0, f->B); /* B = -C_d^-1 C_i */
         if (n_i == 0) return f->ok = 1;
         for (int i = 0; i < m_r; i++) {
             memcpy(f->J_d + (size_t)i * m_c, J + (size_t)i * n, sizeof(double) * m_c);
@@ -236,22 +262,23 @@ static int factor(rc_factor *f, int m_c, int m_r, int n, const double *C, const 
     return f->ok = qr(m_r, n_i, f->A, f->tau, RCOND, f->lu);
 }
 
-/* dx (n, k) for c (m_c, k), r (m_r, k); 0 (and dx = 0) where the factorisation or the
- * right-hand sides are not regular. r is overwritten. */
-static int solve(rc_factor *f, const double *c, double *r, int k, double *dx) {
-    int m_c = f->m_c, m_r = f->m_r, n_i = f->n_i;
+/* dx (n, k) for c (m_c, k), r (m_r, k), with factor's sizes; 0 (and dx = 0) where the
+ * factorisation or the right-hand sides are not regular. r is overwritten. */
+INL int solve(const rc_factor *f, int m_c, int m_r, int n, const double *c, double *r, int k,
+              double *dx) {
+    int n_i = n - m_c;
     if (!f->ok || (m_c && !all_finite(c, m_c * k)) || !all_finite(r, m_r * k)) {
-        memset(dx, 0, sizeof(double) * f->n * k);
+        memset(dx, 0, sizeof(double) * n * k);
         return 0;
     }
     if (m_c) {
         double *a = f->t1;
-        lu_solve(m_c, f->LU, f->piv, c, k, k, -1.0, a);  /* a = -C_d^-1 c */
+        lu_solve(m_c, f->LU, f->piv, c, k, k, -1.0, a); /* a = -C_d^-1 c */
         if (n_i == 0) {
             memcpy(dx, a, sizeof(double) * (size_t)m_c * k);
             return 1;
         }
-        mul(m_r, m_c, k, f->J_d, m_c, a, k, r, k, 1);  /* r + J_d a */
+        mul(m_r, m_c, k, f->J_d, m_c, a, k, r, k, 1); /* r + J_d a */
         double *dx_i = dx + (size_t)m_c * k;
         qr_solve(m_r, n_i, f->A, f->tau, r, k, dx_i, f->lu);
         memcpy(dx, a, sizeof(double) * (size_t)m_c * k);
@@ -264,11 +291,10 @@ static int solve(rc_factor *f, const double *c, double *r, int k, double *dx) {
 
 /* workspace --------------------------------------------------------------------------- */
 typedef struct {
-    int n_x, n_q, n_in, n_core, n_param, n_k;
     double *in, *core, *param, *C, *J, *c, *r, *dx, *e, *xi, *G, *Ls, *d, *rhs, *WB;
-    rc_factor f, g;  /* forward's last factorisation; eq. 9 / inverse Newton's */
+    rc_factor f, g; /* forward's last factorisation; eq. 9 / inverse Newton's */
     double *mem;
-    int *ipiv;
+    int *ipiv, *idx, *cnt;
 } rc_work;
 
 static double *take(double **p, size_t n) {
@@ -290,24 +316,24 @@ static void factor_alloc(rc_factor *f, double **p, int m, int n) {
 
 static int work_alloc(rc_work *w, const rc_spec *s) {
     int n_p = s->n_p, n_a = s->n_a, n_c = s->n_c, n_s = s->n_s, n_fc = s->n_fc, n_g = s->n_g;
-    w->n_q = n_a + n_s;
-    w->n_x = n_p + n_c + (s->ml ? n_a : 0);
-    w->n_in = n_p + n_a + n_c + n_g;
-    w->n_core = n_fc + n_s + n_fc * (n_p + n_a + n_c) + n_s * n_p;
-    w->n_param = (n_fc + n_s) * n_g;
-    w->n_k = n_fc + n_s;
+    int n_q = n_a + n_s, n_x = n_p + n_c + (s->ml ? n_a : 0);
+    size_t n_in = (size_t)n_p + n_a + n_c + n_g;
+    size_t n_core = (size_t)n_fc + n_s + (size_t)n_fc * (n_p + n_a + n_c) + (size_t)n_s * n_p;
+    size_t n_param = (size_t)(n_fc + n_s) * n_g;
     /* one size that bounds every matrix dimension met */
-    int m = n_fc + n_s + w->n_q + w->n_x + n_a + n_c + n_p + n_g + 1;
+    int m = n_fc + n_s + n_q + n_x + n_a + n_c + n_p + n_g + 1;
     size_t per_factor = 8 * (size_t)m * m + (size_t)m;
-    size_t total = (size_t)w->n_in + w->n_core + w->n_param + 12 * (size_t)m * m + 2 * per_factor +
+    size_t total = n_in + n_core + n_param + 12 * (size_t)m * m + 2 * per_factor +
                    (size_t)m * (m + n_g) * 4;
     w->mem = malloc(sizeof(double) * total);
-    w->ipiv = malloc(sizeof(int) * 2 * m);
+    w->ipiv = malloc(sizeof(int) * (3 * (size_t)m + (size_t)(n_fc + n_s) * n_g));
     if (!w->mem || !w->ipiv) return 0;
+    w->cnt = w->ipiv + 2 * m;
+    w->idx = w->cnt + m;
     double *p = w->mem;
-    w->in = take(&p, w->n_in);
-    w->core = take(&p, w->n_core);
-    w->param = take(&p, w->n_param);
+    w->in = take(&p, n_in);
+    w->core = take(&p, n_core);
+    w->param = take(&p, n_param);
     w->C = take(&p, (size_t)m * m);
     w->J = take(&p, (size_t)m * m);
     w->c = take(&p, (size_t)m * m);
@@ -328,40 +354,40 @@ static int work_alloc(rc_work *w, const rc_spec *s) {
 }
 
 /* block offsets in the core output */
-#define F_C(s, w) ((w)->core)
-#define F_S(s, w) ((w)->core + (s)->n_fc)
-#define A_C(s, w) (F_S(s, w) + (s)->n_s)
-#define B_A(s, w) (A_C(s, w) + (s)->n_fc * (s)->n_p)
-#define B_C(s, w) (B_A(s, w) + (s)->n_fc * (s)->n_a)
-#define A_S(s, w) (B_C(s, w) + (s)->n_fc * (s)->n_c)
+#define F_C(d, w) ((w)->core)
+#define F_S(d, w) ((w)->core + (d).n_fc)
+#define A_C(d, w) (F_S(d, w) + (d).n_s)
+#define B_A(d, w) (A_C(d, w) + (d).n_fc * (d).n_p)
+#define B_C(d, w) (B_A(d, w) + (d).n_fc * (d).n_a)
+#define A_S(d, w) (B_C(d, w) + (d).n_fc * (d).n_c)
 
-static void eval_core(const rc_spec *s, rc_work *w) { s->core(w->core, w->in, s->core_user); }
-static void eval_param(const rc_spec *s, rc_work *w) { s->param(w->param, w->in, s->param_user); }
+INL void eval_core(const rc_spec *s, rc_work *w) { s->core(w->core, w->in, s->core_user); }
+INL void eval_param(const rc_spec *s, rc_work *w) { s->param(w->param, w->in, s->param_user); }
 
 /* in = (p, q_a, q_c, g) from a state x of the forward form */
-static void forward_input(const rc_spec *s, rc_work *w, const double *x, const double *q_a) {
-    int n_p = s->n_p, n_a = s->n_a, n_c = s->n_c;
+INL void forward_input(const rc_dims d, rc_work *w, const double *x, const double *q_a) {
+    int n_p = d.n_p, n_a = d.n_a, n_c = d.n_c;
     memcpy(w->in, x, sizeof(double) * n_p);
-    memcpy(w->in + n_p, s->ml ? x + n_p + n_c : q_a, sizeof(double) * n_a);
+    memcpy(w->in + n_p, d.ml ? x + n_p + n_c : q_a, sizeof(double) * n_a);
     memcpy(w->in + n_p + n_a, x + n_p, sizeof(double) * n_c);
 }
 
-/* the forward form's linearisation (transforms._forward_parts): c (m_c), C (m_c, n_x),
- * r (m_r), J (m_r, n_x); returns m_c and sets *m_r */
-static int forward_linearise(const rc_spec *s, rc_work *w, const double *q, int *m_r) {
-    int n_p = s->n_p, n_a = s->n_a, n_c = s->n_c, n_s = s->n_s, n_fc = s->n_fc;
-    int n_x = w->n_x, n_q = w->n_q;
-    const double *f_c = F_C(s, w), *f_s = F_S(s, w), *A_c = A_C(s, w), *B_a = B_A(s, w),
-                 *B_c = B_C(s, w), *A_s = A_S(s, w);
+/* the forward form's linearisation (transforms._forward_parts): c (M_C), C (M_C, n_x),
+ * r (M_R), J (M_R, n_x) */
+INL void forward_linearise(const rc_spec *s, const rc_dims d, rc_work *w, const double *q) {
+    int n_p = d.n_p, n_a = d.n_a, n_c = d.n_c, n_s = d.n_s, n_fc = d.n_fc;
+    int n_x = N_X(d), n_q = N_Q(d);
+    const double *f_c = F_C(d, w), *f_s = F_S(d, w), *A_c = A_C(d, w), *B_a = B_A(d, w),
+                 *B_c = B_C(d, w), *A_s = A_S(d, w);
     double *C = w->C, *J = w->J;
     /* C = [A_c | B_c | B_a (ml)] */
     for (int i = 0; i < n_fc; i++) {
         double *row = C + (size_t)i * n_x;
         memcpy(row, A_c + (size_t)i * n_p, sizeof(double) * n_p);
         memcpy(row + n_p, B_c + (size_t)i * n_c, sizeof(double) * n_c);
-        if (s->ml) memcpy(row + n_p + n_c, B_a + (size_t)i * n_a, sizeof(double) * n_a);
+        if (d.ml) memcpy(row + n_p + n_c, B_a + (size_t)i * n_a, sizeof(double) * n_a);
     }
-    if (s->ml) {
+    if (d.ml) {
         /* r = W [q_a' - q_a; f_s - q_s];  J = W [[0, 0, I], [A_s, 0, 0]] */
         double *ev = w->e;
         const double *qa_fit = w->in + n_p;
@@ -375,54 +401,58 @@ static int forward_linearise(const rc_spec *s, rc_work *w, const double *q, int 
         }
         mul(n_q, n_s, n_p, s->W + n_a, n_q, A_s, n_p, J, n_x, 0);
         memcpy(w->c, f_c, sizeof(double) * n_fc);
-        *m_r = n_q;
-        return n_fc;
+        return;
     }
     /* paper: r_s = W_s (f_s - q_s), J_s = [W_s A_s | 0] below W_c's rows when M_c is finite */
-    int off = s->finite_mc ? n_fc : 0;
+    int off = d.fmc ? n_fc : 0;
     double *ev = w->e;
     for (int i = 0; i < n_s; i++) ev[i] = f_s[i] - q[n_a + i];
     mul(n_s, n_s, 1, s->W_s, n_s, ev, 1, w->r + off, 1, 0);
     for (int i = 0; i < n_s; i++) memset(J + (size_t)(off + i) * n_x + n_p, 0, sizeof(double) * n_c);
     mul(n_s, n_s, n_p, s->W_s, n_s, A_s, n_p, J + (size_t)off * n_x, n_x, 0);
-    *m_r = off + n_s;
-    if (!s->finite_mc) {
+    if (!d.fmc) {
         memcpy(w->c, f_c, sizeof(double) * n_fc);
-        return n_fc;
+        return;
     }
     mul(n_fc, n_fc, 1, s->W_c, n_fc, f_c, 1, w->r, 1, 0);
     mul(n_fc, n_fc, n_x, s->W_c, n_fc, C, n_x, J, n_x, 0);
-    return 0;
 }
 
 /* the inverse transform's linearisation at (p, q_a, q_c) in w->in: r = W_c f_c,
  * J = W_c [B_a | B_c] */
-static void inverse_linearise(const rc_spec *s, rc_work *w) {
-    int n_a = s->n_a, n_c = s->n_c, n_fc = s->n_fc, n = n_a + n_c;
+INL void inverse_linearise(const rc_spec *s, const rc_dims d, rc_work *w) {
+    int n_a = d.n_a, n_c = d.n_c, n_fc = d.n_fc, n = n_a + n_c;
     for (int i = 0; i < n_fc; i++) {
-        memcpy(w->WB + (size_t)i * n, B_A(s, w) + (size_t)i * n_a, sizeof(double) * n_a);
-        memcpy(w->WB + (size_t)i * n + n_a, B_C(s, w) + (size_t)i * n_c, sizeof(double) * n_c);
+        memcpy(w->WB + (size_t)i * n, B_A(d, w) + (size_t)i * n_a, sizeof(double) * n_a);
+        memcpy(w->WB + (size_t)i * n + n_a, B_C(d, w) + (size_t)i * n_c, sizeof(double) * n_c);
     }
-    mul(n_fc, n_fc, 1, s->W_c, n_fc, F_C(s, w), 1, w->r, 1, 0);
+    mul(n_fc, n_fc, 1, s->W_c, n_fc, F_C(d, w), 1, w->r, 1, 0);
     mul(n_fc, n_fc, n, s->W_c, n_fc, w->WB, n, w->J, n, 0);
 }
 
-/* Gauss-Newton (transforms._newton) on one pose; x (n) updated in place. ``lin`` fills
- * w->c, C, r, J at x and returns m_c. Leaves the last factorisation in *f and the blocks of
- * the last linearisation in w->core. Returns converged; *iters the iterations. */
-typedef int (*rc_lin)(const rc_spec *s, rc_work *w, double *x, const double *q, int *m_r);
-
-static int newton(const rc_spec *s, rc_work *w, rc_factor *f, rc_lin lin, double *x, int n,
-                  const double *q, int *iters) {
+/* Gauss-Newton (transforms._newton) on one pose; x (n) updated in place: the forward
+ * transform, or with ``inverse`` the inverse one (M_c finite). Leaves the last factorisation
+ * in *f and the blocks of the last linearisation in w->core. Returns converged; *iters the
+ * iterations. */
+INL int newton(const rc_spec *s, const rc_dims d, rc_work *w, rc_factor *f, int inverse,
+               double *x, int n, const double *q, int *iters) {
+    int m_c = inverse ? 0 : M_C(d), m_r = inverse ? d.n_fc : M_R(d);
     double previous = 0.0;
     int done = 0, it;
     for (it = 0; it < s->max_iter; it++) {
-        int m_r;
-        int m_c = lin(s, w, x, q, &m_r);
+        if (inverse) {
+            memcpy(w->in + d.n_p, x, sizeof(double) * (d.n_a + d.n_c));
+            eval_core(s, w);
+            inverse_linearise(s, d, w);
+        } else {
+            forward_input(d, w, x, q);
+            eval_core(s, w);
+            forward_linearise(s, d, w, q);
+        }
         factor(f, m_c, m_r, n, w->C, w->J);
-        int ok = solve(f, w->c, w->r, 1, w->dx);
+        int ok = solve(f, m_c, m_r, n, w->c, w->r, 1, w->dx);
         if (ok && !all_finite(w->dx, n)) ok = 0, memset(w->dx, 0, sizeof(double) * n);
-        double step = 0.0;  /* NaN wins, as in numpy's max */
+        double step = 0.0; /* NaN wins, as in numpy's max */
         for (int i = 0; i < n; i++) {
             double v = fabs(w->dx[i]) / (1.0 + fabs(x[i]));
             if (isnan(v)) {
@@ -446,83 +476,98 @@ static int newton(const rc_spec *s, rc_work *w, rc_factor *f, rc_lin lin, double
     return done && all_finite(x, n);
 }
 
-static int lin_forward(const rc_spec *s, rc_work *w, double *x, const double *q, int *m_r) {
-    forward_input(s, w, x, q);
-    eval_core(s, w);
-    return forward_linearise(s, w, q, m_r);
-}
-
-static int lin_inverse(const rc_spec *s, rc_work *w, double *x, const double *q, int *m_r) {
-    (void)q;
-    memcpy(w->in + s->n_p, x, sizeof(double) * (s->n_a + s->n_c));
-    eval_core(s, w);
-    inverse_linearise(s, w);
-    *m_r = s->n_fc;
-    return 0;
-}
-
-/* A_c^- (n_a, n_p) and L_c^- (n_a, n_g) into d[:n_a] (n_a + n_c, n_p + n_g) from the blocks
- * in w->core, w->param (transforms.inverse_jacobians; W_c applied where M_c is finite) */
-static int inverse_jacobians(const rc_spec *s, rc_work *w) {
-    int n_p = s->n_p, n_a = s->n_a, n_c = s->n_c, n_fc = s->n_fc, n_g = s->n_g;
-    int n = n_a + n_c, k = n_p + n_g;
+/* Z = (W_c [B_a | B_c])^-1 W_c (n_a + n_c, n_fc) into w->d, from the blocks in w->core
+ * (W_c = I where M_c is infinite; the least-squares inverse where n_fc > n_a + n_c, as
+ * transforms.lstsq solves it). Its rows of q_a give eq. 9's inverse Jacobians:
+ * A_c^- = -Z_a A_c and L_c^- = -Z_a L_c (transforms.inverse_jacobians), formed in pose(). */
+INL int inverse_map(const rc_spec *s, const rc_dims d, rc_work *w) {
+    int n_a = d.n_a, n_c = d.n_c, n_fc = d.n_fc, n = n_a + n_c;
     double *WB = w->WB, *rhs = w->rhs;
     for (int i = 0; i < n_fc; i++) {
-        memcpy(WB + (size_t)i * n, B_A(s, w) + (size_t)i * n_a, sizeof(double) * n_a);
-        memcpy(WB + (size_t)i * n + n_a, B_C(s, w) + (size_t)i * n_c, sizeof(double) * n_c);
-        double *row = rhs + (size_t)i * k;
-        const double *ac = A_C(s, w) + (size_t)i * n_p, *lc = w->param + (size_t)i * n_g;
-        for (int j = 0; j < n_p; j++) row[j] = -ac[j];
-        for (int j = 0; j < n_g; j++) row[n_p + j] = -lc[j];
+        memcpy(WB + (size_t)i * n, B_A(d, w) + (size_t)i * n_a, sizeof(double) * n_a);
+        memcpy(WB + (size_t)i * n + n_a, B_C(d, w) + (size_t)i * n_c, sizeof(double) * n_c);
     }
-    if (s->finite_mc) {
+    if (d.fmc) {
         mul(n_fc, n_fc, n, s->W_c, n_fc, WB, n, w->J, n, 0);
-        mul(n_fc, n_fc, k, s->W_c, n_fc, rhs, k, w->Ls, k, 0);
-        WB = w->J, rhs = w->Ls;
+        WB = w->J;
+        memcpy(rhs, s->W_c, sizeof(double) * n_fc * n_fc);
+    } else {
+        memset(rhs, 0, sizeof(double) * n_fc * n_fc);
+        for (int i = 0; i < n_fc; i++) rhs[i * n_fc + i] = 1.0;
     }
     rc_factor *g = &w->g;
     if (n_fc == n) {
-        /* square: the LU inverse times the right-hand side (transforms._solve) */
+        /* square: the LU inverse (transforms._solve) */
         if (!all_finite(WB, n * n) || !lu_factor(n, WB, n, g->LU, g->piv)) return 0;
-        lu_solve(n, g->LU, g->piv, rhs, k, k, 1.0, w->d);
-        return all_finite(w->d, n * k);
+        lu_solve(n, g->LU, g->piv, rhs, n_fc, n_fc, 1.0, w->d);
+        return all_finite(w->d, n * n_fc);
     }
-    /* least squares (transforms.lstsq): min ||WB d - rhs|| = solve(r = -rhs) */
-    for (int i = 0; i < n_fc * k; i++) rhs[i] = -rhs[i];
+    /* least squares: min ||WB Z - rhs|| = solve(r = -rhs) */
+    for (int i = 0; i < n_fc * n_fc; i++) rhs[i] = -rhs[i];
     if (!factor(g, 0, n_fc, n, NULL, WB)) return 0;
-    return solve(g, NULL, rhs, k, w->d);
+    return solve(g, 0, n_fc, n, NULL, rhs, n_fc, w->d);
+}
+
+/* The non-zeros of the parameter blocks P = [L_c; L_s] (l, n), row by row: 10-15% of their
+ * entries. cnt[k] column indices of row k in idx[k n:], listed without a branch. */
+INL void nonzeros(int l, int n, const double *B, int *idx, int *cnt) {
+    for (int k = 0; k < l; k++) {
+        const double *b = B + (size_t)k * n;
+        int *ix = idx + (size_t)k * n, nnz = 0;
+        for (int j = 0; j < n; j++) {
+            ix[nnz] = j;
+            nnz += b[j] != 0.0;
+        }
+        cnt[k] = nnz;
+    }
+}
+
+/* C (m, n) += A (m, l) B (l, n) over B's non-zeros (nonzeros) */
+INL void mul_sparse(int m, int l, int n, const double *A, const double *B, double *C,
+                    const int *idx, const int *cnt) {
+    for (int k = 0; k < l; k++) {
+        const int *ix = idx + (size_t)k * n;
+        for (int t = 0; t < cnt[k]; t++) {
+            int j = ix[t];
+            double v = B[(size_t)k * n + j];
+            for (int i = 0; i < m; i++) C[(size_t)i * n + j] += A[(size_t)i * l + k] * v;
+        }
+    }
 }
 
 /* one pose of redundancy.redundancy; returns converged, sets *fwd_ok and *iters */
-static int pose(const rc_spec *s, rc_work *w, const double *q, const double *g, double *x,
-                double *dq, double *h, double *H, double *dx_dg, int *fwd_ok, int *iters) {
-    int n_p = s->n_p, n_a = s->n_a, n_c = s->n_c, n_s = s->n_s, n_fc = s->n_fc, n_g = s->n_g;
-    int n_x = w->n_x, n_q = w->n_q, n_k = w->n_k;
+INL int pose(const rc_spec *s, const rc_dims d, rc_work *w, const double *q, const double *g,
+             double *x, double *dq, double *h, double *H, double *dx_dg, int *fwd_ok,
+             int *iters) {
+    int n_p = d.n_p, n_a = d.n_a, n_c = d.n_c, n_s = d.n_s, n_fc = d.n_fc, n_g = s->n_g;
+    int n_x = N_X(d), n_q = N_Q(d), n_k = N_K(d);
     memcpy(w->in + n_p + n_a + n_c, g, sizeof(double) * n_g);
-    int conv = newton(s, w, &w->f, lin_forward, x, n_x, q, iters);
+    int conv = newton(s, d, w, &w->f, 0, x, n_x, q, iters);
     /* the blocks at the solution */
-    forward_input(s, w, x, q);
+    forward_input(d, w, x, q);
     eval_core(s, w);
     if (s->jacobians) {
         eval_param(s, w);
         /* eq. 14: dx/dg = solve(E_c, E_r) [L_c; L_s] with the last step's factorisation */
-        int m_r = w->f.m_r;
-        memcpy(w->rhs, s->E_r, sizeof(double) * m_r * n_k);
-        int ok = solve(&w->f, s->E_c, w->rhs, n_k, w->G);
-        mul(n_x, n_k, n_g, w->G, n_k, w->param, n_g, dx_dg, n_g, 0);
+        memcpy(w->rhs, s->E_r, sizeof(double) * M_R(d) * n_k);
+        int ok = solve(&w->f, M_C(d), M_R(d), n_x, s->E_c, w->rhs, n_k, w->G);
+        ok &= all_finite(w->G, n_x * n_k); /* a NaN in P reaches H through the product */
+        memset(dx_dg, 0, sizeof(double) * n_x * n_g);
+        nonzeros(n_k, n_g, w->param, w->idx, w->cnt);
+        mul_sparse(n_x, n_k, n_g, w->G, w->param, dx_dg, w->idx, w->cnt);
         conv &= ok;
     }
     *fwd_ok = conv;
-    const double *qa_h = s->ml ? x + n_p + n_c : q;
-    if (!s->finite_mc) {
+    const double *qa_h = d.ml ? x + n_p + n_c : q;
+    if (!d.fmc) {
         double scale = 0.0;
         for (int i = 0; i < n_x; i++)
             if (fabs(x[i]) > scale) scale = fabs(x[i]);
         scale = 1e-8 * (1.0 + scale);
-        const double *f_c = F_C(s, w);
+        const double *f_c = F_C(d, w);
         for (int i = 0; i < n_fc; i++)
             if (!(fabs(f_c[i]) <= scale)) conv = 0;
-        if (s->jacobians && !inverse_jacobians(s, w)) conv = 0;
+        if (s->jacobians && !inverse_map(s, d, w)) conv = 0;
     } else {
         /* the inverse transform from the fitted (q_a', q_c) (redundancy: M_c given) */
         double *xi = w->xi;
@@ -530,38 +575,56 @@ static int pose(const rc_spec *s, rc_work *w, const double *q, const double *g, 
         memcpy(xi + n_a, x + n_p, sizeof(double) * n_c);
         int it_inv;
         memcpy(w->in, x, sizeof(double) * n_p);
-        int ok = newton(s, w, &w->g, lin_inverse, xi, n_a + n_c, q, &it_inv);
+        int ok = newton(s, d, w, &w->g, 1, xi, n_a + n_c, q, &it_inv);
         if (s->jacobians) {
             /* blocks of the last linearisation, L_c and L_s at the solution */
             memcpy(w->in + n_p, xi, sizeof(double) * (n_a + n_c));
             eval_param(s, w);
-            ok &= inverse_jacobians(s, w);
+            ok &= inverse_map(s, d, w);
+            nonzeros(n_k, n_g, w->param, w->idx, w->cnt);
         }
         conv &= ok;
         qa_h = xi;
     }
     /* eq. 15-16 */
-    const double *f_s = F_S(s, w);
+    const double *f_s = F_S(d, w);
     for (int i = 0; i < n_a; i++) h[i] = qa_h[i];
     for (int i = 0; i < n_s; i++) h[n_a + i] = f_s[i];
     for (int i = 0; i < n_q; i++) dq[i] = h[i] - q[i];
     if (!s->jacobians) return conv;
-    /* eq. 20: H = [A_c^-; A_s] L^+ + [L_c^-; L_s] */
-    int k = n_p + n_g;
+    /* eq. 20: H = [A_c^-; A_s] L^+ + [L_c^-; L_s] = T G P + N P for P = [L_c; L_s],
+     * T = [-Z_a A_c; A_s] (n_q, n_p), N = [-Z_a, 0; 0, I] (n_q, n_k). With M_c infinite P is
+     * the same at both places, so H = (N + T G_p) P: one product with the sparse P. */
+    double *T = w->c, *N = w->Ls;
+    const double *Z = w->d, *A_c = A_C(d, w);
     for (int i = 0; i < n_a; i++) {
-        double *row = H + (size_t)i * n_g;
-        memcpy(row, w->d + (size_t)i * k + n_p, sizeof(double) * n_g);
-        mul(1, n_p, n_g, w->d + (size_t)i * k, k, dx_dg, n_g, row, n_g, 1);
+        double *t = T + (size_t)i * n_p;
+        memset(t, 0, sizeof(double) * n_p);
+        for (int l = 0; l < n_fc; l++) {
+            double z = -Z[(size_t)i * n_fc + l];
+            for (int j = 0; j < n_p; j++) t[j] += z * A_c[(size_t)l * n_p + j];
+        }
     }
-    memcpy(H + (size_t)n_a * n_g, w->param + (size_t)n_fc * n_g, sizeof(double) * n_s * n_g);
-    mul(n_s, n_p, n_g, A_S(s, w), n_p, dx_dg, n_g, H + (size_t)n_a * n_g, n_g, 1);
+    memcpy(T + (size_t)n_a * n_p, A_S(d, w), sizeof(double) * n_s * n_p);
+    memset(N, 0, sizeof(double) * n_q * n_k);
+    for (int i = 0; i < n_a; i++)
+        for (int l = 0; l < n_fc; l++) N[(size_t)i * n_k + l] = -Z[(size_t)i * n_fc + l];
+    for (int i = 0; i < n_s; i++) N[(size_t)(n_a + i) * n_k + n_fc + i] = 1.0;
+    memset(H, 0, sizeof(double) * n_q * n_g);
+    if (!d.fmc) {
+        mul(n_q, n_p, n_k, T, n_p, w->G, n_k, N, n_k, 1);
+        mul_sparse(n_q, n_k, n_g, N, w->param, H, w->idx, w->cnt);
+    } else {
+        mul_sparse(n_q, n_k, n_g, N, w->param, H, w->idx, w->cnt);
+        mul(n_q, n_p, n_g, T, n_p, dx_dg, n_g, H, n_g, 1);
+    }
     if (!all_finite(H, n_q * n_g)) conv = 0;
     return conv;
 }
 
 /* the default start of a cold call (transforms.start), and q_a' = q_a for the ml form */
-static void cold_start(const rc_spec *s, const double *q, double *x) {
-    int n = s->n_p + s->n_c, n_a = s->n_a;
+INL void cold_start(const rc_spec *s, const rc_dims d, const double *q, double *x) {
+    int n = d.n_p + d.n_c, n_a = d.n_a;
     memcpy(x, s->st_x0, sizeof(double) * n);
     if (s->start == 1)
         for (int i = 0; i < n; i++) {
@@ -570,7 +633,87 @@ static void cold_start(const rc_spec *s, const double *q, double *x) {
             for (int j = 0; j < n_a; j++) acc += (q[j] - s->st_qa0[j]) * M[j];
             x[i] += acc;
         }
-    if (s->ml) memcpy(x + n, q, sizeof(double) * n_a);
+    if (d.ml) memcpy(x + n, q, sizeof(double) * n_a);
+}
+
+/* K poses (see rc_redundancy) with the sizes and form d */
+INL void poses(const rc_spec *s, const rc_dims d, rc_work *w, long K, const double *q,
+               const double *g, long g_stride, double *x, int cold, double *out, long *flags) {
+    int n_q = N_Q(d), n_x = N_X(d), n_g = s->n_g;
+    double *dq = out, *h = dq + K * n_q, *H = h + K * n_q, *dx_dg = H + K * n_q * n_g;
+    for (long k = 0; k < K; k++) {
+        int f_ok, it;
+        if (cold) cold_start(s, d, q + k * n_q, x + k * n_x);
+        flags[K + k] =
+            pose(s, d, w, q + k * n_q, g + k * g_stride, x + k * n_x, dq + k * n_q, h + k * n_q,
+                 s->jacobians ? H + k * n_q * n_g : NULL,
+                 s->jacobians ? dx_dg + k * n_x * n_g : NULL, &f_ok, &it);
+        flags[k] = f_ok;
+        flags[2 * K + k] = it;
+    }
+}
+
+typedef void (*rc_loop)(const rc_spec *, rc_work *, long, const double *, const double *, long,
+                        double *, int, double *, long *);
+
+static void poses_any(const rc_spec *s, rc_work *w, long K, const double *q, const double *g,
+                      long g_stride, double *x, int cold, double *out, long *flags) {
+    const rc_dims d = {s->n_p, s->n_a, s->n_c, s->n_s, s->n_fc, s->ml, s->finite_mc};
+    poses(s, d, w, K, q, g, g_stride, x, cold, out, flags);
+}
+
+/* The sizes (n_p, n_a, n_c, n_s, n_fc) given a loop of their own, in both forms with M_c
+ * infinite: the built-in mechanisms (tetra2dof, planar2r, hexapod and ur5dh, tripod, fivebar,
+ * delta) and serial arms of 6 and 7 joints measured at one point or by the tip pose. */
+#define SIZES(X)          \
+    X(6, 2, 2, 3, 8)      \
+    X(2, 2, 0, 2, 2)      \
+    X(6, 6, 0, 3, 6)      \
+    X(6, 3, 0, 3, 6)      \
+    X(2, 2, 2, 2, 4)      \
+    X(3, 3, 0, 3, 3)      \
+    X(7, 7, 0, 3, 7)      \
+    X(6, 6, 0, 6, 6)      \
+    X(7, 7, 0, 6, 7)
+
+#define LOOP(P, A, C, S, FC, ML)                                                                \
+    static void poses_##P##_##A##_##C##_##S##_##FC##_##ML(                                     \
+        const rc_spec *s, rc_work *w, long K, const double *q, const double *g, long g_stride, \
+        double *x, int cold, double *out, long *flags) {                                       \
+        const rc_dims d = {P, A, C, S, FC, ML, 0};                                             \
+        poses(s, d, w, K, q, g, g_stride, x, cold, out, flags);                                \
+    }
+#define LOOPS(P, A, C, S, FC) LOOP(P, A, C, S, FC, 1) LOOP(P, A, C, S, FC, 0)
+SIZES(LOOPS)
+
+static const struct {
+    int n_p, n_a, n_c, n_s, n_fc, ml;
+    rc_loop loop;
+} special[] = {
+#define ENTRY(P, A, C, S, FC, ML) {P, A, C, S, FC, ML, poses_##P##_##A##_##C##_##S##_##FC##_##ML},
+#define ENTRIES(P, A, C, S, FC) ENTRY(P, A, C, S, FC, 1) ENTRY(P, A, C, S, FC, 0)
+    SIZES(ENTRIES)};
+
+static rc_loop loop_for(const rc_spec *s) {
+    if (!s->finite_mc)
+        for (size_t i = 0; i < sizeof special / sizeof special[0]; i++)
+            if (special[i].n_p == s->n_p && special[i].n_a == s->n_a && special[i].n_c == s->n_c &&
+                special[i].n_s == s->n_s && special[i].n_fc == s->n_fc && special[i].ml == s->ml)
+                return special[i].loop;
+    return poses_any;
+}
+
+/* 1 where K poses of this spec run in a loop with its sizes as constants (for tests) */
+int rc_specialised(const rc_spec *s) { return loop_for(s) != poses_any; }
+
+static int run(rc_loop loop, const rc_spec *s, long K, const double *q, const double *g,
+               long g_stride, double *x, int cold, double *out, long *flags) {
+    rc_work w = {0};
+    int ok = work_alloc(&w, s);
+    if (ok) loop(s, &w, K, q, g, g_stride, x, cold, out, flags);
+    free(w.mem);
+    free(w.ipiv);
+    return ok ? 0 : -1;
 }
 
 /* The entry point: K poses of readings q (K, n_q) at g (K, n_g; g_stride 0: one g for all),
@@ -581,26 +724,13 @@ static void cold_start(const rc_spec *s, const double *q, double *x) {
  * out of memory. */
 int rc_redundancy(const rc_spec *s, long K, const double *q, const double *g, long g_stride,
                   double *x, int cold, double *out, long *flags) {
-    rc_work w = {0};
-    if (!work_alloc(&w, s)) {
-        free(w.mem), free(w.ipiv);
-        return -1;
-    }
-    int n_q = w.n_q, n_x = w.n_x, n_g = s->n_g;
-    double *dq = out, *h = dq + K * n_q, *H = h + K * n_q, *dx_dg = H + K * n_q * n_g;
-    for (long k = 0; k < K; k++) {
-        int f_ok, it;
-        if (cold) cold_start(s, q + k * n_q, x + k * n_x);
-        flags[K + k] = pose(
-            s, &w, q + k * n_q, g + k * g_stride, x + k * n_x, dq + k * n_q, h + k * n_q,
-            s->jacobians ? H + k * n_q * n_g : NULL, s->jacobians ? dx_dg + k * n_x * n_g : NULL,
-            &f_ok, &it);
-        flags[k] = f_ok;
-        flags[2 * K + k] = it;
-    }
-    free(w.mem);
-    free(w.ipiv);
-    return 0;
+    return run(loop_for(s), s, K, q, g, g_stride, x, cold, out, flags);
+}
+
+/* the same with run-time sizes whatever the sizes (the specialised loops' test oracle) */
+int rc_redundancy_generic(const rc_spec *s, long K, const double *q, const double *g,
+                          long g_stride, double *x, int cold, double *out, long *flags) {
+    return run(poses_any, s, K, q, g, g_stride, x, cold, out, flags);
 }
 
 /* URDF serial chains (urdf.SerialChain: points, or the tip pose, measured) -------------

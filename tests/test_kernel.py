@@ -1,8 +1,10 @@
 """The compiled per-pose kernel against the numpy path (the oracle): the same iterations and
 convergence flags, Delta_q within 1e-9 of max |Delta_q| and H within 1e-12 relative per pose,
-for every built-in family, both forms, finite M_c, warm starts, per-pose g and weights; and
-the switch (REDCAL_KERNEL, kernel=)."""
+for every built-in family, both forms, finite M_c, warm starts, per-pose g and weights; its
+loops specialised to the built-ins' sizes against its generic loop; and the switch
+(REDCAL_KERNEL, kernel=)."""
 
+import ctypes
 import dataclasses
 import os
 from dataclasses import dataclass
@@ -10,12 +12,12 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import sympy as sp
-from redcal.estimation import kernel
+from redcal.estimation import _kernel, kernel
 from redcal.estimation.errors import InputError
 from redcal.estimation.factors import PoseEvaluator
 from redcal.estimation.identifiability import sensor_subset, subset_covariance
 from redcal.estimation.mechanism import Mechanism
-from redcal.estimation.mechanisms import get
+from redcal.estimation.mechanisms import BUILTIN, get
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import random_settings, simulate, true_readings
 from redcal.estimation.transforms import reading_covariance
@@ -23,7 +25,7 @@ from redcal.estimation.urdf import build_chain, read_chain
 
 from tests.robots import ROBOTS, robot_urdf
 
-FAMILIES = ("tetra2dof", "planar2r", "hexapod")
+FAMILIES = BUILTIN
 
 
 def _problem(name, K=60, seed=0):
@@ -88,7 +90,7 @@ def test_compiled_equals_numpy_with_finite_M_c(name, form):
     assert_same(a, b)
 
 
-@pytest.mark.parametrize("name", FAMILIES)
+@pytest.mark.parametrize("name", [n for n in FAMILIES if n != "ur5dh"])  # a serial arm: below
 def test_warm_starts_and_per_pose_geometry(name):
     """The calibration loop's warm start (prediction along dx/dg) and one g per pose."""
     m, q, S = _problem(name, K=40, seed=5)
@@ -152,6 +154,53 @@ def test_urdf_tip_pose_compiled_equals_numpy(form):
     a = redundancy(m, q, m.nominal, S, form, kernel="numpy")
     b = redundancy(m, q, m.nominal, S, form, kernel="compiled")
     assert_same(a, b)
+
+
+def _generic(monkeypatch):
+    """Run the kernel's generic loop (run-time sizes) whatever the sizes."""
+    lib = kernel._library()
+    generic = ctypes.CDLL(_kernel.__file__).rc_redundancy_generic
+    generic.restype, generic.argtypes = lib.fn.restype, lib.fn.argtypes
+    monkeypatch.setattr(kernel, "_LIB", [dataclasses.replace(lib, fn=generic)])
+
+
+def _specialised(m, S, form, M_c) -> bool:
+    fn = ctypes.CDLL(_kernel.__file__).rc_specialised
+    return bool(fn(ctypes.byref(kernel.plan(m, S, form, M_c, True).spec)))
+
+
+@pytest.mark.parametrize("form", ["ml", "paper"])
+@pytest.mark.parametrize(
+    "case", [*BUILTIN, "panda point", "ur5 pose", "tetra2dof subset", "tetra2dof M_c"]
+)
+def test_specialised_loops_equal_the_generic_loop(case, form, monkeypatch):
+    """The built-ins and 6-7 joint arms run a loop with their sizes as constants: the same
+    iterations, flags and (to rounding) outputs as the generic loop, which every other size
+    (here a sensor subset, and a finite M_c) runs."""
+    name, _, variant = case.partition(" ")
+    M_c = None
+    if name in BUILTIN:
+        m, q, S = _problem(name, K=40, seed=8)
+    else:
+        m = _arm(name, "full", [[0.01, 0.02, 0.08]], measure=variant)
+        S = reading_covariance(m, 1e-4, 1e-4)
+        q = simulate(m, random_settings(m, 40, seed=3), m.nominal, S, seed=4)
+    if variant == "subset":
+        sub = sensor_subset(m, list(m.sensor_names[:2]))
+        keep = [*range(m.n_a), *(m.n_a + r for r in sub.rows)]
+        m, q, S = sub, q[:, keep], subset_covariance(m, S, sub)
+    if variant == "M_c":
+        M_c = np.diag(np.linspace(1.0, 100.0, m.n_fc)) / np.diag(S).min()
+    assert _specialised(m, S, form, M_c) == (variant in ("", "point", "pose") and M_c is None)
+    a = redundancy(m, q, m.nominal, S, form, M_c=M_c, kernel="compiled")
+    with monkeypatch.context() as mp:
+        _generic(mp)
+        b = redundancy(m, q, m.nominal, S, form, M_c=M_c, kernel="compiled")
+    np.testing.assert_array_equal(a.fwd.iterations, b.fwd.iterations)
+    np.testing.assert_array_equal(a.converged, b.converged)
+    assert a.converged.mean() > 0.5
+    np.testing.assert_allclose(a.delta_q, b.delta_q, rtol=0, atol=1e-12 * np.abs(a.delta_q).max())
+    np.testing.assert_allclose(a.H, b.H, rtol=0, atol=1e-13 * np.abs(a.H).max())
 
 
 def test_failure_masks_agree():
