@@ -263,11 +263,12 @@ INL int factor(rc_factor *f, int m_c, int m_r, int n, const double *C, const dou
 }
 
 /* dx (n, k) for c (m_c, k), r (m_r, k), with factor's sizes; 0 (and dx = 0) where the
- * factorisation or the right-hand sides are not regular. r is overwritten. */
+ * factorisation or the right-hand sides are not regular (``finite``: they are known to be
+ * finite, e.g. eq. 14's constants). r is overwritten. */
 INL int solve(const rc_factor *f, int m_c, int m_r, int n, const double *c, double *r, int k,
-              double *dx) {
+              double *dx, int finite) {
     int n_i = n - m_c;
-    if (!f->ok || (m_c && !all_finite(c, m_c * k)) || !all_finite(r, m_r * k)) {
+    if (!f->ok || (!finite && ((m_c && !all_finite(c, m_c * k)) || !all_finite(r, m_r * k)))) {
         memset(dx, 0, sizeof(double) * n * k);
         return 0;
     }
@@ -450,7 +451,7 @@ INL int newton(const rc_spec *s, const rc_dims d, rc_work *w, rc_factor *f, int 
             forward_linearise(s, d, w, q);
         }
         factor(f, m_c, m_r, n, w->C, w->J);
-        int ok = solve(f, m_c, m_r, n, w->c, w->r, 1, w->dx);
+        int ok = solve(f, m_c, m_r, n, w->c, w->r, 1, w->dx, 0);
         if (ok && !all_finite(w->dx, n)) ok = 0, memset(w->dx, 0, sizeof(double) * n);
         double step = 0.0; /* NaN wins, as in numpy's max */
         for (int i = 0; i < n; i++) {
@@ -505,7 +506,7 @@ INL int inverse_map(const rc_spec *s, const rc_dims d, rc_work *w) {
     /* least squares: min ||WB Z - rhs|| = solve(r = -rhs) */
     for (int i = 0; i < n_fc * n_fc; i++) rhs[i] = -rhs[i];
     if (!factor(g, 0, n_fc, n, NULL, WB)) return 0;
-    return solve(g, 0, n_fc, n, NULL, rhs, n_fc, w->d);
+    return solve(g, 0, n_fc, n, NULL, rhs, n_fc, w->d, 1);
 }
 
 /* The non-zeros of the parameter blocks P = [L_c; L_s] (l, n), row by row: 10-15% of their
@@ -550,8 +551,7 @@ INL int pose(const rc_spec *s, const rc_dims d, rc_work *w, const double *q, con
         eval_param(s, w);
         /* eq. 14: dx/dg = solve(E_c, E_r) [L_c; L_s] with the last step's factorisation */
         memcpy(w->rhs, s->E_r, sizeof(double) * M_R(d) * n_k);
-        int ok = solve(&w->f, M_C(d), M_R(d), n_x, s->E_c, w->rhs, n_k, w->G);
-        ok &= all_finite(w->G, n_x * n_k); /* a NaN in P reaches H through the product */
+        int ok = solve(&w->f, M_C(d), M_R(d), n_x, s->E_c, w->rhs, n_k, w->G, 1);
         memset(dx_dg, 0, sizeof(double) * n_x * n_g);
         nonzeros(n_k, n_g, w->param, w->idx, w->cnt);
         mul_sparse(n_x, n_k, n_g, w->G, w->param, dx_dg, w->idx, w->cnt);
