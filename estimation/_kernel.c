@@ -523,14 +523,24 @@ INL void nonzeros(int l, int n, const double *B, int *idx, int *cnt) {
     }
 }
 
-/* C (m, n) += A (m, l) B (l, n) over B's non-zeros (nonzeros) */
+/* C (m, n) += A (m, l) B (l, n) over B's non-zeros (nonzeros): a sparse row of B by its
+ * columns, a dense one (a chain's L_s) along C's contiguous rows */
 INL void mul_sparse(int m, int l, int n, const double *A, const double *B, double *C,
                     const int *idx, const int *cnt) {
     for (int k = 0; k < l; k++) {
+        const double *b = B + (size_t)k * n;
+        if (2 * cnt[k] > n) {
+            for (int i = 0; i < m; i++) {
+                double a = A[(size_t)i * l + k], *c = C + (size_t)i * n;
+                if (a != 0.0)
+                    for (int j = 0; j < n; j++) c[j] += a * b[j];
+            }
+            continue;
+        }
         const int *ix = idx + (size_t)k * n;
         for (int t = 0; t < cnt[k]; t++) {
             int j = ix[t];
-            double v = B[(size_t)k * n + j];
+            double v = b[j];
             for (int i = 0; i < m; i++) C[(size_t)i * n + j] += A[(size_t)i * l + k] * v;
         }
     }
@@ -751,9 +761,32 @@ typedef struct {
     const double *tool0; /* (n_pts, 3) */
 } rc_chain;
 
-static void rpy_matrix(const double *rpy, double *R) {
-    double cr = cos(rpy[0]), sr = sin(rpy[0]), cp = cos(rpy[1]), sp = sin(rpy[1]);
-    double cy = cos(rpy[2]), sy = sin(rpy[2]);
+/* (cos, sin) of an element's roll, pitch and yaw into sc (6). Within one call they are the
+ * same for every pose (the geometry's), so the last ones are kept per element, per thread:
+ * kept only where the three angles are exactly the same. */
+#define MEMO_EL 128
+static _Thread_local struct {
+    double rpy[3 * MEMO_EL], sc[6 * MEMO_EL];
+    int set[MEMO_EL];
+} memo;
+
+static void rpy_sincos(int k, const double *rpy, double *sc) {
+    if (k >= MEMO_EL) {
+        for (int c = 0; c < 3; c++) sc[2 * c] = cos(rpy[c]), sc[2 * c + 1] = sin(rpy[c]);
+        return;
+    }
+    double *kept = memo.sc + 6 * k, *key = memo.rpy + 3 * k;
+    if (!memo.set[k] || key[0] != rpy[0] || key[1] != rpy[1] || key[2] != rpy[2]) {
+        for (int c = 0; c < 3; c++) kept[2 * c] = cos(rpy[c]), kept[2 * c + 1] = sin(rpy[c]);
+        memcpy(key, rpy, 3 * sizeof(double));
+        memo.set[k] = 1;
+    }
+    memcpy(sc, kept, 6 * sizeof(double));
+}
+
+/* R = Rz(yaw) Ry(pitch) Rx(roll) from rpy_sincos */
+static void rpy_rotation(const double *sc, double *R) {
+    double cr = sc[0], sr = sc[1], cp = sc[2], sp = sc[3], cy = sc[4], sy = sc[5];
     R[0] = cy * cp, R[1] = cy * sp * sr - sy * cr, R[2] = cy * sp * cr + sy * sr;
     R[3] = sy * cp, R[4] = sy * sp * sr + cy * cr, R[5] = sy * sp * cr - cy * sr;
     R[6] = -sp, R[7] = cp * sr, R[8] = cp * cr;
@@ -832,20 +865,22 @@ void rc_chain_eval(double *out, const double *in, void *user) {
     int n_s = ch->pose ? 6 : 3 * ch->n_pts;
     const double *theta = in, *q_a = in + n_a, *g = in + 2 * n_a;
     /* on the stack (the kernel may run in several threads): per element R_pre, t_pre, R_o,
-     * rpy, xyz; the twists of the joints (n_a, 3) and parameters (n_g, 3); the points */
-    double work[27 * ch->n_el + 6 * (n_a + n_g) + n_s];
-    double *frames = work, *w_q = work + 27 * ch->n_el, *v_q = w_q + 3 * n_a;
+     * rpy's (cos, sin), xyz; the twists of the joints (n_a, 3) and parameters (n_g, 3); the
+     * points */
+    double work[30 * ch->n_el + 6 * (n_a + n_g) + n_s];
+    double *frames = work, *w_q = work + 30 * ch->n_el, *v_q = w_q + 3 * n_a;
     double *w_g = v_q + 3 * n_a, *v_g = w_g + 3 * n_g, *pts = v_g + 3 * n_g;
     double R[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1}, t[3] = {0, 0, 0}, T[9], dt[3];
     for (int k = 0; k < ch->n_el; k++) {
         const int *ei = ch->el_int + 9 * k;
         const double *e = ch->el + 9 * k;
-        double *f = frames + 27 * k, *R_o = f + 12, *rpy = f + 21, *xyz = f + 24;
+        double *f = frames + 30 * k, *R_o = f + 12, *sc = f + 21, *xyz = f + 27, rpy[3];
         for (int c = 0; c < 3; c++) {
             xyz[c] = ei[3 + c] < 0 ? e[c] : g[ei[3 + c]];
             rpy[c] = ei[6 + c] < 0 ? e[3 + c] : g[ei[6 + c]];
         }
-        rpy_matrix(rpy, R_o);
+        rpy_sincos(k, rpy, sc);
+        rpy_rotation(sc, R_o);
         memcpy(f, R, sizeof R);
         memcpy(f + 9, t, sizeof t);
         matvec3(R, xyz, dt);
@@ -881,8 +916,8 @@ void rc_chain_eval(double *out, const double *in, void *user) {
     for (int k = 0; k < ch->n_el; k++) {
         const int *ei = ch->el_int + 9 * k;
         const double *e = ch->el + 9 * k;
-        const double *f = frames + 27 * k, *R_pre = f, *t_pre = f + 9, *R_o = f + 12;
-        const double *rpy = f + 21, *xyz = f + 24;
+        const double *f = frames + 30 * k, *R_pre = f, *t_pre = f + 9, *R_o = f + 12;
+        const double *sc = f + 21, *xyz = f + 27;
         if (ei[0] != EL_FIXED) {
             double axis[3], w[3] = {0, 0, 0}, v[3];
             matvec3(R_o, e + 6, axis);
@@ -906,10 +941,8 @@ void rc_chain_eval(double *out, const double *in, void *user) {
             }
         if (ei[6] >= 0) {
             /* dR_o/dyaw = [e_z]x R_o, dR_o/dpitch = [Rz e_y]x R_o, dR_o/droll = [Rz Ry e_x]x R_o */
-            double a[3] = {0.0, 0.0, rpy[2]}, b[3] = {0.0, rpy[1], rpy[2]}, Rz[9], Rzy[9];
-            rpy_matrix(a, Rz);
-            rpy_matrix(b, Rzy);
-            double ws[3][3] = {{Rzy[0], Rzy[3], Rzy[6]}, {Rz[1], Rz[4], Rz[7]}, {0.0, 0.0, 1.0}};
+            double cp = sc[2], sp = sc[3], cy = sc[4], sy = sc[5];
+            double ws[3][3] = {{cy * cp, sy * cp, -sp}, {-sy, cy, 0.0}, {0.0, 0.0, 1.0}};
             for (int c = 0; c < 3; c++) {
                 double v[3];
                 cross3(ws[c], xyz, v);
