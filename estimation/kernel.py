@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from redcal.estimation import FORMS
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import Mechanism
 
@@ -334,10 +335,29 @@ class Plan:
     spec: _Spec
     keep: tuple  # arrays the spec points into
     n_x: int
+    ref: object  # ctypes.byref(spec), made once
 
 
 def _ptr(a: np.ndarray | None) -> int | None:
     return None if a is None else a.ctypes.data
+
+
+_addressof, _from_buffer = ctypes.addressof, ctypes.c_char.from_buffer
+
+
+def _address(a: np.ndarray) -> int:
+    """The data address of a C-contiguous array. ctypes' ``from_buffer`` takes a fifth of the
+    time of ``a.ctypes.data`` (which builds an object per call: ~2 us, five per call were a
+    fifth of a one-pose call); ``a.ctypes.data`` where the buffer is not exported writable
+    (a read-only or empty array)."""
+    try:
+        return _addressof(_from_buffer(a))
+    except (TypeError, ValueError):
+        return a.ctypes.data
+
+
+def _key(a: np.ndarray | None) -> tuple | None:
+    return None if a is None else (a.tobytes(), a.shape)
 
 
 def plan(
@@ -349,21 +369,15 @@ def plan(
     max_iter: int = 50,
     xtol: float = 1e-9,
 ) -> Plan:
-    """The kernel's setup for one model, noise model and form (cached: an online update
-    calls it for every pose)."""
+    """The kernel's setup for one model, noise model and form, kept per model and keyed by
+    the values of Sigma_as and M_c (a few hundred ns for a 3 x 3 Sigma_as: one-pose calls ask
+    for it every time; a caller that holds its plan, as ``Calibrator`` and
+    ``OnlineCalibrator`` do, passes it to ``solve``)."""
     from redcal.estimation.transforms import ETOL, whitener
 
     Sigma_as = np.asarray(Sigma_as, float)
     M_c = None if M_c is None else np.asarray(M_c, float)
-    key = (
-        Sigma_as.tobytes(),
-        Sigma_as.shape,
-        form,
-        None if M_c is None else (M_c.tobytes(), M_c.shape),
-        jacobians,
-        max_iter,
-        xtol,
-    )
+    key = (_key(Sigma_as), form, _key(M_c), jacobians, max_iter, xtol)
     plans = model._kernel.setdefault("plans", {})
     if key in plans:
         return plans[key]
@@ -407,7 +421,7 @@ def plan(
     )
     if len(plans) > 64:
         plans.clear()
-    out = Plan(spec, (arrays, b), model.n_p + model.n_c + (n_a if ml else 0))
+    out = Plan(spec, (arrays, b), model.n_p + model.n_c + (n_a if ml else 0), ctypes.byref(spec))
     plans[key] = out
     return out
 
@@ -443,34 +457,41 @@ class Result:
 
 def run(pl: Plan, q: np.ndarray, g: np.ndarray, x0: np.ndarray | None) -> Result:
     """The kernel on readings q (K, n_q) at g ((n_g,) or (K, n_g)) from the states x0 (None:
-    the default start, which the plan holds)."""
+    the default start, which the plan holds). One buffer holds the outputs (x, Delta_q, h,
+    H, dx/dg): one address to take, the others' offsets computed (in a one-pose call the
+    Python around the kernel is what costs)."""
     s = pl.spec
     K, n_q, n_g, n_x = len(q), s.n_a + s.n_s, s.n_g, pl.n_x
     q = np.ascontiguousarray(q, float)
     g = np.ascontiguousarray(g, float)
-    x = np.empty((K, n_x)) if x0 is None else np.array(x0, float, order="C").reshape(K, n_x)
-    # one buffer for the outputs (one pointer to pass: the single-pose call is overhead)
-    sizes = (K * n_q, K * n_q) + ((K * n_q * n_g, K * n_x * n_g) if s.jacobians else ())
-    out = np.empty(sum(sizes))
-    flags = np.empty((3, K), np.int_)
+    # where x, Delta_q, h, H and dx/dg end in the buffer
+    e_x = K * n_x
+    e_dq = e_x + K * n_q
+    e_h = e_dq + K * n_q
+    e_H = e_h + K * n_q * n_g if s.jacobians else e_h
+    e_dx = e_H + K * n_x * n_g if s.jacobians else e_h
+    buf, flags = np.empty(e_dx), np.empty((3, K), np.int_)
+    x = buf[:e_x].reshape(K, n_x)
+    if x0 is not None:
+        x[...] = np.reshape(x0, (K, n_x))
+    base = _address(buf)
     status = _library().fn(
-        ctypes.byref(s),
+        pl.ref,
         K,
-        q.ctypes.data,
-        g.ctypes.data,
+        _address(q),
+        _address(g),
         0 if g.ndim == 1 else n_g,
-        x.ctypes.data,
+        base,
         x0 is None,
-        out.ctypes.data,
-        flags.ctypes.data,
+        base + 8 * e_x,
+        _address(flags),
     )
     if status:
         raise MemoryError("the compiled kernel could not allocate its workspace")
-    dq, h = out[: K * n_q].reshape(K, n_q), out[K * n_q : 2 * K * n_q].reshape(K, n_q)
+    dq, h = buf[e_x:e_dq].reshape(K, n_q), buf[e_dq:e_h].reshape(K, n_q)
     H = dx_dg = None
     if s.jacobians:
-        H = out[2 * K * n_q : sizes[0] + sizes[1] + sizes[2]].reshape(K, n_q, n_g)
-        dx_dg = out[sizes[0] + sizes[1] + sizes[2] :].reshape(K, n_x, n_g)
+        H, dx_dg = buf[e_h:e_H].reshape(K, n_q, n_g), buf[e_H:e_dx].reshape(K, n_x, n_g)
     ok = flags[:2].astype(bool)
     return Result(x, dq, h, H, dx_dg, ok[0], ok[1], flags[2])
 
@@ -479,24 +500,24 @@ def solve(
     model: Mechanism,
     q: np.ndarray,
     g: np.ndarray,
-    Sigma_as: np.ndarray,
+    Sigma_as: np.ndarray | Plan,
     form: str,
     M_c: np.ndarray | None,
     x0: np.ndarray | None,
     jacobians: bool,
 ) -> Result:
     """The kernel for ``redundancy.redundancy``: readings q (K, n_q), starting from x0 (the
-    warm prediction) or, for None, ``transforms.start``'s."""
-    from redcal.estimation import FORMS
-    from redcal.estimation.transforms import start
-
+    warm prediction) or, for None, ``transforms.start``'s. ``Sigma_as`` may be the problem's
+    ``plan`` (then ``M_c`` and ``jacobians`` are the plan's)."""
     if form not in FORMS:
         raise ValueError(f"unknown form {form!r}; choose one of {', '.join(FORMS)}")
     g = np.asarray(g, float)
     if g.shape[-1] != model.n_g or g.ndim > 2 or (g.ndim == 2 and len(g) != len(q)):
         raise ValueError(f"g has shape {g.shape}, model {model.name} has {model.n_g} entries")
-    pl = plan(model, Sigma_as, form, M_c, jacobians)
+    pl = Sigma_as if isinstance(Sigma_as, Plan) else plan(model, Sigma_as, form, M_c, jacobians)
     if x0 is None and not pl.spec.start:  # the model's pose_start, in Python
+        from redcal.estimation.transforms import start
+
         q_a = q[:, : model.n_a]
         x0 = np.hstack([*start(model, q_a)] + ([q_a] if form == "ml" else []))
     return run(pl, q, g, x0)

@@ -7,7 +7,9 @@ reading order q = (q_a, q_s) and the full parameter vector g of the model.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 from redcal.estimation import kernel as compiled_kernel
@@ -17,16 +19,37 @@ from redcal.estimation.transforms import Forward, forward, inverse, inverse_jaco
 
 @dataclass
 class Redundancy:
-    """Delta_q_k(g) and H_k for every pose, with the fitted poses and their convergence."""
+    """Delta_q_k(g) and H_k for every pose, with the fitted poses and their convergence.
+
+    The forward transform's result ``fwd`` (the fitted poses p, q_c, q_a' and the warm
+    start's state and sensitivity) is built when first asked for: a one-pose call (an online
+    linearisation) reads only Delta_q, H and the flags."""
 
     delta_q: np.ndarray  # (K, n_q), eq. 16
     H: np.ndarray | None  # (K, n_q, n_g), eq. 20 (None when not asked for)
     h: np.ndarray  # (K, n_q), eq. 15
-    p: np.ndarray  # (K, n_p), the forward transform's pose
-    q_c: np.ndarray
-    q_a_fit: np.ndarray  # q_a' of the ml form (= q_a in the paper form)
     converged: np.ndarray  # (K,) both transforms converged
-    fwd: Forward
+    _fwd: Forward | Callable[[], Forward]
+
+    @property
+    def fwd(self) -> Forward:
+        if not isinstance(self._fwd, Forward):
+            self._fwd = self._fwd()
+        return self._fwd
+
+    @property
+    def p(self) -> np.ndarray:
+        """(K, n_p), the forward transform's pose."""
+        return self.fwd.p
+
+    @property
+    def q_c(self) -> np.ndarray:
+        return self.fwd.q_c
+
+    @property
+    def q_a_fit(self) -> np.ndarray:
+        """q_a' of the ml form (= q_a in the paper form)."""
+        return self.fwd.q_a
 
     @property
     def failed(self) -> np.ndarray:
@@ -47,16 +70,7 @@ def _slice(red: Redundancy, sl: slice) -> Redundancy:
         dx_dg=None if f.dx_dg is None else f.dx_dg[sl],
         g=None if f.g is None else (f.g[sl] if f.g.ndim == 2 else f.g),
     )
-    return Redundancy(
-        red.delta_q[sl],
-        None,
-        red.h[sl],
-        red.p[sl],
-        red.q_c[sl],
-        red.q_a_fit[sl],
-        red.converged[sl],
-        fwd,
-    )
+    return Redundancy(red.delta_q[sl], None, red.h[sl], red.converged[sl], fwd)
 
 
 def _predicted_start(warm: Redundancy | None, g: np.ndarray) -> np.ndarray | None:
@@ -96,23 +110,39 @@ def _concat(parts: list[Redundancy]) -> Redundancy:
     if g is not None and g.ndim == 2:
         g = cat("fwd", "g")
     fwd = Forward(*(cat("fwd", f) for f in fields), dx_dg=cat("fwd", "dx_dg"), g=g)
-    names = ("delta_q", "H", "h", "p", "q_c", "q_a_fit", "converged")
-    return Redundancy(*(cat("", n) for n in names), fwd)
+    return Redundancy(*(cat("", n) for n in ("delta_q", "H", "h", "converged")), fwd)
 
 
 def _compiled(model, q, g, Sigma_as, form, M_c, warm, jacobians) -> Redundancy:
-    """``redundancy`` on the compiled kernel: the same start, the same result fields."""
+    """``redundancy`` on the compiled kernel: the same start, the same result fields (views
+    into the kernel's output buffer; ``fwd`` built when asked for)."""
     res = compiled_kernel.solve(
         model, q, g, Sigma_as, form, M_c, _predicted_start(warm, g), jacobians
     )
-    n_p, n_c, x = model.n_p, model.n_c, res.x
-    p, q_c = x[:, :n_p], x[:, n_p : n_p + n_c]
-    q_a_fit = x[:, n_p + n_c :] if form == "ml" else q[:, : model.n_a].copy()
-    L_plus = None if res.dx_dg is None else res.dx_dg[:, :n_p]
-    g = np.asarray(g, float)
-    fwd = Forward(p, q_c, q_a_fit, res.fwd_converged, res.iterations, x, L_plus, g=g)
-    fwd.dx_dg = res.dx_dg
-    return Redundancy(res.delta_q, res.H, res.h, p, q_c, q_a_fit, res.converged, fwd)
+    q_a = None if form == "ml" else q[:, : model.n_a].copy()  # the paper form's q_a' = q_a
+    return Redundancy(
+        res.delta_q, res.H, res.h, res.converged, partial(_forward, model, q_a, g, res)
+    )
+
+
+def _forward(model, q_a, g, res: compiled_kernel.Result) -> Forward:
+    """The forward transform's result from the compiled kernel's state x = (p, q_c[, q_a'])
+    (``q_a``: the readings' q_a in the paper form, None in the ml form)."""
+    n_p, n_pc, x = model.n_p, model.n_p + model.n_c, res.x
+    q_a_fit = x[:, n_pc:] if q_a is None else q_a
+    dx_dg = res.dx_dg
+    L_plus = None if dx_dg is None else dx_dg[:, :n_p]
+    return Forward(
+        x[:, :n_p],
+        x[:, n_p:n_pc],
+        q_a_fit,
+        res.fwd_converged,
+        res.iterations,
+        x,
+        L_plus,
+        dx_dg=dx_dg,
+        g=np.asarray(g, float),
+    )
 
 
 def redundancy(
@@ -186,9 +216,9 @@ def redundancy(
         converged = fwd.converged & inv.converged
     h = np.hstack([q_a_h, b["f_s"]])
     if not jacobians:
-        return Redundancy(h - q, None, h, fwd.p, fwd.q_c, fwd.q_a, converged, fwd)
+        return Redundancy(h - q, None, h, converged, fwd)
     A_minus = np.concatenate([A_c_minus, b["A_s"]], axis=1)  # eq. 10
     L_minus = np.concatenate([L_c_minus, b["L_s"]], axis=1)
     H = A_minus @ fwd.L_plus + L_minus  # eq. 20
     converged &= np.all(np.isfinite(H), axis=(1, 2))
-    return Redundancy(h - q, H, h, fwd.p, fwd.q_c, fwd.q_a, converged, fwd)
+    return Redundancy(h - q, H, h, converged, fwd)
