@@ -48,6 +48,7 @@ from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.problem import Problem, pose_weights
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.results import CalibrationResult
+from scipy.linalg import lapack
 
 STATE_FORMAT = "redcal-online-state"
 STATE_VERSION = 1  # bump when the layout changes; newer states are refused
@@ -126,7 +127,11 @@ class OnlineCalibrator:
         self.t: list[float] = []
         self.segments: list[_Segment] = []
         self.isam: gtsam.ISAM2 | None = None
-        self._est: dict[int, np.ndarray] = {}  # iSAM2's estimate after its last update
+        self._est: dict[int, np.ndarray] = {}  # the estimate after the last update
+        # the covariance of the estimate where it was solved densely (_dense), with iSAM2's
+        # summary factor left as it was: None where iSAM2 holds the estimate
+        self._cov: np.ndarray | None = None
+        self._prior_y: tuple[np.ndarray, np.ndarray] | None = None  # the prior, in y
         self.history: list[dict] = []
         self.relinearizations = 0
         self._x0 = self._g0[self.free]
@@ -164,59 +169,54 @@ class OnlineCalibrator:
 
     def _evaluate(self, q: np.ndarray, g: np.ndarray):
         """Delta_q (eq. 15-16), H (eq. 20) and the convergence flags of readings q (K, n_q)
-        at g. On the compiled kernel, its plan for this problem is kept (noise model and form
-        do not change) and the kernel is called directly: in a stream of one-pose updates
-        ``redundancy``'s per-call set-up (plan look-up, result records) cost about as much
-        as the kernel itself (measured in the update loop at K = 1e4: 118 us for
-        ``redundancy`` of one pose, 40 us for the kernel call). Same start and results as
-        ``redundancy`` (which runs on the numpy kernel, or where the model's start is
-        computed in Python)."""
+        at g: ``redundancy``'s kernel call (``kernel.solve``, the same start and results),
+        with the compiled kernel's plan for this problem kept (noise model and form do not
+        change) and no ``Redundancy`` record built."""
         p = self.problem
         if compiled_kernel.use_compiled(p.model, self.kernel):
             if self._plan is None:
                 self._plan = compiled_kernel.plan(p.model, p.Sigma_as, p.form, p.M_c, True)
-            if self._plan.spec.start:
-                res = compiled_kernel.run(self._plan, q, g, None)
-                return res.delta_q, res.H, res.converged
-        red = redundancy(p.model, q, g, p.Sigma_as, p.form, p.M_c, kernel=self.kernel)
+            res = compiled_kernel.solve(p.model, q, g, self._plan, p.form, p.M_c, None, True)
+            return res.delta_q, res.H, res.converged
+        red = redundancy(p.model, q, g, p.Sigma_as, p.form, p.M_c, kernel="numpy")
         return red.delta_q, red.H, red.converged
 
-    def _linearise(self, rows: np.ndarray, x: np.ndarray):
-        """Whitened e and J (per pose) of stored poses at free parameters x (vectorised)."""
+    def _linearise(self, rows: np.ndarray | slice, x: np.ndarray) -> np.ndarray:
+        """The whitened Jacobian and residual [J | e] (k, n_q, n_free + 1) of the stored poses
+        ``rows`` (an index array or a slice) at free parameters x (vectorised; eq. 20's H on
+        the free columns, eq. 16's Delta_q): one matrix, whose Gram matrix gives J'J, J'e and
+        e'e at once."""
         delta_q, H, converged = self._evaluate(self._q[rows], self._g(x))
         if not converged.all():
-            bad = [self.ids[rows[i]] for i in np.flatnonzero(~converged)]
+            bad = [self.ids[k] for k in np.arange(self._n)[rows][~converged]]
             raise CalibrationError(f"transforms did not converge at poses {', '.join(bad)}")
-        sqrt_w = np.sqrt(self._w[rows])[:, None]
-        e = (delta_q @ self.W.T) * sqrt_w
-        J = factors.left(self.W, H[:, :, self._free]) * sqrt_w[:, :, None]
-        if math.isfinite(float(np.vdot(e, e)) + float(np.vdot(J, J))):  # the usual case
-            return e, J  # (BLAS dot products: no floating-point warnings to silence)
+        B = np.concatenate((H.take(self._free, axis=2), delta_q[:, :, None]), axis=2)
+        M = factors.left(self.W, B) * np.sqrt(self._w[rows])[:, None, None]
+        if math.isfinite(float(np.vdot(M, M))):  # the usual case (a BLAS dot product: no
+            return M  # floating-point warnings to silence)
         with np.errstate(over="ignore", invalid="ignore"):
-            finite = np.isfinite(np.einsum("ki,ki->k", e, e)) & np.isfinite(J).all(axis=(1, 2))
-        if not finite.all():  # e.g. a reading of 1e300 mm: its square overflows the summary
-            bad = [self.ids[rows[i]] for i in np.flatnonzero(~finite)]
-            raise CalibrationError(
-                f"the residuals of poses {', '.join(bad)} are not finite (readings far outside "
-                "what the model can produce)"
-            )
-        return e, J
+            finite = np.isfinite(np.einsum("kij,kij->k", M, M))
+        bad = [self.ids[k] for k in np.arange(self._n)[rows][~finite]]
+        raise CalibrationError(  # e.g. a reading of 1e300 mm: its square overflows the summary
+            f"the residuals of poses {', '.join(bad)} are not finite (readings far outside "
+            "what the model can produce)"
+        )
 
     def _g(self, x: np.ndarray) -> np.ndarray:
         g = self._g0.copy()
         g[self._free] = x
         return g
 
-    def _assign(self, start: int, n: int) -> dict[int, np.ndarray]:
+    def _assign(self, start: int, n: int) -> dict[int, slice]:
         """Put the poses start..start+n-1 into segments (opening new ones as the current one
-        fills up: by pose count or by the time column); returns the rows of each segment.
-        Works segment by segment, not pose by pose."""
+        fills up: by pose count or by the time column); returns the rows of each segment (a
+        range of rows: a slice). Works segment by segment, not pose by pose."""
         if not self.segments:
             self._new_segment()
         if self.drift is None:  # one segment: every pose goes there
             self.segments[-1].rows.extend(range(start, start + n))
-            return {len(self.segments) - 1: np.arange(start, start + n)}
-        groups: dict[int, np.ndarray] = {}
+            return {len(self.segments) - 1: slice(start, start + n)}
+        groups: dict[int, slice] = {}
         t = np.asarray(self.t[start : start + n], float)
         i = 0
         while i < n:
@@ -229,30 +229,34 @@ class OnlineCalibrator:
             if take <= 0:
                 self._new_segment()
                 continue
-            rows = np.arange(start + i, start + min(i + take, n))
-            seg.rows.extend(rows.tolist())
-            groups[len(self.segments) - 1] = rows
+            rows = range(start + i, start + min(i + take, n))
+            seg.rows.extend(rows)
+            groups[len(self.segments) - 1] = slice(rows.start, rows.stop)
             i += len(rows)
         return groups
 
     def _summarise(self, seg: _Segment, x: np.ndarray) -> None:
         """Rebuild a segment's summary from its stored readings, linearised at x."""
-        e, J = self._linearise(np.array(seg.rows), x)
-        J2 = J.reshape(-1, len(self.free))
-        e2 = e.reshape(-1)
-        seg.g_lin, seg.Lam, seg.eta, seg.f = x.copy(), J2.T @ J2, -J2.T @ e2, float(e2 @ e2)
+        seg.g_lin, seg.Lam = x.copy(), None
+        self._add_to_summary(seg, self._linearise(np.array(seg.rows), x), x)
 
-    def _add_to_summary(self, seg: _Segment, e: np.ndarray, J: np.ndarray, x: np.ndarray) -> None:
-        """Add poses linearised at x to a summary linearised at g_lin (first-order shift)."""
+    def _add_to_summary(self, seg: _Segment, M: np.ndarray, x: np.ndarray) -> None:
+        """Add poses linearised at x ([J | e] of ``_linearise``) to a summary linearised at
+        g_lin, shifted to it to first order (e + J d, d = g_lin - x): Lambda += J'J, eta -=
+        J'e + J'J d, f += e'e + 2 d'J'e + d'J'J d."""
+        n = len(self._free)
+        M2 = M.reshape(-1, n + 1)
+        G = M2.T @ M2
+        JJ, Je = G[:n, :n], G[:n, n]
         if seg.Lam is None:
             seg.g_lin = x.copy()
-            n = len(self.free)
-            seg.Lam, seg.eta, seg.f = np.zeros((n, n)), np.zeros(n), 0.0
-        J2 = J.reshape(-1, len(self.free))
-        e2 = e.reshape(-1) + J2 @ (seg.g_lin - x)
-        seg.Lam += J2.T @ J2
-        seg.eta -= J2.T @ e2
-        seg.f += float(e2 @ e2)
+            seg.Lam, seg.eta, seg.f = JJ.copy(), -Je, float(G[n, n])
+            return
+        d = seg.g_lin - x
+        JJd = JJ @ d
+        seg.Lam += JJ
+        seg.eta -= Je + JJd
+        seg.f += float(G[n, n] + 2.0 * (d @ Je) + d @ JJd)
 
     # iSAM2's coordinates ----------------------------------------------------------
     def _precondition(self, centre: np.ndarray) -> None:
@@ -267,6 +271,13 @@ class OnlineCalibrator:
         lam = np.maximum(lam, lam[-1] * np.finfo(float).eps)
         self._c, self._T, self._Ti = centre.copy(), V / np.sqrt(lam), (V * np.sqrt(lam)).T
         self._K_pre = len(self.q)
+        parts = self.problem.prior_parts()
+        self._prior_y = None
+        if parts is not None:  # |W (x[pos] - mean)|^2 = |A y - b|^2, as _prior_factor has it
+            pos, mean, cov = parts
+            W = factors.whitener(cov, "prior covariance")
+            A, b = W @ self._T[pos], W @ (mean - self._c[pos])
+            self._prior_y = A.T @ A, A.T @ b
 
     def _y(self, x: np.ndarray) -> np.ndarray:
         return self._Ti @ (x - self._c)
@@ -361,7 +372,7 @@ class OnlineCalibrator:
             for step in steps:
                 step()
         except RuntimeError:
-            self.isam, self._est = None, {}
+            self.isam, self._est, self._cov = None, {}, None
 
     def _swap(self, seg: _Segment) -> None:
         """Replace the segment's summary factor in iSAM2."""
@@ -376,7 +387,42 @@ class OnlineCalibrator:
         res = self.isam.update(graph, values, list(remove))
         est = self.isam.calculateEstimate()
         self._est = {s.key: self._x(est.atVector(s.key)) for s in self.segments}
+        self._cov = None
         return res
+
+    def _fold(self, groups: dict[int, np.ndarray]) -> None:
+        """Bring the estimate up to date with the summaries of the segments ``groups`` names:
+        with one segment (no drift) densely (``_dense``), else by swapping their summary
+        factors in iSAM2."""
+        if self.drift is None and self._dense():
+            return
+        for j in groups:
+            self._swap(self.segments[j])
+
+    def _dense(self) -> bool:
+        """The estimate and its covariance where one segment holds every pose, solved in
+        iSAM2's coordinates y (x = c + T y): the summary f - 2 eta'd + d'Lambda d (d = x -
+        g_lin) plus the prior's |A y - b|^2 is least at (T'Lambda T + A'A) y = T'(Lambda
+        (g_lin - c) + eta) + A'b, with covariance T (T'Lambda T + A'A)^-1 T'. That is what
+        iSAM2 computes from the same factors (all linear: one variable, one clique, exact),
+        without building a HessianFactor, eliminating and reading the marginal in GTSAM
+        per pose (about 0.1 ms of a 0.3 ms update). iSAM2's summary factor is then left as it
+        was until the next swap (``_settle``, ``finalize``) or rebuild; ``covariance`` gives
+        this one meanwhile. False (nothing changed) where the system is not positive
+        definite: the caller swaps in iSAM2, as before."""
+        seg, T = self.segments[0], self._T
+        A = T.T @ seg.Lam @ T
+        b = T.T @ (seg.Lam @ (seg.g_lin - self._c) + seg.eta)
+        if self._prior_y is not None:
+            A, b = A + self._prior_y[0], b + self._prior_y[1]
+        R, info = lapack.dpotrf(A, clean=1)  # A = R'R (LAPACK direct: numpy.linalg's
+        if info:  # checks and error-state set-up cost 3x the 10 x 10 factorisations)
+            return False
+        Ri = lapack.dtrtri(R)[0]
+        cov_y = Ri @ Ri.T
+        self._est = {seg.key: self._x(cov_y @ b)}
+        self._cov = T @ cov_y @ T.T
+        return True
 
     def _current(self) -> dict[int, np.ndarray]:
         return self._est
@@ -398,13 +444,15 @@ class OnlineCalibrator:
         tol = self.relinearize if tol is None else tol
         previous = np.inf
         for k in range(max_passes):
-            est = self._current()
-            dist = {s.key: self._moved(s, est[s.key]) for s in self.segments if s.Lam is not None}
-            forced = force and k == 0
-            moved = [s for s in self.segments if s.key in dist and (forced or dist[s.key] > tol)]
+            est, forced = self._current(), force and k == 0
+            moved, worst = [], 0.0
+            for seg in self.segments:
+                dist = -1.0 if seg.Lam is None else self._moved(seg, est[seg.key])
+                if dist >= 0.0 and (forced or dist > tol):
+                    moved.append(seg)
+                    worst = max(worst, dist)
             if not moved:
                 break
-            worst = max(dist[s.key] for s in moved)
             if not forced and worst > 0.5 * previous:
                 break
             previous = worst
@@ -451,15 +499,15 @@ class OnlineCalibrator:
             lin = {}
             for j, rows in groups.items():
                 x = current.get(self.segments[j].key, self._x0)
-                lin[j] = (x, *self._linearise(rows, x))
+                lin[j] = (x, self._linearise(rows, x))
         except CalibrationError as exc:  # the poses are not kept
             self._n = start
             del self.ids[start:], self.t[start:]
             for seg in self.segments:
                 seg.rows = [r for r in seg.rows if r < start]
             raise CalibrationError(f"pose(s) {', '.join(ids)} not added: {exc}") from None
-        for j, (x, e, J) in lin.items():
-            self._add_to_summary(self.segments[j], e, J, x)
+        for j, (x, M) in lin.items():
+            self._add_to_summary(self.segments[j], M, x)
         self._seen.update(ids)
         if self.isam is None:
             if self._identifiable():
@@ -467,7 +515,7 @@ class OnlineCalibrator:
         elif self._n >= 4 * self._K_pre:  # coordinates for what is known by now
             self._rebuild()
         else:
-            self._guarded(lambda: [self._swap(self.segments[j]) for j in groups], self._settle)
+            self._guarded(lambda: self._fold(groups), self._settle)
             if self.isam is None:
                 self._rebuild()
         return self._record(
@@ -555,6 +603,9 @@ class OnlineCalibrator:
         """Marginal covariance of a segment's free parameters (iSAM2)."""
         if self.isam is None:
             raise CalibrationError("not identifiable yet: more poses (or a prior) are needed")
+        if self._cov is not None:  # solved densely (one segment)
+            self.segments[segment]  # (an index error as iSAM2's path gives)
+            return self._cov.copy()
         T = self._T
         return T @ self.isam.marginalCovariance(self.segments[segment].key) @ T.T
 
@@ -576,7 +627,7 @@ class OnlineCalibrator:
         # n_free equations per link, so the dof are those of one g: K r (+ prior) - n_free
         e = np.empty((len(self.q), self.model.n_q))
         for seg in self.segments:
-            e[seg.rows] = self._linearise(np.array(seg.rows), est[seg.key])[0]
+            e[seg.rows] = self._linearise(np.array(seg.rows), est[seg.key])[:, :, -1]
         dof = len(self.q) * self.model.redundancy - len(self.free)
         parts = self.problem.prior_parts()
         prior_chi2 = 0.0
