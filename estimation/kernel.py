@@ -441,18 +441,59 @@ def _start(model: Mechanism) -> tuple:
     return 1, *model._start
 
 
-@dataclass
 class Result:
-    """The kernel's output for K poses (see rc_redundancy in _kernel.c)."""
+    """The kernel's output for K poses (see rc_redundancy in _kernel.c): views into its
+    output buffer, made when read (a one-pose online update reads three of the eight)."""
 
-    x: np.ndarray  # (K, n_x) the forward transform's state
-    delta_q: np.ndarray  # (K, n_q)
-    h: np.ndarray  # (K, n_q)
-    H: np.ndarray | None  # (K, n_q, n_g)
-    dx_dg: np.ndarray | None  # (K, n_x, n_g)
-    fwd_converged: np.ndarray  # (K,)
-    converged: np.ndarray  # (K,)
-    iterations: np.ndarray  # (K,) forward Newton iterations
+    __slots__ = ("_buf", "_flags", "_dims")
+
+    def __init__(self, buf: np.ndarray, flags: np.ndarray, dims: tuple[int, ...]):
+        self._buf, self._flags, self._dims = buf, flags, dims
+
+    @property
+    def x(self) -> np.ndarray:
+        """(K, n_x) the forward transform's state."""
+        K, n_q, n_g, n_x, jac, e_x, *_ = self._dims
+        return self._buf[:e_x].reshape(K, n_x)
+
+    @property
+    def delta_q(self) -> np.ndarray:
+        """(K, n_q), eq. 16."""
+        K, n_q, n_g, n_x, jac, e_x, e_dq, *_ = self._dims
+        return self._buf[e_x:e_dq].reshape(K, n_q)
+
+    @property
+    def h(self) -> np.ndarray:
+        """(K, n_q), eq. 15."""
+        K, n_q, n_g, n_x, jac, e_x, e_dq, e_h, *_ = self._dims
+        return self._buf[e_dq:e_h].reshape(K, n_q)
+
+    @property
+    def H(self) -> np.ndarray | None:
+        """(K, n_q, n_g), eq. 20 (None without jacobians)."""
+        K, n_q, n_g, n_x, jac, e_x, e_dq, e_h, e_H, e_dx = self._dims
+        return self._buf[e_h:e_H].reshape(K, n_q, n_g) if jac else None
+
+    @property
+    def dx_dg(self) -> np.ndarray | None:
+        """(K, n_x, n_g), eq. 14's sensitivity of the whole state (None without jacobians)."""
+        K, n_q, n_g, n_x, jac, e_x, e_dq, e_h, e_H, e_dx = self._dims
+        return self._buf[e_H:e_dx].reshape(K, n_x, n_g) if jac else None
+
+    @property
+    def fwd_converged(self) -> np.ndarray:
+        """(K,) the forward transform converged."""
+        return self._flags[0].astype(bool)
+
+    @property
+    def converged(self) -> np.ndarray:
+        """(K,) both transforms converged (and H is finite)."""
+        return self._flags[1].astype(bool)
+
+    @property
+    def iterations(self) -> np.ndarray:
+        """(K,) forward Newton iterations."""
+        return self._flags[2]
 
 
 def run(pl: Plan, q: np.ndarray, g: np.ndarray, x0: np.ndarray | None) -> Result:
@@ -471,9 +512,8 @@ def run(pl: Plan, q: np.ndarray, g: np.ndarray, x0: np.ndarray | None) -> Result
     e_H = e_h + K * n_q * n_g if s.jacobians else e_h
     e_dx = e_H + K * n_x * n_g if s.jacobians else e_h
     buf, flags = np.empty(e_dx), np.empty((3, K), np.int_)
-    x = buf[:e_x].reshape(K, n_x)
     if x0 is not None:
-        x[...] = np.reshape(x0, (K, n_x))
+        buf[:e_x] = np.reshape(x0, -1)
     base = _address(buf)
     status = _library().fn(
         pl.ref,
@@ -488,12 +528,7 @@ def run(pl: Plan, q: np.ndarray, g: np.ndarray, x0: np.ndarray | None) -> Result
     )
     if status:
         raise MemoryError("the compiled kernel could not allocate its workspace")
-    dq, h = buf[e_x:e_dq].reshape(K, n_q), buf[e_dq:e_h].reshape(K, n_q)
-    H = dx_dg = None
-    if s.jacobians:
-        H, dx_dg = buf[e_h:e_H].reshape(K, n_q, n_g), buf[e_H:e_dx].reshape(K, n_x, n_g)
-    ok = flags[:2].astype(bool)
-    return Result(x, dq, h, H, dx_dg, ok[0], ok[1], flags[2])
+    return Result(buf, flags, (K, n_q, n_g, n_x, s.jacobians, e_x, e_dq, e_h, e_H, e_dx))
 
 
 def solve(

@@ -121,6 +121,8 @@ class OnlineCalibrator:
         self.W = factors.whitener(problem.Sigma_as, "Sigma_as")
         self._q = np.empty((64, model.n_q))  # grows by doubling: appending is O(1) per pose
         self._w = np.empty(64)  # per-pose weights (pose k's covariance Sigma_as / w_k)
+        self._weighted = False  # whether any pose has a weight other than 1
+        self._n_q = model.n_q
         self._n = 0
         self.ids: list[str] = []
         self._seen: set[str] = set()
@@ -128,9 +130,9 @@ class OnlineCalibrator:
         self.segments: list[_Segment] = []
         self.isam: gtsam.ISAM2 | None = None
         self._est: dict[int, np.ndarray] = {}  # the estimate after the last update
-        # the covariance of the estimate where it was solved densely (_dense), with iSAM2's
-        # summary factor left as it was: None where iSAM2 holds the estimate
-        self._cov: np.ndarray | None = None
+        # where the estimate was solved densely (_dense), iSAM2's summary factor left as it
+        # was: the covariance's factor F = T R^-1 (covariance F F'); None where iSAM2 holds it
+        self._F: np.ndarray | None = None
         self._prior_y: tuple[np.ndarray, np.ndarray] | None = None  # the prior, in y
         self.history: list[dict] = []
         self.relinearizations = 0
@@ -154,14 +156,16 @@ class OnlineCalibrator:
         """The stored poses' weights, (K,) (1 where none was given)."""
         return self._w[: self._n]
 
-    def _append(self, q: np.ndarray, w: np.ndarray | float) -> None:
+    def _append(self, q: np.ndarray, w: np.ndarray | None) -> None:
+        """Store readings q (k, n_q) with their weights (None: 1)."""
         if self._n + len(q) > len(self._q):
             size = max(2 * len(self._q), self._n + len(q))
             grown, grown_w = np.empty((size, self._q.shape[1])), np.empty(size)
             grown[: self._n], grown_w[: self._n] = self._q[: self._n], self._w[: self._n]
             self._q, self._w = grown, grown_w
         self._q[self._n : self._n + len(q)] = q
-        self._w[self._n : self._n + len(q)] = w
+        self._w[self._n : self._n + len(q)] = 1.0 if w is None else w
+        self._weighted = self._weighted or (w is not None and bool(np.any(w != 1.0)))
         self._n += len(q)
 
     def _key(self, j: int) -> int:
@@ -191,7 +195,9 @@ class OnlineCalibrator:
             bad = [self.ids[k] for k in np.arange(self._n)[rows][~converged]]
             raise CalibrationError(f"transforms did not converge at poses {', '.join(bad)}")
         B = np.concatenate((H.take(self._free, axis=2), delta_q[:, :, None]), axis=2)
-        M = factors.left(self.W, B) * np.sqrt(self._w[rows])[:, None, None]
+        M = factors.left(self.W, B)
+        if self._weighted:
+            M *= np.sqrt(self._w[rows])[:, None, None]
         if math.isfinite(float(np.vdot(M, M))):  # the usual case (a BLAS dot product: no
             return M  # floating-point warnings to silence)
         with np.errstate(over="ignore", invalid="ignore"):
@@ -372,7 +378,7 @@ class OnlineCalibrator:
             for step in steps:
                 step()
         except RuntimeError:
-            self.isam, self._est, self._cov = None, {}, None
+            self.isam, self._est, self._F = None, {}, None
 
     def _swap(self, seg: _Segment) -> None:
         """Replace the segment's summary factor in iSAM2."""
@@ -387,7 +393,7 @@ class OnlineCalibrator:
         res = self.isam.update(graph, values, list(remove))
         est = self.isam.calculateEstimate()
         self._est = {s.key: self._x(est.atVector(s.key)) for s in self.segments}
-        self._cov = None
+        self._F = None
         return res
 
     def _fold(self, groups: dict[int, np.ndarray]) -> None:
@@ -409,7 +415,8 @@ class OnlineCalibrator:
         per pose (about 0.1 ms of a 0.3 ms update). iSAM2's summary factor is then left as it
         was until the next swap (``_settle``, ``finalize``) or rebuild; ``covariance`` gives
         this one meanwhile. False (nothing changed) where the system is not positive
-        definite: the caller swaps in iSAM2, as before."""
+        definite: the caller swaps in iSAM2, as before. The covariance is kept as its factor
+        F = T R^-1 (A = R'R, covariance F F'): an update reads only its diagonal."""
         seg, T = self.segments[0], self._T
         A = T.T @ seg.Lam @ T
         b = T.T @ (seg.Lam @ (seg.g_lin - self._c) + seg.eta)
@@ -419,9 +426,8 @@ class OnlineCalibrator:
         if info:  # checks and error-state set-up cost 3x the 10 x 10 factorisations)
             return False
         Ri = lapack.dtrtri(R)[0]
-        cov_y = Ri @ Ri.T
-        self._est = {seg.key: self._x(cov_y @ b)}
-        self._cov = T @ cov_y @ T.T
+        self._est = {seg.key: self._x(Ri @ (b @ Ri))}
+        self._F = T @ Ri
         return True
 
     def _current(self) -> dict[int, np.ndarray]:
@@ -472,8 +478,8 @@ class OnlineCalibrator:
         ``weights``: known per-pose weights, as for ``Calibrator.fit`` (a measurement's ``w``
         column: pose k's reading covariance is Sigma_as / w_k)."""
         q = np.atleast_2d(np.asarray(q, float))
-        if q.shape[1] != self.model.n_q or not np.isfinite(q).all():
-            raise InputError(f"readings must be finite, of shape (k, {self.model.n_q})")
+        if q.shape[1] != self._n_q or not np.isfinite(q).all():
+            raise InputError(f"readings must be finite, of shape (k, {self._n_q})")
         w = pose_weights(weights, len(q))
         start = self._n
         ids = (
@@ -490,7 +496,7 @@ class OnlineCalibrator:
             )
         tt = [math.nan] * len(q) if t is None else np.asarray(t, float).reshape(-1).tolist()
         self.t.extend(tt)
-        self._append(q, 1.0 if w is None else w)
+        self._append(q, w)
         self.ids += ids
         relins = self.relinearizations
         groups = self._assign(start, len(q))
@@ -553,7 +559,9 @@ class OnlineCalibrator:
 
     def _record(self, pose: str, t, poses: int = 1, relinearised: bool = False) -> dict:
         est, std = self.estimate_free, None
-        if self.isam is not None:
+        if self._F is not None:  # the diagonal of F F'
+            std = np.sqrt((self._F * self._F).sum(axis=1))
+        elif self.isam is not None:
             std = np.sqrt(np.diag(self.covariance()))
         row = dict(
             n=self._n,
@@ -603,9 +611,9 @@ class OnlineCalibrator:
         """Marginal covariance of a segment's free parameters (iSAM2)."""
         if self.isam is None:
             raise CalibrationError("not identifiable yet: more poses (or a prior) are needed")
-        if self._cov is not None:  # solved densely (one segment)
+        if self._F is not None:  # solved densely (one segment)
             self.segments[segment]  # (an index error as iSAM2's path gives)
-            return self._cov.copy()
+            return self._F @ self._F.T
         T = self._T
         return T @ self.isam.marginalCovariance(self.segments[segment].key) @ T.T
 
@@ -772,7 +780,7 @@ class OnlineCalibrator:
     def _restore(self, header: dict, a: dict) -> None:
         q = a["q"].reshape(-1, self.model.n_q)
         self._n = 0
-        self._append(q, a["w"] if "w" in a else np.ones(len(q)))  # states before weights: 1
+        self._append(q, a["w"] if "w" in a else None)  # states before weights: 1
         self.ids = [str(i) for i in a["ids"]]
         self._seen = set(self.ids)
         self.t = a["t"].tolist()

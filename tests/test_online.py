@@ -185,3 +185,43 @@ def test_poses_one_at_a_time_end_where_one_batch_of_them_ends(tetra):
     batch.update(q)
     a, b = oc.finalize(), batch.finalize()
     assert np.abs((a.g - b.g)[b.free] / b.bse.to_numpy()).max() < 1e-6
+
+
+@pytest.mark.parametrize("options", [dict(fix=["l_post"]), dict(prior="tolerances")])
+def test_the_dense_update_is_what_isam2_gives_from_the_same_summary(tetra, options):
+    """Without drift an update solves the estimate and covariance densely, leaving iSAM2's
+    summary factor as it was; swapping the summary into iSAM2 then gives the same estimate
+    and covariance (the prior included), and the reported std is the covariance's."""
+    g, S, _, _ = scenario(tetra)
+    q = simulate(tetra, random_settings(tetra, 150, seed=8), g, S, seed=9)
+    oc = OnlineCalibrator(tetra, Sigma_as=S, **options).replay(q)
+    assert oc._F is not None  # the last update was solved densely
+    x, C = oc.estimate_free.copy(), oc.covariance()
+    std = np.sqrt(np.diag(C))
+    np.testing.assert_allclose(oc.history[-1]["std"], std, rtol=1e-12)
+    np.testing.assert_allclose(oc.history[-1]["estimate"], x, rtol=0, atol=0)
+    oc._swap(oc.segments[0])  # iSAM2 brought up to date: its estimate and marginal
+    assert oc._F is None
+    # to the rounding of T'Lambda T, which both solve: Lambda reaches 4e11 (cond 6e11) with
+    # the l_post direction free, and T'Lambda T is then 2e-8 from symmetric (measured: 5e-9
+    # std apart; leaving the prior term out moves the estimate by 2 std)
+    assert np.abs((oc.estimate_free - x) / std).max() < 1e-7
+    np.testing.assert_allclose(oc.covariance(), C, rtol=1e-7, atol=1e-10 * np.abs(C).max())
+    # and the next pose is solved densely again, from the swapped-in summary
+    oc.update(simulate(tetra, random_settings(tetra, 1, seed=10), g, S, seed=11)[0])
+    assert oc._F is not None
+
+
+def test_weights_of_one_are_no_weights(tetra):
+    """Poses given weight 1 end exactly where unweighted poses do (the weighting is skipped
+    only while every weight is 1); one weight of 2 moves the estimate."""
+    g, S, _, _ = scenario(tetra)
+    q = simulate(tetra, random_settings(tetra, 40, seed=12), g, S, seed=13)
+    plain = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S).replay(q)
+    ones = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S).replay(q, weights=np.ones(40))
+    np.testing.assert_allclose(ones.estimate, plain.estimate, rtol=1e-14, atol=0)
+    w = np.ones(40)
+    w[30] = 2.0
+    two = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S).replay(q, weights=w)
+    assert np.abs(two.estimate - plain.estimate).max() > 1e-9
+    np.testing.assert_array_equal(two.weights, w)
