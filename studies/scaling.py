@@ -334,8 +334,10 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
     kernels' medians and p90 and the ratio (``*_us_per_pose``: us per one-pose update).
     Also the parts of an update, timed on their own: the pose's linearisation as the update
     calls the kernel (forward transform, Delta_q, H; ``linearise_numpy``: ``redundancy`` on
-    the numpy kernel), one iSAM2 update (summary swap plus the estimate read), the marginal
-    covariance, and one state write."""
+    the numpy kernel), the dense solve of the estimate and its covariance that an update
+    without drift makes (``dense``), one iSAM2 update (a summary swap plus the estimate read:
+    what a re-linearisation, or an update with drift, costs), iSAM2's marginal covariance,
+    and one state write."""
     import tempfile
 
     try:
@@ -391,7 +393,8 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
             data.model, one[i : i + 1], x, data.Sigma, kernel="numpy"
         ),
         isam2=lambda i: oc._swap(seg),
-        covariance=lambda i: oc.covariance(),
+        covariance=lambda i: oc.covariance(),  # iSAM2's marginal: right after a swap
+        dense=lambda i: oc._dense(),  # last: it leaves the dense covariance in place
     )
     breakdown = {}
     for name, fn in parts.items():
