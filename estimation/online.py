@@ -10,7 +10,10 @@ A new pose is linearised once, at the current estimate, and added to its segment
 summary (O(1)). When the estimate has moved more than ``relinearize`` predicted standard
 deviations from g_lin, the summary is rebuilt from the stored readings (one vectorised
 pass; rare, since the std shrinks as the poses accumulate). ``finalize()`` re-linearises
-until convergence, which reproduces the batch estimate.
+until convergence, which reproduces the batch estimate. Without drift (one segment, one
+variable) an update solves the same linear factors densely instead of in iSAM2
+(``_dense``: the estimate and its covariance from one Cholesky of the free parameters'
+information); iSAM2's summary factor is brought up to date at the next swap or rebuild.
 
 Slow drift of g (thermal): with ``drift`` set, a new segment starts every
 ``segment_poses`` poses (or ``segment_seconds`` of the ``t`` column), linked to the
