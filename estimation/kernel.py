@@ -336,6 +336,8 @@ class Plan:
     keep: tuple  # arrays the spec points into
     n_x: int
     ref: object  # ctypes.byref(spec), made once
+    sizes: tuple[int, int, int, bool]  # n_q, n_g, n_x, jacobians (the spec's, as Python ints)
+    fn: ctypes._CFuncPtr  # rc_redundancy
 
 
 def _ptr(a: np.ndarray | None) -> int | None:
@@ -356,10 +358,6 @@ def _address(a: np.ndarray) -> int:
         return a.ctypes.data
 
 
-def _key(a: np.ndarray | None) -> tuple | None:
-    return None if a is None else (a.tobytes(), a.shape)
-
-
 def plan(
     model: Mechanism,
     Sigma_as: np.ndarray,
@@ -370,17 +368,20 @@ def plan(
     xtol: float = 1e-9,
 ) -> Plan:
     """The kernel's setup for one model, noise model and form, kept per model and keyed by
-    the values of Sigma_as and M_c (a few hundred ns for a 3 x 3 Sigma_as: one-pose calls ask
-    for it every time; a caller that holds its plan, as ``Calibrator`` and
-    ``OnlineCalibrator`` do, passes it to ``solve``)."""
-    from redcal.estimation.transforms import ETOL, whitener
-
+    the values of Sigma_as and M_c (a one-pose call looks it up every time; a caller that
+    holds its plan, as ``OnlineCalibrator`` does, passes it to ``solve``)."""
     Sigma_as = np.asarray(Sigma_as, float)
     M_c = None if M_c is None else np.asarray(M_c, float)
-    key = (_key(Sigma_as), form, _key(M_c), jacobians, max_iter, xtol)
-    plans = model._kernel.setdefault("plans", {})
-    if key in plans:
-        return plans[key]
+    mc = None if M_c is None else (M_c.tobytes(), M_c.shape)
+    key = (Sigma_as.tobytes(), Sigma_as.shape, form, mc, jacobians, max_iter, xtol)
+    plans = model._kernel.get("plans")
+    if plans is None:
+        plans = model._kernel["plans"] = {}
+    found = plans.get(key)
+    if found is not None:
+        return found
+    from redcal.estimation.transforms import ETOL, whitener
+
     n_a, n_s, n_fc, n_q = model.n_a, model.n_s, model.n_fc, model.n_q
     W = whitener(Sigma_as, "Sigma_as")
     W_s = whitener(Sigma_as[n_a:, n_a:], "Sigma_s")
@@ -421,7 +422,9 @@ def plan(
     )
     if len(plans) > 64:
         plans.clear()
-    out = Plan(spec, (arrays, b), model.n_p + model.n_c + (n_a if ml else 0), ctypes.byref(spec))
+    n_x = model.n_p + model.n_c + (n_a if ml else 0)
+    sizes = (n_q, model.n_g, n_x, bool(jacobians))
+    out = Plan(spec, (arrays, b), n_x, ctypes.byref(spec), sizes, _library().fn)
     plans[key] = out
     return out
 
@@ -501,21 +504,20 @@ def run(pl: Plan, q: np.ndarray, g: np.ndarray, x0: np.ndarray | None) -> Result
     the default start, which the plan holds). One buffer holds the outputs (x, Delta_q, h,
     H, dx/dg): one address to take, the others' offsets computed (in a one-pose call the
     Python around the kernel is what costs)."""
-    s = pl.spec
-    K, n_q, n_g, n_x = len(q), s.n_a + s.n_s, s.n_g, pl.n_x
+    K, (n_q, n_g, n_x, jac) = len(q), pl.sizes
     q = np.ascontiguousarray(q, float)
     g = np.ascontiguousarray(g, float)
     # where x, Delta_q, h, H and dx/dg end in the buffer
     e_x = K * n_x
     e_dq = e_x + K * n_q
     e_h = e_dq + K * n_q
-    e_H = e_h + K * n_q * n_g if s.jacobians else e_h
-    e_dx = e_H + K * n_x * n_g if s.jacobians else e_h
+    e_H = e_h + K * n_q * n_g if jac else e_h
+    e_dx = e_H + K * n_x * n_g if jac else e_h
     buf, flags = np.empty(e_dx), np.empty((3, K), np.int_)
     if x0 is not None:
         buf[:e_x] = np.reshape(x0, -1)
     base = _address(buf)
-    status = _library().fn(
+    status = pl.fn(
         pl.ref,
         K,
         _address(q),
@@ -528,7 +530,7 @@ def run(pl: Plan, q: np.ndarray, g: np.ndarray, x0: np.ndarray | None) -> Result
     )
     if status:
         raise MemoryError("the compiled kernel could not allocate its workspace")
-    return Result(buf, flags, (K, n_q, n_g, n_x, s.jacobians, e_x, e_dq, e_h, e_H, e_dx))
+    return Result(buf, flags, (K, n_q, n_g, n_x, jac, e_x, e_dq, e_h, e_H, e_dx))
 
 
 def solve(
