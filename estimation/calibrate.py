@@ -26,6 +26,7 @@ from redcal.estimation.errors import (
     InputError,
     RankDeficientError,
 )
+from redcal.estimation.identifiability import column_scale, surely_full_rank
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.noise import (
     FACTOR_RANGE,
@@ -74,6 +75,46 @@ def m_estimator(loss: str, k: float) -> gtsam.noiseModel.mEstimator.Base:
         raise InputError(
             f"unknown robust loss {loss!r}; choose one of {', '.join(ROBUST)}"
         ) from None
+
+
+def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    return a is b or (a is not None and b is not None and np.array_equal(a, b))
+
+
+class _Evaluator(factors.PoseEvaluator):
+    """A PoseEvaluator that keeps its last normal equations (read-only), so that the rank
+    check at the start and the first linearisation there, and the last linearisation and
+    the result's information at the estimate, are one syrk each, not two."""
+
+    _normal: tuple | None = None
+
+    def normal_equations(
+        self, x: np.ndarray, rows: np.ndarray, sqrt_w: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        key = (np.asarray(x, float), rows, sqrt_w, self.free)
+        last = self._normal
+        if last is None or not all(map(_same, last[0], key)):
+            out = super().normal_equations(x, rows, sqrt_w)
+            for a in out[:2]:
+                a.flags.writeable = False
+            key = tuple(None if a is None else np.array(a) for a in key)
+            self._normal = last = (key, out)
+        return last[1]
+
+
+def _surely_full_rank(problem: Problem, ev: _Evaluator, x: np.ndarray, rows: np.ndarray) -> bool:
+    """Whether the poses ``rows`` at x certainly identify ``problem``'s free parameters
+    (the rank check's SVD of their H would find full rank:
+    ``identifiability.surely_full_rank``), from the information of eq. 19 that the first
+    linearisation at x uses anyway. False where ev whitens by another Sigma_as than the
+    check's: its information is then of another J."""
+    if not np.array_equal(ev.Sigma_as, problem.Sigma_as):
+        return False
+    info = ev.normal_equations(x, rows)[0]
+    w = None if ev.weights is None else ev.weights[rows]
+    spread = 1.0 if w is None else float(w.max() / w.min())
+    scale = column_scale(problem.model, problem.free)
+    return surely_full_rank(info, scale, len(rows) * problem.model.n_q, spread)
 
 
 class Calibrator:
@@ -308,7 +349,7 @@ class Calibrator:
 
     def _evaluator(self, problem, q, Sigma_as, weights, g0) -> factors.PoseEvaluator:
         """All poses' evaluation for ``problem`` at the reading covariance Sigma_as."""
-        return factors.PoseEvaluator(
+        return _Evaluator(
             problem.model,
             q,
             Sigma_as,
@@ -350,16 +391,20 @@ class Calibrator:
             )
         if len(rows) == 0:
             raise CalibrationError("no pose's transforms converged at the starting geometry")
-        if check and problem.auto:
-            dep = set(problem.dependent(red0.H[rows]))
-            kept = [n for n in problem.names if n not in dep]
-            if not kept:
-                raise CalibrationError('fix="auto" leaves no free parameter')
-            problem = problem.with_free(kept)
-            ev.set_free(problem.free)
-            x0 = g0[problem.free]
-        if check and self.check_rank:
-            problem.check_identifiable(red0.H[rows])
+        if check and (problem.auto or self.check_rank):
+            # the SVD of the poses' H only where their information does not settle it
+            certain = _surely_full_rank(problem, ev, x0, rows)
+            H = None if certain else red0.H if len(rows) == len(q) else red0.H[rows]
+            if problem.auto:
+                dep = set() if certain else set(problem.dependent(H))
+                kept = [n for n in problem.names if n not in dep]
+                if not kept:
+                    raise CalibrationError('fix="auto" leaves no free parameter')
+                problem = problem.with_free(kept)
+                ev.set_free(problem.free)
+                x0 = g0[problem.free]
+            if self.check_rank and not certain:
+                problem.check_identifiable(H)
         if self.robust and not plain:
             x, iterations, ok = self._robust_fit(problem, ev, x0, rows)
         else:
@@ -463,6 +508,7 @@ class Calibrator:
         parts = problem.prior_parts()
         if parts is not None:
             pos, mean, cov = parts
+            info = info.copy()
             info[np.ix_(pos, pos)] += np.linalg.inv(cov)
             d = x[pos] - mean
             prior_chi2, n_prior = float(d @ np.linalg.solve(cov, d)), len(pos)

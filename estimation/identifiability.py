@@ -466,6 +466,35 @@ def analyse_matrix(
     )
 
 
+CERTAIN = 1e2 * H_PRECISION  # sigma_n / sigma_1 above which full rank is certain from J^T J
+
+
+def surely_full_rank(
+    information: np.ndarray, scale: np.ndarray, rows: int, spread: float = 1.0
+) -> bool:
+    """Whether the rank test of ``analyse_matrix`` (every sigma_i of the stacked, whitened,
+    column-scaled J above H_PRECISION sigma_1) certainly finds full rank, decided from the
+    computed information J^T J of eq. 19 (n, n, unscaled; ``rows`` rows of J) without the
+    SVD of J. False means "not certain": the caller then runs ``analyse``.
+
+    The Gram matrix cannot resolve sigma_n / sigma_1 near H_PRECISION (its square, 1e-16,
+    is at the rounding of J^T J), so this only certifies ratios 100 times above it, and
+    only after subtracting a rigorous bound on the rounding: |fl(J^T J) - J^T J| <=
+    gamma_rows |J|^T |J| componentwise, whose 2-norm is at most trace(J^T J); the column
+    scaling and the symmetric eigensolver add O(n eps) of the trace. Certified, sigma_n /
+    sigma_1 >= 1e-6 and the SVD, accurate to ~eps sigma_1, finds full rank as well.
+    ``spread`` (>= 1): max / min of known per-pose weights in ``information`` (J's rows
+    scaled by sqrt(w_k)), which move the singular value ratio by at most its square root."""
+    info = np.asarray(information, float) * np.outer(scale, scale)
+    if not np.all(np.isfinite(info)):
+        return False
+    lam = np.linalg.eigvalsh(info)
+    eps = np.finfo(float).eps
+    bound = 1.01 * (rows + 10 * len(info) + 4) * eps * max(float(np.trace(info)), 0.0)
+    low, high = lam[0] - bound, lam[-1] + bound
+    return bool(high > 0.0 and low >= CERTAIN**2 * spread * high)
+
+
 def prior_covers(null_space: np.ndarray, information: np.ndarray | None) -> bool:
     """Whether a prior's information (n, n) determines every direction of ``null_space``
     (n, k), both in parameter units: then the data's rank deficiency is no obstacle."""
