@@ -12,8 +12,9 @@ batch:100000,hexapod.batch:10000 --hexapod``.
 
 Every row that evaluates poses (H, H_warm, one, batch, urdf_*) runs on both kernels, the
 repeats interleaved: the row's time is the compiled kernel's, beside it numpy's and the
-same-run ratio (a batch row also each kernel's iterations and how far the two estimates are
-apart, in std).
+same-run ratio (a batch row also each kernel's iterations, how far the two estimates are
+apart, in std, and from one more fit its kernel passes and their time against the rest,
+``fit_passes``).
 
 Measured, as wall-clock medians of up to R repeats in one process (fewer when a case's repeats
 pass a time budget), after a warm-up that compiles the model:
@@ -214,6 +215,29 @@ def bench_one(data: Data, calls: int, repeats: int) -> dict:
     return _both(one, m, 1, repeats, calls)
 
 
+def fit_passes(model, q: np.ndarray, kernel_name: str, **options) -> dict:
+    """One more fit of readings q, its kernel passes counted and timed (``redundancy`` as
+    the evaluator calls it, wrapped for this fit only; not one of the timed repeats):
+    ``passes``, ``kernel_s`` and ``other_s`` (the fit's time besides them: rank check,
+    normal equations, GTSAM's linear steps, the result)."""
+    spent: list[float] = []
+
+    def timed(*args, **kwargs):
+        t = time.perf_counter()
+        out = evaluate(*args, **kwargs)
+        spent.append(time.perf_counter() - t)
+        return out
+
+    evaluate, factors.redundancy = factors.redundancy, timed
+    try:
+        t = time.perf_counter()
+        Calibrator(model, kernel=kernel_name, **options).fit(q)
+        total = time.perf_counter() - t
+    finally:
+        factors.redundancy = evaluate
+    return dict(passes=len(spent), kernel_s=sum(spent), other_s=total - sum(spent))
+
+
 def time_fit(model, q: np.ndarray, repeats: int, **options) -> tuple[dict, object]:
     """A batch calibration of readings q (``Calibrator(model, **options)``) timed on both
     kernels (``_both``): the row every batch case reports, with each kernel's iterations and
@@ -231,6 +255,7 @@ def time_fit(model, q: np.ndarray, repeats: int, **options) -> tuple[dict, objec
         n_free=len(res.free),
         numpy_s=1e-6 * row["numpy_us_per_pose"] * len(q),
     )
+    row.update(fit_passes(model, q, row["kernel"], **options))
     ref = outs["numpy"]
     row["kernels_std"] = float(np.abs((res.g - ref.g)[res.free] / ref.bse.to_numpy()).max())
     return row, res
@@ -672,7 +697,9 @@ def _kernel_note(r) -> str:
         return (
             f"compiled {r['median_s']:.4g} | numpy {r['numpy_s']:.4g} s = "
             f"{r['kernel_speedup']:.1f}x, iterations {int(r['iterations'])} | "
-            f"{int(r['numpy_iterations'])}, {r['kernels_std']:.1e} std apart"
+            f"{int(r['numpy_iterations'])}, {r['kernels_std']:.1e} std apart; "
+            f"{int(r['passes'])} kernel passes {r['kernel_s']:.3g} s, the rest "
+            f"{r['other_s']:.3g} s"
         )
     return (
         f"compiled {r['compiled_us_per_pose']:.3g} | numpy "
