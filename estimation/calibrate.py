@@ -305,10 +305,9 @@ class Calibrator:
         start. Per-pose factors use GTSAM's robust noise model; the block and hessian
         layouts reweight their poses (IRLS) until the weights settle."""
         sqrt_w = np.zeros(len(ev.q))
-        sqrt_w[rows] = 1.0
         total, ok = 0, True
-        if not warm:
-            x, total, ok = self._optimize(self._graph(problem, ev, rows, sqrt_w, None), x)
+        if not warm:  # unit weights as None: the rank check's normal equations serve
+            x, total, ok = self._optimize(self._graph(problem, ev, rows, None, None), x)
         for loss in dict.fromkeys(["huber", self.robust]):
             if self.factors == "pose":
                 x, it, ok = self._optimize(self._graph(problem, ev, rows, None, loss), x)
