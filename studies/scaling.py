@@ -549,7 +549,7 @@ def bench_urdf(sizes: dict, seed: int, repeats: int) -> list[dict]:
 def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
     """Every measurement of ``sizes`` (default: those of ``mode``, "full" or "quick")."""
     sizes = SIZES[mode] if sizes is None else sizes
-    K_max = max(50, *(max(v) for v in sizes.values() if v)) + ONLINE_UPDATES
+    K_max = max([50, *(max(v) for v in sizes.values() if v)]) + ONLINE_UPDATES
     t0 = time.perf_counter()
     data = Data(K_max, seed)
     Calibrator(data.model, fix=FIX, Sigma_as=data.Sigma).fit(data.q[:50])  # warm-up, compile
@@ -648,7 +648,7 @@ def run_hexapod(seed: int = 0, repeats: int = 3, log=print, sizes=None) -> dict:
     batch calibration (GTSAM, gauge fixed) at the sizes of ``HEXAPOD_SIZES``."""
     sizes = HEXAPOD_SIZES if sizes is None else sizes
     t0 = time.perf_counter()
-    data = HexapodData(max(200, *(max(v) for v in sizes.values() if v)), seed)
+    data = HexapodData(max([200, *(max(v) for v in sizes.values() if v)]), seed)
     Calibrator(data.model, fix=data.fix, Sigma_as=data.Sigma).fit(data.q[:100])  # compile
     log(f"hexapod: data simulated and the model compiled in {time.perf_counter() - t0:.1f} s")
     rows: list[dict] = []
@@ -819,6 +819,8 @@ def plot(summary: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     frame = pd.DataFrame(summary["rows"])
+    if frame.empty:  # --only ran hexapod rows alone
+        frame = pd.DataFrame(columns=["method", "K", "median_s"])
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
     labels = dict(
         H="Delta_q + H (cold, nominal)",
