@@ -488,6 +488,8 @@ def surely_full_rank(
     info = np.asarray(information, float) * np.outer(scale, scale)
     if not np.all(np.isfinite(info)):
         return False
+    if not len(info):
+        return True  # no parameter: full rank, as the SVD's rank 0 of 0
     lam = np.linalg.eigvalsh(info)
     eps = np.finfo(float).eps
     bound = 1.01 * (rows + 10 * len(info) + 4) * eps * max(float(np.trace(info)), 0.0)

@@ -53,6 +53,8 @@ def test_certificate_scales_columns_and_refuses_nonfinite():
     bad = info.copy()
     bad[0, 0] = np.nan
     assert not surely_full_rank(bad, D, len(J))
+    assert surely_full_rank(np.zeros((0, 0)), np.zeros(0), 10)
+    assert _svd_full_rank(np.zeros((10, 0)))
 
 
 def test_certificate_accounts_for_the_spread_of_pose_weights():
