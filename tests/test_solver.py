@@ -245,3 +245,25 @@ def test_compiled_hessian_no_more_iterations_than_pose(tetra, noisy, tmp_path, c
     assert compiled.iterations == oracle.iterations
     assert _std_diff(compiled, oracle) <= _last_step(oracle)
     assert abs(compiled.chi2 - oracle.chi2) < 1e-9 * oracle.chi2
+
+
+@pytest.mark.parametrize("optimizer", ["lm", "gn"])
+def test_one_kernel_pass_and_one_syrk_per_linearisation(tetra, noisy, monkeypatch, optimizer):
+    """A hessian fit evaluates its poses once at the start and once per step taken (the
+    trial's H is the next linearisation), and forms each linearisation's normal equations
+    once: the rank check shares the first, the result's information the last."""
+    q, S = noisy
+    passes, syrks = [], []
+    evaluate, normal = factors.redundancy, factors.PoseEvaluator.normal_equations
+    monkeypatch.setattr(
+        factors, "redundancy", lambda *a, **k: passes.append(1) or evaluate(*a, **k)
+    )
+    monkeypatch.setattr(
+        factors.PoseEvaluator,
+        "normal_equations",
+        lambda self, *a, **k: syrks.append(1) or normal(self, *a, **k),
+    )
+    fit = Calibrator(tetra, fix=["l_post"], Sigma_as=S, optimizer=optimizer).fit(q)
+    assert fit.converged and fit.iterations >= 2
+    assert len(passes) == fit.iterations + 1
+    assert len(syrks) == fit.iterations + 1
