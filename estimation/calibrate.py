@@ -502,12 +502,11 @@ class Calibrator:
             sqrt_w[rows] = np.sqrt(weights)
         # the information sum_k H^T M_as H of eq. 19 (IRLS weights in), one syrk: as accurate
         # as R^T R from a QR of the stacked J and 6-7x cheaper (hexapod 1e4: 0.019 / 0.136 s)
-        info = ev.normal_equations(x, rows, sqrt_w)[0]
+        info = ev.normal_equations(x, rows, sqrt_w)[0].copy()  # the kept one is read-only
         prior_chi2, n_prior = 0.0, 0
         parts = problem.prior_parts()
         if parts is not None:
             pos, mean, cov = parts
-            info = info.copy()
             info[np.ix_(pos, pos)] += np.linalg.inv(cov)
             d = x[pos] - mean
             prior_chi2, n_prior = float(d @ np.linalg.solve(cov, d)), len(pos)

@@ -93,6 +93,7 @@ def test_fit_with_and_without_the_certificate_is_the_same(tetra, monkeypatch):
         assert a.problem.to_dict() == b.problem.to_dict()
     assert fits[False][1].auto_fixed == ["l_post"]
     assert fits[False][2].auto_fixed == [] and not fits[False][2].problem.auto
+    fits[False][0].information[0, 0] += 0.0  # the result's own, writable copy
 
 
 def test_rank_check_certified_on_a_full_rank_fit_without_the_svd(tetra, monkeypatch):
