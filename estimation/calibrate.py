@@ -260,6 +260,8 @@ class Calibrator:
                 x, it = solver.optimize(graph, x0, self.optimizer, self.max_iter)
             else:
                 x, it = self._optimize_graph(graph, x0)
+        except CalibrationError:
+            raise
         except RuntimeError as exc:  # IndeterminantLinearSystemException and kin
             reason = next((ln for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
             raise CalibrationError(
@@ -285,6 +287,18 @@ class Calibrator:
         params.setAbsoluteErrorTol(0.0)
         opt = make(graph, values, params)
         result = opt.optimize()
+        if (
+            self.optimizer == "lm"
+            and opt.iterations() == 0
+            and opt.lambda_() >= params.getlambdaUpperBound()
+        ):
+            # GTSAM then returns the start as if converged (its Cholesky also refuses
+            # well-posed systems whose pivots span 2^12, solver.solve)
+            raise CalibrationError(
+                f"GTSAM's Levenberg-Marquardt on the {self.factors} factors took no step: "
+                f"it could solve no damped system up to lambda {params.getlambdaUpperBound():g}; "
+                'factors="hessian" (the default) solves such systems'
+            )
         return result.atVector(G), opt.iterations()
 
     def _weights(self, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray, loss: str):

@@ -89,6 +89,26 @@ class Batch:
         return graph
 
 
+def solve(graph: gtsam.GaussianFactorGraph) -> np.ndarray | None:
+    """The step minimising the quadratic model ``graph``: GTSAM's elimination, or the same
+    system by a dense solve where GTSAM calls it indeterminate though it is positive definite
+    (None where it is not, to working precision).
+
+    GTSAM's Cholesky refuses a variable whose last two diagonal entries of R are 2^12 or more
+    apart (its test for an underconstrained variable), and g is one variable: a well-posed fit
+    whose parameters are identified to very different degrees meets that test. tetra2dof with
+    every parameter free under its tolerances prior, 300 poses: smallest eigenvalue 100,
+    condition 1.5e10, refused at every damping."""
+    try:
+        return graph.optimize().at(KEY)
+    except RuntimeError:  # IndeterminantLinearSystemException
+        A, b = graph.hessian()
+        ev = np.linalg.eigvalsh(A)
+        if not np.all(np.isfinite(ev)) or ev[0] <= len(b) * np.finfo(float).eps * ev[-1]:
+            return None
+        return np.linalg.solve(A, b)
+
+
 def _values(delta: np.ndarray) -> gtsam.VectorValues:
     v = gtsam.VectorValues()
     v.insert(KEY, delta)
@@ -146,10 +166,7 @@ def levenberg_marquardt(
         solved = False
         while True:  # GTSAM's tryLambda until a step is taken or the search stops
             success = stop = False
-            try:
-                delta = _damped(linear, len(x), lam).optimize().at(KEY)
-            except RuntimeError:  # IndeterminantLinearSystemException: more damping
-                delta = None
+            delta = solve(_damped(linear, len(x), lam))  # None: more damping
             if delta is not None:
                 solved = True
                 old, lin_change = _predicted_decrease(linear, delta)
@@ -186,7 +203,7 @@ def gauss_newton(
     batch: Batch, x0: np.ndarray, max_iter: int, rel_tol: float = REL_TOL, abs_tol: float = 0.0
 ) -> tuple[np.ndarray, int]:
     """GTSAM's Gauss-Newton on ``batch`` from x0: (estimate, iterations). An indeterminate
-    system raises GTSAM's RuntimeError. A step predicted to decrease the cost by less than
+    system (``solve``) raises RuntimeError. A step predicted to decrease the cost by less than
     ``rel_tol`` of it ends the loop, as the module says."""
     x = np.asarray(x0, float).copy()
     error, it = batch.error(x), 0
@@ -195,7 +212,9 @@ def gauss_newton(
     while True:
         current = error
         linear = batch.linearize(x)
-        delta = linear.optimize().at(KEY)
+        delta = solve(linear)
+        if delta is None:
+            raise RuntimeError("indeterminate linear system")
         if _predicted_decrease(linear, delta)[1] < rel_tol * error:
             return x, it
         x = x + delta

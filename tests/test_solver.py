@@ -267,3 +267,29 @@ def test_one_kernel_pass_and_one_syrk_per_linearisation(tetra, noisy, monkeypatc
     assert fit.converged and fit.iterations >= 2
     assert len(passes) == fit.iterations + 1
     assert len(syrks) == fit.iterations + 1
+
+
+def test_a_positive_definite_system_gtsam_refuses_is_solved(tetra):
+    """tetra2dof's default set free, none fixed, under its tolerances prior, 300 poses: a well-posed
+    fit (smallest eigenvalue of the information ~1e2, condition ~1e10) whose system GTSAM's
+    Cholesky refuses at every damping (the last two pivots of its one variable 2^12 apart).
+    The hessian layout solves it densely and stops where the cost's gradient is nil (the
+    Newton step from the estimate below 1e-6 std, from a linearisation of its own); GTSAM's
+    own LM on block factors, which returned the start as if converged, is a clear error."""
+    g, S = tetra.true_geometry(), reading_covariance(tetra, 5e-5, 2e-5)
+    q = simulate(tetra, random_settings(tetra, 300, seed=0), g, S, seed=1)
+    cal = Calibrator(tetra, Sigma_as=S, prior="tolerances")
+    assert len(cal.free) == len(tetra.default_names)
+    fit = cal.fit(q)
+    assert fit.converged and fit.iterations >= 1
+    ev = factors.PoseEvaluator(tetra, q, S, cal.free, tetra.nominal)
+    pos, mean, cov = cal.problem.prior_parts()
+    x = fit.g[cal.free]
+    e, J = ev.whitened(x, np.arange(len(q)))
+    P = np.zeros((len(x), len(x)))
+    P[np.ix_(pos, pos)] = np.linalg.inv(cov)
+    grad = J.T @ e + P[:, pos] @ (x[pos] - mean)
+    step = np.linalg.solve(J.T @ J + P, grad)
+    assert np.abs(step / fit.bse.to_numpy()).max() < 1e-6
+    with pytest.raises(CalibrationError, match="took no step"):
+        Calibrator(tetra, Sigma_as=S, prior="tolerances", factors="block").fit(q)
