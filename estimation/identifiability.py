@@ -31,7 +31,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 
 import numpy as np
-import scipy.linalg
 from redcal.estimation.errors import InputError, UnknownNameError
 from redcal.estimation.linalg import left, whitener
 from redcal.estimation.mechanism import Mechanism
@@ -301,6 +300,8 @@ class Identifiability:
         earlier ones are known; this ordering can differ from ``dependent``, which pivots
         on the null basis (and so names the parameter carrying most of the null space).
         """
+        import scipy.linalg  # here, not at import: it costs a command ~0.2 s of start-up
+
         SV = self.singular_values[:, None] * self.V.T
         _, R, piv = scipy.linalg.qr(SV, mode="economic", pivoting=True)
         return [(self.names[j], float(abs(r))) for j, r in zip(piv, np.diag(R), strict=True)]

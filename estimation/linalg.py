@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from redcal.estimation.errors import InputError
-from scipy.linalg import lapack
 
 
 def finite(*arrays: np.ndarray | None) -> np.ndarray:
@@ -27,6 +26,15 @@ def finite(*arrays: np.ndarray | None) -> np.ndarray:
     for a in arrays[1:]:
         ok &= np.isfinite(a).reshape(len(a), -1).all(axis=1)
     return ok
+
+
+@functools.cache
+def _lapack():
+    """scipy's LAPACK wrappers, imported where one pose first needs them: scipy.linalg costs
+    a command ~0.2 s of start-up that the batched paths and the compiled kernel never use."""
+    from scipy.linalg import lapack
+
+    return lapack
 
 
 @functools.cache
@@ -41,6 +49,7 @@ def _qr(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Reduced Householder QR of every pose's A (K, m, n), m >= n: Q (K, m, n), R (K, n, n)."""
     if len(A) > 1:
         return np.linalg.qr(A)
+    lapack = _lapack()
     qr, tau, _, _ = lapack.dgeqrf(A[0])
     Q, _, _ = lapack.dorgqr(qr, tau)
     return Q[None], (qr[: A.shape[2]] * _upper(A.shape[2]))[None]
@@ -52,7 +61,7 @@ def _back(R: np.ndarray, y: np.ndarray) -> np.ndarray:
     if n == 0:
         return np.zeros((len(R), 0, y.shape[2]))
     if len(R) == 1:
-        return lapack.dtrtrs(R[0], y[0])[0][None]
+        return _lapack().dtrtrs(R[0], y[0])[0][None]
     x = np.empty(y.shape)
     d = np.diagonal(R, axis1=1, axis2=2)
     for j in range(n - 1, -1, -1):  # over columns, vectorised over poses
@@ -65,6 +74,7 @@ def _inverse(A: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of every pose's square A (LU); singular poses and those not ``ok`` get the
     identity and ok = False."""
     if len(A) == 1 and ok[0]:
+        lapack = _lapack()
         lu, piv, info = lapack.dgetrf(A[0])
         if info == 0:
             A_inv, info = lapack.dgetri(lu, piv)
