@@ -68,7 +68,6 @@ def _library() -> _Library:
     if _LIB:
         return _LIB[0]
     try:
-        import symengine  # noqa: F401
         from redcal.estimation import _kernel
     except ImportError as exc:
         lib = _Library(None, f"not built or not importable ({exc})")
@@ -78,20 +77,24 @@ def _library() -> _Library:
         fn.argtypes = [ctypes.POINTER(_Spec), ctypes.c_long, _P, _P, ctypes.c_long, _P]
         fn.argtypes += [ctypes.c_int, _P, _P]
         lib = _Library(fn, "", ctypes.CDLL(_kernel.__file__).rc_chain_eval)
-        if not _llvm_available():
-            lib = _Library(None, "symengine was built without LLVM")
     _LIB.append(lib)
     return lib
 
 
-def _llvm_available() -> bool:
-    import symengine as se
-
+@functools.cache
+def _llvm_missing() -> str:
+    """Why symengine's LLVM backend, which compiles a sympy model's blocks, cannot be had
+    ("" when it can); asked only for such models: a URDF chain runs on the kernel's own
+    chain evaluator and never imports symengine."""
+    try:
+        import symengine as se
+    except ImportError as exc:
+        return f"symengine not importable ({exc})"
     try:
         se.Lambdify([se.Symbol("x")], [se.Symbol("x")], backend="llvm")
     except (RuntimeError, ValueError):
-        return False
-    return True
+        return "symengine was built without LLVM"
+    return ""
 
 
 def choice(kernel: str | None = None) -> str:
@@ -163,14 +166,15 @@ def use_compiled(model: Mechanism, kernel: str | None = None) -> bool:
     if kernel == "numpy":
         _say("redcal: kernel numpy (asked for)")
         return False
-    missing = _library().reason  # not built here: worth a warning, once
+    missing = _library().reason or (_llvm_missing() if _chain(model) is None else "")
     reason = missing or unsupported(model) or _compiles(model)
     if reason:
         if kernel == "compiled":
             raise InputError(f"the compiled kernel cannot be had: {reason}")
         _say(f"redcal: kernel numpy ({reason})", logging.WARNING if missing else logging.INFO)
         return False
-    _say("redcal: kernel compiled (C with symengine LLVM model blocks)")
+    blocks = "symengine LLVM model blocks" if _chain(model) is None else "its URDF chain evaluator"
+    _say(f"redcal: kernel compiled (C with {blocks})")
     return True
 
 
