@@ -1,8 +1,13 @@
 """Chi-square and normal quantiles and tail probabilities, from the scipy.special functions that
-scipy.stats evaluates them with (``chi2._ppf``, ``chi2._sf``, ``norm._ppf``): the same numbers
-without importing scipy.stats, which costs a command ~0.6-1 s of start-up."""
+scipy.stats evaluates them with (``chi2._ppf``, ``chi2._sf``), and the normal quantile from the
+standard library: the same numbers without importing scipy.stats, which costs a command
+~0.6-1 s of start-up (the normal quantile, which every result summary asks for, without
+scipy.special's ~0.1 s either)."""
 
 from __future__ import annotations
+
+import math
+from statistics import NormalDist
 
 import numpy as np
 
@@ -41,8 +46,15 @@ def chi2_sf(x: float | np.ndarray, df: float | np.ndarray) -> np.ndarray:
 
 
 def norm_ppf(q: float | np.ndarray) -> np.ndarray:
-    """Quantile of the standard normal distribution, as ``scipy.stats.norm.ppf``."""
-    from scipy import special  # imported where a quantile is asked for (~0.07 s)
+    """Quantile of the standard normal distribution, as ``scipy.stats.norm.ppf`` (-inf at 0,
+    inf at 1, nan outside [0, 1]): the standard library's ``NormalDist.inv_cdf`` (Wichura's
+    AS241, ~1e-16 relative), so that a result's confidence intervals import no scipy."""
+    inv = NormalDist().inv_cdf
+
+    def one(p: float) -> float:
+        if 0.0 < p < 1.0:
+            return inv(p)
+        return -math.inf if p == 0.0 else math.inf if p == 1.0 else math.nan
 
     q = np.asarray(q, float)
-    return np.where((q >= 0) & (q <= 1), special.ndtri(q), np.nan)[()]
+    return np.array([one(p) for p in q.ravel().tolist()]).reshape(q.shape)[()]
