@@ -44,10 +44,10 @@ def env(tmp_path):
     return dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "xdg"))
 
 
-def test_importing_calibrate_imports_no_sympy_pandas_or_scipy_stats(env):
+def test_importing_calibrate_imports_no_sympy_pandas_or_scipy(env):
     seen = modules(python(["-c", "import redcal.estimation.calibrate"], env, True).stderr)
     assert "redcal.estimation.calibrate" in seen  # the listing is read
-    assert not {"sympy", "pandas", "scipy.stats", "scipy.special", "matplotlib", "yourdfpy"} & seen
+    assert not {"sympy", "pandas", "scipy", "symengine", "matplotlib", "yourdfpy"} & seen
 
 
 def test_second_tiago_calibration_does_not_import_sympy_or_pandas(tmp_path, env):
@@ -57,7 +57,7 @@ def test_second_tiago_calibration_does_not_import_sympy_or_pandas(tmp_path, env)
     second = python([*argv, str(tmp_path / "b.json")], env, importtime=True)
     seen = modules(second.stderr)
     assert "redcal.estimation.urdf.chain" in seen
-    assert "sympy" not in seen and "pandas" not in seen
+    assert not {"sympy", "pandas", "symengine", "scipy.spatial", "scipy.linalg"} & seen
     a, b = (json.loads((tmp_path / f).read_text())["parameters"] for f in ("a.json", "b.json"))
     free = [p["name"] for p in a if p["free"]]
     assert [p["name"] for p in b if p["free"]] == free and len(free) > 5
