@@ -156,8 +156,21 @@ def _jacobian(f: sp.Matrix, v: Sequence[sp.Symbol]) -> sp.Matrix:
     return f.jacobian(sp.Matrix(v)) if out.has(sp.Derivative, sp.Subs) else out
 
 
-def _compile(args: Sequence[sp.Symbol], blocks: Sequence[sp.Matrix]) -> Evaluator:
-    """Lambdify a list of matrices with common subexpressions shared, broadcast over poses."""
+def _undefined(*matrices: sp.Matrix) -> bool:
+    """Whether any of ``matrices`` holds an undefined function (e.g. sympy's
+    ``implemented_function``, which lambdify then looks up)."""
+    from sympy.core.function import AppliedUndef
+
+    return any(m.atoms(AppliedUndef) for m in matrices)
+
+
+def _compile(
+    args: Sequence[sp.Symbol], blocks: Sequence[sp.Matrix], functions: bool = True
+) -> Evaluator:
+    """Lambdify a list of matrices with common subexpressions shared, broadcast over poses.
+    ``functions``: whether the blocks may hold undefined functions (``_undefined`` of what
+    they derive from); where not, lambdify is spared its walk over every node of every
+    expression looking for implemented functions (~0.2 s per block list of tetra2dof)."""
     import sympy as sp
 
     flat = [sp.sympify(e) for b in blocks for e in b]
@@ -172,7 +185,7 @@ def _compile(args: Sequence[sp.Symbol], blocks: Sequence[sp.Matrix]) -> Evaluato
         return shared[0]
 
     def lambdify(module: str) -> dict:
-        fn = sp.lambdify(list(args), exprs, modules=module, cse=cse)
+        fn = sp.lambdify(list(args), exprs, modules=module, cse=cse, use_imps=functions)
         try:
             return _generated(fn)
         except (TypeError, OSError):  # not data: kept as the function itself
@@ -260,6 +273,7 @@ class Mechanism:
     # derived from the definition, per object (init=False: dataclasses.replace starts afresh)
     _symbolic: tuple | None = field(default=None, init=False, repr=False)  # symbolic_blocks
     _kernel: dict = field(default_factory=dict, init=False, repr=False)  # kernel.py's state
+    _texts: dict = field(default_factory=dict, init=False, repr=False)  # _srepr's
 
     def __post_init__(self) -> None:
         self.actuator_ranges = np.asarray(self.actuator_ranges, float).reshape(-1, 2)
@@ -414,9 +428,9 @@ class Mechanism:
             parts = [
                 self.name,
                 *(sp.srepr(s) for s in (*self.p, *self.q_a, *self.q_c, *self.g)),
-                sp.srepr(self.f_c),
-                sp.srepr(self.f_s),
-                "" if self.tool is None else sp.srepr(self.tool),
+                self._srepr("f_c"),
+                self._srepr("f_s"),
+                "" if self.tool is None else self._srepr("tool"),
                 *(
                     f"{q.name}|{q.nominal!r}|{q.unit}|{q.tolerance!r}|{q.extra}"
                     for q in self.parameters
@@ -432,14 +446,29 @@ class Mechanism:
         changed copy of a model may carry over)."""
         import sympy as sp
 
-        definition = "|".join(sp.srepr(e) for e in (self.p, self.q_a, self.q_c, self.g))
-        return definition + f"|{sp.srepr(self.f_c)}|{sp.srepr(self.f_s)}"
+        if "definition" not in self._texts:
+            definition = "|".join(sp.srepr(e) for e in (self.p, self.q_a, self.q_c, self.g))
+            definition += f"|{self._srepr('f_c')}|{self._srepr('f_s')}"
+            self._texts["definition"] = definition
+        return self._texts["definition"]
+
+    def _srepr(self, name: str) -> str:
+        """``sp.srepr`` of the expression field ``name`` (f_c, f_s, tool), printed once per
+        object and once per matrix (a tool point may be f_s itself): the fingerprint and the
+        kernel's key both hold f_c and f_s (~0.1 s each for tetra2dof's)."""
+        if name not in self._texts:
+            import sympy as sp
+
+            value = getattr(self, name)
+            same = [
+                k for k in ("f_c", "f_s", "tool") if k in self._texts and getattr(self, k) is value
+            ]
+            self._texts[name] = self._texts[same[0]] if same else sp.srepr(value)
+        return self._texts[name]
 
     def undefined_functions(self) -> bool:
         """Whether f_c or f_s holds undefined functions (blocks evaluated numerically)."""
-        from sympy.core.function import AppliedUndef
-
-        return bool(self.f_c.atoms(AppliedUndef) or self.f_s.atoms(AppliedUndef))
+        return _undefined(self.f_c, self.f_s)
 
     # compiled model (eq. 1-2) ------------------------------------------------------
     def symbolic_blocks(self) -> tuple[tuple[sp.Symbol, ...], list[sp.Matrix], list[sp.Matrix]]:
@@ -464,7 +493,10 @@ class Mechanism:
     def compiled(self) -> Compiled:
         if self._compiled is None:
             args, core, param = self.symbolic_blocks()
-            self._compiled = Compiled(_compile(args, core), _compile(args, param))
+            functions = self.undefined_functions()
+            self._compiled = Compiled(
+                _compile(args, core, functions), _compile(args, param, functions)
+            )
         return self._compiled
 
     def _columns(self, p, q_a, q_c, g) -> tuple[list[np.ndarray], int]:
@@ -509,7 +541,8 @@ class Mechanism:
                 raise InputError(f"model {self.name} declares no tool point")
             t = self.tool
             blocks = [t, _jacobian(t, self.p), _jacobian(t, self.g)]
-            self._tool = _compile((*self.p, *self.q_a, *self.q_c, *self.g), blocks)
+            args = (*self.p, *self.q_a, *self.q_c, *self.g)
+            self._tool = _compile(args, blocks, _undefined(t))
         p = np.atleast_2d(np.asarray(p, float))
         K = p.shape[0]
         cols, K = self._columns(p, np.zeros((K, self.n_a)), np.zeros((K, self.n_c)), g)

@@ -339,3 +339,33 @@ def test_readme_plugin_example(tmp_path):
         r = run(*args, env=env, cwd=tmp_path)
         assert r.returncode == 0, (args, r.stderr)
         assert "scale" in r.stdout
+
+
+def test_fingerprint_and_kernel_key_print_each_equation_once(monkeypatch):
+    """The fingerprint (in result files) is the SHA-256 of the model's sympy text, as it was
+    defined; f_c and f_s are printed once per object for it and the kernel's key together,
+    and a replaced model prints its own."""
+    import dataclasses
+    import hashlib
+
+    import sympy as sp
+    from redcal.estimation.mechanisms import planar2r
+
+    m = planar2r.build()
+    symbols = (*m.p, *m.q_a, *m.q_c, *m.g)
+    parts = [m.name, *(sp.srepr(s) for s in symbols), sp.srepr(m.f_c), sp.srepr(m.f_s)]
+    parts += ["" if m.tool is None else sp.srepr(m.tool)]
+    parts += [f"{q.name}|{q.nominal!r}|{q.unit}|{q.tolerance!r}|{q.extra}" for q in m.parameters]
+    parts += list(m.reading_names)
+    want = hashlib.sha256("\n".join(parts).encode()).hexdigest()
+    printed = []
+    srepr = sp.srepr
+    monkeypatch.setattr(sp, "srepr", lambda e: printed.append(e) or srepr(e))
+    assert m.fingerprint == want
+    definition = m.block_definition()
+    assert m.block_definition() == definition and f"|{srepr(m.f_s)}" in definition
+    assert sum(e is m.f_c for e in printed) == 1 and sum(e is m.f_s for e in printed) == 1
+    one = dict(sensor_names=m.sensor_names[:1], reading_units=None, groups=None)
+    other = dataclasses.replace(m, f_s=m.f_s[:1, :], tracked_points=None, **one)
+    assert other.block_definition() != definition
+    assert other.block_definition().endswith(f"|{srepr(m.f_s[:1, :])}")
