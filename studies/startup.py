@@ -5,7 +5,9 @@ with ``REDCAL_KERNEL=numpy`` and with the default (``auto``) side by side; the t
 the medians (and the minimum) of the wall time from start to exit. Where a cache matters
 (the URDF chain, the compiled model, the kernel's blocks), the first run starts from an
 empty private cache folder (``XDG_CACHE_HOME`` a fresh temporary folder, each repeat) and
-the second run from the folder the first one filled.
+the second run from the folder the first one filled. Beside the wall times, the second run's
+median CPU time (user + system of the command, to exit): on a shared machine the steadier
+figure.
 
 Cases: ``import redcal.estimation.calibrate``; ``redcal --help``; ``redcal calibrate`` of
 the shared TIAGo session (37 poses, URDF from example-robot-data, ``--fix auto``) and of the
@@ -14,7 +16,8 @@ stream written at once, timed from start to the first estimate line (``--jsonl``
 tetra2dof demo (``l_post`` fixed) and on the TIAGo session (tolerance prior, so that it
 estimates from the first pose). One more run of each second-run command under
 ``python -X importtime`` lists which of the heavy modules (sympy, pandas, scipy.stats,
-gtsam, matplotlib, yourdfpy, symengine) it imported.
+scipy.linalg, scipy.special, scipy.spatial, gtsam, matplotlib, yourdfpy, symengine) it
+imported.
 
     python -m redcal.studies.startup [--out DIR] [--repeats N] [--quiet]
 """
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -51,7 +55,10 @@ TIAGO_READ = (
     "y1",
     "z1",
 )
-HEAVY = ("sympy", "pandas", "scipy.stats", "gtsam", "matplotlib", "yourdfpy", "symengine")
+HEAVY = (  # each costs a command 0.1-1 s where imported
+    *("sympy", "pandas", "scipy.stats", "scipy.linalg", "scipy.special", "scipy.spatial"),
+    *("gtsam", "matplotlib", "yourdfpy", "symengine"),
+)
 KERNELS = ("numpy", "auto")
 REDCAL = (sys.executable, "-m", "redcal.cli")
 _IMPORT = "import redcal.estimation.calibrate"
@@ -122,13 +129,22 @@ def _env(kernel: str, cache: Path) -> dict[str, str]:
     return env
 
 
-def run_once(case: Case, env: dict[str, str], importtime: bool = False) -> tuple[float, str]:
-    """Wall time [s] of one run (to exit, or to the first output line of a stream) and its
+def _children_cpu() -> float:
+    """User + system CPU time [s] of this process's waited-for children so far."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
+def run_once(case: Case, env: dict[str, str], importtime: bool = False) -> tuple[float, float, str]:
+    """Wall time [s] of one run (to exit, or to the first output line of a stream), its CPU
+    time (user + system, to exit: on a shared machine the steadier figure, as other
+    processes' load lengthens the wall time but not the command's own work) and its
     standard error; a failed command raises RuntimeError with its message."""
     argv = list(case.argv)
     if importtime:
         argv[1:1] = ["-X", "importtime"]
     with tempfile.TemporaryFile("w+") as errfile:  # a file: stderr never blocks the child
+        cpu0 = _children_cpu()
         t0 = time.perf_counter()
         proc = subprocess.Popen(
             argv,
@@ -147,11 +163,12 @@ def run_once(case: Case, env: dict[str, str], importtime: bool = False) -> tuple
                 first = time.perf_counter() - t0
         proc.communicate(timeout=600)
         wall = time.perf_counter() - t0
+        cpu = _children_cpu() - cpu0
         errfile.seek(0)
         err = errfile.read()
     if proc.returncode != 0 or (case.stream is not None and first is None):
         raise RuntimeError(f"{case.name}: exit {proc.returncode}: {err.strip()[-2000:]}")
-    return (wall if first is None else first), err
+    return (wall if first is None else first), cpu, err
 
 
 def imported(stderr: str) -> list[str]:
@@ -163,8 +180,14 @@ def imported(stderr: str) -> list[str]:
     return [h for h in HEAVY if h in names]
 
 
-def _stats(times: list[float]) -> dict:
-    return dict(median_s=statistics.median(times), min_s=min(times), runs=len(times))
+def _stats(runs: list[tuple[float, float, str]]) -> dict:
+    wall, cpu = [r[0] for r in runs], [r[1] for r in runs]
+    return dict(
+        median_s=statistics.median(wall),
+        min_s=min(wall),
+        cpu_median_s=statistics.median(cpu),
+        runs=len(runs),
+    )
 
 
 def measure(case: Case, kernel: str, repeats: int, out: Path) -> dict:
@@ -177,13 +200,13 @@ def measure(case: Case, kernel: str, repeats: int, out: Path) -> dict:
             first = []
             for _ in range(repeats):
                 with tempfile.TemporaryDirectory(dir=out) as cold:
-                    first.append(run_once(case, _env(kernel, Path(cold)))[0])
+                    first.append(run_once(case, _env(kernel, Path(cold))))
             row["first"] = _stats(first)
             run_once(case, _env(kernel, warm))  # fill the warm cache
         row["second" if case.cached else "run"] = _stats(
-            [run_once(case, _env(kernel, warm))[0] for _ in range(repeats)]
+            [run_once(case, _env(kernel, warm)) for _ in range(repeats)]
         )
-        row["imports"] = imported(run_once(case, _env(kernel, warm), importtime=True)[1])
+        row["imports"] = imported(run_once(case, _env(kernel, warm), importtime=True)[2])
     return row
 
 
@@ -213,13 +236,20 @@ def _fmt(stats: dict | None) -> str:
 
 def _line(r: dict) -> str:
     first = _fmt(r.get("first"))
-    second = _fmt(r.get("second") or r.get("run"))
-    return f"{r['case']:<44} {r['kernel']:<7} {first:>13} {second:>13}  {' '.join(r['imports'])}"
+    second = r.get("second") or r.get("run")
+    cpu = f"{second['cpu_median_s']:.2f}"
+    return f"{r['case']:<44} {r['kernel']:<7} {first:>13} {_fmt(second):>13} {cpu:>5}  " + " ".join(
+        r["imports"]
+    )
 
 
 def table(summary: dict) -> str:
-    """The summary as a text table: median (min) seconds, first and second run."""
-    head = f"{'case':<44} {'kernel':<7} {'first run':>13} {'second run':>13}  imports (second run)"
+    """The summary as a text table: median (min) wall seconds of the first and second run,
+    the second run's median CPU seconds."""
+    head = (
+        f"{'case':<44} {'kernel':<7} {'first run':>13} {'second run':>13} {'CPU':>5}  "
+        "imports (second run)"
+    )
     lines = [
         f"start-up, medians (min) over {summary['repeats']} runs [s], "
         f"total {summary['total_s']:.0f} s",

@@ -145,11 +145,16 @@ def test_csv_rows_of_the_wrong_length_are_refused(tmp_path):
 
 def test_startup_study_times_to_exit_and_to_the_first_line():
     echo = "import sys; print(sys.stdin.readline().strip(), flush=True); import json"
-    seconds, err = run_once(
+    seconds, cpu, err = run_once(
         Case("echo", (sys.executable, "-c", echo), stream="x\n"), dict(os.environ)
     )
-    assert seconds > 0 and err == ""
-    _, err = run_once(Case("json", (sys.executable, "-c", "import json")), dict(os.environ), True)
+    assert seconds > 0 and cpu > 0 and err == ""
+    burn = "import time; t = time.process_time()\nwhile time.process_time() - t < 0.3: pass"
+    _, cpu, _ = run_once(Case("burn", (sys.executable, "-c", burn)), dict(os.environ))
+    assert cpu >= 0.3  # the child's own CPU time, not this process's
+    _, _, err = run_once(
+        Case("json", (sys.executable, "-c", "import json")), dict(os.environ), True
+    )
     assert "json" in modules(err) and imported(err) == []
     with pytest.raises(RuntimeError, match="exit 3"):
         run_once(Case("fails", (sys.executable, "-c", "raise SystemExit(3)")), dict(os.environ))
