@@ -117,12 +117,26 @@ def cached_build(parts: tuple, build: Callable[[], Mechanism]) -> Mechanism:
             pass
     model = build()
     try:
-        text = json.dumps(cache_entry(model))
+        data = cache_entry(model)
+        if data is not None:
+            data["start"] = _start_map(model)
+        text = json.dumps(data)
     except (TypeError, ValueError, ArithmeticError):  # not data (e.g. a numpy integer)
         return model
     if text != "null":
         write("models", entry, text.encode())
     return model
+
+
+def _start_map(model: Mechanism) -> list:
+    """The forward transform's start map of ``model`` (``Mechanism._start``: q_a0, x_0, M of
+    ``transforms.start``, or none) as lists: a cached model starts its poses from it without
+    the one-pose inverse transform at p0 that makes it (nor scipy.linalg's import)."""
+    from redcal.estimation.transforms import _start_map
+
+    if model._start is None:
+        model._start = _start_map(model)
+    return [np.asarray(a).tolist() for a in model._start]
 
 
 @cache

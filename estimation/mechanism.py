@@ -658,9 +658,10 @@ def _tuples(value: dict | None) -> dict | None:
 
 
 def cached_mechanism(entry: dict, rebuild: Callable[[], Mechanism]) -> CachedMechanism:
-    """The Mechanism of a cache entry (``cache_entry``), its generated code made into
-    functions at once (so that a damaged entry fails here, not in a fit); ``rebuild``
-    builds the model anew (with sympy) where its symbolic fields are asked for."""
+    """The Mechanism of a cache entry (``cache_entry``, with the forward transform's start
+    map ``cache.cached_build`` adds), its generated code made into functions at once (so
+    that a damaged entry fails here, not in a fit); ``rebuild`` builds the model anew (with
+    sympy) where its symbolic fields are asked for."""
     from redcal.estimation.gauges import Gauge
 
     f = entry["fields"]
@@ -685,6 +686,7 @@ def cached_mechanism(entry: dict, rebuild: Callable[[], Mechanism]) -> CachedMec
         spec=f["spec"],
         parameter_sets=_tuples(f["parameter_sets"]),
         gauges={k: Gauge(**v) for k, v in entry.get("gauges", {}).items()} or None,
+        _start=tuple(np.array(a, float) for a in entry["start"]) if "start" in entry else None,
         rebuild=rebuild,
         entry=entry,
     )

@@ -155,6 +155,28 @@ def test_second_load_of_a_builtin_comes_from_the_cache(home):
         np.testing.assert_allclose(b, a, rtol=1e-14)
 
 
+@pytest.mark.parametrize("spec", ["tetra2dof", "hexapod"])
+def test_cached_start_map_is_the_fresh_one(home, monkeypatch, spec):
+    """The forward transform's start map (from a one-pose inverse transform at p0) comes
+    with the entry, the fresh model's bit for bit: the cached model never computes it."""
+    from redcal.estimation import transforms
+
+    fresh = _load(spec)
+    want = transforms._start_map(fresh)
+    assert len(want) == 3
+
+    def refuse(model):
+        raise AssertionError("the cached model computed its start map")
+
+    monkeypatch.setattr(transforms, "_start_map", refuse)
+    cached = _load(spec)
+    for a, b in zip(want, cached._start, strict=True):
+        np.testing.assert_array_equal(b, a)
+    q_a = fresh.actuator_ranges.mean(axis=1)[None]
+    for a, b in zip(transforms.start(fresh, q_a), transforms.start(cached, q_a), strict=True):
+        np.testing.assert_array_equal(b, a)
+
+
 def test_cached_calibration_gives_the_fresh_numbers(home, monkeypatch):
     from redcal.estimation.calibrate import Calibrator
     from redcal.estimation.io import read_measurements
