@@ -48,6 +48,7 @@ def test_importing_calibrate_imports_no_sympy_pandas_or_scipy(env):
     seen = modules(python(["-c", "import redcal.estimation.calibrate"], env, True).stderr)
     assert "redcal.estimation.calibrate" in seen  # the listing is read
     assert not {"sympy", "pandas", "scipy", "symengine", "matplotlib", "yourdfpy"} & seen
+    assert "importlib.metadata" not in seen  # redcal.__version__ is read where asked for
 
 
 def test_second_tiago_calibration_does_not_import_sympy_or_pandas(tmp_path, env):
