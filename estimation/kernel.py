@@ -23,6 +23,7 @@ import logging
 import os
 import pickle
 import platform
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -108,12 +109,13 @@ def choice(kernel: str | None = None) -> str:
 
 
 def _chain(model: Mechanism):
-    """The model's ``urdf.Kinematics`` where it is a URDF chain, else None."""
-    if type(model) is Mechanism:
+    """The model's ``urdf.Kinematics`` where it is a URDF chain, else None. A model is a
+    ``SerialChain`` only where its module has been imported: it is not imported for the
+    check (the URDF package, ~0.03 s of a cached sympy model's run)."""
+    chain = sys.modules.get("redcal.estimation.urdf.chain")
+    if type(model) is Mechanism or chain is None:
         return None
-    from redcal.estimation.urdf import SerialChain
-
-    return model.kinematics if isinstance(model, SerialChain) else None
+    return model.kinematics if isinstance(model, chain.SerialChain) else None
 
 
 def unsupported(model: Mechanism) -> str:

@@ -76,6 +76,7 @@ def test_second_calibration_of_a_builtin_does_not_import_sympy(tmp_path, env):
     second = python([*argv, str(tmp_path / "b.json")], env, importtime=True)
     assert "redcal.estimation.mechanism" in modules(second.stderr)
     assert not {"sympy", "scipy"} & modules(second.stderr)  # the start map is cached too
+    assert "redcal.estimation.urdf" not in modules(second.stderr)  # the kernel's chain check
     assert second.stdout.replace("b.json", "a.json") == first.stdout
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
     assert b["provenance"]["model_hash"] == a["provenance"]["model_hash"]
