@@ -44,10 +44,11 @@ def env(tmp_path):
     return dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "xdg"))
 
 
-def test_importing_calibrate_imports_no_sympy_pandas_or_scipy_stats(env):
+def test_importing_calibrate_imports_no_sympy_pandas_or_scipy(env):
     seen = modules(python(["-c", "import redcal.estimation.calibrate"], env, True).stderr)
     assert "redcal.estimation.calibrate" in seen  # the listing is read
-    assert not {"sympy", "pandas", "scipy.stats", "scipy.special", "matplotlib", "yourdfpy"} & seen
+    assert not {"sympy", "pandas", "scipy", "symengine", "matplotlib", "yourdfpy"} & seen
+    assert "importlib.metadata" not in seen  # redcal.__version__ is read where asked for
 
 
 def test_second_tiago_calibration_does_not_import_sympy_or_pandas(tmp_path, env):
@@ -57,7 +58,7 @@ def test_second_tiago_calibration_does_not_import_sympy_or_pandas(tmp_path, env)
     second = python([*argv, str(tmp_path / "b.json")], env, importtime=True)
     seen = modules(second.stderr)
     assert "redcal.estimation.urdf.chain" in seen
-    assert "sympy" not in seen and "pandas" not in seen
+    assert not {"sympy", "pandas", "symengine", "scipy"} & seen
     a, b = (json.loads((tmp_path / f).read_text())["parameters"] for f in ("a.json", "b.json"))
     free = [p["name"] for p in a if p["free"]]
     assert [p["name"] for p in b if p["free"]] == free and len(free) > 5
@@ -74,7 +75,8 @@ def test_second_calibration_of_a_builtin_does_not_import_sympy(tmp_path, env):
     assert "sympy" in modules(first.stderr)  # built, and its entry written
     second = python([*argv, str(tmp_path / "b.json")], env, importtime=True)
     assert "redcal.estimation.mechanism" in modules(second.stderr)
-    assert "sympy" not in modules(second.stderr)
+    assert not {"sympy", "scipy"} & modules(second.stderr)  # the start map is cached too
+    assert "redcal.estimation.urdf" not in modules(second.stderr)  # the kernel's chain check
     assert second.stdout.replace("b.json", "a.json") == first.stdout
     a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
     assert b["provenance"]["model_hash"] == a["provenance"]["model_hash"]
@@ -145,11 +147,16 @@ def test_csv_rows_of_the_wrong_length_are_refused(tmp_path):
 
 def test_startup_study_times_to_exit_and_to_the_first_line():
     echo = "import sys; print(sys.stdin.readline().strip(), flush=True); import json"
-    seconds, err = run_once(
+    seconds, cpu, err = run_once(
         Case("echo", (sys.executable, "-c", echo), stream="x\n"), dict(os.environ)
     )
-    assert seconds > 0 and err == ""
-    _, err = run_once(Case("json", (sys.executable, "-c", "import json")), dict(os.environ), True)
+    assert seconds > 0 and cpu > 0 and err == ""
+    burn = "import time; t = time.process_time()\nwhile time.process_time() - t < 0.3: pass"
+    _, cpu, _ = run_once(Case("burn", (sys.executable, "-c", burn)), dict(os.environ))
+    assert cpu >= 0.3  # the child's own CPU time, not this process's
+    _, _, err = run_once(
+        Case("json", (sys.executable, "-c", "import json")), dict(os.environ), True
+    )
     assert "json" in modules(err) and imported(err) == []
     with pytest.raises(RuntimeError, match="exit 3"):
         run_once(Case("fails", (sys.executable, "-c", "raise SystemExit(3)")), dict(os.environ))
