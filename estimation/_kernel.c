@@ -321,11 +321,15 @@ static int work_alloc(rc_work *w, const rc_spec *s) {
     size_t n_in = (size_t)n_p + n_a + n_c + n_g;
     size_t n_core = (size_t)n_fc + n_s + (size_t)n_fc * (n_p + n_a + n_c) + (size_t)n_s * n_p;
     size_t n_param = (size_t)(n_fc + n_s) * n_g;
-    /* one size that bounds every matrix dimension met */
-    int m = n_fc + n_s + n_q + n_x + n_a + n_c + n_p + n_g + 1;
-    size_t per_factor = 8 * (size_t)m * m + (size_t)m;
-    size_t total = n_in + n_core + n_param + 12 * (size_t)m * m + 2 * per_factor +
-                   (size_t)m * (m + n_g) * 4;
+    /* one size that bounds both dimensions of every matrix met (n_g is never one: the
+     * parameter blocks have their own buffer), so that the workspace is small (a few kB,
+     * malloc's heap, not a fresh mapping per call: a one-pose call pays for that) */
+    int dims[] = {n_fc, n_s, n_q, n_x, n_fc + n_s, n_p, n_a + n_c};
+    int m = 1;
+    for (size_t i = 0; i < sizeof dims / sizeof dims[0]; i++)
+        if (dims[i] + 1 > m) m = dims[i] + 1;
+    size_t mm = (size_t)m * m, per_factor = 8 * mm + (size_t)m;
+    size_t total = n_in + n_core + n_param + 14 * mm + 2 * (size_t)m + 2 * per_factor;
     w->mem = malloc(sizeof(double) * total);
     w->ipiv = malloc(sizeof(int) * (3 * (size_t)m + (size_t)(n_fc + n_s) * n_g));
     if (!w->mem || !w->ipiv) return 0;
@@ -335,18 +339,18 @@ static int work_alloc(rc_work *w, const rc_spec *s) {
     w->in = take(&p, n_in);
     w->core = take(&p, n_core);
     w->param = take(&p, n_param);
-    w->C = take(&p, (size_t)m * m);
-    w->J = take(&p, (size_t)m * m);
-    w->c = take(&p, (size_t)m * m);
-    w->r = take(&p, (size_t)m * m);
-    w->dx = take(&p, (size_t)m * (m + n_g));
+    w->C = take(&p, mm);
+    w->J = take(&p, mm);
+    w->c = take(&p, mm);
+    w->r = take(&p, mm);
+    w->dx = take(&p, mm);
     w->e = take(&p, m);
     w->xi = take(&p, m);
-    w->G = take(&p, (size_t)m * m);
-    w->Ls = take(&p, (size_t)m * (m + n_g));
-    w->d = take(&p, (size_t)m * (m + n_g));
-    w->rhs = take(&p, (size_t)m * (m + n_g));
-    w->WB = take(&p, (size_t)m * m);
+    w->G = take(&p, mm);
+    w->Ls = take(&p, mm);
+    w->d = take(&p, mm);
+    w->rhs = take(&p, mm);
+    w->WB = take(&p, mm);
     factor_alloc(&w->f, &p, m, m);
     factor_alloc(&w->g, &p, m, m);
     w->f.piv = w->ipiv;
