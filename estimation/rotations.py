@@ -5,14 +5,13 @@ symbolically (tetra2dof, the hexapod).
 
 They enter the loop closure f_c and the sensor model f_s of eq. 1 (the hexapod's leg
 lengths, the serial chain's forward kinematics) and so their Jacobians A_c, A_s and L_s of
-eq. 2 (the rotation vector's Jacobian in the tip-pose readings of a chain). The batched
-roll-pitch-yaw matrix, the rotation about an axis and the angles of a matrix are by hand
-(measured faster than scipy's ``Rotation``; scipy.spatial is not imported).
+eq. 2 (the rotation vector's Jacobian in the tip-pose readings of a chain). Where scipy's
+``Rotation`` is as fast it is used; the batched roll-pitch-yaw matrix is by hand (measured).
 """
 
 from __future__ import annotations
 
-import math
+import warnings
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -39,24 +38,12 @@ def rpy_matrix(rpy: np.ndarray) -> np.ndarray:
 
 def axis_rotation(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotation about the unit ``axis`` (3,) by ``angle`` (K,) -> (K, 3, 3): exp([axis angle]x)
-    by Rodrigues' formula, R = cos t I + sin t [k]x + (1 - cos t) k k^T (t = angle |axis|,
-    k = axis / |axis|), as one (K, 3) @ (3, 9) product. Against scipy's
-    ``Rotation.from_rotvec(...).as_matrix()``: within 7e-16, 1.3x faster at 1 to 1000 angles,
-    as fast at 1e4 (measured), and no scipy.spatial import (~0.1 s of a URDF command's
-    start-up)."""
-    x, y, z = np.asarray(axis, float).tolist()
-    n = math.sqrt(x * x + y * y + z * z)
-    x, y, z = x / n, y / n, z / n
-    basis = np.array(
-        [
-            [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            [0.0, -z, y, z, 0.0, -x, -y, x, 0.0],
-            [x * x, x * y, x * z, y * x, y * y, y * z, z * x, z * y, z * z],
-        ]
-    )
-    t = np.asarray(angle, float) * n
-    c = np.cos(t)
-    return (np.stack([c, np.sin(t), 1.0 - c], -1) @ basis).reshape(*t.shape, 3, 3)
+    by scipy. Rodrigues by hand was 2.6x slower at 1e4 angles and 1.3x faster at one; in the
+    Panda's chain evaluation the two do not differ beyond the noise (measured)."""
+    from scipy.spatial.transform import Rotation
+
+    angle = np.asarray(angle, float)
+    return Rotation.from_rotvec(angle[:, None] * np.asarray(axis, float)).as_matrix()
 
 
 def rotvec_inverse_jacobian(phi: np.ndarray) -> np.ndarray:
@@ -102,19 +89,12 @@ def rpy_matrix_symbolic(rx, ry, rz) -> sp.Matrix:
 def rpy_of(R: np.ndarray, near: np.ndarray | None = None) -> np.ndarray:
     """URDF roll, pitch, yaw of a rotation matrix (fixed axes x, y, z: R = Rz Ry Rx). Of the
     two solutions, (r, p, y) and (r + pi, pi - p, y + pi), the one nearer ``near`` (e.g. the
-    URDF's own angles, so that a calibrated origin reads as a small change of them).
+    URDF's own angles, so that a calibrated origin reads as a small change of them)."""
+    from scipy.spatial.transform import Rotation
 
-    By hand (R (..., 3, 3)): roll from the last row, pitch from the first column, yaw from the
-    first two rows with the roll taken out, so that rpy_matrix(rpy_of(R)) is R to rounding
-    also at and near gimbal lock (pitch +-pi/2, where only roll -+ yaw is determined: roll
-    0 at the lock itself). Against scipy's ``Rotation.as_euler("xyz")``: within 3e-14 rad
-    on 1e4 random rotations, and no scipy.spatial import."""
-    R = np.asarray(R, float)
-    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
-    pitch = np.arctan2(-R[..., 2, 0], np.hypot(R[..., 0, 0], R[..., 1, 0]))
-    s, c = np.sin(roll), np.cos(roll)
-    yaw = np.arctan2(s * R[..., 0, 2] - c * R[..., 0, 1], c * R[..., 1, 1] - s * R[..., 1, 2])
-    rpy = np.stack([roll, pitch, yaw], -1) + 0.0  # + 0.0: no signed zeros
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # gimbal lock: any one solution
+        rpy = Rotation.from_matrix(R).as_euler("xyz")
     if near is None:
         return rpy
     other = rpy + np.array([np.pi, 0.0, np.pi])

@@ -8,6 +8,7 @@ tolerances and reference scenario (``build_chain``), the frame choices no readin
 from __future__ import annotations
 
 import hashlib
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import numpy as np
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import CORE, PARAM, Compiled, Mechanism, Parameter
 from redcal.estimation.pointerror import consecutive
-from redcal.estimation.rotations import rotvec_inverse_jacobian, rpy_of
+from redcal.estimation.rotations import rotvec_inverse_jacobian
 from redcal.estimation.urdf.description import MOVING, Joint
 from redcal.estimation.urdf.kinematics import Element, Kinematics
 
@@ -369,6 +370,8 @@ def _gauges(model: SerialChain, elements: list[Element], base: bool) -> dict:
     null space (a rotation of the points about the last axis against the offset)."""
     moving = [e for e in elements if e.type in MOVING]
     first, last = moving[0], moving[-1]
+    from scipy.linalg import null_space
+
     n_g = model.n_g
 
     def cols(e: Element) -> list[int]:
@@ -379,7 +382,7 @@ def _gauges(model: SerialChain, elements: list[Element], base: bool) -> dict:
         _, _, w, v = model.kinematics.twists(ch, n_g, model.n_a, True)
         c = [*(cols(elements[0])[:-1] if base else []), *cols(first)]
         T = np.vstack([w[0][c].T, v[0][c].T])  # (6, m)
-        N = _null_space(T)
+        N = null_space(T, rcond=1e-10)
         out = np.zeros((n_g, N.shape[1]))
         out[c] = N
         return out
@@ -395,7 +398,7 @@ def _gauges(model: SerialChain, elements: list[Element], base: bool) -> dict:
         M[:, 0] = (np.cross(w[0, last.offset], x) + v[0, last.offset]).ravel()
         for j in range(len(x)):
             M[3 * j : 3 * j + 3, 1 + 3 * j : 4 + 3 * j] = ch["R"][0]
-        N = _null_space(M)
+        N = null_space(M, rcond=1e-10)
         out = np.zeros((n_g, N.shape[1]))
         out[c] = N
         return out
@@ -408,21 +411,13 @@ def _gauges(model: SerialChain, elements: list[Element], base: bool) -> dict:
     return gauges
 
 
-def _null_space(A: np.ndarray, rcond: float = 1e-10) -> np.ndarray:
-    """Orthonormal basis (n, k) of the null space of A (m, n): the right singular vectors of
-    the singular values up to ``rcond`` times the largest (``scipy.linalg.null_space``'s
-    rule, by numpy: no scipy.linalg import while a model is built)."""
-    _, s, vh = np.linalg.svd(A, full_matrices=True)
-    rank = int(np.sum(s > rcond * np.amax(s, initial=0.0)))
-    return vh[rank:].T
-
-
 def registration(model: SerialChain, q: np.ndarray) -> np.ndarray:
     """Starting geometry with the base found by rigid registration: the rotation and shift
-    (Kabsch / Umeyama without scale, on the centred point sets: R = U diag(1, 1, d) V^T
-    from the SVD U S V^T of sum a_i b_i^T, d = det(U V^T), as scipy's
-    ``Rotation.align_vectors``) that best map the nominal measured points, at the read
-    joints with the base at the identity, onto the measured ones."""
+    (Kabsch / Umeyama without scale, scipy ``Rotation.align_vectors`` on the centred point
+    sets) that best map the nominal measured points, at the read joints with the base at
+    the identity, onto the measured ones."""
+    from scipy.spatial.transform import Rotation
+
     q = np.asarray(q, float).reshape(-1, model.n_q)
     g = model.nominal.copy()
     idx = model.index([f"base.{a}" for a in ORIGIN])
@@ -434,8 +429,8 @@ def registration(model: SerialChain, q: np.ndarray) -> np.ndarray:
     if len(a) < 3:
         return model.nominal.copy()
     ca, cb = a.mean(axis=0), b.mean(axis=0)
-    U, _, Vt = np.linalg.svd((a - ca).T @ (b - cb))  # degenerate sets: any best rotation
-    U[:, 2] *= np.sign(np.linalg.det(U @ Vt)) or 1.0
-    R = U @ Vt
-    g[idx] = np.concatenate([ca - R @ cb, rpy_of(R)])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # degenerate sets: any best rotation
+        R, _ = Rotation.align_vectors(a - ca, b - cb)
+    g[idx] = np.concatenate([ca - R.apply(cb), R.as_euler("xyz")])
     return g
