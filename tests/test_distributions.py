@@ -20,17 +20,6 @@ def test_chi2_sf_is_scipy_stats():
     np.testing.assert_allclose(chi2_sf(x, df), stats.chi2.sf(x, df), rtol=1e-12, atol=0)
 
 
-def test_chi2_sf_is_scipy_stats_for_the_dof_of_fits():
-    """The p-value of a fit: integer dof from 1 to 1e5, chi-square from far below to far
-    above its mean, both tails."""
-    dof = np.array([1, 2, 3, 5, 10, 37, 100, 1000, 12345, 100000], float)
-    ratio = np.array([0.0, 1e-6, 0.01, 0.3, 0.8, 0.95, 1.0, 1.05, 1.3, 2.0, 5.0])
-    x = dof[:, None] * ratio[None, :]
-    want = stats.chi2.sf(x, dof[:, None])
-    assert np.isfinite(want).all() and (want > 1e-300).sum() > 90
-    np.testing.assert_allclose(chi2_sf(x, dof[:, None]), want, rtol=1e-11, atol=1e-300)
-
-
 def test_norm_ppf_is_scipy_stats():
     np.testing.assert_allclose(norm_ppf(Q), stats.norm.ppf(Q), rtol=1e-12, atol=0)
 

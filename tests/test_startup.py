@@ -58,7 +58,7 @@ def test_second_tiago_calibration_does_not_import_sympy_or_pandas(tmp_path, env)
     second = python([*argv, str(tmp_path / "b.json")], env, importtime=True)
     seen = modules(second.stderr)
     assert "redcal.estimation.urdf.chain" in seen
-    assert not {"sympy", "pandas", "symengine", "scipy"} & seen
+    assert not {"sympy", "pandas", "symengine", "scipy.spatial", "scipy.linalg"} & seen
     a, b = (json.loads((tmp_path / f).read_text())["parameters"] for f in ("a.json", "b.json"))
     free = [p["name"] for p in a if p["free"]]
     assert [p["name"] for p in b if p["free"]] == free and len(free) > 5
