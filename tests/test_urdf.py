@@ -271,31 +271,9 @@ def test_scaling_study_urdf_case_runs():
     assert all(r["median_s"] > 0 for r in rows.values())
 
 
-def test_rotations_by_hand_are_scipys():
-    """The chain's rotations without scipy.spatial: the rotation about an axis (unit or not)
-    is scipy's ``from_rotvec`` and the rpy of a matrix scipy's ``as_euler("xyz")`` to
-    rounding; at and near gimbal lock (pitch +-pi/2) rpy_of still gives back the matrix."""
-    from redcal.estimation.rotations import axis_rotation, rpy_matrix, rpy_of
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(4)
-    for axis in ([0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [0.0, 2.0, 0.0], rng.normal(size=3)):
-        angle = rng.uniform(-4, 4, 50)
-        want = Rotation.from_rotvec(angle[:, None] * np.asarray(axis)).as_matrix()
-        assert np.abs(axis_rotation(np.asarray(axis), angle) - want).max() < 1e-14
-    R = Rotation.random(2000, random_state=5).as_matrix()
-    assert np.abs(rpy_of(R) - Rotation.from_matrix(R).as_euler("xyz")).max() < 1e-12
-    assert rpy_of(R[0]).shape == (3,)
-    for pitch in (np.pi / 2, -np.pi / 2, np.pi / 2 - 1e-9, -np.pi / 2 + 1e-6):
-        rpy = np.stack([rng.uniform(-3, 3, 200), np.full(200, pitch), rng.uniform(-3, 3, 200)], 1)
-        M = rpy_matrix(rpy)
-        assert np.abs(rpy_matrix(rpy_of(M)) - M).max() < 1e-14
-    assert not np.signbit(rpy_of(np.eye(3))).any()  # no -0.0 in an exported URDF
-
-
 def test_registration_finds_the_base_frame_exactly():
-    """Noise-free points: the registration (Kabsch by numpy) gives the true base frame, as
-    scipy's ``align_vectors`` does."""
+    """Noise-free points: the registration (scipy's ``align_vectors``) gives the true base
+    frame."""
     model = chain("ur5", level="joint_offset")
     g = model.nominal.copy()
     idx = model.index([f"base.{a}" for a in MOCAP])
