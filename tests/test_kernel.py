@@ -156,12 +156,15 @@ def test_urdf_tip_pose_compiled_equals_numpy(form):
     assert_same(a, b)
 
 
-def _generic(monkeypatch):
-    """Run the kernel's generic loop (run-time sizes) whatever the sizes."""
+def _generic(monkeypatch, model):
+    """Run the kernel's generic loop (run-time sizes) whatever the sizes: the entry point
+    swapped, and the model's plans (which hold it) made afresh."""
     lib = kernel._library()
     generic = ctypes.CDLL(_kernel.__file__).rc_redundancy_generic
     generic.restype, generic.argtypes = lib.fn.restype, lib.fn.argtypes
     monkeypatch.setattr(kernel, "_LIB", [dataclasses.replace(lib, fn=generic)])
+    monkeypatch.setitem(model._kernel, "plans", {})
+    return generic
 
 
 def _specialised(m, S, form, M_c) -> bool:
@@ -194,8 +197,9 @@ def test_specialised_loops_equal_the_generic_loop(case, form, monkeypatch):
     assert _specialised(m, S, form, M_c) == (variant in ("", "point", "pose") and M_c is None)
     a = redundancy(m, q, m.nominal, S, form, M_c=M_c, kernel="compiled")
     with monkeypatch.context() as mp:
-        _generic(mp)
+        generic = _generic(mp, m)
         b = redundancy(m, q, m.nominal, S, form, M_c=M_c, kernel="compiled")
+        assert [p.fn for p in m._kernel["plans"].values()] == [generic]  # b ran it
     np.testing.assert_array_equal(a.fwd.iterations, b.fwd.iterations)
     np.testing.assert_array_equal(a.converged, b.converged)
     assert a.converged.mean() > 0.5
