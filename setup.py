@@ -10,7 +10,8 @@ setup(
         Extension(
             "redcal.estimation._kernel",
             sources=["estimation/_kernel.c"],
-            extra_compile_args=["-O3", "-funroll-loops"],
+            extra_compile_args=["-O3", "-funroll-loops", "-pthread"],
+            extra_link_args=["-pthread"],
             optional=True,
         )
     ]

@@ -19,6 +19,7 @@
  * the Python module object only lets setuptools build and install the shared library. */
 #include <Python.h>
 #include <math.h>
+#include <pthread.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -650,12 +651,13 @@ INL void cold_start(const rc_spec *s, const rc_dims d, const double *q, double *
     if (d.ml) memcpy(x + n, q, sizeof(double) * n_a);
 }
 
-/* K poses (see rc_redundancy) with the sizes and form d */
-INL void poses(const rc_spec *s, const rc_dims d, rc_work *w, long K, const double *q,
-               const double *g, long g_stride, double *x, int cold, double *out, long *flags) {
+/* poses k0 <= k < k1 of K (see rc_redundancy) with the sizes and form d */
+INL void poses(const rc_spec *s, const rc_dims d, rc_work *w, long K, long k0, long k1,
+               const double *q, const double *g, long g_stride, double *x, int cold,
+               double *out, long *flags) {
     int n_q = N_Q(d), n_x = N_X(d), n_g = s->n_g;
     double *dq = out, *h = dq + K * n_q, *H = h + K * n_q, *dx_dg = H + K * n_q * n_g;
-    for (long k = 0; k < K; k++) {
+    for (long k = k0; k < k1; k++) {
         int f_ok, it;
         if (cold) cold_start(s, d, q + k * n_q, x + k * n_x);
         flags[K + k] =
@@ -667,13 +669,14 @@ INL void poses(const rc_spec *s, const rc_dims d, rc_work *w, long K, const doub
     }
 }
 
-typedef void (*rc_loop)(const rc_spec *, rc_work *, long, const double *, const double *, long,
-                        double *, int, double *, long *);
+typedef void (*rc_loop)(const rc_spec *, rc_work *, long, long, long, const double *,
+                        const double *, long, double *, int, double *, long *);
 
-static void poses_any(const rc_spec *s, rc_work *w, long K, const double *q, const double *g,
-                      long g_stride, double *x, int cold, double *out, long *flags) {
+static void poses_any(const rc_spec *s, rc_work *w, long K, long k0, long k1, const double *q,
+                      const double *g, long g_stride, double *x, int cold, double *out,
+                      long *flags) {
     const rc_dims d = {s->n_p, s->n_a, s->n_c, s->n_s, s->n_fc, s->ml, s->finite_mc};
-    poses(s, d, w, K, q, g, g_stride, x, cold, out, flags);
+    poses(s, d, w, K, k0, k1, q, g, g_stride, x, cold, out, flags);
 }
 
 /* The sizes (n_p, n_a, n_c, n_s, n_fc) given a loop of their own, in both forms with M_c
@@ -690,12 +693,12 @@ static void poses_any(const rc_spec *s, rc_work *w, long K, const double *q, con
     X(6, 6, 0, 6, 6)      \
     X(7, 7, 0, 6, 7)
 
-#define LOOP(P, A, C, S, FC, ML)                                                                \
-    static void poses_##P##_##A##_##C##_##S##_##FC##_##ML(                                     \
-        const rc_spec *s, rc_work *w, long K, const double *q, const double *g, long g_stride, \
-        double *x, int cold, double *out, long *flags) {                                       \
-        const rc_dims d = {P, A, C, S, FC, ML, 0};                                             \
-        poses(s, d, w, K, q, g, g_stride, x, cold, out, flags);                                \
+#define LOOP(P, A, C, S, FC, ML)                                                              \
+    static void poses_##P##_##A##_##C##_##S##_##FC##_##ML(                                   \
+        const rc_spec *s, rc_work *w, long K, long k0, long k1, const double *q,             \
+        const double *g, long g_stride, double *x, int cold, double *out, long *flags) {     \
+        const rc_dims d = {P, A, C, S, FC, ML, 0};                                           \
+        poses(s, d, w, K, k0, k1, q, g, g_stride, x, cold, out, flags);                      \
     }
 #define LOOPS(P, A, C, S, FC) LOOP(P, A, C, S, FC, 1) LOOP(P, A, C, S, FC, 0)
 SIZES(LOOPS)
@@ -720,31 +723,78 @@ static rc_loop loop_for(const rc_spec *s) {
 /* 1 where K poses of this spec run in a loop with its sizes as constants (for tests) */
 int rc_specialised(const rc_spec *s) { return loop_for(s) != poses_any; }
 
-static int run(rc_loop loop, const rc_spec *s, long K, const double *q, const double *g,
-               long g_stride, double *x, int cold, double *out, long *flags) {
+/* one thread's share of the poses, with its own workspace */
+typedef struct {
+    rc_loop loop;
+    const rc_spec *s;
+    long K, k0, k1;
+    const double *q, *g;
+    long g_stride;
+    double *x, *out;
+    int cold, status;
+    long *flags;
+} rc_share;
+
+static void *run_share(void *arg) {
+    rc_share *j = (rc_share *)arg;
     rc_work w = {0};
-    int ok = work_alloc(&w, s);
-    if (ok) loop(s, &w, K, q, g, g_stride, x, cold, out, flags);
+    j->status = work_alloc(&w, j->s) ? 0 : -1;
+    if (!j->status)
+        j->loop(j->s, &w, j->K, j->k0, j->k1, j->q, j->g, j->g_stride, j->x, j->cold, j->out,
+                j->flags);
     free(w.mem);
     free(w.ipiv);
-    return ok ? 0 : -1;
+    return NULL;
+}
+
+#define MAX_THREADS 64
+
+/* the poses split into ``threads`` contiguous shares, each run by a thread of its own (the
+ * first by the caller's): every pose is computed as in one thread, only elsewhere */
+static int run(rc_loop loop, const rc_spec *s, long K, const double *q, const double *g,
+               long g_stride, double *x, int cold, double *out, long *flags, int threads) {
+    if (threads > MAX_THREADS) threads = MAX_THREADS;
+    if (threads > K) threads = (int)K;
+    if (threads < 1) threads = 1;
+    rc_share share[MAX_THREADS];
+    pthread_t tid[MAX_THREADS];
+    int started[MAX_THREADS] = {0};
+    for (int t = 0; t < threads; t++) {
+        rc_share j = {loop, s, K, K * t / threads, K * (t + 1) / threads, q, g, g_stride, x, out,
+                      cold, 0, flags};
+        share[t] = j;
+    }
+    for (int t = 1; t < threads; t++)
+        started[t] = pthread_create(&tid[t], NULL, run_share, &share[t]) == 0;
+    run_share(&share[0]);
+    int status = share[0].status;
+    for (int t = 1; t < threads; t++) {
+        if (started[t]) {
+            pthread_join(tid[t], NULL);
+        } else {
+            run_share(&share[t]); /* no thread to be had: run the share here */
+        }
+        if (share[t].status) status = share[t].status;
+    }
+    return status;
 }
 
 /* The entry point: K poses of readings q (K, n_q) at g (K, n_g; g_stride 0: one g for all),
  * from the states x (K, n_x) (with ``cold``: from the spec's start), overwritten with the
  * solutions. Writes, one block after the other in ``out``, dq and h (K, n_q), and with
  * jacobians H (K, n_q, n_g) and dx_dg (K, n_x, n_g); in ``flags`` (3, K) whether the forward
- * transform converged, whether both did, and the forward iterations. Returns 0, or -1 when
- * out of memory. */
+ * transform converged, whether both did, and the forward iterations. ``threads`` share the
+ * poses. Returns 0, or -1 when out of memory. */
 int rc_redundancy(const rc_spec *s, long K, const double *q, const double *g, long g_stride,
-                  double *x, int cold, double *out, long *flags) {
-    return run(loop_for(s), s, K, q, g, g_stride, x, cold, out, flags);
+                  double *x, int cold, double *out, long *flags, int threads) {
+    return run(loop_for(s), s, K, q, g, g_stride, x, cold, out, flags, threads);
 }
 
 /* the same with run-time sizes whatever the sizes (the specialised loops' test oracle) */
 int rc_redundancy_generic(const rc_spec *s, long K, const double *q, const double *g,
-                          long g_stride, double *x, int cold, double *out, long *flags) {
-    return run(poses_any, s, K, q, g, g_stride, x, cold, out, flags);
+                          long g_stride, double *x, int cold, double *out, long *flags,
+                          int threads) {
+    return run(poses_any, s, K, q, g, g_stride, x, cold, out, flags, threads);
 }
 
 /* URDF serial chains (urdf.SerialChain: points, or the tip pose, measured) -------------

@@ -12,6 +12,10 @@ environment, ``auto`` (default: compiled where it can be had, numpy otherwise), 
 (an InputError saying why where it cannot) or ``numpy`` (the test oracle). One log line
 (logger ``redcal.kernel``) says which is used: INFO, or WARNING where the compiled kernel was
 not built or symengine has no LLVM (then everything runs on numpy).
+
+A call of many poses is shared among threads (``threads``: REDCAL_THREADS, else the CPUs the
+process may use, one per 1024 poses at most); each pose is computed exactly as in one thread,
+so the results do not depend on the count.
 """
 
 from __future__ import annotations
@@ -77,7 +81,7 @@ def _library() -> _Library:
         fn = ctypes.CDLL(_kernel.__file__).rc_redundancy
         fn.restype = ctypes.c_int
         fn.argtypes = [ctypes.POINTER(_Spec), ctypes.c_long, _P, _P, ctypes.c_long, _P]
-        fn.argtypes += [ctypes.c_int, _P, _P]
+        fn.argtypes += [ctypes.c_int, _P, _P, ctypes.c_int]
         lib = _Library(fn, "", ctypes.CDLL(_kernel.__file__).rc_chain_eval)
     _LIB.append(lib)
     return lib
@@ -97,6 +101,27 @@ def _llvm_missing() -> str:
     except (RuntimeError, ValueError):
         return "symengine was built without LLVM"
     return ""
+
+
+POSES_PER_THREAD = 1024  # fewer poses a thread than this: its start-up (~30 us) is not worth it
+
+
+def threads(K: int) -> int:
+    """How many threads share K poses: REDCAL_THREADS, else the CPUs this process may run
+    on, at most one per POSES_PER_THREAD poses. Every pose is computed as in one thread."""
+    if K < 2 * POSES_PER_THREAD:
+        return 1
+    text = os.environ.get("REDCAL_THREADS", "")
+    if text:
+        try:
+            n = int(text)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise InputError(f"REDCAL_THREADS={text!r}: give a positive number of threads")
+    else:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(1, min(n or 1, K // POSES_PER_THREAD))
 
 
 def choice(kernel: str | None = None) -> str:
@@ -533,6 +558,7 @@ def run(pl: Plan, q: np.ndarray, g: np.ndarray, x0: np.ndarray | None) -> Result
         x0 is None,
         base + 8 * e_x,
         _address(flags),
+        threads(K),
     )
     if status:
         raise MemoryError("the compiled kernel could not allocate its workspace")

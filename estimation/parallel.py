@@ -41,8 +41,13 @@ def trial_seeds(seed: int, n: int) -> list[int]:
 
 
 def _warm(models: Sequence[str]) -> None:
-    """Worker initializer: build and compile the named models once per process."""
+    """Worker initializer: build and compile the named models once per process. The workers
+    share the CPUs already: each runs the kernel on one thread unless REDCAL_THREADS says."""
+    import os
+
     from redcal.estimation.models import load_model
+
+    os.environ.setdefault("REDCAL_THREADS", "1")
 
     for name in models:
         load_model(name).compiled  # noqa: B018 (compiles the model's Jacobians)

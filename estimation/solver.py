@@ -89,10 +89,10 @@ class Batch:
         return graph
 
 
-def solve(graph: gtsam.GaussianFactorGraph) -> np.ndarray | None:
+def solve(graph: gtsam.GaussianFactorGraph) -> np.ndarray:
     """The step minimising the quadratic model ``graph``: GTSAM's elimination, or the same
     system by a dense solve where GTSAM calls it indeterminate though it is positive definite
-    (None where it is not, to working precision).
+    (GTSAM's RuntimeError where it is not, to working precision).
 
     GTSAM's Cholesky refuses a variable whose last two diagonal entries of R are 2^12 or more
     apart (its test for an underconstrained variable), and g is one variable: a well-posed fit
@@ -105,7 +105,7 @@ def solve(graph: gtsam.GaussianFactorGraph) -> np.ndarray | None:
         A, b = graph.hessian()
         ev = np.linalg.eigvalsh(A)
         if not np.all(np.isfinite(ev)) or ev[0] <= len(b) * np.finfo(float).eps * ev[-1]:
-            return None
+            raise
         return np.linalg.solve(A, b)
 
 
@@ -166,7 +166,10 @@ def levenberg_marquardt(
         solved = False
         while True:  # GTSAM's tryLambda until a step is taken or the search stops
             success = stop = False
-            delta = solve(_damped(linear, len(x), lam))  # None: more damping
+            try:
+                delta = solve(_damped(linear, len(x), lam))
+            except RuntimeError:  # not positive definite: more damping
+                delta = None
             if delta is not None:
                 solved = True
                 old, lin_change = _predicted_decrease(linear, delta)
@@ -203,8 +206,8 @@ def gauss_newton(
     batch: Batch, x0: np.ndarray, max_iter: int, rel_tol: float = REL_TOL, abs_tol: float = 0.0
 ) -> tuple[np.ndarray, int]:
     """GTSAM's Gauss-Newton on ``batch`` from x0: (estimate, iterations). An indeterminate
-    system (``solve``) raises RuntimeError. A step predicted to decrease the cost by less than
-    ``rel_tol`` of it ends the loop, as the module says."""
+    system (``solve``) raises GTSAM's RuntimeError. A step predicted to decrease the cost by
+    less than ``rel_tol`` of it ends the loop, as the module says."""
     x = np.asarray(x0, float).copy()
     error, it = batch.error(x), 0
     if error <= 0.0 or max_iter <= 0:
@@ -213,8 +216,6 @@ def gauss_newton(
         current = error
         linear = batch.linearize(x)
         delta = solve(linear)
-        if delta is None:
-            raise RuntimeError("indeterminate linear system")
         if _predicted_decrease(linear, delta)[1] < rel_tol * error:
             return x, it
         x = x + delta

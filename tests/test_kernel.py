@@ -418,3 +418,27 @@ def test_kernel_option_of_the_calibrators(monkeypatch, kind):
     monkeypatch.setattr(kernel, "_LIB", [kernel._Library(None, "not built (no compiler)")])
     with pytest.raises(InputError, match="compiled kernel cannot be had: not built"):
         make(m, kernel="compiled", **options)
+
+
+def test_threads_share_the_poses_and_change_no_result(monkeypatch):
+    """Many poses are shared among threads, each pose computed as in one thread: the same
+    outputs with 1 and 3 threads (and with the count the CPUs give), warm starts included;
+    a bad REDCAL_THREADS is named."""
+    m, q, S = _problem("tetra2dof", K=3 * kernel.POSES_PER_THREAD, seed=12)
+    out = {}
+    for n in ("1", "3", ""):
+        monkeypatch.setenv("REDCAL_THREADS", n)
+        cold = redundancy(m, q, m.nominal, S, kernel="compiled")
+        out[n] = (cold, redundancy(m, q, m.true_geometry(), S, warm=cold, kernel="compiled"))
+    assert kernel.threads(len(q)) == min(3, len(os.sched_getaffinity(0)))
+    for n in ("3", ""):
+        for a, b in zip(out["1"], out[n], strict=True):
+            np.testing.assert_array_equal(a.fwd.iterations, b.fwd.iterations)
+            np.testing.assert_array_equal(a.converged, b.converged)
+            for f in ("delta_q", "H"):
+                np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
+            np.testing.assert_array_equal(a.fwd.dx_dg, b.fwd.dx_dg)
+    assert kernel.threads(kernel.POSES_PER_THREAD) == 1  # a few poses: no thread started
+    monkeypatch.setenv("REDCAL_THREADS", "two")
+    with pytest.raises(InputError, match="REDCAL_THREADS='two'"):
+        redundancy(m, q, m.nominal, S, kernel="compiled")
