@@ -11,9 +11,10 @@
  *
  * One source serves every size: the per-pose code is inlined into one loop per entry of
  * SIZES below, where the problem's sizes and form are compile-time constants (the small
- * LU and QR loops are then unrolled: 1.5-1.8x faster per pose), and into a generic loop with
- * run-time sizes for every other problem. Only n_g, the long contiguous inner loops, stays a
- * run-time size everywhere.
+ * LU and QR loops are then unrolled: measured 1.1-1.4x faster per pose on the built-ins), and
+ * into a generic loop with run-time sizes for every other problem. Only n_g, the long
+ * contiguous inner loops, stays a run-time size everywhere. Many poses are shared among
+ * threads (rc_redundancy's ``threads``), each pose computed as in one thread.
  *
  * Matrices are row-major; every inner loop runs over contiguous columns. Loaded by ctypes;
  * the Python module object only lets setuptools build and install the shared library. */

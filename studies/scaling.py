@@ -11,7 +11,8 @@ cold and warm, and batch calibration, at K = 1,000 and 10,000, and ``batch_block
 batch:100000,hexapod.batch:10000 --hexapod``.
 
 Every row that evaluates poses (H, H_warm, one, batch, urdf_*) runs on both kernels, the
-repeats interleaved: the row's time is the compiled kernel's, beside it numpy's and the
+repeats interleaved (the compiled kernel shares a call's poses among REDCAL_THREADS threads,
+by default the CPUs the process may use, as the header says; REDCAL_THREADS=1 times one core): the row's time is the compiled kernel's, beside it numpy's and the
 same-run ratio (a batch row also each kernel's iterations, how far the two estimates are
 apart, in std, and from one more fit its kernel passes and their time against the rest,
 ``fit_passes``).
@@ -610,6 +611,7 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=No
             cpus=os.cpu_count(),
             load_average=list(os.getloadavg()),
             blas_threads={v: os.environ.get(v) for v in BLAS_VARS},
+            kernel_threads=kernel.threads(10**9),  # the compiled kernel's for a large call
         ),
         total_s=time.perf_counter() - t0,
         rows=rows,
@@ -766,7 +768,9 @@ def headline(rows: list[dict]) -> dict:
 def table(summary: dict) -> str:
     frame = pd.DataFrame(summary["rows"])
     lines = [
-        f"scaling of {summary['model']} (l_post fixed), medians; total {summary['total_s']:.0f} s",
+        f"scaling of {summary['model']} (l_post fixed), medians; total {summary['total_s']:.0f} s; "
+        f"compiled kernel on {summary['environment'].get('kernel_threads', 1)} thread(s) "
+        "(REDCAL_THREADS), numpy on one",
         f"{'method':<12} {'K':>7} {'time [s]':>10} {'us/pose':>9} {'runs':>4}  notes",
     ]
     for _, r in frame.iterrows():
