@@ -11,11 +11,12 @@ cold and warm, and batch calibration, at K = 1,000 and 10,000, and ``batch_block
 batch:100000,hexapod.batch:10000 --hexapod``.
 
 Every row that evaluates poses (H, H_warm, one, batch, urdf_*) runs on both kernels, the
-repeats interleaved (the compiled kernel shares a call's poses among REDCAL_THREADS threads,
-by default the CPUs the process may use, as the header says; REDCAL_THREADS=1 times one core): the row's time is the compiled kernel's, beside it numpy's and the
+repeats interleaved: the row's time is the compiled kernel's, beside it numpy's and the
 same-run ratio (a batch row also each kernel's iterations, how far the two estimates are
 apart, in std, and from one more fit its kernel passes and their time against the rest,
-``fit_passes``).
+``fit_passes``). The compiled kernel shares a call's poses among REDCAL_THREADS threads (by
+default the CPUs the process may use, as the header says; REDCAL_THREADS=1 times one core),
+numpy runs on one.
 
 Measured, as wall-clock medians of up to R repeats in one process (fewer when a case's repeats
 pass a time budget), after a warm-up that compiles the model:
