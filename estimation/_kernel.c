@@ -43,22 +43,27 @@ typedef struct {
     const double *W_s;  /* (n_s, n_s) whitener of Sigma_s (paper) */
     const double *W_c;  /* (n_fc, n_fc) Cholesky factor of M_c, transposed */
     const double *E_c;  /* (m_c, n_k) eq. 14's constant right-hand side of the constraints */
-    const double *E_r;  /* (m_r, n_k) and of the residuals; n_k = n_fc + n_s */
+    const double *E_r;  /* (m_r, n_k) and of the residuals; n_k = n_fc + n_s (n_s: lc_zero) */
     /* transforms.start's default start for a cold call: 1 the first-order map
      * (p, q_c) = x_0 + M (q_a - q_a0), 2 the constant x_0 = (p0, q_c0) */
     int start;
     const double *st_qa0, *st_x0, *st_M;  /* (n_a), (n_p + n_c), (n_p + n_c, n_a) */
+    /* L_c = 0 whatever the pose (a serial chain's): eq. 14 is solved for L_s's columns only,
+     * E_c and E_r hold only those (n_s of them) */
+    int lc_zero;
 } rc_spec;
 
 /* the sizes and form of one problem: literals in a specialised loop, the spec's values in the
  * generic one */
 typedef struct {
     int n_p, n_a, n_c, n_s, n_fc, ml, fmc;
+    int lc0; /* the rows of [L_c; L_s] known to be zero, first: n_fc with lc_zero, else 0 */
 } rc_dims;
 
 #define N_Q(d) ((d).n_a + (d).n_s)
 #define N_X(d) ((d).n_p + (d).n_c + ((d).ml ? (d).n_a : 0))
 #define N_K(d) ((d).n_fc + (d).n_s)
+#define KK(d) (N_K(d) - (d).lc0) /* the rows of [L_c; L_s] that eq. 14 and 20 take */
 /* the forward form's constraint and residual rows (forward_linearise) */
 #define M_C(d) ((d).ml || !(d).fmc ? (d).n_fc : 0)
 #define M_R(d) ((d).ml ? N_Q(d) : ((d).fmc ? (d).n_fc : 0) + (d).n_s)
@@ -557,7 +562,8 @@ INL int pose(const rc_spec *s, const rc_dims d, rc_work *w, const double *q, con
              double *x, double *dq, double *h, double *H, double *dx_dg, int *fwd_ok,
              int *iters) {
     int n_p = d.n_p, n_a = d.n_a, n_c = d.n_c, n_s = d.n_s, n_fc = d.n_fc, n_g = s->n_g;
-    int n_x = N_X(d), n_q = N_Q(d), n_k = N_K(d);
+    int n_x = N_X(d), n_q = N_Q(d), kk = KK(d), lc0 = d.lc0;
+    const double *P = w->param + (size_t)lc0 * n_g; /* the rows of [L_c; L_s] eq. 14 takes */
     memcpy(w->in + n_p + n_a + n_c, g, sizeof(double) * n_g);
     int conv = newton(s, d, w, &w->f, 0, x, n_x, q, iters);
     /* the blocks at the solution */
@@ -566,11 +572,11 @@ INL int pose(const rc_spec *s, const rc_dims d, rc_work *w, const double *q, con
     if (s->jacobians) {
         eval_param(s, w);
         /* eq. 14: dx/dg = solve(E_c, E_r) [L_c; L_s] with the last step's factorisation */
-        memcpy(w->rhs, s->E_r, sizeof(double) * M_R(d) * n_k);
-        int ok = solve(&w->f, M_C(d), M_R(d), n_x, s->E_c, w->rhs, n_k, w->G, 1);
+        memcpy(w->rhs, s->E_r, sizeof(double) * M_R(d) * kk);
+        int ok = solve(&w->f, M_C(d), M_R(d), n_x, s->E_c, w->rhs, kk, w->G, 1);
         memset(dx_dg, 0, sizeof(double) * n_x * n_g);
-        nonzeros(n_k, n_g, w->param, w->idx, w->cnt);
-        mul_sparse(n_x, n_k, n_g, w->G, w->param, dx_dg, w->idx, w->cnt);
+        nonzeros(kk, n_g, P, w->idx, w->cnt);
+        mul_sparse(n_x, kk, n_g, w->G, P, dx_dg, w->idx, w->cnt);
         conv &= ok;
     }
     *fwd_ok = conv;
@@ -597,7 +603,7 @@ INL int pose(const rc_spec *s, const rc_dims d, rc_work *w, const double *q, con
             memcpy(w->in + n_p, xi, sizeof(double) * (n_a + n_c));
             eval_param(s, w);
             ok &= inverse_map(s, d, w);
-            nonzeros(n_k, n_g, w->param, w->idx, w->cnt);
+            nonzeros(kk, n_g, P, w->idx, w->cnt);
         }
         conv &= ok;
         qa_h = xi;
@@ -608,9 +614,10 @@ INL int pose(const rc_spec *s, const rc_dims d, rc_work *w, const double *q, con
     for (int i = 0; i < n_s; i++) h[n_a + i] = f_s[i];
     for (int i = 0; i < n_q; i++) dq[i] = h[i] - q[i];
     if (!s->jacobians) return conv;
-    /* eq. 20: H = [A_c^-; A_s] L^+ + [L_c^-; L_s] = T G P + N P for P = [L_c; L_s],
-     * T = [-Z_a A_c; A_s] (n_q, n_p), N = [-Z_a, 0; 0, I] (n_q, n_k). With M_c infinite P is
-     * the same at both places, so H = (N + T G_p) P: one product with the sparse P. */
+    /* eq. 20: H = [A_c^-; A_s] L^+ + [L_c^-; L_s] = T G P + N P for P = [L_c; L_s] (its
+     * rows from lc0), T = [-Z_a A_c; A_s] (n_q, n_p), N = [-Z_a, 0; 0, I] (n_q, kk). With M_c
+     * infinite P is the same at both places, so H = (N + T G_p) P: one product with the
+     * sparse P. */
     double *T = w->c, *N = w->Ls;
     const double *Z = w->d, *A_c = A_C(d, w);
     for (int i = 0; i < n_a; i++) {
@@ -622,16 +629,16 @@ INL int pose(const rc_spec *s, const rc_dims d, rc_work *w, const double *q, con
         }
     }
     memcpy(T + (size_t)n_a * n_p, A_S(d, w), sizeof(double) * n_s * n_p);
-    memset(N, 0, sizeof(double) * n_q * n_k);
+    memset(N, 0, sizeof(double) * n_q * kk);
     for (int i = 0; i < n_a; i++)
-        for (int l = 0; l < n_fc; l++) N[(size_t)i * n_k + l] = -Z[(size_t)i * n_fc + l];
-    for (int i = 0; i < n_s; i++) N[(size_t)(n_a + i) * n_k + n_fc + i] = 1.0;
+        for (int l = lc0; l < n_fc; l++) N[(size_t)i * kk + l - lc0] = -Z[(size_t)i * n_fc + l];
+    for (int i = 0; i < n_s; i++) N[(size_t)(n_a + i) * kk + n_fc + i - lc0] = 1.0;
     memset(H, 0, sizeof(double) * n_q * n_g);
     if (!d.fmc) {
-        mul(n_q, n_p, n_k, T, n_p, w->G, n_k, N, n_k, 1);
-        mul_sparse(n_q, n_k, n_g, N, w->param, H, w->idx, w->cnt);
+        mul(n_q, n_p, kk, T, n_p, w->G, kk, N, kk, 1);
+        mul_sparse(n_q, kk, n_g, N, P, H, w->idx, w->cnt);
     } else {
-        mul_sparse(n_q, n_k, n_g, N, w->param, H, w->idx, w->cnt);
+        mul_sparse(n_q, kk, n_g, N, P, H, w->idx, w->cnt);
         mul(n_q, n_p, n_g, T, n_p, dx_dg, n_g, H, n_g, 1);
     }
     if (!all_finite(H, n_q * n_g)) conv = 0;
@@ -676,47 +683,52 @@ typedef void (*rc_loop)(const rc_spec *, rc_work *, long, long, long, const doub
 static void poses_any(const rc_spec *s, rc_work *w, long K, long k0, long k1, const double *q,
                       const double *g, long g_stride, double *x, int cold, double *out,
                       long *flags) {
-    const rc_dims d = {s->n_p, s->n_a, s->n_c, s->n_s, s->n_fc, s->ml, s->finite_mc};
+    const rc_dims d = {s->n_p, s->n_a, s->n_c, s->n_s, s->n_fc,
+                       s->ml,  s->finite_mc, s->lc_zero ? s->n_fc : 0};
     poses(s, d, w, K, k0, k1, q, g, g_stride, x, cold, out, flags);
 }
 
-/* The sizes (n_p, n_a, n_c, n_s, n_fc) given a loop of their own, in both forms with M_c
- * infinite: the built-in mechanisms (tetra2dof, planar2r, hexapod and ur5dh, tripod, fivebar,
- * delta) and serial arms of 6 and 7 joints measured at one point or by the tip pose. */
+/* The sizes (n_p, n_a, n_c, n_s, n_fc) and zero rows lc0 given a loop of their own, in both
+ * forms with M_c infinite: the built-in mechanisms (tetra2dof, planar2r, hexapod and ur5dh,
+ * tripod, fivebar, delta) and serial arms (L_c = 0) of 6 and 7 joints measured at one point
+ * or by the tip pose. */
 #define SIZES(X)          \
-    X(6, 2, 2, 3, 8)      \
-    X(2, 2, 0, 2, 2)      \
-    X(6, 6, 0, 3, 6)      \
-    X(6, 3, 0, 3, 6)      \
-    X(2, 2, 2, 2, 4)      \
-    X(3, 3, 0, 3, 3)      \
-    X(7, 7, 0, 3, 7)      \
-    X(6, 6, 0, 6, 6)      \
-    X(7, 7, 0, 6, 7)
+    X(6, 2, 2, 3, 8, 0)   \
+    X(2, 2, 0, 2, 2, 0)   \
+    X(6, 6, 0, 3, 6, 0)   \
+    X(6, 3, 0, 3, 6, 0)   \
+    X(2, 2, 2, 2, 4, 0)   \
+    X(3, 3, 0, 3, 3, 0)   \
+    X(6, 6, 0, 3, 6, 6)   \
+    X(7, 7, 0, 3, 7, 7)   \
+    X(6, 6, 0, 6, 6, 6)   \
+    X(7, 7, 0, 6, 7, 7)
 
-#define LOOP(P, A, C, S, FC, ML)                                                              \
-    static void poses_##P##_##A##_##C##_##S##_##FC##_##ML(                                   \
+#define LOOP(P, A, C, S, FC, L0, ML)                                                          \
+    static void poses_##P##_##A##_##C##_##S##_##FC##_##L0##_##ML(                            \
         const rc_spec *s, rc_work *w, long K, long k0, long k1, const double *q,             \
         const double *g, long g_stride, double *x, int cold, double *out, long *flags) {     \
-        const rc_dims d = {P, A, C, S, FC, ML, 0};                                           \
+        const rc_dims d = {P, A, C, S, FC, ML, 0, L0};                                       \
         poses(s, d, w, K, k0, k1, q, g, g_stride, x, cold, out, flags);                      \
     }
-#define LOOPS(P, A, C, S, FC) LOOP(P, A, C, S, FC, 1) LOOP(P, A, C, S, FC, 0)
+#define LOOPS(P, A, C, S, FC, L0) LOOP(P, A, C, S, FC, L0, 1) LOOP(P, A, C, S, FC, L0, 0)
 SIZES(LOOPS)
 
 static const struct {
-    int n_p, n_a, n_c, n_s, n_fc, ml;
+    int n_p, n_a, n_c, n_s, n_fc, lc0, ml;
     rc_loop loop;
 } special[] = {
-#define ENTRY(P, A, C, S, FC, ML) {P, A, C, S, FC, ML, poses_##P##_##A##_##C##_##S##_##FC##_##ML},
-#define ENTRIES(P, A, C, S, FC) ENTRY(P, A, C, S, FC, 1) ENTRY(P, A, C, S, FC, 0)
+#define ENTRY(P, A, C, S, FC, L0, ML) \
+    {P, A, C, S, FC, L0, ML, poses_##P##_##A##_##C##_##S##_##FC##_##L0##_##ML},
+#define ENTRIES(P, A, C, S, FC, L0) ENTRY(P, A, C, S, FC, L0, 1) ENTRY(P, A, C, S, FC, L0, 0)
     SIZES(ENTRIES)};
 
 static rc_loop loop_for(const rc_spec *s) {
     if (!s->finite_mc)
         for (size_t i = 0; i < sizeof special / sizeof special[0]; i++)
             if (special[i].n_p == s->n_p && special[i].n_a == s->n_a && special[i].n_c == s->n_c &&
-                special[i].n_s == s->n_s && special[i].n_fc == s->n_fc && special[i].ml == s->ml)
+                special[i].n_s == s->n_s && special[i].n_fc == s->n_fc && special[i].ml == s->ml &&
+                special[i].lc0 == (s->lc_zero ? s->n_fc : 0))
                 return special[i].loop;
     return poses_any;
 }

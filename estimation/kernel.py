@@ -53,6 +53,7 @@ class _Spec(ctypes.Structure):
         *((n, ctypes.c_void_p) for n in ("W", "W_s", "W_c", "E_c", "E_r")),
         ("start", ctypes.c_int),
         *((n, ctypes.c_void_p) for n in ("st_qa0", "st_x0", "st_M")),
+        ("lc_zero", ctypes.c_int),
     ]
 
 
@@ -427,6 +428,9 @@ def plan(
     else:
         E_c = None
         E_r = np.block([[W_c, np.zeros((n_fc, n_s))], [np.zeros((n_s, n_fc)), W_s]])
+    lc_zero = _chain(model) is not None  # a chain's L_c is zero: only L_s's columns are needed
+    if lc_zero:
+        E_c, E_r = None if E_c is None else E_c[:, n_fc:], E_r[:, n_fc:]
     st = _start(model)
     arrays = [
         None if a is None else np.ascontiguousarray(a, float)
@@ -450,6 +454,7 @@ def plan(
         *(_ptr(a) for a in arrays[:5]),
         st[0],
         *(_ptr(a) for a in arrays[5:]),
+        int(lc_zero),
     )
     if len(plans) > 64:
         plans.clear()
