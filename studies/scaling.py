@@ -770,7 +770,7 @@ def table(summary: dict) -> str:
     frame = pd.DataFrame(summary["rows"])
     lines = [
         f"scaling of {summary['model']} (l_post fixed), medians; total {summary['total_s']:.0f} s; "
-        f"compiled kernel on {summary['environment'].get('kernel_threads', 1)} thread(s) "
+        f"compiled kernel on {summary.get('environment', {}).get('kernel_threads', 1)} thread(s) "
         "(REDCAL_THREADS), numpy on one",
         f"{'method':<12} {'K':>7} {'time [s]':>10} {'us/pose':>9} {'runs':>4}  notes",
     ]
