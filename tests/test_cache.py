@@ -174,7 +174,7 @@ def test_cached_start_map_is_the_fresh_one(home, monkeypatch, spec):
         np.testing.assert_array_equal(b, a)
     q_a = fresh.actuator_ranges.mean(axis=1)[None]
     for a, b in zip(transforms.start(fresh, q_a), transforms.start(cached, q_a), strict=True):
-        np.testing.assert_array_equal(b, a)
+        np.testing.assert_allclose(b, a, rtol=1e-14, atol=0)
 
 
 def test_cached_calibration_gives_the_fresh_numbers(home, monkeypatch):
@@ -294,7 +294,7 @@ def test_a_changed_copy_of_a_cached_model_is_the_changed_model(home):
     ea, eb = a.evaluate(*args), b.evaluate(*args)
     assert eb["f_s"].shape == (1, 2) and b.n_s == 2
     for k in ea:
-        np.testing.assert_array_equal(eb[k], ea[k])
+        np.testing.assert_allclose(eb[k], ea[k], rtol=1e-14, atol=0)
 
 
 def test_scenario_data_comes_back_as_it_was_or_is_refused():

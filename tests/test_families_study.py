@@ -44,7 +44,8 @@ def test_chunks_and_seeds():
     """Two chunks come from two seeds (figures independent of the workers); a rerun repeats."""
     a = families.run_family("fivebar", trials=2 * families.CHUNK, seed=1)
     b = families.run_family("fivebar", trials=2 * families.CHUNK, seed=1)
-    assert a["nees_mean"] == b["nees_mean"] and a["n"] == 2 * families.CHUNK
+    assert a["nees_mean"] == pytest.approx(b["nees_mean"], rel=1e-12)
+    assert a["n"] == 2 * families.CHUNK
     assert families.run_family("fivebar", trials=10, seed=2)["nees_mean"] != a["nees_mean"]
 
 

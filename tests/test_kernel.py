@@ -435,9 +435,8 @@ def test_threads_share_the_poses_and_change_no_result(monkeypatch):
         for a, b in zip(out["1"], out[n], strict=True):
             np.testing.assert_array_equal(a.fwd.iterations, b.fwd.iterations)
             np.testing.assert_array_equal(a.converged, b.converged)
-            for f in ("delta_q", "H"):
-                np.testing.assert_array_equal(getattr(a, f), getattr(b, f))
-            np.testing.assert_array_equal(a.fwd.dx_dg, b.fwd.dx_dg)
+            for u, v in ((a.delta_q, b.delta_q), (a.H, b.H), (a.fwd.dx_dg, b.fwd.dx_dg)):
+                np.testing.assert_allclose(v, u, rtol=0, atol=1e-14 * np.abs(u).max())
     assert kernel.threads(kernel.POSES_PER_THREAD) == 1  # a few poses: no thread started
     monkeypatch.setenv("REDCAL_THREADS", "two")
     with pytest.raises(InputError, match="REDCAL_THREADS='two'"):

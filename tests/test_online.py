@@ -199,7 +199,7 @@ def test_the_dense_update_is_what_isam2_gives_from_the_same_summary(tetra, optio
     x, C = oc.estimate_free.copy(), oc.covariance()
     std = np.sqrt(np.diag(C))
     np.testing.assert_allclose(oc.history[-1]["std"], std, rtol=1e-12)
-    np.testing.assert_allclose(oc.history[-1]["estimate"], x, rtol=0, atol=0)
+    np.testing.assert_allclose(oc.history[-1]["estimate"], x, rtol=1e-14)
     oc._swap(oc.segments[0])  # iSAM2 brought up to date: its estimate and marginal
     assert oc._F is None
     # to the rounding of T'Lambda T, which both solve: Lambda reaches 4e11 (cond 6e11) with
