@@ -77,32 +77,9 @@ def m_estimator(loss: str, k: float) -> gtsam.noiseModel.mEstimator.Base:
         ) from None
 
 
-def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
-    return a is b or (a is not None and b is not None and np.array_equal(a, b))
-
-
-class _Evaluator(factors.PoseEvaluator):
-    """A PoseEvaluator that keeps its last normal equations (read-only), so that the rank
-    check at the start and the first linearisation there, and the last linearisation and
-    the result's information at the estimate, are one syrk each, not two."""
-
-    _normal: tuple | None = None
-
-    def normal_equations(
-        self, x: np.ndarray, rows: np.ndarray, sqrt_w: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray, float]:
-        key = (np.asarray(x, float), rows, sqrt_w, self.free)
-        last = self._normal
-        if last is None or not all(map(_same, last[0], key)):
-            out = super().normal_equations(x, rows, sqrt_w)
-            for a in out[:2]:
-                a.flags.writeable = False
-            key = tuple(None if a is None else np.array(a) for a in key)
-            self._normal = last = (key, out)
-        return last[1]
-
-
-def _surely_full_rank(problem: Problem, ev: _Evaluator, x: np.ndarray, rows: np.ndarray) -> bool:
+def _surely_full_rank(
+    problem: Problem, ev: factors.PoseEvaluator, x: np.ndarray, rows: np.ndarray
+) -> bool:
     """Whether the poses ``rows`` at x certainly identify ``problem``'s free parameters
     (the rank check's SVD of their H would find full rank:
     ``identifiability.surely_full_rank``), from the information of eq. 19 that the first
@@ -362,7 +339,7 @@ class Calibrator:
 
     def _evaluator(self, problem, q, Sigma_as, weights, g0) -> factors.PoseEvaluator:
         """All poses' evaluation for ``problem`` at the reading covariance Sigma_as."""
-        return _Evaluator(
+        return factors.PoseEvaluator(
             problem.model,
             q,
             Sigma_as,

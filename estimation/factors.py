@@ -56,6 +56,7 @@ class PoseEvaluator:
         self._red: Redundancy | None = None
         self._prev: tuple[np.ndarray, Redundancy] | None = None
         self._warm: Redundancy | None = None
+        self._normal: tuple | None = None  # the last normal equations and their arguments
 
     def set_free(self, free: np.ndarray) -> None:
         """Hold other parameters at their current values; the cached evaluation stays valid
@@ -136,10 +137,27 @@ class PoseEvaluator:
     def normal_equations(
         self, x: np.ndarray, rows: np.ndarray, sqrt_w: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, float]:
-        """Lambda = J^T J, eta = -J^T e and f = e^T e of ``whitened(x, rows, sqrt_w)`` without
-        its copies: every column of H is whitened (one broadcast matmul, no copy of the rows
-        when they are all the poses) and the free ones are taken from the (n_g, n_g) product,
-        which costs less than copying the free columns of every pose's H first."""
+        """Lambda = J^T J, eta = -J^T e and f = e^T e of ``whitened(x, rows, sqrt_w)``; the
+        last ones are kept (read-only: a caller adding to them copies), so that a calibration's
+        rank check and first linearisation, and its last linearisation and the result's
+        information, share one product each."""
+        key = (np.asarray(x, float), rows, sqrt_w, self.free)
+        last = self._normal
+        if last is None or not all(map(_same, last[0], key)):
+            out = self._normal_equations(x, rows, sqrt_w)
+            for a in out[:2]:
+                a.flags.writeable = False
+            key = tuple(None if a is None else np.array(a) for a in key)
+            self._normal = last = (key, out)
+        return last[1]
+
+    def _normal_equations(
+        self, x: np.ndarray, rows: np.ndarray, sqrt_w: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """``normal_equations`` computed, without the copies ``whitened`` makes: every column
+        of H is whitened (one broadcast matmul, no copy of the rows when they are all the
+        poses) and the free ones are taken from the (n_g, n_g) product, which costs less than
+        copying the free columns of every pose's H first."""
         red = self(x)
         scale = self.pose_scale(rows, sqrt_w)
         every = len(rows) == len(self.q) and np.array_equal(rows, np.arange(len(self.q)))
@@ -157,6 +175,10 @@ class PoseEvaluator:
         J, e = J.reshape(-1, J.shape[-1]), e.reshape(-1)
         Lam = (J.T @ J)[np.ix_(self.free, self.free)]
         return Lam, -(e @ J)[self.free], float(e @ e)
+
+
+def _same(a: np.ndarray | None, b: np.ndarray | None) -> bool:
+    return a is b or (a is not None and b is not None and np.array_equal(a, b))
 
 
 def _pose_error(ev: PoseEvaluator, k: int, this: gtsam.CustomFactor, values: gtsam.Values, H):

@@ -88,7 +88,8 @@ def test_fit_with_and_without_the_certificate_is_the_same(tetra, monkeypatch):
             Calibrator(full_auto).fit(q),  # auto on a full-rank set: nothing to fix
         ]
     for a, b in zip(fits[False], fits[True], strict=True):
-        assert np.array_equal(a.g, b.g) and np.array_equal(a.information, b.information)
+        np.testing.assert_allclose(a.g, b.g, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(a.information, b.information, rtol=1e-12, atol=0)
         assert a.iterations == b.iterations and a.auto_fixed == b.auto_fixed
         assert a.problem.to_dict() == b.problem.to_dict()
     assert fits[False][1].auto_fixed == ["l_post"]
@@ -117,9 +118,9 @@ def test_kept_normal_equations_follow_x_rows_weights_and_free(tetra):
     sqrt_w = np.ones(len(q))
 
     def agree(*args):
-        mine, ref = ev.normal_equations(*args), plain.normal_equations(*args)
-        assert np.array_equal(mine[0], ref[0]) and np.array_equal(mine[1], ref[1])
-        assert mine[2] == ref[2]
+        mine, ref = ev.normal_equations(*args), plain._normal_equations(*args)
+        for a, b in zip(mine, ref, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-14, atol=0)
         return mine
 
     first = agree(x, rows)

@@ -254,13 +254,13 @@ def test_one_kernel_pass_and_one_syrk_per_linearisation(tetra, noisy, monkeypatc
     once: the rank check shares the first, the result's information the last."""
     q, S = noisy
     passes, syrks = [], []
-    evaluate, normal = factors.redundancy, factors.PoseEvaluator.normal_equations
+    evaluate, normal = factors.redundancy, factors.PoseEvaluator._normal_equations
     monkeypatch.setattr(
         factors, "redundancy", lambda *a, **k: passes.append(1) or evaluate(*a, **k)
     )
     monkeypatch.setattr(
         factors.PoseEvaluator,
-        "normal_equations",
+        "_normal_equations",
         lambda self, *a, **k: syrks.append(1) or normal(self, *a, **k),
     )
     fit = Calibrator(tetra, fix=["l_post"], Sigma_as=S, optimizer=optimizer).fit(q)
