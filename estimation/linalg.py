@@ -29,9 +29,10 @@ def finite(*arrays: np.ndarray | None) -> np.ndarray:
 
 
 @functools.cache
-def _lapack():
-    """scipy's LAPACK wrappers, imported where one pose first needs them: scipy.linalg costs
-    a command ~0.2 s of start-up that the batched paths and the compiled kernel never use."""
+def lapack():
+    """scipy's LAPACK wrappers, imported where a small system first needs them (one pose, an
+    online update's dense solve): scipy.linalg costs a command ~0.2 s of start-up that the
+    batched paths and the compiled kernel never use."""
     from scipy.linalg import lapack
 
     return lapack
@@ -49,9 +50,9 @@ def _qr(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Reduced Householder QR of every pose's A (K, m, n), m >= n: Q (K, m, n), R (K, n, n)."""
     if len(A) > 1:
         return np.linalg.qr(A)
-    lapack = _lapack()
-    qr, tau, _, _ = lapack.dgeqrf(A[0])
-    Q, _, _ = lapack.dorgqr(qr, tau)
+    lp = lapack()
+    qr, tau, _, _ = lp.dgeqrf(A[0])
+    Q, _, _ = lp.dorgqr(qr, tau)
     return Q[None], (qr[: A.shape[2]] * _upper(A.shape[2]))[None]
 
 
@@ -61,7 +62,7 @@ def _back(R: np.ndarray, y: np.ndarray) -> np.ndarray:
     if n == 0:
         return np.zeros((len(R), 0, y.shape[2]))
     if len(R) == 1:
-        return _lapack().dtrtrs(R[0], y[0])[0][None]
+        return lapack().dtrtrs(R[0], y[0])[0][None]
     x = np.empty(y.shape)
     d = np.diagonal(R, axis1=1, axis2=2)
     for j in range(n - 1, -1, -1):  # over columns, vectorised over poses
@@ -74,10 +75,10 @@ def _inverse(A: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of every pose's square A (LU); singular poses and those not ``ok`` get the
     identity and ok = False."""
     if len(A) == 1 and ok[0]:
-        lapack = _lapack()
-        lu, piv, info = lapack.dgetrf(A[0])
+        lp = lapack()
+        lu, piv, info = lp.dgetrf(A[0])
         if info == 0:
-            A_inv, info = lapack.dgetri(lu, piv)
+            A_inv, info = lp.dgetri(lu, piv)
             if info == 0:
                 return A_inv[None], ok
     if ok.all():

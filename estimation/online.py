@@ -43,7 +43,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
-from redcal.estimation import factors
+from redcal.estimation import factors, linalg
 from redcal.estimation import kernel as compiled_kernel
 from redcal.estimation.errors import CalibrationError, DuplicatePoseError, InputError, StateError
 from redcal.estimation.identifiability import WEAK
@@ -51,7 +51,6 @@ from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.problem import Problem, pose_weights
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.results import CalibrationResult
-from scipy.linalg import lapack
 
 STATE_FORMAT = "redcal-online-state"
 STATE_VERSION = 1  # bump when the layout changes; newer states are refused
@@ -282,10 +281,8 @@ class OnlineCalibrator:
         self._K_pre = len(self.q)
         parts = self.problem.prior_parts()
         self._prior_y = None
-        if parts is not None:  # |W (x[pos] - mean)|^2 = |A y - b|^2, as _prior_factor has it
-            pos, mean, cov = parts
-            W = factors.whitener(cov, "prior covariance")
-            A, b = W @ self._T[pos], W @ (mean - self._c[pos])
+        if parts is not None:  # |A y - b|^2: its normal equations, for _dense
+            A, b = self._prior_rows(*parts)
             self._prior_y = A.T @ A, A.T @ b
 
     def _y(self, x: np.ndarray) -> np.ndarray:
@@ -303,10 +300,18 @@ class OnlineCalibrator:
             lin.insert(key, np.zeros(len(self.free)))
         return gtsam.LinearContainerFactor(jf, lin)
 
+    def _prior_rows(
+        self, pos: np.ndarray, mean: np.ndarray, cov: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The problem's prior x[pos] ~ N(mean, cov) as whitened rows on y: |W (x[pos] -
+        mean)|^2 = |A y - b|^2 (x = c + T y)."""
+        W = factors.whitener(cov, "prior covariance")
+        return W @ self._T[pos], W @ (mean - self._c[pos])
+
     def _prior_factor(self, key: int, pos: np.ndarray, mean: np.ndarray, cov: np.ndarray):
         """The problem's prior x[pos] ~ N(mean, cov), on y."""
-        W = factors.whitener(cov, "prior covariance")
-        return self._linear_factor({key: W @ self._T[pos]}, W @ (mean - self._c[pos]))
+        A, b = self._prior_rows(pos, mean, cov)
+        return self._linear_factor({key: A}, b)
 
     def _walk_factor(self, key_a: int, key_b: int):
         """The drift between two segments, x_b - x_a ~ N(0, diag(drift^2)), on y."""
@@ -399,7 +404,7 @@ class OnlineCalibrator:
         self._F = None
         return res
 
-    def _fold(self, groups: dict[int, np.ndarray]) -> None:
+    def _fold(self, groups: dict[int, slice]) -> None:
         """Bring the estimate up to date with the summaries of the segments ``groups`` names:
         with one segment (no drift) densely (``_dense``), else by swapping their summary
         factors in iSAM2."""
@@ -425,10 +430,11 @@ class OnlineCalibrator:
         b = T.T @ (seg.Lam @ (seg.g_lin - self._c) + seg.eta)
         if self._prior_y is not None:
             A, b = A + self._prior_y[0], b + self._prior_y[1]
-        R, info = lapack.dpotrf(A, clean=1)  # A = R'R (LAPACK direct: numpy.linalg's
+        lp = linalg.lapack()
+        R, info = lp.dpotrf(A, clean=1)  # A = R'R (LAPACK direct: numpy.linalg's
         if info:  # checks and error-state set-up cost 3x the 10 x 10 factorisations)
             return False
-        Ri = lapack.dtrtri(R)[0]
+        Ri = lp.dtrtri(R)[0]
         self._est = {seg.key: self._x(Ri @ (b @ Ri))}
         self._F = T @ Ri
         return True
