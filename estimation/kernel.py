@@ -366,14 +366,9 @@ class Plan:
 
     spec: _Spec
     keep: tuple  # arrays the spec points into
-    n_x: int
     ref: object  # ctypes.byref(spec), made once
     sizes: tuple[int, int, int, bool]  # n_q, n_g, n_x, jacobians (the spec's, as Python ints)
     fn: ctypes._CFuncPtr  # rc_redundancy
-
-
-def _ptr(a: np.ndarray | None) -> int | None:
-    return None if a is None else a.ctypes.data
 
 
 _addressof, _from_buffer = ctypes.addressof, ctypes.c_char.from_buffer
@@ -388,6 +383,10 @@ def _address(a: np.ndarray) -> int:
         return _addressof(_from_buffer(a))
     except (TypeError, ValueError):
         return a.ctypes.data
+
+
+def _ptr(a: np.ndarray | None) -> int | None:
+    return None if a is None else _address(a)
 
 
 def plan(
@@ -460,7 +459,7 @@ def plan(
         plans.clear()
     n_x = model.n_p + model.n_c + (n_a if ml else 0)
     sizes = (n_q, model.n_g, n_x, bool(jacobians))
-    out = Plan(spec, (arrays, b), n_x, ctypes.byref(spec), sizes, _library().fn)
+    out = Plan(spec, (arrays, b), ctypes.byref(spec), sizes, _library().fn)
     plans[key] = out
     return out
 

@@ -96,9 +96,9 @@ def solve(graph: gtsam.GaussianFactorGraph) -> np.ndarray:
 
     GTSAM's Cholesky refuses a variable whose last two diagonal entries of R are 2^12 or more
     apart (its test for an underconstrained variable), and g is one variable: a well-posed fit
-    whose parameters are identified to very different degrees meets that test. tetra2dof with
-    every parameter free under its tolerances prior, 300 poses: smallest eigenvalue 100,
-    condition 1.5e10, refused at every damping."""
+    whose parameters are identified to very different degrees meets that test. tetra2dof's
+    default set free (none fixed) under its tolerances prior, 300 poses: smallest eigenvalue
+    ~1e2, condition ~1e10, refused at every damping."""
     try:
         return graph.optimize().at(KEY)
     except RuntimeError:  # IndeterminantLinearSystemException
