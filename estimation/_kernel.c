@@ -810,6 +810,142 @@ int rc_redundancy_generic(const rc_spec *s, long K, const double *q, const doubl
     return run(poses_any, s, K, q, g, g_stride, x, cold, out, flags, threads);
 }
 
+/* The normal equations of K poses' whitened rows (an online summary, eq. 17 and 20): M_k =
+ * s_k W [J_k | e_k] (n_q, n + 1) with J_k = H_k[:, free] and e_k = dq_k + J_k d (the rows
+ * shifted by d to first order: a summary linearised at x + d; d NULL: 0), G = sum_k M_k' M_k
+ * ((n + 1, n + 1), row-major, overwritten): J'J, J'e and e'e at once, without the rows ever
+ * stored. H (K, n_q, n_g) and dq (K, n_q) as rc_redundancy writes them, W (n_q, n_q), s (K)
+ * the per-pose scale (NULL: 1). Returns 0, or -1 when out of memory. */
+int rc_gram(long K, int n_q, int n_g, const double *H, const double *dq, const double *W,
+            const int64_t *free_cols, int n, const double *s, const double *d, double *G) {
+    const int m = n + 1;
+    double *B = malloc(sizeof(double) * (size_t)n_q * m * 2);
+    if (!B) return -1;
+    double *M = B + (size_t)n_q * m;
+    memset(G, 0, sizeof(double) * (size_t)m * m);
+    for (long k = 0; k < K; k++) {
+        const double *Hk = H + (size_t)k * n_q * n_g, *dk = dq + (size_t)k * n_q;
+        for (int i = 0; i < n_q; i++) {
+            double e = dk[i];
+            for (int j = 0; j < n; j++) {
+                const double h = Hk[(size_t)i * n_g + free_cols[j]];
+                B[i * m + j] = h;
+                if (d) e += h * d[j];
+            }
+            B[i * m + n] = e;
+        }
+        const double sk = s ? s[k] : 1.0;
+        for (int i = 0; i < n_q; i++) {
+            double *Mi = M + i * m;
+            for (int j = 0; j < m; j++) Mi[j] = 0.0;
+            for (int l = 0; l < n_q; l++) {
+                const double w = sk * W[i * n_q + l];
+                if (w == 0.0) continue; /* a triangular whitener: half its entries */
+                const double *Bl = B + l * m;
+                for (int j = 0; j < m; j++) Mi[j] += w * Bl[j];
+            }
+            for (int a = 0; a < m; a++) {
+                const double ma = Mi[a];
+                double *Ga = G + a * m;
+                for (int b = a; b < m; b++) Ga[b] += ma * Mi[b];
+            }
+        }
+    }
+    for (int a = 0; a < m; a++)
+        for (int b = 0; b < a; b++) G[a * m + b] = G[b * m + a];
+    free(B);
+    return 0;
+}
+
+/* One summary's estimate and covariance, solved in the preconditioned coordinates y of
+ * online calibration (x = c + T y; OnlineCalibrator._dense): the quadratic f - 2 eta'u +
+ * u'Lam u (u = x - g_lin) plus the prior's |A y - b|^2 is least where A y = b, with A =
+ * T'Lam T + A_p and b = T'(Lam (g_lin - c) + eta) + b_p (A_p, b_p: the prior's normal
+ * equations in y; NULL: no prior). A = R'R (Cholesky), x = c + T A^-1 b, F = T R^-1 (the
+ * covariance is F F'), std_i = |F_i|. All (n, n) matrices row-major. Returns 0; i + 1 where
+ * A's leading minor of order i + 1 is not positive definite (x, F, std then not written);
+ * -1 when out of memory. */
+int rc_dense(int n, const double *Lam, const double *eta, const double *g_lin, const double *c,
+             const double *T, const double *A_p, const double *b_p, double *x, double *F,
+             double *std) {
+    double *w = malloc(sizeof(double) * ((size_t)3 * n * n + 3 * (size_t)n));
+    if (!w) return -1;
+    double *LT = w, *A = LT + n * n, *Ri = A + n * n, *u = Ri + n * n, *b = u + n, *v = b + n;
+    for (int i = 0; i < n; i++) { /* LT = Lam T, u = Lam (g_lin - c) + eta */
+        double *r = LT + i * n;
+        for (int j = 0; j < n; j++) r[j] = 0.0;
+        double acc = eta[i];
+        for (int k = 0; k < n; k++) {
+            const double l = Lam[i * n + k];
+            const double *t = T + k * n;
+            for (int j = 0; j < n; j++) r[j] += l * t[j];
+            acc += l * (g_lin[k] - c[k]);
+        }
+        u[i] = acc;
+    }
+    for (int i = 0; i < n; i++) { /* A = T' LT + A_p, b = T' u + b_p (upper triangle of A) */
+        double *a = A + i * n;
+        for (int j = i; j < n; j++) a[j] = A_p ? A_p[i * n + j] : 0.0;
+        double acc = b_p ? b_p[i] : 0.0;
+        for (int k = 0; k < n; k++) {
+            const double t = T[k * n + i];
+            const double *r = LT + k * n;
+            for (int j = i; j < n; j++) a[j] += t * r[j];
+            acc += t * u[k];
+        }
+        b[i] = acc;
+    }
+    for (int j = 0; j < n; j++) { /* A = R'R, R upper, in A's upper triangle */
+        double p = A[j * n + j];
+        for (int k = 0; k < j; k++) p -= A[k * n + j] * A[k * n + j];
+        if (!(p > 0.0)) {
+            free(w);
+            return j + 1;
+        }
+        const double r = sqrt(p);
+        A[j * n + j] = r;
+        for (int i = j + 1; i < n; i++) {
+            double acc = A[j * n + i];
+            for (int k = 0; k < j; k++) acc -= A[k * n + j] * A[k * n + i];
+            A[j * n + i] = acc / r;
+        }
+    }
+    for (int j = n - 1; j >= 0; j--) { /* Ri = R^-1 (upper): R Ri = I, column j back up */
+        for (int i = j + 1; i < n; i++) Ri[i * n + j] = 0.0;
+        Ri[j * n + j] = 1.0 / A[j * n + j];
+        for (int i = j - 1; i >= 0; i--) {
+            double acc = 0.0;
+            for (int k = i + 1; k <= j; k++) acc += A[i * n + k] * Ri[k * n + j];
+            Ri[i * n + j] = -acc / A[i * n + i];
+        }
+    }
+    for (int i = 0; i < n; i++) { /* v = Ri' b */
+        double acc = 0.0;
+        for (int k = 0; k <= i; k++) acc += Ri[k * n + i] * b[k];
+        v[i] = acc;
+    }
+    for (int i = 0; i < n; i++) { /* u = y = Ri v */
+        double acc = 0.0;
+        for (int k = i; k < n; k++) acc += Ri[i * n + k] * v[k];
+        u[i] = acc;
+    }
+    for (int i = 0; i < n; i++) { /* x = c + T y, F = T Ri, std */
+        const double *t = T + i * n;
+        double acc = c[i], ss = 0.0;
+        for (int k = 0; k < n; k++) acc += t[k] * u[k];
+        x[i] = acc;
+        for (int j = 0; j < n; j++) {
+            double f = 0.0;
+            for (int k = 0; k <= j; k++) f += t[k] * Ri[k * n + j];
+            F[i * n + j] = f;
+            ss += f * f;
+        }
+        std[i] = sqrt(ss);
+    }
+    free(w);
+    return 0;
+}
+
 /* URDF serial chains (urdf.SerialChain: points, or the tip pose, measured) -------------
  * The model blocks of a chain evaluated numerically as urdf.Kinematics does: one pass along
  * the chain for the frames, then every joint's and parameter's twist (omega, v) in W, so

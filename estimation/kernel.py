@@ -65,6 +65,8 @@ class _Library:
     fn: ctypes._CFuncPtr | None  # rc_redundancy
     reason: str  # why it cannot be had ("" when it can)
     chain: ctypes._CFuncPtr | None = None  # rc_chain_eval
+    gram: ctypes._CFuncPtr | None = None  # rc_gram
+    dense: ctypes._CFuncPtr | None = None  # rc_dense
 
 
 _LIB: list[_Library] = []
@@ -79,11 +81,19 @@ def _library() -> _Library:
     except ImportError as exc:
         lib = _Library(None, f"not built or not importable ({exc})")
     else:
-        fn = ctypes.CDLL(_kernel.__file__).rc_redundancy
+        so = ctypes.CDLL(_kernel.__file__)
+        fn = so.rc_redundancy
         fn.restype = ctypes.c_int
         fn.argtypes = [ctypes.POINTER(_Spec), ctypes.c_long, _P, _P, ctypes.c_long, _P]
         fn.argtypes += [ctypes.c_int, _P, _P, ctypes.c_int]
-        lib = _Library(fn, "", ctypes.CDLL(_kernel.__file__).rc_chain_eval)
+        gram = so.rc_gram
+        gram.restype = ctypes.c_int
+        gram.argtypes = [ctypes.c_long, ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, ctypes.c_int]
+        gram.argtypes += [_P, _P, _P]
+        dense = so.rc_dense
+        dense.restype = ctypes.c_int
+        dense.argtypes = [ctypes.c_int] + [_P] * 10
+        lib = _Library(fn, "", so.rc_chain_eval, gram, dense)
     _LIB.append(lib)
     return lib
 
@@ -589,8 +599,131 @@ def solve(
         raise ValueError(f"g has shape {g.shape}, model {model.name} has {model.n_g} entries")
     pl = Sigma_as if isinstance(Sigma_as, Plan) else plan(model, Sigma_as, form, M_c, jacobians)
     if x0 is None and not pl.spec.start:  # the model's pose_start, in Python
-        from redcal.estimation.transforms import start
-
-        q_a = q[:, : model.n_a]
-        x0 = np.hstack([*start(model, q_a)] + ([q_a] if form == "ml" else []))
+        x0 = _pose_start(model, q, form)
     return run(pl, q, g, x0)
+
+
+def _pose_start(model: Mechanism, q: np.ndarray, form: str) -> np.ndarray:
+    """The forward transform's start from the model's ``pose_start`` (computed in Python),
+    as the kernel's state x0 (K, n_x)."""
+    from redcal.estimation.transforms import start
+
+    q_a = q[:, : model.n_a]
+    return np.hstack([*start(model, q_a)] + ([q_a] if form == "ml" else []))
+
+
+class Gram:
+    """The normal equations of poses at one g, formed by the kernel: G = sum_k M_k' M_k
+    ((n + 1, n + 1)) of the whitened rows M_k = s_k W [H_k[:, free] | Delta_q_k] (eq. 20's H
+    on the free columns, eq. 16's Delta_q; rc_gram after rc_redundancy), that is J'J, J'e
+    and e'e, without the rows ever stored. A call of up to SMALL poses (an online update's)
+    runs on buffers made once, their addresses taken once: in a one-pose call the Python
+    around the kernel is what costs (measured: 31 us through ``solve`` and a numpy
+    product, 10 us so). Not to be shared between threads."""
+
+    SMALL = 64
+
+    def __init__(self, model: Mechanism, pl: Plan, form: str, W: np.ndarray, free: np.ndarray):
+        self.model, self.pl, self.form = model, pl, form
+        self.W = np.ascontiguousarray(W, float)
+        self.free = np.ascontiguousarray(free, np.int64)
+        n = len(self.free)
+        self._G, self._d = np.empty((n + 1, n + 1)), np.empty(n)
+        self._fixed = (_address(self.W), _address(self.free), n, _address(self._G))
+        self._a_d = _address(self._d)
+        self._cold = bool(pl.spec.start)
+        self._small = self._buffers(self.SMALL)
+
+    def _buffers(self, K: int) -> tuple:
+        n_q, n_g, n_x, _ = self.pl.sizes
+        buf = np.empty(K * (n_x + 2 * n_q + n_q * n_g + n_x * n_g))
+        q, g, s, flags = np.empty((K, n_q)), np.empty(n_g), np.empty(K), np.empty(3 * K, np.int_)
+        return (buf, q, g, s, flags), tuple(map(_address, (buf, q, g, s, flags)))
+
+    def __call__(
+        self,
+        q: np.ndarray,
+        g: np.ndarray,
+        scale: np.ndarray | None = None,
+        shift: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(G, converged (K,)) of readings q (K, n_q) at g (n_g,) with per-pose scales (K,)
+        (None: 1); with ``shift`` d (n,), of the rows [J | e + J d] (to first order, the
+        rows at g + d on the free columns). G is meaningful where every pose converged; a
+        non-finite entry in any row makes its diagonal non-finite."""
+        K, pl = len(q), self.pl
+        n_q, n_g, n_x, _ = pl.sizes
+        arrays, (a_buf, a_q, a_g, a_s, a_flags) = (
+            self._small if K <= self.SMALL else self._buffers(K)
+        )
+        buf, qb, gb, sb, flags = arrays
+        qb[:K] = q
+        gb[:] = g
+        cold = self._cold
+        if not cold:
+            buf[: K * n_x] = _pose_start(self.model, q, self.form).reshape(-1)
+        if scale is not None:
+            sb[:K] = scale
+        e_x = K * n_x
+        status = pl.fn(pl.ref, K, a_q, a_g, 0, a_buf, cold, a_buf + 8 * e_x, a_flags, threads(K))
+        if not status:
+            a_W, a_free, n, a_G = self._fixed
+            a_H = a_buf + 8 * (e_x + 2 * K * n_q)
+            s_ = None if scale is None else a_s
+            d_ = None
+            if shift is not None:
+                self._d[:], d_ = shift, self._a_d
+            a_dq = a_buf + 8 * e_x
+            status = _library().gram(K, n_q, n_g, a_H, a_dq, a_W, a_free, n, s_, d_, a_G)
+        if status:
+            raise MemoryError("the compiled kernel could not allocate its workspace")
+        return self._G.copy(), flags[K : 2 * K] != 0  # the call's (3, K) flags, flat
+
+
+class Dense:
+    """A summary's estimate x, covariance factor F (covariance F F') and std in the
+    coordinates y of x = c + T y (rc_dense: ``OnlineCalibrator._dense``'s algebra in one
+    call), for one size n, on a workspace made once: the arguments are copied in (c, T and
+    the prior only when they are other arrays than last time) and the outputs are views
+    into it, overwritten by the next call (measured: 9.9 us a call with the arrays' own
+    addresses taken, 24 us in numpy and LAPACK). Not to be shared between threads."""
+
+    def __init__(self, n: int):
+        self.n = n
+        ws = np.empty(5 * n * n + 6 * n)
+        cut = np.cumsum([0, n * n, n, n, n, n * n, n * n, n, n, n * n, n])
+        parts = [ws[a:b] for a, b in zip(cut[:-1], cut[1:], strict=True)]
+        self._Lam, self._eta, self._g_lin, self._c, self._T, self._A_p, self._b_p = parts[:7]
+        self.x, F, self.std = parts[7:]
+        self.F = F.reshape(n, n)
+        self._addresses = [_address(a) for a in parts]
+        self._coordinates: tuple = ()
+        self._ws = ws
+
+    def __call__(
+        self,
+        Lam: np.ndarray,
+        eta: np.ndarray,
+        g_lin: np.ndarray,
+        c: np.ndarray,
+        T: np.ndarray,
+        prior: tuple[np.ndarray, np.ndarray] | None,
+    ) -> bool:
+        """Solve; False (nothing written) where the system is not positive definite.
+        ``prior``: the prior's normal equations in y (A_p, b_p), or None."""
+        self._Lam[:] = Lam.reshape(-1)
+        self._eta[:] = eta
+        self._g_lin[:] = g_lin
+        if len(self._coordinates) != 3 or any(
+            a is not b for a, b in zip(self._coordinates, (c, T, prior), strict=True)
+        ):
+            self._c[:], self._T[:] = c, T.reshape(-1)
+            if prior is not None:
+                self._A_p[:], self._b_p[:] = prior[0].reshape(-1), prior[1]
+            self._coordinates = (c, T, prior)
+        a = self._addresses
+        A_p, b_p = (None, None) if prior is None else (a[5], a[6])
+        status = _library().dense(self.n, *a[:5], A_p, b_p, *a[7:])
+        if status < 0:
+            raise MemoryError("the compiled kernel could not allocate its workspace")
+        return not status

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -105,7 +106,10 @@ class OnlineCalibrator:
         self.model = model = problem.model
         self.free = problem.free
         self._free = np.asarray(problem.free, np.intp)  # for indexing (a list index is slower)
-        self._plan: compiled_kernel.Plan | None = None  # the compiled kernel's, once asked for
+        # the compiled kernel's normal equations and dense solve, made once asked for
+        self._gram: compiled_kernel.Gram | None = None
+        self._solve: compiled_kernel.Dense | None = None
+        self._use: tuple[str | None, bool] | None = None  # (REDCAL_KERNEL, use_compiled)
         self._g0 = problem.geometry
         n = len(self.free)
         if relinearize <= 0:
@@ -135,6 +139,7 @@ class OnlineCalibrator:
         # where the estimate was solved densely (_dense), iSAM2's summary factor left as it
         # was: the covariance's factor F = T R^-1 (covariance F F'); None where iSAM2 holds it
         self._F: np.ndarray | None = None
+        self._std: np.ndarray | None = None  # the diagonal of F F', square-rooted
         self._prior_y: tuple[np.ndarray, np.ndarray] | None = None  # the prior, in y
         self.history: list[dict] = []
         self.relinearizations = 0
@@ -173,42 +178,78 @@ class OnlineCalibrator:
     def _key(self, j: int) -> int:
         return gtsam.symbol("g", j)
 
+    def _compiled(self) -> bool:
+        """Whether the compiled kernel runs the evaluations (``kernel.use_compiled``, asked
+        again only when REDCAL_KERNEL changes), with the problem's ``kernel.Gram`` made once
+        (noise model and form do not change)."""
+        env = os.environ.get("REDCAL_KERNEL")
+        if self._use is None or self._use[0] != env:
+            use = compiled_kernel.use_compiled(self.model, self.kernel)
+            if use and self._gram is None:
+                p = self.problem
+                pl = compiled_kernel.plan(p.model, p.Sigma_as, p.form, p.M_c, True)
+                self._gram = compiled_kernel.Gram(p.model, pl, p.form, self.W, self._free)
+                self._solve = compiled_kernel.Dense(len(self._free))
+            self._use = (env, use)
+        return self._use[1]
+
     def _evaluate(self, q: np.ndarray, g: np.ndarray):
         """Delta_q (eq. 15-16), H (eq. 20) and the convergence flags of readings q (K, n_q)
-        at g: ``redundancy``'s kernel call (``kernel.solve``, the same start and results),
-        with the compiled kernel's plan for this problem kept (noise model and form do not
-        change) and no ``Redundancy`` record built."""
+        at g: ``redundancy``'s, with no ``Redundancy`` record kept."""
         p = self.problem
-        if compiled_kernel.use_compiled(p.model, self.kernel):
-            if self._plan is None:
-                self._plan = compiled_kernel.plan(p.model, p.Sigma_as, p.form, p.M_c, True)
-            res = compiled_kernel.solve(p.model, q, g, self._plan, p.form, p.M_c, None, True)
-            return res.delta_q, res.H, res.converged
-        red = redundancy(p.model, q, g, p.Sigma_as, p.form, p.M_c, kernel="numpy")
+        red = redundancy(p.model, q, g, p.Sigma_as, p.form, p.M_c, kernel=self.kernel)
         return red.delta_q, red.H, red.converged
 
-    def _linearise(self, rows: np.ndarray | slice, x: np.ndarray) -> np.ndarray:
-        """The whitened Jacobian and residual [J | e] (k, n_q, n_free + 1) of the stored poses
-        ``rows`` (an index array or a slice) at free parameters x (vectorised; eq. 20's H on
-        the free columns, eq. 16's Delta_q): one matrix, whose Gram matrix gives J'J, J'e and
-        e'e at once."""
-        delta_q, H, converged = self._evaluate(self._q[rows], self._g(x))
+    def _linearise(
+        self, rows: np.ndarray | slice, x: np.ndarray, shift: np.ndarray | None = None
+    ) -> np.ndarray:
+        """G = M'M ((n_free + 1, n_free + 1)) of the whitened Jacobian and residual M = [J |
+        e] (k n_q rows) of the stored poses ``rows`` (an index array or a slice) at free
+        parameters x (vectorised; eq. 20's H on the free columns, eq. 16's Delta_q): J'J,
+        J'e and e'e at once. ``shift`` d: the rows [J | e + J d] instead, shifted to first
+        order to x + d (a summary's linearisation point). The compiled kernel forms G
+        itself (``kernel.Gram``)."""
+        q, g = self._q[rows], self._g(x)
+        scale = np.sqrt(self._w[rows]) if self._weighted else None
+        if self._compiled():
+            G, converged = self._gram(q, g, scale, shift)
+        else:
+            delta_q, H, converged = self._evaluate(q, g)
+            M = self._rows(delta_q, H, scale, shift).reshape(-1, len(self._free) + 1)
+            G = M.T @ M
         if not converged.all():
             bad = [self.ids[k] for k in np.arange(self._n)[rows][~converged]]
             raise CalibrationError(f"transforms did not converge at poses {', '.join(bad)}")
-        B = np.concatenate((H.take(self._free, axis=2), delta_q[:, :, None]), axis=2)
-        M = factors.left(self.W, B)
-        if self._weighted:
-            M *= np.sqrt(self._w[rows])[:, None, None]
-        if math.isfinite(float(np.vdot(M, M))):  # the usual case (a BLAS dot product: no
-            return M  # floating-point warnings to silence)
+        d = G.diagonal()
+        if math.isfinite(float(d.sum())) or np.isfinite(d).all():  # the usual case
+            return G
+        delta_q, H, _ = self._evaluate(q, g)  # which poses: their rows
         with np.errstate(over="ignore", invalid="ignore"):
+            M = self._rows(delta_q, H, scale, shift)
             finite = np.isfinite(np.einsum("kij,kij->k", M, M))
-        bad = [self.ids[k] for k in np.arange(self._n)[rows][~finite]]
+        poses = np.arange(self._n)[rows]
+        bad = [self.ids[k] for k in poses[~finite]] or [self.ids[k] for k in poses]
         raise CalibrationError(  # e.g. a reading of 1e300 mm: its square overflows the summary
             f"the residuals of poses {', '.join(bad)} are not finite (readings far outside "
             "what the model can produce)"
         )
+
+    def _rows(
+        self,
+        delta_q: np.ndarray,
+        H: np.ndarray,
+        scale: np.ndarray | None,
+        shift: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """The whitened rows [J | e] (k, n_q, n_free + 1) of poses' Delta_q and H (e + J d
+        with ``shift`` d)."""
+        B = np.concatenate((H.take(self._free, axis=2), delta_q[:, :, None]), axis=2)
+        if shift is not None:
+            B[:, :, -1] += B[:, :, :-1] @ shift
+        M = factors.left(self.W, B)
+        if scale is not None:
+            M *= scale[:, None, None]
+        return M
 
     def _g(self, x: np.ndarray) -> np.ndarray:
         g = self._g0.copy()
@@ -248,23 +289,18 @@ class OnlineCalibrator:
         seg.g_lin, seg.Lam = x.copy(), None
         self._add_to_summary(seg, self._linearise(np.array(seg.rows), x), x)
 
-    def _add_to_summary(self, seg: _Segment, M: np.ndarray, x: np.ndarray) -> None:
-        """Add poses linearised at x ([J | e] of ``_linearise``) to a summary linearised at
-        g_lin, shifted to it to first order (e + J d, d = g_lin - x): Lambda += J'J, eta -=
-        J'e + J'J d, f += e'e + 2 d'J'e + d'J'J d."""
+    def _add_to_summary(self, seg: _Segment, G: np.ndarray, x: np.ndarray) -> None:
+        """Add poses' G of ``_linearise`` to a segment's summary: linearised at x where the
+        summary is empty (it is then linearised there), else shifted to its g_lin (``shift``
+        g_lin - x: e + J (g_lin - x), to first order): Lambda += J'J, eta -= J'e, f += e'e."""
         n = len(self._free)
-        M2 = M.reshape(-1, n + 1)
-        G = M2.T @ M2
-        JJ, Je = G[:n, :n], G[:n, n]
         if seg.Lam is None:
             seg.g_lin = x.copy()
-            seg.Lam, seg.eta, seg.f = JJ.copy(), -Je, float(G[n, n])
+            seg.Lam, seg.eta, seg.f = G[:n, :n].copy(), -G[:n, n], float(G[n, n])
             return
-        d = seg.g_lin - x
-        JJd = JJ @ d
-        seg.Lam += JJ
-        seg.eta -= Je + JJd
-        seg.f += float(G[n, n] + 2.0 * (d @ Je) + d @ JJd)
+        seg.Lam += G[:n, :n]
+        seg.eta -= G[:n, n]
+        seg.f += float(G[n, n])
 
     # iSAM2's coordinates ----------------------------------------------------------
     def _precondition(self, centre: np.ndarray) -> None:
@@ -426,6 +462,12 @@ class OnlineCalibrator:
         definite: the caller swaps in iSAM2, as before. The covariance is kept as its factor
         F = T R^-1 (A = R'R, covariance F F'): an update reads only its diagonal."""
         seg, T = self.segments[0], self._T
+        if self._compiled():  # the same algebra in one call (kernel.Dense)
+            d = self._solve
+            if not d(seg.Lam, seg.eta, seg.g_lin, self._c, T, self._prior_y):
+                return False
+            self._est, self._F, self._std = {seg.key: d.x.copy()}, d.F, d.std
+            return True
         A = T.T @ seg.Lam @ T
         b = T.T @ (seg.Lam @ (seg.g_lin - self._c) + seg.eta)
         if self._prior_y is not None:
@@ -437,6 +479,7 @@ class OnlineCalibrator:
         Ri = lp.dtrtri(R)[0]
         self._est = {seg.key: self._x(Ri @ (b @ Ri))}
         self._F = T @ Ri
+        self._std = np.sqrt((self._F * self._F).sum(axis=1))
         return True
 
     def _current(self) -> dict[int, np.ndarray]:
@@ -486,8 +529,10 @@ class OnlineCalibrator:
         """Add one pose (q of shape (n_q,)) or a few (k, n_q); returns the new state.
         ``weights``: known per-pose weights, as for ``Calibrator.fit`` (a measurement's ``w``
         column: pose k's reading covariance is Sigma_as / w_k)."""
-        q = np.atleast_2d(np.asarray(q, float))
-        if q.shape[1] != self._n_q or not np.isfinite(q).all():
+        q = np.asarray(q, float)
+        if q.ndim == 1:
+            q = q[None]
+        if q.ndim != 2 or q.shape[1] != self._n_q or not np.isfinite(q).all():
             raise InputError(f"readings must be finite, of shape (k, {self._n_q})")
         w = pose_weights(weights, len(q))
         start = self._n
@@ -513,16 +558,18 @@ class OnlineCalibrator:
         try:
             lin = {}
             for j, rows in groups.items():
-                x = current.get(self.segments[j].key, self._x0)
-                lin[j] = (x, self._linearise(rows, x))
+                seg = self.segments[j]
+                x = current.get(seg.key, self._x0)
+                shift = None if seg.Lam is None else seg.g_lin - x
+                lin[j] = (x, self._linearise(rows, x, shift))
         except CalibrationError as exc:  # the poses are not kept
             self._n = start
             del self.ids[start:], self.t[start:]
             for seg in self.segments:
                 seg.rows = [r for r in seg.rows if r < start]
             raise CalibrationError(f"pose(s) {', '.join(ids)} not added: {exc}") from None
-        for j, (x, M) in lin.items():
-            self._add_to_summary(self.segments[j], M, x)
+        for j, (x, G) in lin.items():
+            self._add_to_summary(self.segments[j], G, x)
         self._seen.update(ids)
         if self.isam is None:
             if self._identifiable():
@@ -569,7 +616,7 @@ class OnlineCalibrator:
     def _record(self, pose: str, t, poses: int = 1, relinearised: bool = False) -> dict:
         est, std = self.estimate_free, None
         if self._F is not None:  # the diagonal of F F'
-            std = np.sqrt((self._F * self._F).sum(axis=1))
+            std = self._std
         elif self.isam is not None:
             std = np.sqrt(np.diag(self.covariance()))
         row = dict(
@@ -644,7 +691,10 @@ class OnlineCalibrator:
         # n_free equations per link, so the dof are those of one g: K r (+ prior) - n_free
         e = np.empty((len(self.q), self.model.n_q))
         for seg in self.segments:
-            e[seg.rows] = self._linearise(np.array(seg.rows), est[seg.key])[:, :, -1]
+            rows = np.array(seg.rows)
+            delta_q, H, _ = self._evaluate(self._q[rows], self._g(est[seg.key]))
+            scale = np.sqrt(self._w[rows]) if self._weighted else None
+            e[rows] = self._rows(delta_q, H, scale)[:, :, -1]
         dof = len(self.q) * self.model.redundancy - len(self.free)
         parts = self.problem.prior_parts()
         prior_chi2 = 0.0

@@ -16,6 +16,7 @@ from redcal.estimation import _kernel, kernel
 from redcal.estimation.errors import InputError
 from redcal.estimation.factors import PoseEvaluator
 from redcal.estimation.identifiability import sensor_subset, subset_covariance
+from redcal.estimation.linalg import whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.mechanisms import BUILTIN, get
 from redcal.estimation.redundancy import redundancy
@@ -441,3 +442,87 @@ def test_threads_share_the_poses_and_change_no_result(monkeypatch):
     monkeypatch.setenv("REDCAL_THREADS", "two")
     with pytest.raises(InputError, match="REDCAL_THREADS='two'"):
         redundancy(m, q, m.nominal, S, kernel="compiled")
+
+
+def _gram_numpy(m, q, g, S, form, free, scale, shift):
+    """G of the whitened rows s_k W [J_k | e_k + J_k d], from numpy's redundancy."""
+    red = redundancy(m, q, g, S, form, kernel="numpy")
+    W = whitener(S, "Sigma_as")
+    J = red.H[:, :, free]
+    e = red.delta_q + (0.0 if shift is None else J @ shift)
+    B = np.concatenate((J, e[:, :, None]), axis=2)
+    M = np.einsum("ij,kjl->kil", W, B)
+    if scale is not None:
+        M = M * scale[:, None, None]
+    M = M.reshape(-1, len(free) + 1)
+    return M.T @ M, red.converged
+
+
+@pytest.mark.parametrize("name", ["tetra2dof", "hexapod", "ur5dh", "panda"])
+@pytest.mark.parametrize("form", ["ml", "paper"])
+def test_the_kernels_normal_equations_equal_numpys(name, form):
+    """kernel.Gram (the online update's J'J, J'e, e'e formed in C) against the same rows
+    built from numpy's redundancy: one pose, a few, more than its kept buffers hold, with
+    and without per-pose scales and a shift; a model whose start is its own pose_start
+    (ur5dh) and a URDF arm (its chain evaluator) included. Calls of different sizes in turn
+    on the same buffers (a call's flags are laid out for its own number of poses)."""
+    if name == "panda":
+        m = _arm("panda", "full", [[0.0, 0.0, 0.05]])
+        S = reading_covariance(m, 1e-4, 1e-4)
+        q = simulate(m, random_settings(m, 100, seed=3), m.nominal, S, seed=4)
+    else:
+        m, q, S = _problem(name, K=100, seed=5)
+    rng = np.random.default_rng(6)
+    free = np.sort(rng.choice(m.n_g, size=min(m.n_g - 1, 12), replace=False))
+    pl = kernel.plan(m, S, form, None, True)
+    gram = kernel.Gram(m, pl, form, whitener(S, "Sigma_as"), free)
+    g = m.nominal + 0.1 * m.tolerances * rng.standard_normal(m.n_g)
+    q = q[redundancy(m, q, g, S, form, kernel="numpy").converged]  # G is of converged poses
+    assert len(q) >= kernel.Gram.SMALL + 8
+    for K in (1, 3, kernel.Gram.SMALL + 8, 1, 2):
+        rows = q[:K]
+        shifted = (
+            rng.uniform(0.5, 2.0, K),
+            0.1 * m.tolerances[free] * rng.standard_normal(len(free)),
+        )
+        for scale, shift in ((None, None), shifted):
+            G, ok = gram(rows, g, scale, shift)
+            G0, ok0 = _gram_numpy(m, rows, g, S, form, free, scale, shift)
+            np.testing.assert_array_equal(ok, ok0)
+            assert ok.all()
+            np.testing.assert_allclose(G, G.T, rtol=0, atol=0)
+            d = np.sqrt(np.outer(np.diag(G0), np.diag(G0)))
+            assert (np.abs(G - G0) / d).max() < 1e-10
+
+
+def test_the_kernels_dense_solve_equals_lapacks():
+    """kernel.Dense (an online update's estimate, covariance factor and std in
+    preconditioned coordinates) against numpy and LAPACK on random summaries, with and
+    without a prior, the workspace reused and the coordinates changed; a system that is
+    not positive definite is refused and leaves the last results as they were."""
+    rng = np.random.default_rng(7)
+    n = 9
+    dense = kernel.Dense(n)
+    for trial in range(6):
+        A = rng.standard_normal((3 * n, n)) * np.logspace(0, 4, n)
+        Lam = A.T @ A
+        eta, g_lin, c = (rng.standard_normal(n) for _ in range(3))
+        lam, V = np.linalg.eigh(A[: 2 * n].T @ A[: 2 * n])  # chosen at fewer poses, as
+        T = V / np.sqrt(lam)  # online calibration does: T' Lam T about I, not exactly
+        prior = None
+        if trial % 2:
+            P = rng.standard_normal((n, n))
+            prior = (P.T @ P * 1e-2, rng.standard_normal(n))
+        assert dense(Lam, eta, g_lin, c, T, prior)
+        A_y = T.T @ Lam @ T + (0 if prior is None else prior[0])
+        b_y = T.T @ (Lam @ (g_lin - c) + eta) + (0 if prior is None else prior[1])
+        x = c + T @ np.linalg.solve(A_y, b_y)
+        C = T @ np.linalg.inv(A_y) @ T.T
+        np.testing.assert_allclose(dense.x, x, rtol=1e-9, atol=1e-12 * np.abs(x).max())
+        np.testing.assert_allclose(dense.F @ dense.F.T, C, rtol=1e-8, atol=1e-12 * abs(C).max())
+        np.testing.assert_allclose(dense.std, np.sqrt(np.diag(C)), rtol=1e-9)
+    last = dense.x.copy(), dense.F.copy()
+    bad = -np.eye(n)
+    assert not dense(bad, eta, g_lin, c, T, None)
+    np.testing.assert_array_equal(dense.x, last[0])
+    np.testing.assert_array_equal(dense.F, last[1])

@@ -107,7 +107,10 @@ def test_online_study_end_to_end(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["constant"]["final_vs_batch_max_std"] < 1e-3
     assert summary["constant"]["resumed_vs_uninterrupted_rel"] < 1e-9
-    assert summary["constant"]["resumed_cov_vs_uninterrupted_rel"] < 1e-9
+    # both covariances are iSAM2's marginal, in coordinates chosen at different K: they
+    # agree to its rounding (measured 1.4e-10 to 1.1e-9 over seeds 0-3 at 60 poses), where
+    # a summary restored wrongly moves them by 1e-3 and more
+    assert summary["constant"]["resumed_cov_vs_uninterrupted_rel"] < 1e-8
     assert (tmp_path / "drift_tracking.png").stat().st_size > 10_000
     assert (tmp_path / "report" / "report.html").exists()
 
@@ -204,9 +207,12 @@ def test_the_dense_update_is_what_isam2_gives_from_the_same_summary(tetra, optio
     assert oc._F is None
     # to the rounding of T'Lambda T, which both solve: Lambda reaches 4e11 (cond 6e11) with
     # the l_post direction free, and T'Lambda T is then 2e-8 from symmetric (measured: 5e-9
-    # std apart; leaving the prior term out moves the estimate by 2 std)
+    # std apart; leaving the prior term out moves the estimate by 2 std). The compiled
+    # kernel's dense solve forms T'Lambda T in another order than the summary factor's numpy
+    # product: the covariances then differ by up to 3.7e-8 of sqrt(C_ii C_jj) (measured;
+    # 4e-16 on the numpy kernel, the same product on both sides)
     assert np.abs((oc.estimate_free - x) / std).max() < 1e-7
-    np.testing.assert_allclose(oc.covariance(), C, rtol=1e-7, atol=1e-10 * np.abs(C).max())
+    assert (np.abs(oc.covariance() - C) / np.outer(std, std)).max() < 1e-6
     # and the next pose is solved densely again, from the swapped-in summary
     oc.update(simulate(tetra, random_settings(tetra, 1, seed=10), g, S, seed=11)[0])
     assert oc._F is not None
