@@ -814,11 +814,17 @@ int rc_redundancy_generic(const rc_spec *s, long K, const double *q, const doubl
  * s_k W [J_k | e_k] (n_q, n + 1) with J_k = H_k[:, free] and e_k = dq_k + J_k d (the rows
  * shifted by d to first order: a summary linearised at x + d; d NULL: 0), G = sum_k M_k' M_k
  * ((n + 1, n + 1), row-major, overwritten): J'J, J'e and e'e at once, without the rows ever
- * stored. H (K, n_q, n_g) and dq (K, n_q) as rc_redundancy writes them, W (n_q, n_q), s (K)
- * the per-pose scale (NULL: 1). Returns 0, or -1 when out of memory. */
-int rc_gram(long K, int n_q, int n_g, const double *H, const double *dq, const double *W,
-            const int64_t *free_cols, int n, const double *s, const double *d, double *G) {
+ * stored. H (K, n_q, n_g), dq (K, n_q) and ok (K, whether both transforms converged) as
+ * rc_redundancy writes them, W (n_q, n_q), s (K) the per-pose scale (NULL: 1). Returns 0; 1
+ * where a pose did not converge (G not written), 2 where G's diagonal is not finite (a row
+ * that is not: an overflow, or a reading far outside what the model can produce); -1 when
+ * out of memory. */
+int rc_gram(long K, int n_q, int n_g, const double *H, const double *dq, const long *ok,
+            const double *W, const int64_t *free_cols, int n, const double *s, const double *d,
+            double *G) {
     const int m = n + 1;
+    for (long k = 0; k < K; k++)
+        if (!ok[k]) return 1;
     double *B = malloc(sizeof(double) * (size_t)n_q * m * 2);
     if (!B) return -1;
     double *M = B + (size_t)n_q * m;
@@ -851,10 +857,13 @@ int rc_gram(long K, int n_q, int n_g, const double *H, const double *dq, const d
             }
         }
     }
-    for (int a = 0; a < m; a++)
+    int finite = 1;
+    for (int a = 0; a < m; a++) {
+        if (!isfinite(G[a * m + a])) finite = 0;
         for (int b = 0; b < a; b++) G[a * m + b] = G[b * m + a];
+    }
     free(B);
-    return 0;
+    return finite ? 0 : 2;
 }
 
 /* One summary's estimate and covariance, solved in the preconditioned coordinates y of
@@ -862,12 +871,12 @@ int rc_gram(long K, int n_q, int n_g, const double *H, const double *dq, const d
  * u'Lam u (u = x - g_lin) plus the prior's |A y - b|^2 is least where A y = b, with A =
  * T'Lam T + A_p and b = T'(Lam (g_lin - c) + eta) + b_p (A_p, b_p: the prior's normal
  * equations in y; NULL: no prior). A = R'R (Cholesky), x = c + T A^-1 b, F = T R^-1 (the
- * covariance is F F'), std_i = |F_i|. All (n, n) matrices row-major. Returns 0; i + 1 where
- * A's leading minor of order i + 1 is not positive definite (x, F, std then not written);
- * -1 when out of memory. */
+ * covariance is F F'), std_i = |F_i|, and the summary's terms at x: quad = (u'Lam u, u'eta)
+ * for u = x - g_lin. All (n, n) matrices row-major. Returns 0; i + 1 where A's leading minor
+ * of order i + 1 is not positive definite (nothing then written); -1 when out of memory. */
 int rc_dense(int n, const double *Lam, const double *eta, const double *g_lin, const double *c,
              const double *T, const double *A_p, const double *b_p, double *x, double *F,
-             double *std) {
+             double *std, double *quad) {
     double *w = malloc(sizeof(double) * ((size_t)3 * n * n + 3 * (size_t)n));
     if (!w) return -1;
     double *LT = w, *A = LT + n * n, *Ri = A + n * n, *u = Ri + n * n, *b = u + n, *v = b + n;
@@ -942,6 +951,16 @@ int rc_dense(int n, const double *Lam, const double *eta, const double *g_lin, c
         }
         std[i] = sqrt(ss);
     }
+    for (int i = 0; i < n; i++) v[i] = x[i] - g_lin[i];
+    double uLu = 0.0, ue = 0.0;
+    for (int i = 0; i < n; i++) {
+        double acc = 0.0;
+        for (int k = 0; k < n; k++) acc += Lam[i * n + k] * v[k];
+        uLu += v[i] * acc;
+        ue += v[i] * eta[i];
+    }
+    quad[0] = uLu;
+    quad[1] = ue;
     free(w);
     return 0;
 }

@@ -88,11 +88,11 @@ def _library() -> _Library:
         fn.argtypes += [ctypes.c_int, _P, _P, ctypes.c_int]
         gram = so.rc_gram
         gram.restype = ctypes.c_int
-        gram.argtypes = [ctypes.c_long, ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, ctypes.c_int]
-        gram.argtypes += [_P, _P, _P]
+        gram.argtypes = [ctypes.c_long, ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, _P]
+        gram.argtypes += [ctypes.c_int, _P, _P, _P]
         dense = so.rc_dense
         dense.restype = ctypes.c_int
-        dense.argtypes = [ctypes.c_int] + [_P] * 10
+        dense.argtypes = [ctypes.c_int] + [_P] * 11
         lib = _Library(fn, "", so.rc_chain_eval, gram, dense)
     _LIB.append(lib)
     return lib
@@ -613,71 +613,89 @@ def _pose_start(model: Mechanism, q: np.ndarray, form: str) -> np.ndarray:
 
 
 class Gram:
-    """The normal equations of poses at one g, formed by the kernel: G = sum_k M_k' M_k
-    ((n + 1, n + 1)) of the whitened rows M_k = s_k W [H_k[:, free] | Delta_q_k] (eq. 20's H
-    on the free columns, eq. 16's Delta_q; rc_gram after rc_redundancy), that is J'J, J'e
-    and e'e, without the rows ever stored. A call of up to SMALL poses (an online update's)
-    runs on buffers made once, their addresses taken once: in a one-pose call the Python
-    around the kernel is what costs (measured: 31 us through ``solve`` and a numpy
-    product, 10 us so). Not to be shared between threads."""
+    """The normal equations of poses, formed by the kernel: G = sum_k M_k' M_k ((n + 1, n +
+    1)) of the whitened rows M_k = s_k W [H_k[:, free] | Delta_q_k] (eq. 20's H on the free
+    columns, eq. 16's Delta_q; rc_gram after rc_redundancy), that is J'J, J'e and e'e,
+    without the rows ever stored; g is ``g_base`` with the free entries given per call. A
+    call of up to SMALL poses (an online update's) runs on buffers made once, their
+    addresses taken once: in a one-pose call the Python around the kernel is what costs
+    (measured: 31 us through ``solve`` and a numpy product, 10 us so). Not to be shared
+    between threads."""
 
     SMALL = 64
 
-    def __init__(self, model: Mechanism, pl: Plan, form: str, W: np.ndarray, free: np.ndarray):
+    def __init__(
+        self,
+        model: Mechanism,
+        pl: Plan,
+        form: str,
+        W: np.ndarray,
+        free: np.ndarray,
+        g_base: np.ndarray,
+    ):
         self.model, self.pl, self.form = model, pl, form
         self.W = np.ascontiguousarray(W, float)
         self.free = np.ascontiguousarray(free, np.int64)
         n = len(self.free)
         self._G, self._d = np.empty((n + 1, n + 1)), np.empty(n)
-        self._fixed = (_address(self.W), _address(self.free), n, _address(self._G))
-        self._a_d = _address(self._d)
+        self._g = np.array(g_base, float)
+        self._fixed = tuple(map(_address, (self.W, self.free, self._G, self._d, self._g)))
         self._cold = bool(pl.spec.start)
         self._small = self._buffers(self.SMALL)
 
     def _buffers(self, K: int) -> tuple:
         n_q, n_g, n_x, _ = self.pl.sizes
         buf = np.empty(K * (n_x + 2 * n_q + n_q * n_g + n_x * n_g))
-        q, g, s, flags = np.empty((K, n_q)), np.empty(n_g), np.empty(K), np.empty(3 * K, np.int_)
-        return (buf, q, g, s, flags), tuple(map(_address, (buf, q, g, s, flags)))
+        q, s, flags = np.empty((K, n_q)), np.empty(K), np.empty(3 * K, np.int_)
+        return (buf, q, s, flags), tuple(map(_address, (buf, q, s, flags)))
 
     def __call__(
         self,
         q: np.ndarray,
-        g: np.ndarray,
+        x: np.ndarray,
         scale: np.ndarray | None = None,
         shift: np.ndarray | None = None,
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(G, converged (K,)) of readings q (K, n_q) at g (n_g,) with per-pose scales (K,)
+    ) -> np.ndarray | None:
+        """G of readings q (K, n_q) at the free parameters x with per-pose scales (K,)
         (None: 1); with ``shift`` d (n,), of the rows [J | e + J d] (to first order, the
-        rows at g + d on the free columns). G is meaningful where every pose converged; a
-        non-finite entry in any row makes its diagonal non-finite."""
+        rows at x + d). None where a pose did not converge or a row is not finite (the
+        caller finds which from ``redundancy``)."""
         K, pl = len(q), self.pl
         n_q, n_g, n_x, _ = pl.sizes
-        arrays, (a_buf, a_q, a_g, a_s, a_flags) = (
+        (buf, qb, sb, _), (a_buf, a_q, a_s, a_flags) = (
             self._small if K <= self.SMALL else self._buffers(K)
         )
-        buf, qb, gb, sb, flags = arrays
         qb[:K] = q
-        gb[:] = g
+        self._g[self.free] = x
+        a_W, a_free, a_G, a_d, a_g = self._fixed
         cold = self._cold
         if not cold:
             buf[: K * n_x] = _pose_start(self.model, q, self.form).reshape(-1)
         if scale is not None:
             sb[:K] = scale
-        e_x = K * n_x
-        status = pl.fn(pl.ref, K, a_q, a_g, 0, a_buf, cold, a_buf + 8 * e_x, a_flags, threads(K))
+        if shift is not None:
+            self._d[:] = shift
+        a_dq = a_buf + 8 * K * n_x
+        status = pl.fn(pl.ref, K, a_q, a_g, 0, a_buf, cold, a_dq, a_flags, threads(K))
         if not status:
-            a_W, a_free, n, a_G = self._fixed
-            a_H = a_buf + 8 * (e_x + 2 * K * n_q)
-            s_ = None if scale is None else a_s
-            d_ = None
-            if shift is not None:
-                self._d[:], d_ = shift, self._a_d
-            a_dq = a_buf + 8 * e_x
-            status = _library().gram(K, n_q, n_g, a_H, a_dq, a_W, a_free, n, s_, d_, a_G)
-        if status:
+            a_H = a_dq + 16 * K * n_q
+            status = _library().gram(
+                K,
+                n_q,
+                n_g,
+                a_H,
+                a_dq,
+                a_flags + 8 * K,  # the call's (3, K) flags: whether both converged
+                a_W,
+                a_free,
+                len(self.free),
+                None if scale is None else a_s,
+                None if shift is None else a_d,
+                a_G,
+            )
+        if status < 0:
             raise MemoryError("the compiled kernel could not allocate its workspace")
-        return self._G.copy(), flags[K : 2 * K] != 0  # the call's (3, K) flags, flat
+        return None if status else self._G.copy()
 
 
 class Dense:
@@ -686,15 +704,17 @@ class Dense:
     call), for one size n, on a workspace made once: the arguments are copied in (c, T and
     the prior only when they are other arrays than last time) and the outputs are views
     into it, overwritten by the next call (measured: 9.9 us a call with the arrays' own
-    addresses taken, 24 us in numpy and LAPACK). Not to be shared between threads."""
+    addresses taken, 24 us in numpy and LAPACK). Also the summary's terms at x, ``quad`` =
+    (u'Lambda u, u'eta) for u = x - g_lin: its chi2 f - 2 u'eta + u'Lambda u and distance
+    from g_lin. Not to be shared between threads."""
 
     def __init__(self, n: int):
         self.n = n
-        ws = np.empty(5 * n * n + 6 * n)
-        cut = np.cumsum([0, n * n, n, n, n, n * n, n * n, n, n, n * n, n])
+        ws = np.empty(5 * n * n + 6 * n + 2)
+        cut = np.cumsum([0, n * n, n, n, n, n * n, n * n, n, n, n * n, n, 2])
         parts = [ws[a:b] for a, b in zip(cut[:-1], cut[1:], strict=True)]
         self._Lam, self._eta, self._g_lin, self._c, self._T, self._A_p, self._b_p = parts[:7]
-        self.x, F, self.std = parts[7:]
+        self.x, F, self.std, self.quad = parts[7:]
         self.F = F.reshape(n, n)
         self._addresses = [_address(a) for a in parts]
         self._coordinates: tuple = ()

@@ -68,6 +68,7 @@ class _Segment:
     eta: np.ndarray | None = None
     f: float = 0.0
     factor_index: int | None = None
+    version: int = 0  # counts the changes of the summary (what a cached term at it is of)
 
 
 class OnlineCalibrator:
@@ -140,6 +141,7 @@ class OnlineCalibrator:
         # was: the covariance's factor F = T R^-1 (covariance F F'); None where iSAM2 holds it
         self._F: np.ndarray | None = None
         self._std: np.ndarray | None = None  # the diagonal of F F', square-rooted
+        self._quad: tuple | None = None  # the dense solve's terms (see _terms)
         self._prior_y: tuple[np.ndarray, np.ndarray] | None = None  # the prior, in y
         self.history: list[dict] = []
         self.relinearizations = 0
@@ -178,19 +180,25 @@ class OnlineCalibrator:
     def _key(self, j: int) -> int:
         return gtsam.symbol("g", j)
 
-    def _compiled(self) -> bool:
-        """Whether the compiled kernel runs the evaluations (``kernel.use_compiled``, asked
-        again only when REDCAL_KERNEL changes), with the problem's ``kernel.Gram`` made once
-        (noise model and form do not change)."""
+    def _choose_kernel(self) -> None:
+        """Ask ``kernel.use_compiled`` again where REDCAL_KERNEL changed (at every update
+        and ``finalize``; reading the environment once costs about 1 us), with the
+        problem's ``kernel.Gram`` and ``kernel.Dense`` made once (noise model and form do not
+        change)."""
         env = os.environ.get("REDCAL_KERNEL")
         if self._use is None or self._use[0] != env:
             use = compiled_kernel.use_compiled(self.model, self.kernel)
             if use and self._gram is None:
                 p = self.problem
                 pl = compiled_kernel.plan(p.model, p.Sigma_as, p.form, p.M_c, True)
-                self._gram = compiled_kernel.Gram(p.model, pl, p.form, self.W, self._free)
+                self._gram = compiled_kernel.Gram(p.model, pl, p.form, self.W, self._free, self._g0)
                 self._solve = compiled_kernel.Dense(len(self._free))
             self._use = (env, use)
+
+    def _compiled(self) -> bool:
+        """Whether the compiled kernel runs the evaluations (as last chosen)."""
+        if self._use is None:
+            self._choose_kernel()
         return self._use[1]
 
     def _evaluate(self, q: np.ndarray, g: np.ndarray):
@@ -208,24 +216,23 @@ class OnlineCalibrator:
         parameters x (vectorised; eq. 20's H on the free columns, eq. 16's Delta_q): J'J,
         J'e and e'e at once. ``shift`` d: the rows [J | e + J d] instead, shifted to first
         order to x + d (a summary's linearisation point). The compiled kernel forms G
-        itself (``kernel.Gram``)."""
-        q, g = self._q[rows], self._g(x)
+        itself (``kernel.Gram``); where it cannot (a pose that did not converge, a row that
+        is not finite), the poses' rows say which."""
+        q = self._q[rows]
         scale = np.sqrt(self._w[rows]) if self._weighted else None
         if self._compiled():
-            G, converged = self._gram(q, g, scale, shift)
-        else:
-            delta_q, H, converged = self._evaluate(q, g)
-            M = self._rows(delta_q, H, scale, shift).reshape(-1, len(self._free) + 1)
-            G = M.T @ M
+            G = self._gram(q, x, scale, shift)
+            if G is not None:
+                return G
+        delta_q, H, converged = self._evaluate(q, self._g(x))
         if not converged.all():
             bad = [self.ids[k] for k in np.arange(self._n)[rows][~converged]]
             raise CalibrationError(f"transforms did not converge at poses {', '.join(bad)}")
-        d = G.diagonal()
-        if math.isfinite(float(d.sum())) or np.isfinite(d).all():  # the usual case
-            return G
-        delta_q, H, _ = self._evaluate(q, g)  # which poses: their rows
         with np.errstate(over="ignore", invalid="ignore"):
             M = self._rows(delta_q, H, scale, shift)
+            if math.isfinite(float(np.vdot(M, M))):  # the usual case (one BLAS dot product)
+                M = M.reshape(-1, len(self._free) + 1)
+                return M.T @ M
             finite = np.isfinite(np.einsum("kij,kij->k", M, M))
         poses = np.arange(self._n)[rows]
         bad = [self.ids[k] for k in poses[~finite]] or [self.ids[k] for k in poses]
@@ -294,6 +301,7 @@ class OnlineCalibrator:
         summary is empty (it is then linearised there), else shifted to its g_lin (``shift``
         g_lin - x: e + J (g_lin - x), to first order): Lambda += J'J, eta -= J'e, f += e'e."""
         n = len(self._free)
+        seg.version += 1
         if seg.Lam is None:
             seg.g_lin = x.copy()
             seg.Lam, seg.eta, seg.f = G[:n, :n].copy(), -G[:n, n], float(G[n, n])
@@ -466,7 +474,9 @@ class OnlineCalibrator:
             d = self._solve
             if not d(seg.Lam, seg.eta, seg.g_lin, self._c, T, self._prior_y):
                 return False
-            self._est, self._F, self._std = {seg.key: d.x.copy()}, d.F, d.std
+            x = d.x.copy()
+            self._est, self._F, self._std = {seg.key: x}, d.F, d.std
+            self._quad = (seg, seg.version, x, *d.quad.tolist())
             return True
         A = T.T @ seg.Lam @ T
         b = T.T @ (seg.Lam @ (seg.g_lin - self._c) + seg.eta)
@@ -485,12 +495,20 @@ class OnlineCalibrator:
     def _current(self) -> dict[int, np.ndarray]:
         return self._est
 
+    def _terms(self, seg: _Segment, x: np.ndarray) -> tuple[float, float]:
+        """The summary's (u'Lambda u, u'eta) at x, u = x - g_lin: as the dense solve left
+        them for this summary and estimate (``kernel.Dense``), else computed."""
+        c = self._quad
+        if c is not None and c[0] is seg and c[1] == seg.version and c[2] is x:
+            return c[3], c[4]
+        u = x - seg.g_lin
+        return float(u @ seg.Lam @ u), float(u @ seg.eta)
+
     def _moved(self, seg: _Segment, x: np.ndarray) -> float:
         """Distance of x from the summary's linearisation point, in predicted std per free
         parameter (the Mahalanobis distance over sqrt(n)). Adding poses moves the estimate by
         about sqrt(added / K) of this, so re-linearising at 1 happens each time K doubles."""
-        d = x - seg.g_lin
-        return math.sqrt(max(float(d @ seg.Lam @ d), 0.0) / len(d))
+        return math.sqrt(max(self._terms(seg, x)[0], 0.0) / len(x))
 
     def _settle(self, max_passes: int = 1, tol: float | None = None, force: bool = False) -> None:
         """Re-linearise the segments that moved more than ``tol`` (default: the threshold)
@@ -529,6 +547,7 @@ class OnlineCalibrator:
         """Add one pose (q of shape (n_q,)) or a few (k, n_q); returns the new state.
         ``weights``: known per-pose weights, as for ``Calibrator.fit`` (a measurement's ``w``
         column: pose k's reading covariance is Sigma_as / w_k)."""
+        self._choose_kernel()
         q = np.asarray(q, float)
         if q.ndim == 1:
             q = q[None]
@@ -598,8 +617,8 @@ class OnlineCalibrator:
         for seg in self.segments:
             if seg.Lam is None:
                 continue
-            d = est.get(seg.key, self._x0) - seg.g_lin
-            total += seg.f + float(d @ (seg.Lam @ d - 2.0 * seg.eta))
+            uLu, ue = self._terms(seg, est.get(seg.key, self._x0))
+            total += seg.f + uLu - 2.0 * ue
         return total
 
     def _new_segment(self) -> None:
@@ -681,6 +700,7 @@ class OnlineCalibrator:
             raise CalibrationError(
                 f"{len(self.q)} poses do not identify the free parameters; fix some or give a prior"
             )
+        self._choose_kernel()
         self._settle(max_passes=max_passes, tol=1e-9, force=True)
         # once more at the converged estimate: the summaries (hence the covariance) are then
         # those of that estimate alone, whatever way the stream took (restarts included)

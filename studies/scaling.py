@@ -123,6 +123,9 @@ URDF_ROBOT = ("panda_description/urdf/panda.urdf", "panda_link0", "panda_hand_tc
 BUDGET = 15.0  # seconds of repeats per case before the median is taken
 ONLINE_UPDATES = 2000  # single-pose updates timed after the first K: > 1 s, so the default
 # checkpoint policy (at most every ~1 s) writes the state during them
+ONLINE_BLOCK = 50  # updates in a row on one kernel: a numpy update's millisecond of other
+# code between two compiled ones evicts their code and data from the caches (measured: 0.12
+# ms a compiled update when the kernels alternated pose by pose, 0.10 in a stream of its own)
 
 
 def _time(fn: Callable[[], object], repeats: int, budget: float = BUDGET):
@@ -350,21 +353,21 @@ def bench_joint(data: Data, K: int, repeats: int, solver, batch: dict) -> dict:
 
 
 def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
-    """Single-pose updates after K poses streamed one at a time (untimed, compiled kernel
-    where it can be had), then ONLINE_UPDATES more, timed, alternating the kernels of
-    ``_kernels`` pose by pose (REDCAL_KERNEL; one calibrator: both kernels give the same
-    state, and see the same load and the same K). Each update is timed with the estimate
-    and its std it returns; with ``checkpoint``, the state is written as ``redcal online
-    --state`` does by default on a fast stream (Checkpoints: at most every ~1 s and at most
-    1/20 of the time), and that write is part of the update's time. The row is the
-    compiled kernel's (numpy's where it cannot be had): median, p90, mean, max, with both
-    kernels' medians and p90 and the ratio (``*_us_per_pose``: us per one-pose update).
-    Also the parts of an update, timed on their own: the pose's linearisation as the update
-    calls the kernel (forward transform, Delta_q, H; ``linearise_numpy``: ``redundancy`` on
-    the numpy kernel), the dense solve of the estimate and its covariance that an update
-    without drift makes (``dense``), one iSAM2 update (a summary swap plus the estimate read:
-    what a re-linearisation, or an update with drift, costs), iSAM2's marginal covariance,
-    and one state write."""
+    """Single-pose updates after K poses streamed one at a time (untimed, compiled kernel where it
+    can be had), then ONLINE_UPDATES more, timed, alternating the kernels of ``_kernels`` every
+    ONLINE_BLOCK poses (REDCAL_KERNEL; one calibrator: both kernels give the same state, and see
+    the same load and about the same K). Each update is timed with the estimate and its std it
+    returns; with ``checkpoint``, the state is written as ``redcal online --state`` does by
+    default on a fast stream (Checkpoints: at most every ~1 s and at most 1/20 of the time), and
+    that write is part of the update's time. The row is the compiled kernel's (numpy's where it
+    cannot be had): median, p90, mean, max, with both kernels' medians and p90 and the ratio
+    (``*_us_per_pose``: us per one-pose update). Also the parts of an update, timed on their
+    own: the pose's linearisation as the update calls the kernel (forward transform, Delta_q, H
+    and its normal equations; ``linearise_numpy``: ``redundancy`` on the numpy kernel), the
+    dense solve of the estimate and its covariance that an update without drift makes
+    (``dense``), one iSAM2 update (a summary swap plus the estimate read: what a re-
+    linearisation, or an update with drift, costs), iSAM2's marginal covariance, and one state
+    write."""
     import tempfile
 
     try:
@@ -388,7 +391,7 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
             state = Path(tmp) / "state.npz"
             writes = 0
             for i in range(ONLINE_UPDATES):
-                k = kernels[i % len(kernels)]
+                k = kernels[(i // ONLINE_BLOCK) % len(kernels)]
                 os.environ["REDCAL_KERNEL"] = k
                 t = time.perf_counter()
                 oc.update(data.q[K + i])
@@ -414,11 +417,11 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
     seg = oc.segments[-1]
     x = oc.estimate
     one = data.q[K : K + 50]
-    parts = dict(
-        linearise=lambda i: oc._evaluate(one[i : i + 1], x),  # as the update calls the kernel
-        linearise_numpy=lambda i: redundancy(
-            data.model, one[i : i + 1], x, data.Sigma, kernel="numpy"
-        ),
+    x_free = oc.estimate_free
+    numpy = lambda i: redundancy(data.model, one[i : i + 1], x, data.Sigma, kernel="numpy")  # noqa: E731
+    parts = dict(  # linearise: as the update calls the kernel (its normal equations)
+        linearise=(lambda i: oc._gram(one[i : i + 1], x_free)) if oc._compiled() else numpy,
+        linearise_numpy=numpy,
         isam2=lambda i: oc._swap(seg),
         covariance=lambda i: oc.covariance(),  # iSAM2's marginal: right after a swap
         dense=lambda i: oc._dense(),  # last: it leaves the dense covariance in place

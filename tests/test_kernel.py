@@ -475,9 +475,12 @@ def test_the_kernels_normal_equations_equal_numpys(name, form):
     rng = np.random.default_rng(6)
     free = np.sort(rng.choice(m.n_g, size=min(m.n_g - 1, 12), replace=False))
     pl = kernel.plan(m, S, form, None, True)
-    gram = kernel.Gram(m, pl, form, whitener(S, "Sigma_as"), free)
     g = m.nominal + 0.1 * m.tolerances * rng.standard_normal(m.n_g)
-    q = q[redundancy(m, q, g, S, form, kernel="numpy").converged]  # G is of converged poses
+    gram = kernel.Gram(m, pl, form, whitener(S, "Sigma_as"), free, g)
+    converged = redundancy(m, q, g, S, form, kernel="numpy").converged
+    if not converged.all():  # G is of converged poses: None otherwise
+        assert gram(q, g[free]) is None
+    q = q[converged]
     assert len(q) >= kernel.Gram.SMALL + 8
     for K in (1, 3, kernel.Gram.SMALL + 8, 1, 2):
         rows = q[:K]
@@ -486,10 +489,9 @@ def test_the_kernels_normal_equations_equal_numpys(name, form):
             0.1 * m.tolerances[free] * rng.standard_normal(len(free)),
         )
         for scale, shift in ((None, None), shifted):
-            G, ok = gram(rows, g, scale, shift)
+            G = gram(rows, g[free], scale, shift)
             G0, ok0 = _gram_numpy(m, rows, g, S, form, free, scale, shift)
-            np.testing.assert_array_equal(ok, ok0)
-            assert ok.all()
+            assert G is not None and ok0.all()
             np.testing.assert_allclose(G, G.T, rtol=0, atol=0)
             d = np.sqrt(np.outer(np.diag(G0), np.diag(G0)))
             assert (np.abs(G - G0) / d).max() < 1e-10
@@ -521,8 +523,10 @@ def test_the_kernels_dense_solve_equals_lapacks():
         np.testing.assert_allclose(dense.x, x, rtol=1e-9, atol=1e-12 * np.abs(x).max())
         np.testing.assert_allclose(dense.F @ dense.F.T, C, rtol=1e-8, atol=1e-12 * abs(C).max())
         np.testing.assert_allclose(dense.std, np.sqrt(np.diag(C)), rtol=1e-9)
-    last = dense.x.copy(), dense.F.copy()
+        u = dense.x - g_lin
+        np.testing.assert_allclose(dense.quad, [u @ Lam @ u, u @ eta], rtol=1e-9)
+    last = dense.x.copy(), dense.F.copy(), dense.quad.copy()
     bad = -np.eye(n)
     assert not dense(bad, eta, g_lin, c, T, None)
-    np.testing.assert_array_equal(dense.x, last[0])
-    np.testing.assert_array_equal(dense.F, last[1])
+    for a, b in zip((dense.x, dense.F, dense.quad), last, strict=True):
+        np.testing.assert_array_equal(a, b)
