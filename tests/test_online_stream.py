@@ -174,8 +174,12 @@ def test_killed_raster_stream_resumes_to_the_uninterrupted_result(tmp_path):
     q = frame[list(m.reading_names)].to_numpy()
     ref = reference(m, S, q, frame["pose"].astype(str).tolist())
     # the raster's correlated parameters (equilibrated condition ~1e10) raise the rounding floor
-    # of two paths to one estimate: 1.2e-9 relative was seen against the random stream's 2-7e-10
-    kill_and_resume(lines, ref, tmp_path, seed=1, floor=5.0)
+    # of two paths to one estimate: the information's rounding (eps of its largest entries)
+    # moves its weakest direction's variance by up to eps times the condition number. In
+    # process, resumed at 10 random poses of these 2000, the std were up to 3.8e-9 apart
+    # before the update's solve was compiled and 4.1e-9 after (medians 1.6e-9, 8e-10),
+    # against the random stream's 2-7e-10; 6.0e-9 was seen here once in five runs
+    kill_and_resume(lines, ref, tmp_path, seed=1, floor=20.0)
 
 
 def test_first_estimate_before_the_input_ends(stream):
