@@ -13,12 +13,13 @@ import numpy as np
 import pytest
 import sympy as sp
 from redcal.estimation import _kernel, kernel
-from redcal.estimation.errors import InputError
+from redcal.estimation.errors import CalibrationError, InputError
 from redcal.estimation.factors import PoseEvaluator
 from redcal.estimation.identifiability import sensor_subset, subset_covariance
 from redcal.estimation.linalg import whitener
 from redcal.estimation.mechanism import Mechanism
 from redcal.estimation.mechanisms import BUILTIN, get
+from redcal.estimation.online import OnlineCalibrator
 from redcal.estimation.redundancy import redundancy
 from redcal.estimation.simulate import random_settings, simulate, true_readings
 from redcal.estimation.transforms import reading_covariance
@@ -530,3 +531,47 @@ def test_the_kernels_dense_solve_equals_lapacks():
     assert not dense(bad, eta, g_lin, c, T, None)
     for a, b in zip((dense.x, dense.F, dense.quad), last, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", ["hexapod", "ur5dh", "panda"])
+def test_an_online_stream_is_the_same_on_both_kernels(name):
+    """OnlineCalibrator one pose at a time (weights, a prior, re-linearisations) on the
+    compiled kernel (kernel.Gram and kernel.Dense) and on numpy: the same updates report
+    the same estimate, std and chi2, and finalize to the same result."""
+    if name == "panda":
+        m = _arm("panda", "joint_offset", [[0.01, 0.02, 0.08], [-0.05, 0.0, 0.1]])
+        S = reading_covariance(m, 1e-4, 1e-4)
+    else:
+        m = get(name)
+        S = reading_covariance(m, m.scenario["sigma_a"], m.scenario["sigma_s"])
+    rng = np.random.default_rng(9)
+    g = m.nominal + 0.3 * m.tolerances * rng.standard_normal(m.n_g)  # as the prior says
+    q = simulate(m, random_settings(m, 120, seed=3), g, S, seed=4)
+    w = rng.uniform(0.5, 2.0, len(q))
+    runs = {}
+    for k in ("numpy", "compiled"):
+        oc = OnlineCalibrator(m, Sigma_as=S, prior="tolerances", kernel=k)
+        for i in range(len(q)):
+            try:
+                oc.update(q[i], weights=[w[i]])
+            except CalibrationError:  # a pose the transforms do not fit: refused on both
+                pass
+        runs[k] = oc, oc.finalize()
+    (a, ra), (b, rb) = runs["numpy"], runs["compiled"]
+    assert [h["n"] for h in a.history] == [h["n"] for h in b.history]
+    assert a.relinearizations == b.relinearizations
+    done = [i for i, h in enumerate(a.history) if h["std"] is not None]
+    assert len(done) > len(a.history) // 2
+    for i in done:
+        ha, hb = a.history[i], b.history[i]
+        std = np.array(ha["std"])
+        # the first few poses move the estimate far from the prior's mean, in passes that stop
+        # at the transforms' floor (measured: 2-5e-5 std apart at 3-4 poses of ur5dh, 1e-11
+        # from the 11th on)
+        tol = 1e-6 if ha["n"] >= 10 else 1e-3
+        assert np.abs((np.array(hb["estimate"]) - ha["estimate"]) / std).max() < tol
+        np.testing.assert_allclose(hb["std"], std, rtol=tol)
+        assert abs(hb["chi2"] - ha["chi2"]) <= tol * max(1.0, ha["chi2"])
+    bse = ra.bse.to_numpy()
+    assert np.abs((rb.g - ra.g)[ra.free] / bse).max() < 1e-6
+    np.testing.assert_allclose(rb.bse.to_numpy(), bse, rtol=1e-6)
