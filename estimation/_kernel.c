@@ -16,6 +16,10 @@
  * contiguous inner loops, stays a run-time size everywhere. Many poses are shared among
  * threads (rc_redundancy's ``threads``), each pose computed as in one thread.
  *
+ * Also an online update's small dense steps (rc_gram: the normal equations of poses' whitened
+ * rows; rc_dense: the estimate and covariance of one summary), whose dozen numpy calls cost
+ * more than the pose's kernel call.
+ *
  * Matrices are row-major; every inner loop runs over contiguous columns. Loaded by ctypes;
  * the Python module object only lets setuptools build and install the shared library. */
 #include <Python.h>

@@ -1,5 +1,7 @@
 """Online calibration with iSAM2: poses one at a time (or in small batches), the estimate
-and its marginal covariance after every update, at a cost that does not grow with K.
+and its marginal covariance after every update, at a cost that does not grow with K (with
+drift it grows with the number of segments: every update reads and checks each segment's
+estimate; measured about 0.3 ms a pose with 6 segments, 0.5-0.6 ms with 24).
 
 Design (see architecture.md, "iSAM2 with a single shared variable"): with one shared
 variable g, plain iSAM2 re-linearises every pose factor on every update (O(K)). Instead,
@@ -13,7 +15,9 @@ pass; rare, since the std shrinks as the poses accumulate). ``finalize()`` re-li
 until convergence, which reproduces the batch estimate. Without drift (one segment, one
 variable) an update solves the same linear factors densely instead of in iSAM2
 (``_dense``: the estimate and its covariance from one Cholesky of the free parameters'
-information); iSAM2's summary factor is brought up to date at the next swap or rebuild.
+information); iSAM2's summary factor is brought up to date at the next swap or rebuild. On
+the compiled kernel a pose's normal equations (``kernel.Gram``) and the dense solve
+(``kernel.Dense``) are one C call each.
 
 Slow drift of g (thermal): with ``drift`` set, a new segment starts every
 ``segment_poses`` poses (or ``segment_seconds`` of the ``t`` column), linked to the
