@@ -231,3 +231,24 @@ def test_weights_of_one_are_no_weights(tetra):
     two = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S).replay(q, weights=w)
     assert np.abs(two.estimate - plain.estimate).max() > 1e-9
     np.testing.assert_array_equal(two.weights, w)
+
+
+@pytest.mark.parametrize("kernel", ["numpy", "compiled"])
+def test_a_pose_the_transforms_do_not_fit_is_named_and_not_kept(tetra, kernel):
+    """A reading whose transforms do not converge (ten times a real one) in a batch of
+    three, before and after the estimate starts: the error names the batch and the pose,
+    and the calibrator goes on as if the batch had never come (the compiled kernel's normal
+    equations report the failure, numpy's rows say which pose)."""
+    g, S, _, _ = scenario(tetra)
+    q = simulate(tetra, random_settings(tetra, 60, seed=5), g, S, seed=25)
+    bad = np.vstack((q[40], 10 * q[41], q[42]))
+    ref = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S, kernel=kernel).replay(q[:40])
+    want = ref.update(q[40], pose_ids=["a"])
+    for n in (2, 40):  # in warm-up (no estimate yet) and once the estimate runs
+        oc = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S, kernel=kernel).replay(q[:n])
+        with pytest.raises(CalibrationError, match=r"pose\(s\) a, b, c not added: .* at poses b$"):
+            oc.update(bad, pose_ids=["a", "b", "c"])
+        assert len(oc.ids) == n and not oc.has("a")
+        rec = oc.replay(q[n:40]).update(q[40], pose_ids=["a"])
+        np.testing.assert_allclose(rec["estimate"], want["estimate"], rtol=1e-12)
+        np.testing.assert_allclose(rec["std"], want["std"], rtol=1e-12)
