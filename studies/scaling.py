@@ -38,11 +38,15 @@ pass a time budget), after a warm-up that compiles the model:
 - ``joint_gtsam`` / ``joint_scipy``: the full joint problem (redcal.estimation.checks.joint),
   seconds, and the largest difference of its estimate from the batch estimate, in predicted std;
 - ``online``: one single-pose OnlineCalibrator.update after K poses streamed one at a time,
-  ms (median and p90 over the updates, the kernels alternated pose by pose: both side by
-  side with their ratio; the occasional re-linearisation of the summary is in the mean),
-  with the state written at the command line's default rate (``online_nockpt``: without),
-  and the parts of an update timed alone (linearisation of the pose, iSAM2 update,
-  covariance, one state write);
+  ms (median and p90 over the updates, the kernels alternated in blocks of ONLINE_BLOCK
+  updates: both side by side with their ratio; the occasional re-linearisation of the
+  summary is in the mean), with the state written at the command line's default rate
+  (``online_nockpt``: without), and the parts of an update timed alone (linearisation of
+  the pose, dense solve, iSAM2 update, covariance, one state write);
+- ``online_drift``: the same with drift (DRIFT_STD mm a segment of DRIFT_SEGMENT poses, no
+  state written, DRIFT_UPDATES updates timed), K poses first: every update goes through
+  iSAM2, at a cost that grows with the segments (``segments``: their number at the first and
+  the last timed update);
 - ``stream``: K lines end to end through ``redcal online - --jsonl --state``, poses/s.
 
 The URDF case (``bench_urdf``): the Panda of example-robot-data (``pip install -e '.[test]'``;
@@ -98,6 +102,7 @@ SIZES = {
         batch_block=[10_000, 100_000],
         online=[100, 1_000, 10_000, 100_000],
         online_nockpt=[100, 1_000, 10_000, 100_000],
+        online_drift=[600, 2_400],
         stream=[10_000],
         joint_gtsam=[100, 300, 1_000, 2_000],
         joint_scipy=[100, 300, 1_000, 2_000],
@@ -112,6 +117,7 @@ SIZES = {
         batch_block=[10_000],
         online=[100, 1_000, 10_000],
         online_nockpt=[100, 1_000, 10_000],
+        online_drift=[600],
         stream=[2_000],
         joint_gtsam=[100, 1_000],
         joint_scipy=[100, 1_000],
@@ -123,6 +129,7 @@ URDF_ROBOT = ("panda_description/urdf/panda.urdf", "panda_link0", "panda_hand_tc
 BUDGET = 15.0  # seconds of repeats per case before the median is taken
 ONLINE_UPDATES = 2000  # single-pose updates timed after the first K: > 1 s, so the default
 # checkpoint policy (at most every ~1 s) writes the state during them
+DRIFT_STD, DRIFT_SEGMENT, DRIFT_UPDATES = 2e-3, 100, 200  # online_drift: K / 100 segments
 ONLINE_BLOCK = 50  # updates in a row on one kernel: a numpy update's millisecond of other
 # code between two compiled ones evicts their code and data from the caches (measured: 0.12
 # ms a compiled update when the kernels alternated pose by pose, 0.10 in a stream of its own)
@@ -352,7 +359,7 @@ def bench_joint(data: Data, K: int, repeats: int, solver, batch: dict) -> dict:
     return row
 
 
-def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
+def bench_online(data: Data, K: int, checkpoint: bool = True, drift: bool = False) -> dict | None:
     """Single-pose updates after K poses streamed one at a time (untimed, compiled kernel where it
     can be had), then ONLINE_UPDATES more, timed, alternating the kernels of ``_kernels`` every
     ONLINE_BLOCK poses (REDCAL_KERNEL; one calibrator: both kernels give the same state, and see
@@ -367,7 +374,7 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
     dense solve of the estimate and its covariance that an update without drift makes
     (``dense``), one iSAM2 update (a summary swap plus the estimate read: what a re-
     linearisation, or an update with drift, costs), iSAM2's marginal covariance, and one state
-    write."""
+    write. ``drift``: the ``online_drift`` row (DRIFT_*; no dense solve among the parts)."""
     import tempfile
 
     try:
@@ -377,7 +384,9 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
         return None
     kernels = _kernels(data.model)
     before_env = os.environ.get("REDCAL_KERNEL")
-    oc = OnlineCalibrator(data.model, fix=FIX, Sigma_as=data.Sigma)
+    segments = dict(drift=DRIFT_STD, segment_poses=DRIFT_SEGMENT) if drift else {}
+    updates = DRIFT_UPDATES if drift else ONLINE_UPDATES
+    oc = OnlineCalibrator(data.model, fix=FIX, Sigma_as=data.Sigma, **segments)
     try:
         os.environ["REDCAL_KERNEL"] = kernels[-1]
         t0 = time.perf_counter()
@@ -390,7 +399,8 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
         with tempfile.TemporaryDirectory() as tmp:
             state = Path(tmp) / "state.npz"
             writes = 0
-            for i in range(ONLINE_UPDATES):
+            first = len(oc.segments)
+            for i in range(updates):
                 k = kernels[(i // ONLINE_BLOCK) % len(kernels)]
                 os.environ["REDCAL_KERNEL"] = k
                 t = time.perf_counter()
@@ -424,8 +434,9 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
         linearise_numpy=numpy,
         isam2=lambda i: oc._swap(seg),
         covariance=lambda i: oc.covariance(),  # iSAM2's marginal: right after a swap
-        dense=lambda i: oc._dense(),  # last: it leaves the dense covariance in place
     )
+    if not drift:
+        parts["dense"] = lambda i: oc._dense()  # last: it leaves the dense covariance in place
     breakdown = {}
     for name, fn in parts.items():
         ts = []
@@ -450,6 +461,7 @@ def bench_online(data: Data, K: int, checkpoint: bool = True) -> dict | None:
         checkpoint=checkpoint,
         checkpoints=writes,
         save_ms=1e3 * float(np.median(save_s)),
+        segments=f"{first}-{len(oc.segments)}",
         **breakdown,
     )
     if main == "compiled":
@@ -597,6 +609,8 @@ def run(mode: str = "full", seed: int = 0, repeats: int = 3, log=print, sizes=No
             add("online", K, bench_online(data, K))
         for K in sizes.get("online_nockpt", []):
             add("online_nockpt", K, bench_online(data, K, checkpoint=False))
+        for K in sizes.get("online_drift", []):
+            add("online_drift", K, bench_online(data, K, checkpoint=False, drift=True))
         for K in sizes.get("stream", []):
             add("stream", K, bench_stream(data, K))
         if sizes.get("urdf_H") or sizes.get("urdf_batch"):
@@ -764,6 +778,8 @@ def headline(rows: list[dict]) -> dict:
         out[f"online_nockpt_ms_K{K}"] = _value(rows, "online_nockpt", K, "ms_per_update")
         out[f"online_linearise_ms_K{K}"] = _value(rows, "online", K, "linearise_ms")
         out[f"online_isam2_ms_K{K}"] = _value(rows, "online", K, "isam2_ms")
+    for K in (600, 2_400):
+        out[f"online_drift_ms_K{K}"] = _value(rows, "online_drift", K, "ms_per_update")
     for K in (2_000, 10_000):
         out[f"stream_poses_per_s_K{K}"] = _value(rows, "stream", K, "poses_per_s")
     return out
@@ -779,10 +795,11 @@ def table(summary: dict) -> str:
     ]
     for _, r in frame.iterrows():
         notes = []
-        if r["method"] in ("online", "online_nockpt"):
+        if r["method"] in ("online", "online_nockpt", "online_drift"):
             notes.append(
                 f"{r['ms_per_update']:.2f} ms/update, mean {1e3 * r['mean_s']:.2f}, "
-                f"{int(r['relinearizations'])} relinearisations, {int(r['checkpoints'])} "
+                + (f"segments {r['segments']}, " if r["method"] == "online_drift" else "")
+                + f"{int(r['relinearizations'])} relinearisations, {int(r['checkpoints'])} "
                 f"checkpoints ({r['save_ms']:.1f} ms each); parts: linearise "
                 f"{r['linearise_ms']:.3f} (numpy {r['linearise_numpy_ms']:.3f}), "
                 f"iSAM2 {r['isam2_ms']:.2f}, "

@@ -179,13 +179,18 @@ def test_scaling_study_writes_its_outputs(tmp_path):
 
     from redcal.studies import scaling
 
-    sizes = dict(H=[30], batch=[30], joint_gtsam=[30], joint_scipy=[30], online=[30])
+    sizes = dict(
+        H=[30], batch=[30], joint_gtsam=[30], joint_scipy=[30], online=[30], online_drift=[30]
+    )
     summary = scaling.run(sizes=sizes, repeats=1, log=lambda *a, **k: None)
     rows = {r["method"]: r for r in summary["rows"]}
     assert set(rows) == set(sizes)
     assert all(r["median_s"] > 0 and r["K"] == 30 for r in rows.values())
     for method in ("joint_gtsam", "joint_scipy"):
         assert rows[method]["vs_batch_std"] < 1e-4
+    # with drift, a new segment each DRIFT_SEGMENT poses: 30 + DRIFT_UPDATES poses in all
+    n = 1 + (30 + scaling.DRIFT_UPDATES - 1) // scaling.DRIFT_SEGMENT
+    assert rows["online_drift"]["segments"] == f"1-{n}"
     scaling.write_outputs(summary, tmp_path)
     saved = json.loads((tmp_path / "scaling.json").read_text())
     assert [r["method"] for r in saved["rows"]] == [r["method"] for r in summary["rows"]]
