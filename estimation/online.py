@@ -63,16 +63,47 @@ STATE_VERSION = 1  # bump when the layout changes; newer states are refused
 
 @dataclass
 class _Segment:
-    """The poses of one time segment and its summary factor."""
+    """The poses of one time segment (its summary: row ``index`` of ``_Summaries``)."""
 
-    key: int
+    index: int
     rows: list[int] = field(default_factory=list)
-    g_lin: np.ndarray | None = None  # linearisation point of the summary (free part)
-    Lam: np.ndarray | None = None
-    eta: np.ndarray | None = None
-    f: float = 0.0
     factor_index: int | None = None
-    version: int = 0  # counts the changes of the summary (what a cached term at it is of)
+
+    @property
+    def key(self) -> int:
+        return gtsam.symbol("g", self.index)
+
+
+class _Summaries:
+    """Every segment's summary factor, stacked: row j holds segment j's Lambda, eta and f at
+    its linearisation point g_lin (free parameters), ``has[j]`` whether it holds poses yet.
+    What is read of every segment at once (the distances from their linearisation points,
+    the chi-square, a saved state) is then one product over the rows, not small products
+    segment by segment, which made an update with drift cost more with each segment."""
+
+    def __init__(self, n: int):
+        self.n, self.size, self.version = n, 0, 0  # version: counts changes (caches' key)
+        self.g_lin, self.Lam, self.eta = np.zeros((4, n)), np.zeros((4, n, n)), np.zeros((4, n))
+        self.f, self.has = np.zeros(4), np.zeros(4, bool)
+
+    def add_segment(self) -> None:
+        if self.size == len(self.f):  # capacity doubled: amortised O(1) a segment
+            for name in ("g_lin", "Lam", "eta", "f", "has"):
+                a = getattr(self, name)
+                setattr(self, name, np.concatenate((a, np.zeros_like(a))))
+        self.size += 1
+
+    def held(self) -> np.ndarray:
+        """Indices of the segments holding poses."""
+        return np.flatnonzero(self.has[: self.size])
+
+    def terms(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(j, u'Lambda u, u'eta) of the segments j holding poses, u = X[j] - g_lin[j]: the
+        summary's quadratic model f - 2 u'eta + u'Lambda u at estimates X (S, n)."""
+        j = self.held()
+        U = X[j] - self.g_lin[j]
+        LU = np.matmul(self.Lam[j], U[:, :, None])[:, :, 0]
+        return j, np.einsum("si,si->s", U, LU), np.einsum("si,si->s", U, self.eta[j])
 
 
 class OnlineCalibrator:
@@ -140,12 +171,14 @@ class OnlineCalibrator:
         self.t: list[float] = []
         self.segments: list[_Segment] = []
         self.isam: gtsam.ISAM2 | None = None
-        self._est: dict[int, np.ndarray] = {}  # the estimate after the last update
+        self._sum = _Summaries(len(self.free))
+        # the estimate after the last update, a row per segment; None before iSAM2 starts
+        self._X: np.ndarray | None = None
         # where the estimate was solved densely (_dense), iSAM2's summary factor left as it
         # was: the covariance's factor F = T R^-1 (covariance F F'); None where iSAM2 holds it
         self._F: np.ndarray | None = None
         self._std: np.ndarray | None = None  # the diagonal of F F', square-rooted
-        self._quad: tuple | None = None  # the dense solve's terms (see _terms)
+        self._quad: tuple | None = None  # (version, estimate, _terms) last computed
         self._prior_y: tuple[np.ndarray, np.ndarray] | None = None  # the prior, in y
         self.history: list[dict] = []
         self.relinearizations = 0
@@ -180,9 +213,6 @@ class OnlineCalibrator:
         self._w[self._n : self._n + len(q)] = 1.0 if w is None else w
         self._weighted = self._weighted or (w is not None and bool(np.any(w != 1.0)))
         self._n += len(q)
-
-    def _key(self, j: int) -> int:
-        return gtsam.symbol("g", j)
 
     def _choose_kernel(self) -> None:
         """Ask ``kernel.use_compiled`` again where REDCAL_KERNEL changed (at every update
@@ -297,22 +327,24 @@ class OnlineCalibrator:
 
     def _summarise(self, seg: _Segment, x: np.ndarray) -> None:
         """Rebuild a segment's summary from its stored readings, linearised at x."""
-        seg.g_lin, seg.Lam = x.copy(), None
-        self._add_to_summary(seg, self._linearise(np.array(seg.rows), x), x)
+        G = self._linearise(np.array(seg.rows), x)
+        self._sum.has[seg.index] = False
+        self._add_to_summary(seg, G, x)
 
     def _add_to_summary(self, seg: _Segment, G: np.ndarray, x: np.ndarray) -> None:
         """Add poses' G of ``_linearise`` to a segment's summary: linearised at x where the
         summary is empty (it is then linearised there), else shifted to its g_lin (``shift``
         g_lin - x: e + J (g_lin - x), to first order): Lambda += J'J, eta -= J'e, f += e'e."""
-        n = len(self._free)
-        seg.version += 1
-        if seg.Lam is None:
-            seg.g_lin = x.copy()
-            seg.Lam, seg.eta, seg.f = G[:n, :n].copy(), -G[:n, n], float(G[n, n])
+        n, s, j = len(self._free), self._sum, seg.index
+        s.version += 1
+        if not s.has[j]:
+            s.has[j] = True
+            s.g_lin[j], s.Lam[j], s.eta[j], s.f[j] = x, G[:n, :n], -G[:n, n], G[n, n]
             return
-        seg.Lam += G[:n, :n]
-        seg.eta -= G[:n, n]
-        seg.f += float(G[n, n])
+        Lam, eta = s.Lam[j], s.eta[j]  # views, added to in place
+        Lam += G[:n, :n]
+        eta -= G[:n, n]
+        s.f[j] += G[n, n]
 
     # iSAM2's coordinates ----------------------------------------------------------
     def _precondition(self, centre: np.ndarray) -> None:
@@ -367,16 +399,15 @@ class OnlineCalibrator:
         return self._linear_factor({key_a: -A, key_b: A}, np.zeros(len(self.free)))
 
     def _summary_factor(self, seg: _Segment) -> gtsam.LinearContainerFactor:
-        T = self._T
-        hf = gtsam.HessianFactor(seg.key, T.T @ seg.Lam @ T, T.T @ seg.eta, seg.f)
+        T, s, j = self._T, self._sum, seg.index
+        hf = gtsam.HessianFactor(seg.key, T.T @ s.Lam[j] @ T, T.T @ s.eta[j], float(s.f[j]))
         lin = gtsam.Values()
-        lin.insert(seg.key, self._y(seg.g_lin))
+        lin.insert(seg.key, self._y(s.g_lin[j]))
         return gtsam.LinearContainerFactor(hf, lin)
 
     def _information(self) -> np.ndarray:
         """The information on the free parameters of all poses so far, and the prior."""
-        n = len(self.free)
-        info = sum((s.Lam for s in self.segments if s.Lam is not None), np.zeros((n, n)))
+        info = self._sum.Lam[self._sum.held()].sum(axis=0)
         prior = self.problem.prior_information()
         return info if prior is None else info + prior
 
@@ -418,13 +449,9 @@ class OnlineCalibrator:
     def _rebuild(self) -> None:
         """iSAM2 anew from the summaries at the current estimates, in coordinates chosen for
         the information collected by now."""
-        est = self._current()
-        x0 = [est.get(s.key, self._x0) for s in self.segments]
+        x0 = self._estimates()
         self._precondition(x0[-1])
-        self._guarded(
-            lambda: self._build([s for s in self.segments if s.Lam is not None], x0),
-            self._settle,
-        )
+        self._guarded(lambda: self._build(self._held_segments(), x0), self._settle)
 
     def _guarded(self, *steps) -> None:
         """Run iSAM2 steps; where GTSAM still meets an indeterminate system, drop iSAM2 and
@@ -434,7 +461,7 @@ class OnlineCalibrator:
             for step in steps:
                 step()
         except RuntimeError:
-            self.isam, self._est, self._F = None, {}, None
+            self.isam, self._X, self._F = None, None, None
 
     def _swap(self, seg: _Segment) -> None:
         """Replace the segment's summary factor in iSAM2."""
@@ -445,10 +472,11 @@ class OnlineCalibrator:
         seg.factor_index = res.getNewFactorsIndices()[0]
 
     def _isam_update(self, graph, values, remove=()) -> gtsam.ISAM2Result:
-        """One iSAM2 update, then its estimate read once (the only estimate crossing)."""
+        """One iSAM2 update, then its estimate read once (the only estimate crossing), every
+        segment's in one array (extractVectors: the values in key order, g_0, g_1, ...)."""
         res = self.isam.update(graph, values, list(remove))
-        est = self.isam.calculateEstimate()
-        self._est = {s.key: self._x(est.atVector(s.key)) for s in self.segments}
+        Y = gtsam.utilities.extractVectors(self.isam.calculateEstimate(), "g")
+        self._X = self._c + Y @ self._T.T
         self._F = None
         return res
 
@@ -473,17 +501,17 @@ class OnlineCalibrator:
         this one meanwhile. False (nothing changed) where the system is not positive
         definite: the caller swaps in iSAM2, as before. The covariance is kept as its factor
         F = T R^-1 (A = R'R, covariance F F'): an update reads only its diagonal."""
-        seg, T = self.segments[0], self._T
+        s, T = self._sum, self._T
+        Lam, eta, g_lin = s.Lam[0], s.eta[0], s.g_lin[0]
         if self._compiled():  # the same algebra in one call (kernel.Dense)
             d = self._solve
-            if not d(seg.Lam, seg.eta, seg.g_lin, self._c, T, self._prior_y):
+            if not d(Lam, eta, g_lin, self._c, T, self._prior_y):
                 return False
-            x = d.x.copy()
-            self._est, self._F, self._std = {seg.key: x}, d.F, d.std
-            self._quad = (seg, seg.version, x, *d.quad.tolist())
+            self._X, self._F, self._std = d.x[None].copy(), d.F, d.std
+            self._cache_terms(_FIRST, *d.quad.tolist())
             return True
-        A = T.T @ seg.Lam @ T
-        b = T.T @ (seg.Lam @ (seg.g_lin - self._c) + seg.eta)
+        A = T.T @ Lam @ T
+        b = T.T @ (Lam @ (g_lin - self._c) + eta)
         if self._prior_y is not None:
             A, b = A + self._prior_y[0], b + self._prior_y[1]
         lp = linalg.lapack()
@@ -491,28 +519,49 @@ class OnlineCalibrator:
         if info:  # checks and error-state set-up cost 3x the 10 x 10 factorisations)
             return False
         Ri = lp.dtrtri(R)[0]
-        self._est = {seg.key: self._x(Ri @ (b @ Ri))}
+        self._X = self._x(Ri @ (b @ Ri))[None]
         self._F = T @ Ri
         self._std = np.sqrt((self._F * self._F).sum(axis=1))
         return True
 
-    def _current(self) -> dict[int, np.ndarray]:
-        return self._est
+    def _estimate(self, j: int) -> np.ndarray:
+        """Segment j's current estimate (the start x0 before iSAM2 starts)."""
+        return self._x0 if self._X is None else self._X[j]
 
-    def _terms(self, seg: _Segment, x: np.ndarray) -> tuple[float, float]:
-        """The summary's (u'Lambda u, u'eta) at x, u = x - g_lin: as the dense solve left
-        them for this summary and estimate (``kernel.Dense``), else computed."""
+    def _estimates(self) -> np.ndarray:
+        """Every segment's current estimate, (S, n)."""
+        if self._X is None:
+            return np.tile(self._x0, (len(self.segments), 1))
+        return self._X
+
+    def _held_segments(self) -> list[_Segment]:
+        return [self.segments[j] for j in self._sum.held()]
+
+    def _terms(self) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """(j, dist, worst, chi2) of the segments j holding poses, at their current estimates:
+        each one's distance from its summary's linearisation point in predicted std per free
+        parameter (the Mahalanobis distance over sqrt(n); None where one segment holds poses:
+        its distance is the largest), the largest, and the chi-square of the summaries'
+        quadratic models f - 2 u'eta + u'Lambda u (u = x - g_lin). Computed once per estimate
+        and summaries (the dense solve's from its own terms)."""
         c = self._quad
-        if c is not None and c[0] is seg and c[1] == seg.version and c[2] is x:
-            return c[3], c[4]
-        u = x - seg.g_lin
-        return float(u @ seg.Lam @ u), float(u @ seg.eta)
+        if c is None or c[0] != self._sum.version or c[1] is not self._X:
+            self._cache_terms(*self._sum.terms(self._estimates()))
+        return self._quad[2]
 
-    def _moved(self, seg: _Segment, x: np.ndarray) -> float:
-        """Distance of x from the summary's linearisation point, in predicted std per free
-        parameter (the Mahalanobis distance over sqrt(n)). Adding poses moves the estimate by
-        about sqrt(added / K) of this, so re-linearising at 1 happens each time K doubles."""
-        return math.sqrt(max(self._terms(seg, x)[0], 0.0) / len(x))
+    def _cache_terms(self, j: np.ndarray, uLu, ue) -> None:
+        """Keep ``_terms`` from the segments j's u'Lambda u and u'eta: arrays, or floats for
+        the one segment of a dense solve (in floats: a few numpy calls on 1-element arrays
+        cost a tenth of a whole update)."""
+        n, f = len(self.free), self._sum.f
+        if isinstance(uLu, float):
+            worst = math.sqrt(max(uLu, 0.0) / n)
+            terms = (j, None, worst, f.item(j[0]) + uLu - 2.0 * ue)
+        else:
+            dist = np.sqrt(np.maximum(uLu, 0.0) / n)
+            worst = float(dist.max()) if len(j) else 0.0
+            terms = (j, dist, worst, float(f[j].sum() + uLu.sum() - 2.0 * ue.sum()))
+        self._quad = (self._sum.version, self._X, terms)
 
     def _settle(self, max_passes: int = 1, tol: float | None = None, force: bool = False) -> None:
         """Re-linearise the segments that moved more than ``tol`` (default: the threshold)
@@ -524,20 +573,19 @@ class OnlineCalibrator:
         tol = self.relinearize if tol is None else tol
         previous = np.inf
         for k in range(max_passes):
-            est, forced = self._current(), force and k == 0
-            moved, worst = [], 0.0
-            for seg in self.segments:
-                dist = -1.0 if seg.Lam is None else self._moved(seg, est[seg.key])
-                if dist >= 0.0 and (forced or dist > tol):
-                    moved.append(seg)
-                    worst = max(worst, dist)
-            if not moved:
+            X, forced = self._estimates(), force and k == 0
+            # adding poses moves the estimate by about sqrt(added / K) of its distance from
+            # the linearisation point, so re-linearising at 1 happens each time K doubles
+            j, dist, worst, _ = self._terms()
+            if not forced and worst <= tol:
                 break
-            if not forced and worst > 0.5 * previous:
+            moved = j if forced or len(j) == 1 else j[dist > tol]
+            if not len(moved) or (not forced and worst > 0.5 * previous):
                 break
             previous = worst
-            for seg in moved:
-                self._summarise(seg, est[seg.key])
+            for i in moved:
+                seg = self.segments[i]
+                self._summarise(seg, X[i])
                 self._swap(seg)
                 self.relinearizations += 1
 
@@ -577,13 +625,11 @@ class OnlineCalibrator:
         self.ids += ids
         relins = self.relinearizations
         groups = self._assign(start, len(q))
-        current = self._current() if self.isam is not None else {}
         try:
             lin = {}
             for j, rows in groups.items():
-                seg = self.segments[j]
-                x = current.get(seg.key, self._x0)
-                shift = None if seg.Lam is None else seg.g_lin - x
+                x = self._estimate(j)
+                shift = self._sum.g_lin[j] - x if self._sum.has[j] else None
                 lin[j] = (x, self._linearise(rows, x, shift))
         except CalibrationError as exc:  # the poses are not kept
             self._n = start
@@ -617,18 +663,13 @@ class OnlineCalibrator:
     def chi2(self) -> float:
         """Sum of squared whitened residuals of all poses at the current estimate, from the
         summaries (their quadratic model: f - 2 eta.d + d.Lambda.d, d = x - g_lin)."""
-        est, total = self._current(), 0.0
-        for seg in self.segments:
-            if seg.Lam is None:
-                continue
-            uLu, ue = self._terms(seg, est.get(seg.key, self._x0))
-            total += seg.f + uLu - 2.0 * ue
-        return total
+        return self._terms()[3]
 
     def _new_segment(self) -> None:
         j = len(self.segments)
-        start = self._current()[self.segments[-1].key] if self.isam is not None else None
-        self.segments.append(_Segment(self._key(j)))
+        start = self._estimate(j - 1) if self.isam is not None else None
+        self.segments.append(_Segment(j))
+        self._sum.add_segment()
         if self.isam is not None:  # a new variable, linked to the previous one by the random walk
             prev = self.segments[j - 1]
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -680,7 +721,7 @@ class OnlineCalibrator:
         """Current estimate of the free parameters (latest segment)."""
         if self.isam is None:
             return self._x0.copy()
-        return self._current()[self.segments[-1].key]
+        return self._X[-1].copy()
 
     @property
     def estimate(self) -> np.ndarray:
@@ -709,14 +750,16 @@ class OnlineCalibrator:
         # once more at the converged estimate: the summaries (hence the covariance) are then
         # those of that estimate alone, whatever way the stream took (restarts included)
         self._settle(max_passes=1, force=True)
-        est = self._current()
-        x = est[self.segments[-1].key]
+        X = self._X
+        x = X[-1]
         # residuals of every pose at its own segment's estimate; the random-walk links add
         # n_free equations per link, so the dof are those of one g: K r (+ prior) - n_free
         e = np.empty((len(self.q), self.model.n_q))
-        for seg in self.segments:
+        for seg, x_seg in zip(self.segments, X, strict=True):
+            if not seg.rows:  # opened for a pose that was then refused
+                continue
             rows = np.array(seg.rows)
-            delta_q, H, _ = self._evaluate(self._q[rows], self._g(est[seg.key]))
+            delta_q, H, _ = self._evaluate(self._q[rows], self._g(x_seg))
             scale = np.sqrt(self._w[rows]) if self._weighted else None
             e[rows] = self._rows(delta_q, H, scale)[:, :, -1]
         dof = len(self.q) * self.model.redundancy - len(self.free)
@@ -724,11 +767,10 @@ class OnlineCalibrator:
         prior_chi2 = 0.0
         if parts is not None:
             pos, mean, cov = parts
-            d = est[self.segments[0].key][pos] - mean
+            d = X[0][pos] - mean
             prior_chi2, dof = float(d @ np.linalg.solve(cov, d)), dof + len(pos)
-        for a, b in zip(self.segments, self.segments[1:], strict=False):
-            step = est[b.key] - est[a.key]
-            prior_chi2 += float(np.sum((step / self.drift) ** 2))
+        if len(X) > 1:  # the random-walk links' squared steps
+            prior_chi2 += float(np.sum((np.diff(X, axis=0) / self.drift) ** 2))
         return CalibrationResult(
             problem=self.problem,
             g=self._g(x),
@@ -776,13 +818,10 @@ class OnlineCalibrator:
             redcal_version = version("redcal")
         except PackageNotFoundError:
             redcal_version = "source"
-        n = len(self.free)
-        S = len(self.segments)
-        has = np.array([s.Lam is not None for s in self.segments], bool)
+        S, summaries = len(self.segments), self._sum
         seg_of = np.empty(len(self.q), int)
         for j, seg in enumerate(self.segments):
             seg_of[seg.rows] = j
-        est = self._current()
         header = dict(
             format=STATE_FORMAT,
             format_version=STATE_VERSION,
@@ -798,11 +837,6 @@ class OnlineCalibrator:
             extra=extra or {},
         )
 
-        def stack(attr, shape):
-            return np.array(
-                [getattr(s, attr) if s.Lam is not None else np.zeros(shape) for s in self.segments]
-            ).reshape(S, *shape)
-
         arrays = dict(
             header=np.array(json.dumps(header)),
             q=self.q,
@@ -810,12 +844,9 @@ class OnlineCalibrator:
             ids=np.array(self.ids, dtype=str),
             t=np.array(self.t, float),
             segment=seg_of,
-            has=has,
-            g_lin=stack("g_lin", (n,)),
-            Lam=stack("Lam", (n, n)),
-            eta=stack("eta", (n,)),
-            f=np.array([s.f for s in self.segments], float),
-            estimate=np.array([est.get(s.key, self._x0) for s in self.segments]).reshape(S, n),
+            # a segment's summary where it holds poses (zeros where not)
+            **{k: getattr(summaries, k)[:S] for k in ("has", "g_lin", "Lam", "eta", "f")},
+            estimate=self._estimates(),
         )
         with atomic_write(path) as tmp, open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
@@ -868,21 +899,22 @@ class OnlineCalibrator:
         self._seen = set(self.ids)
         self.t = a["t"].tolist()
         self.relinearizations = int(header["relinearizations"])
+        s = self._sum
         for j in range(int(header["segments"])):
-            seg = _Segment(self._key(j))
-            seg.rows = np.flatnonzero(a["segment"] == j).tolist()
-            if a["has"][j]:
-                seg.g_lin, seg.Lam = a["g_lin"][j].copy(), a["Lam"][j].copy()
-                seg.eta, seg.f = a["eta"][j].copy(), float(a["f"][j])
-            self.segments.append(seg)
+            self.segments.append(_Segment(j, np.flatnonzero(a["segment"] == j).tolist()))
+            s.add_segment()
+        S = s.size
+        for k in ("has", "g_lin", "Lam", "eta", "f"):  # rows not held are never read
+            getattr(s, k)[:S] = a[k]
         if not header["started"]:
             return
         # iSAM2 from the summaries, the prior and the drift links, at the saved estimates
-        x0 = [a["estimate"][j].copy() for j in range(len(self.segments))]
+        x0 = a["estimate"].reshape(S, len(self.free)).copy()
         self._precondition(x0[-1])
-        self._guarded(lambda: self._build([s for s in self.segments if s.Lam is not None], x0))
+        self._guarded(lambda: self._build(self._held_segments(), x0))
 
 
+_FIRST = np.array([0])  # the one segment a dense solve is of
 _NO_VALUES = gtsam.Values()  # no new variables (iSAM2 takes the values by const reference)
 
 

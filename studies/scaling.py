@@ -102,7 +102,7 @@ SIZES = {
         batch_block=[10_000, 100_000],
         online=[100, 1_000, 10_000, 100_000],
         online_nockpt=[100, 1_000, 10_000, 100_000],
-        online_drift=[600, 2_400],
+        online_drift=[600, 2_400, 10_000],
         stream=[10_000],
         joint_gtsam=[100, 300, 1_000, 2_000],
         joint_scipy=[100, 300, 1_000, 2_000],
@@ -778,7 +778,7 @@ def headline(rows: list[dict]) -> dict:
         out[f"online_nockpt_ms_K{K}"] = _value(rows, "online_nockpt", K, "ms_per_update")
         out[f"online_linearise_ms_K{K}"] = _value(rows, "online", K, "linearise_ms")
         out[f"online_isam2_ms_K{K}"] = _value(rows, "online", K, "isam2_ms")
-    for K in (600, 2_400):
+    for K in (600, 2_400, 10_000):
         out[f"online_drift_ms_K{K}"] = _value(rows, "online_drift", K, "ms_per_update")
     for K in (2_000, 10_000):
         out[f"stream_poses_per_s_K{K}"] = _value(rows, "stream", K, "poses_per_s")

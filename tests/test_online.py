@@ -252,3 +252,64 @@ def test_a_pose_the_transforms_do_not_fit_is_named_and_not_kept(tetra, kernel):
         rec = oc.replay(q[n:40]).update(q[40], pose_ids=["a"])
         np.testing.assert_allclose(rec["estimate"], want["estimate"], rtol=1e-12)
         np.testing.assert_allclose(rec["std"], want["std"], rtol=1e-12)
+
+
+def test_a_drifting_stream_resumes_and_reads_every_segment_as_a_loop_would(tetra, tmp_path):
+    """With drift (14 segments of 20 poses): a state saved mid-segment resumes to the
+    uninterrupted stream's updates and final result; and what is read of all segments at
+    once (their distances from the linearisation points, the chi-square, the estimates
+    from iSAM2) is what a loop over the segments and GTSAM's own values give."""
+    g, S, _, _ = scenario(tetra)
+    q = simulate(tetra, random_settings(tetra, 280, seed=8), g, S, seed=28)
+    opts = dict(fix=["l_post"], Sigma_as=S, drift=2e-3, segment_poses=20)
+    a = OnlineCalibrator(tetra, **opts).replay(q[:150])
+    a.save(tmp_path / "s.npz")
+    b = OnlineCalibrator.load(tmp_path / "s.npz", tetra, expect=OnlineCalibrator(tetra, **opts))
+    for c in (a, b):
+        c.replay(q[150:])
+    assert len(a.segments) == len(b.segments) == 14
+    n = len(a.free)
+    for c in (a, b):  # the stacked reads against a loop over the segments
+        est = c.isam.calculateEstimate()
+        X = np.array([c._c + c._T @ est.atVector(seg.key) for seg in c.segments])
+        np.testing.assert_allclose(c._estimates(), X, rtol=1e-12, atol=1e-12)
+        s, dist, chi2 = c._sum, [], 0.0
+        for j in range(len(c.segments)):
+            u = X[j] - s.g_lin[j]
+            dist.append(np.sqrt(max(u @ s.Lam[j] @ u, 0.0) / n))
+            chi2 += s.f[j] + u @ s.Lam[j] @ u - 2 * u @ s.eta[j]
+        j, d, worst, total = c._terms()
+        np.testing.assert_array_equal(j, np.arange(14))
+        np.testing.assert_allclose(d, dist, rtol=1e-9, atol=1e-12)
+        assert worst == pytest.approx(max(dist), rel=1e-9)
+        assert total == pytest.approx(chi2, rel=1e-12) and c.chi2() == total
+    std = np.array(a.history[-1]["std"])
+    for ha, hb in zip(a.history[150:], b.history, strict=True):  # b records from its resume
+        assert np.abs((np.array(ha["estimate"]) - hb["estimate"]) / std).max() < 1e-6
+        np.testing.assert_allclose(ha["std"], hb["std"], rtol=1e-6)
+        # the summaries' quadratic model: a summary re-linearised on one path a pose before
+        # the other moves it at second order (measured 1.3e-6 relative, 3e-9 std apart)
+        assert ha["chi2"] == pytest.approx(hb["chi2"], rel=1e-5)
+    ra, rb = a.finalize(), b.finalize()
+    assert np.abs((ra.g - rb.g)[ra.free] / ra.bse.to_numpy()).max() < 1e-6
+    np.testing.assert_allclose(rb.bse.to_numpy(), ra.bse.to_numpy(), rtol=1e-6)
+    assert rb.chi2 == pytest.approx(ra.chi2, rel=1e-9)
+
+
+def test_a_pose_refused_as_it_opens_a_drift_segment_leaves_a_stream_that_finalizes(tetra):
+    """With drift, a refused pose that was to open a new segment leaves that segment empty
+    (its variable is in iSAM2, linked by the random walk): finalize() still gives the
+    result of the poses kept, the latest segment's estimate that of the one before, widened
+    by the walk's step."""
+    g, S, _, _ = scenario(tetra)
+    q = simulate(tetra, random_settings(tetra, 40, seed=9), g, S, seed=29)
+    oc = OnlineCalibrator(tetra, fix=["l_post"], Sigma_as=S, drift=2e-3, segment_poses=20)
+    oc.replay(q)
+    with pytest.raises(CalibrationError, match="not added"):
+        oc.update(10 * q[0])
+    assert [len(s.rows) for s in oc.segments] == [20, 20, 0]
+    res = oc.finalize()
+    assert len(res.residuals) == 40 and res.dof == 40 * tetra.redundancy - len(oc.free)
+    np.testing.assert_allclose(res.g, oc._g(oc._estimate(1)), rtol=1e-12)
+    before = np.sqrt(np.diag(oc.covariance(1)))
+    np.testing.assert_allclose(res.bse.to_numpy() ** 2, before**2 + 2e-3**2, rtol=1e-6)
