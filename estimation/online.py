@@ -1,7 +1,8 @@
 """Online calibration with iSAM2: poses one at a time (or in small batches), the estimate
 and its marginal covariance after every update, at a cost that does not grow with K (with
-drift it grows with the number of segments: every update reads and checks each segment's
-estimate; measured about 0.3 ms a pose with 6 segments, 0.5-0.6 ms with 24).
+drift every update goes through iSAM2 and reads every segment's estimate and summary, in one
+array each: measured 0.56 ms at 6-8 segments, 0.66 ms at 24-26 and at 100-102, where an
+update without drift took 0.14 ms; the scaling study's online rows).
 
 Design (see architecture.md, "iSAM2 with a single shared variable"): with one shared
 variable g, plain iSAM2 re-linearises every pose factor on every update (O(K)). Instead,
