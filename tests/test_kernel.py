@@ -493,7 +493,7 @@ def test_the_kernels_normal_equations_equal_numpys(name, form):
             G = gram(rows, g[free], scale, shift)
             G0, ok0 = _gram_numpy(m, rows, g, S, form, free, scale, shift)
             assert G is not None and ok0.all()
-            np.testing.assert_allclose(G, G.T, rtol=0, atol=0)
+            np.testing.assert_allclose(G, G.T, rtol=1e-15, atol=0)  # mirrored in C
             d = np.sqrt(np.outer(np.diag(G0), np.diag(G0)))
             assert (np.abs(G - G0) / d).max() < 1e-10
 
