@@ -82,14 +82,16 @@ class _Summaries:
     the chi-square, a saved state) is then one product over the rows, not small products
     segment by segment, which made an update with drift cost more with each segment."""
 
+    FIELDS = ("has", "g_lin", "Lam", "eta", "f")  # as a saved state names them
+
     def __init__(self, n: int):
-        self.n, self.size, self.version = n, 0, 0  # version: counts changes (caches' key)
+        self.size, self.version = 0, 0  # version: counts changes (caches' key)
         self.g_lin, self.Lam, self.eta = np.zeros((4, n)), np.zeros((4, n, n)), np.zeros((4, n))
         self.f, self.has = np.zeros(4), np.zeros(4, bool)
 
     def add_segment(self) -> None:
         if self.size == len(self.f):  # capacity doubled: amortised O(1) a segment
-            for name in ("g_lin", "Lam", "eta", "f", "has"):
+            for name in self.FIELDS:
                 a = getattr(self, name)
                 setattr(self, name, np.concatenate((a, np.zeros_like(a))))
         self.size += 1
@@ -541,8 +543,8 @@ class OnlineCalibrator:
     def _terms(self) -> tuple[np.ndarray, np.ndarray, float, float]:
         """(j, dist, worst, chi2) of the segments j holding poses, at their current estimates:
         each one's distance from its summary's linearisation point in predicted std per free
-        parameter (the Mahalanobis distance over sqrt(n); None where one segment holds poses:
-        its distance is the largest), the largest, and the chi-square of the summaries'
+        parameter (the Mahalanobis distance over sqrt(n); None after a dense solve, whose one
+        segment's distance is the largest), the largest, and the chi-square of the summaries'
         quadratic models f - 2 u'eta + u'Lambda u (u = x - g_lin). Computed once per estimate
         and summaries (the dense solve's from its own terms)."""
         c = self._quad
@@ -846,7 +848,7 @@ class OnlineCalibrator:
             t=np.array(self.t, float),
             segment=seg_of,
             # a segment's summary where it holds poses (zeros where not)
-            **{k: getattr(summaries, k)[:S] for k in ("has", "g_lin", "Lam", "eta", "f")},
+            **{k: getattr(summaries, k)[:S] for k in summaries.FIELDS},
             estimate=self._estimates(),
         )
         with atomic_write(path) as tmp, open(tmp, "wb") as fh:
@@ -905,7 +907,7 @@ class OnlineCalibrator:
             self.segments.append(_Segment(j, np.flatnonzero(a["segment"] == j).tolist()))
             s.add_segment()
         S = s.size
-        for k in ("has", "g_lin", "Lam", "eta", "f"):  # rows not held are never read
+        for k in s.FIELDS:  # rows not held are never read
             getattr(s, k)[:S] = a[k]
         if not header["started"]:
             return

@@ -45,8 +45,8 @@ pass a time budget), after a warm-up that compiles the model:
   the pose, dense solve, iSAM2 update, covariance, one state write);
 - ``online_drift``: the same with drift (DRIFT_STD mm a segment of DRIFT_SEGMENT poses, no
   state written, DRIFT_UPDATES updates timed), K poses first: every update goes through
-  iSAM2, at a cost that grows with the segments (``segments``: their number at the first and
-  the last timed update);
+  iSAM2 and reads every segment (``segments``: their number at the first and the last timed
+  update);
 - ``stream``: K lines end to end through ``redcal online - --jsonl --state``, poses/s.
 
 The URDF case (``bench_urdf``): the Panda of example-robot-data (``pip install -e '.[test]'``;
