@@ -16,7 +16,7 @@ import numpy as np
 from redcal.estimation.errors import InputError
 from redcal.estimation.mechanism import CORE, PARAM, Compiled, Mechanism, Parameter
 from redcal.estimation.pointerror import consecutive
-from redcal.estimation.rotations import rotvec_inverse_jacobian
+from redcal.estimation.rotations import rotvec_inverse_jacobian, rpy_of
 from redcal.estimation.urdf.description import MOVING, Joint
 from redcal.estimation.urdf.kinematics import Element, Kinematics
 
@@ -432,5 +432,5 @@ def registration(model: SerialChain, q: np.ndarray) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # degenerate sets: any best rotation
         R, _ = Rotation.align_vectors(a - ca, b - cb)
-    g[idx] = np.concatenate([ca - R.apply(cb), R.as_euler("xyz")])
+    g[idx] = np.concatenate([ca - R.apply(cb), rpy_of(R.as_matrix())])
     return g
