@@ -662,7 +662,7 @@ class Gram:
         caller finds which from ``redundancy``)."""
         K, pl = len(q), self.pl
         n_q, n_g, n_x, _ = pl.sizes
-        (buf, qb, sb, _), (a_buf, a_q, a_s, a_flags) = (
+        (buf, qb, sb, flags), (a_buf, a_q, a_s, a_flags) = (
             self._small if K <= self.SMALL else self._buffers(K)
         )
         qb[:K] = q
@@ -685,7 +685,7 @@ class Gram:
                 n_g,
                 a_H,
                 a_dq,
-                a_flags + 8 * K,  # the call's (3, K) flags: whether both converged
+                a_flags + flags.itemsize * K,  # the call's (3, K) flags: both converged
                 a_W,
                 a_free,
                 len(self.free),
